@@ -1,1 +1,9 @@
+//! gsreloc: visual relocalization and tracking on 3D Gaussian Splatting maps, on Vulkan compute.
 
+pub mod features;
+pub mod geom;
+pub mod gpu;
+pub mod loc;
+
+#[cfg(feature = "onnx")]
+pub use features::onnx;

@@ -1,1 +1,51 @@
-fn main(){}
+//! The `gsreloc` command line.
+
+mod cmd;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "gsreloc",
+    version,
+    about = "Visual relocalization and tracking on 3D Gaussian Splatting maps, on Vulkan compute"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// The chosen device, its limits and the engine's arena.
+    Info(cmd::info::InfoArgs),
+    /// Small end-to-end demonstrations of the kernels on real images.
+    #[command(subcommand)]
+    Demo(cmd::demo::DemoCommand),
+    /// Benchmarks: GPU kernels against their CPU reference, measured in one run.
+    #[command(subcommand)]
+    Bench(cmd::bench::BenchCommand),
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("GSRELOC_LOG")
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Info(args) => cmd::info::run(&args),
+        Command::Demo(c) => cmd::demo::run(&c),
+        Command::Bench(c) => cmd::bench::run(&c),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

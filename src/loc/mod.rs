@@ -1,0 +1,3 @@
+//! Localization: the NCC pose-search reduction (later: the search, PnP refinement, the tracker).
+
+pub mod ncc;

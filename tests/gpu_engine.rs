@@ -1,0 +1,174 @@
+//! The engine's fixed budget, typed errors and device choice, on lavapipe.
+
+mod common;
+
+use common::{small_arena, test_gpu};
+use gsreloc::gpu::{
+    ArenaCapacities, Gpu, GpuConfig, GpuError, Kernel, MemoryKind, Stream, Validation,
+};
+use gsreloc::loc::ncc::{structured_images, GpuNcc};
+
+#[test]
+fn a_thousand_ncc_dispatches_allocate_nothing() {
+    let t = test_gpu(small_arena());
+    let mut ncc = GpuNcc::new(&t.gpu, &t.arena, 64, 64, 32).unwrap();
+    let query = structured_images(1, 64, 64, 1);
+    let batch = structured_images(2, 64, 64, 32);
+    let mut scores = vec![0.0; 32];
+    ncc.score(&query, &batch, &mut scores).unwrap();
+    let first = scores.clone();
+
+    let allocations = t.gpu.memory_allocations();
+    let used = (
+        t.arena.used(MemoryKind::DeviceLocal),
+        t.arena.used(MemoryKind::HostVisible),
+    );
+    assert_eq!(
+        allocations, 2,
+        "the arena's two blocks are the only allocations"
+    );
+    for i in 0..1000 {
+        if i % 100 == 0 {
+            ncc.score(&query, &batch, &mut scores).unwrap();
+        } else {
+            ncc.score_resident(32, &mut scores).unwrap();
+        }
+    }
+    assert_eq!(
+        t.gpu.memory_allocations(),
+        allocations,
+        "device memory was allocated"
+    );
+    assert_eq!(
+        (
+            t.arena.used(MemoryKind::DeviceLocal),
+            t.arena.used(MemoryKind::HostVisible)
+        ),
+        used,
+        "the arena grew"
+    );
+    assert_eq!(scores, first, "repeated dispatches are deterministic");
+    drop(ncc);
+    t.finish();
+}
+
+#[test]
+fn a_request_beyond_the_arena_names_the_capacity() {
+    let t = test_gpu(ArenaCapacities {
+        device_local: 1 << 20,
+        host_visible: 1 << 20,
+    });
+    let ok = t.arena.buffer(MemoryKind::DeviceLocal, 512 << 10).unwrap();
+    let err = t
+        .arena
+        .buffer(MemoryKind::DeviceLocal, 768 << 10)
+        .err()
+        .expect("over capacity");
+    match &err {
+        GpuError::CapacityExceeded {
+            arena,
+            capacity,
+            requested,
+            ..
+        } => {
+            assert_eq!(*arena, "device-local");
+            assert_eq!(*capacity, 1 << 20);
+            assert!(*requested >= 768 << 10);
+        }
+        other => panic!("expected CapacityExceeded, got {other:?}"),
+    }
+    assert!(err.to_string().contains("1048576 bytes"), "{err}");
+    // A failed request leaves the arena as it was.
+    assert!(t.arena.used(MemoryKind::DeviceLocal) <= 600 << 10);
+    let again = t
+        .arena
+        .buffer(MemoryKind::HostVisible, 2 << 20)
+        .err()
+        .expect("over capacity");
+    assert!(again.to_string().contains("host-visible arena"), "{again}");
+    // The NCC kernel's buffers do not fit either: a typed error, not a panic.
+    let ncc = GpuNcc::new(&t.gpu, &t.arena, 128, 128, 64);
+    assert!(matches!(ncc, Err(GpuError::CapacityExceeded { .. })));
+    drop(ok);
+    t.finish();
+}
+
+#[test]
+fn an_unknown_device_lists_the_devices_there_are() {
+    let config = GpuConfig {
+        device_filter: Some("no-such-gpu-xyz".into()),
+        validation: Validation::Off,
+        ..GpuConfig::default()
+    };
+    let err = Gpu::new(&config).err().expect("no device matches");
+    let text = err.to_string();
+    assert!(matches!(err, GpuError::UnknownDevice { .. }), "{text}");
+    assert!(text.contains("no-such-gpu-xyz"), "{text}");
+    let devices = gsreloc::gpu::list_devices().unwrap();
+    assert!(!devices.is_empty());
+    for d in &devices {
+        assert!(text.contains(d.as_str()), "{text} should list {d}");
+    }
+}
+
+#[test]
+fn a_device_can_be_picked_by_name() {
+    let devices = gsreloc::gpu::list_devices().unwrap();
+    let name = devices
+        .last()
+        .unwrap()
+        .rsplit_once(" (")
+        .unwrap()
+        .0
+        .to_string();
+    let config = GpuConfig {
+        device_filter: Some(name.to_uppercase()),
+        ..GpuConfig::default()
+    };
+    let gpu = Gpu::new(&config).unwrap();
+    assert_eq!(gpu.info().name, name);
+}
+
+#[test]
+fn misuse_of_streams_and_kernels_is_an_error() {
+    let t = test_gpu(small_arena());
+    let kernel = Kernel::embedded(&t.gpu, "ncc", 3, 16).unwrap();
+    let a = t.arena.buffer(MemoryKind::DeviceLocal, 1024).unwrap();
+    let err = kernel.bind(&[&a]).err().expect("wrong binding count");
+    assert!(
+        err.to_string()
+            .contains("takes 3 storage buffers, 1 were given"),
+        "{err}"
+    );
+    let bound = kernel.bind(&[&a, &a, &a]).unwrap();
+    let mut stream = Stream::new(&t.gpu, 2).unwrap();
+    let err = stream
+        .dispatch(&bound, &[0u8; 16], [1, 1, 1], "x")
+        .unwrap_err();
+    assert!(err.to_string().contains("begin"), "{err}");
+    stream.begin().unwrap();
+    let err = stream
+        .dispatch(&bound, &[0u8; 8], [1, 1, 1], "x")
+        .unwrap_err();
+    assert!(
+        err.to_string().contains("16 bytes of push constants"),
+        "{err}"
+    );
+    let host = t.arena.buffer(MemoryKind::HostVisible, 64).unwrap();
+    assert!(
+        stream.copy(&host, &a, 128).is_err(),
+        "copy larger than the source"
+    );
+    stream.submit_and_wait().unwrap();
+    assert!(
+        a.write(&[1.0f32]).is_err(),
+        "device-local buffers are not mapped"
+    );
+    assert!(host.write(&[0u8; 65]).is_err(), "write past the end");
+    assert!(matches!(
+        Kernel::embedded(&t.gpu, "nope", 1, 0),
+        Err(GpuError::ShaderMissing(_))
+    ));
+    drop((bound, kernel, a, host, stream));
+    t.finish();
+}

@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# The main job, as far as it goes today: the device report, then NCC on real 7-Scenes images
+# (a window of frame 0 found in frame 2 by a GPU search over shifts), then the NCC benchmark.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ORT_DYLIB_PATH="$(bash tools/setup.sh)"
+export ORT_DYLIB_PATH
+DATA="${GSRELOC_DATA:-../shared/data/7scenes-chess}"
+cargo build --release --quiet
+./target/release/gsreloc info
+./target/release/gsreloc demo ncc --query "$DATA/frame-000000.color.jpg" --reference "$DATA/frame-000010.color.jpg" --out out/ncc_demo.png
+./target/release/gsreloc bench ncc
