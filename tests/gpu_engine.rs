@@ -172,3 +172,27 @@ fn misuse_of_streams_and_kernels_is_an_error() {
     drop((bound, kernel, a, host, stream));
     t.finish();
 }
+
+#[test]
+fn the_pipeline_cache_survives_a_restart() {
+    let dir = std::env::temp_dir().join(format!("gsreloc-cache-test-{}", std::process::id()));
+    let file = dir.join("pipelines.bin");
+    let config = GpuConfig {
+        pipeline_cache_file: Some(file.clone()),
+        ..GpuConfig::default()
+    };
+    let gpu = Gpu::new(&config).unwrap();
+    let kernel = Kernel::embedded(&gpu, "ncc", 3, 16).unwrap();
+    let saved = gpu.save_pipeline_cache(&file).unwrap();
+    assert_eq!(std::fs::metadata(&file).unwrap().len() as usize, saved);
+    drop((kernel, gpu));
+    // A second start seeds its cache from the file: it holds at least what was saved.
+    let gpu = Gpu::new(&config).unwrap();
+    assert!(gpu.pipeline_cache_bytes() >= saved, "cache not seeded");
+    // A corrupt file is ignored, not fatal.
+    std::fs::write(&file, b"not a pipeline cache").unwrap();
+    drop(gpu);
+    let gpu = Gpu::new(&config).unwrap();
+    Kernel::embedded(&gpu, "ncc", 3, 16).unwrap();
+    std::fs::remove_dir_all(&dir).ok();
+}

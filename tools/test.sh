@@ -5,8 +5,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 ORT_DYLIB_PATH="$(bash tools/setup.sh)"
 export ORT_DYLIB_PATH
-# Tests pick the first device by the engine's ranking unless told otherwise; CI has only lavapipe.
-export GSRELOC_DEVICE="${GSRELOC_DEVICE:-}"
 cargo fmt --all -- --check
 cargo clippy --workspace --all-targets --quiet -- -D warnings
 cargo test --workspace

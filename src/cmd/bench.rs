@@ -100,6 +100,8 @@ fn bench_ncc(a: &NccBenchArgs) -> anyhow::Result<()> {
         "gpu kernel on a resident batch (submit and wait included): {gpu_rate:.0} candidates/s"
     );
     println!("cpu reference: {cpu_rate:.0} candidates/s");
+    drop(ncc);
+    super::save_pipeline_cache(&gpu);
     println!(
         "ratio gpu/cpu (candidates per second): {:.2}",
         gpu_rate / cpu_rate

@@ -163,6 +163,7 @@ mod imp {
             shifts[best / grid]
         );
         println!("GPU kernel time {kernel_ms:.2} ms; max |GPU - CPU reference| = {max_diff:.2e}");
+        super::super::save_pipeline_cache(&gpu);
         write_heatmap(&scores, grid, &a.out)?;
         println!("score map: {}", a.out.display());
         Ok(())

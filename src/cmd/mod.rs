@@ -26,9 +26,36 @@ impl ArenaArgs {
     }
 }
 
+/// Where the pipeline cache lives between runs: `GSRELOC_PIPELINE_CACHE`, else
+/// `$XDG_CACHE_HOME/gsreloc/pipelines.bin` or `~/.cache/gsreloc/pipelines.bin`.
+pub fn pipeline_cache_file() -> Option<std::path::PathBuf> {
+    use std::path::PathBuf;
+    if let Some(p) = std::env::var_os("GSRELOC_PIPELINE_CACHE") {
+        return Some(PathBuf::from(p));
+    }
+    let base = std::env::var_os("XDG_CACHE_HOME")
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))?;
+    Some(base.join("gsreloc").join("pipelines.bin"))
+}
+
 /// The device (by `GSRELOC_DEVICE` or the default ranking) and its arena.
 pub fn open_gpu(arena: &ArenaArgs) -> anyhow::Result<(Gpu, Arena)> {
-    let gpu = Gpu::new(&GpuConfig::default())?;
+    let config = GpuConfig {
+        pipeline_cache_file: pipeline_cache_file(),
+        ..GpuConfig::default()
+    };
+    let gpu = Gpu::new(&config)?;
     let arena = Arena::new(&gpu, arena.capacities())?;
     Ok((gpu, arena))
+}
+
+/// Saves the pipeline cache for the next run; a failure only warns (the cache is an
+/// optimisation).
+pub fn save_pipeline_cache(gpu: &Gpu) {
+    if let Some(path) = pipeline_cache_file() {
+        if let Err(e) = gpu.save_pipeline_cache(&path) {
+            tracing::warn!("pipeline cache not saved: {e}");
+        }
+    }
 }

@@ -32,6 +32,9 @@ pub struct GpuConfig {
     pub validation: Validation,
     /// Descriptor sets the engine can hand out in all (they are bound at set-up, not per frame).
     pub max_descriptor_sets: u32,
+    /// A file to seed the pipeline cache from and save it to, so that a restarted daemon
+    /// does not recompile its kernels. The driver ignores data made by another device.
+    pub pipeline_cache_file: Option<std::path::PathBuf>,
 }
 
 impl Default for GpuConfig {
@@ -40,6 +43,7 @@ impl Default for GpuConfig {
             device_filter: None,
             validation: Validation::Auto,
             max_descriptor_sets: 256,
+            pipeline_cache_file: None,
         }
     }
 }
@@ -237,6 +241,11 @@ impl Gpu {
                 info,
                 memory_properties,
                 max_sets: config.max_descriptor_sets,
+                cache_seed: config
+                    .pipeline_cache_file
+                    .as_ref()
+                    .and_then(|p| std::fs::read(p).ok())
+                    .unwrap_or_default(),
             }),
             Err(e) => {
                 unsafe {
@@ -357,8 +366,12 @@ impl Gpu {
             }
             p.instance.destroy_instance(None);
         };
-        let cache_info = vk::PipelineCacheCreateInfo::default();
-        let pipeline_cache = match unsafe { p.device.create_pipeline_cache(&cache_info, None) } {
+        let seeded = vk::PipelineCacheCreateInfo::default().initial_data(&p.cache_seed);
+        let empty = vk::PipelineCacheCreateInfo::default();
+        // A seed the driver rejects outright is dropped rather than failing start-up.
+        let created = unsafe { p.device.create_pipeline_cache(&seeded, None) }
+            .or_else(|_| unsafe { p.device.create_pipeline_cache(&empty, None) });
+        let pipeline_cache = match created {
             Ok(c) => c,
             Err(e) => {
                 destroy_all(&p);
@@ -417,15 +430,40 @@ impl Gpu {
         self.shared.validation_errors.clone()
     }
 
-    /// Size of the driver's pipeline cache blob, in bytes.
-    pub fn pipeline_cache_bytes(&self) -> usize {
+    fn pipeline_cache_data(&self) -> GpuResult<Vec<u8>> {
         unsafe {
             self.shared
                 .device
                 .get_pipeline_cache_data(self.shared.pipeline_cache)
         }
-        .map(|d| d.len())
-        .unwrap_or(0)
+        .map_err(vk_err("vkGetPipelineCacheData"))
+    }
+
+    /// Size of the driver's pipeline cache blob, in bytes.
+    pub fn pipeline_cache_bytes(&self) -> usize {
+        self.pipeline_cache_data().map(|d| d.len()).unwrap_or(0)
+    }
+
+    /// Writes the pipeline cache to `path` atomically (temporary name, sync, rename) and
+    /// returns its size.
+    pub fn save_pipeline_cache(&self, path: &std::path::Path) -> GpuResult<usize> {
+        let data = self.pipeline_cache_data()?;
+        let io = |e: std::io::Error| GpuError::Io {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        };
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(io)?;
+        }
+        let tmp = path.with_extension("tmp");
+        {
+            use std::io::Write;
+            let mut f = std::fs::File::create(&tmp).map_err(io)?;
+            f.write_all(&data).map_err(io)?;
+            f.sync_all().map_err(io)?;
+        }
+        std::fs::rename(&tmp, path).map_err(io)?;
+        Ok(data.len())
     }
 }
 
@@ -440,6 +478,7 @@ struct FinishParts {
     info: DeviceInfo,
     memory_properties: vk::PhysicalDeviceMemoryProperties,
     max_sets: u32,
+    cache_seed: Vec<u8>,
 }
 
 /// Lists the Vulkan devices there are, as `name (kind)`, without creating one.

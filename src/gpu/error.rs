@@ -48,6 +48,8 @@ pub enum GpuError {
     NoMemoryType(&'static str),
     #[error("shader `{0}` is not embedded in this build")]
     ShaderMissing(String),
+    #[error("{path}: {message}")]
+    Io { path: String, message: String },
     #[error("{what}: {detail}")]
     InvalidUse { what: &'static str, detail: String },
 }

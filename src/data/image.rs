@@ -1,0 +1,176 @@
+//! Images as the datasets store them: 8-bit RGB, 8-bit label ids, 16-bit depth in mm.
+
+use std::path::Path;
+
+use super::{DataError, DataResult};
+
+/// 8-bit RGB, row-major, origin top-left.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RgbImage {
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<u8>,
+}
+
+/// One 8-bit value per pixel (KITTI-360 semantic label ids, grayscale).
+#[derive(Debug, Clone, PartialEq)]
+pub struct GrayImage {
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<u8>,
+}
+
+/// Depth along the optical axis in metres; 0 where there is none.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthImage {
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<f32>,
+}
+
+impl RgbImage {
+    pub fn new(width: u32, height: u32) -> Self {
+        Self {
+            width,
+            height,
+            data: vec![0; (width * height * 3) as usize],
+        }
+    }
+
+    /// Luma (Rec. 601) in [0, 1], the input of NCC and of the feature models.
+    pub fn to_gray_f32(&self) -> Vec<f32> {
+        self.data
+            .chunks_exact(3)
+            .map(|p| (0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32) / 255.0)
+            .collect()
+    }
+}
+
+impl GrayImage {
+    pub fn new(width: u32, height: u32) -> Self {
+        Self {
+            width,
+            height,
+            data: vec![0; (width * height) as usize],
+        }
+    }
+
+    pub fn get(&self, x: u32, y: u32) -> u8 {
+        self.data[(y * self.width + x) as usize]
+    }
+}
+
+fn open(path: &Path) -> DataResult<image::DynamicImage> {
+    if !path.is_file() {
+        return Err(DataError::io(path, "no such file"));
+    }
+    image::open(path).map_err(|e| DataError::format(path, format!("cannot decode the image: {e}")))
+}
+
+fn check_size(path: &Path, got: (u32, u32), want: Option<(u32, u32)>) -> DataResult<()> {
+    match want {
+        Some(w) if w != got => Err(DataError::format(
+            path,
+            format!("image is {}x{}, expected {}x{}", got.0, got.1, w.0, w.1),
+        )),
+        _ => Ok(()),
+    }
+}
+
+/// Reads a PNG or JPEG as RGB; `expect` checks its size.
+pub fn read_rgb(path: &Path, expect: Option<(u32, u32)>) -> DataResult<RgbImage> {
+    let img = open(path)?.into_rgb8();
+    check_size(path, img.dimensions(), expect)?;
+    Ok(RgbImage {
+        width: img.width(),
+        height: img.height(),
+        data: img.into_raw(),
+    })
+}
+
+/// Reads an 8-bit single-channel PNG (label ids must not be converted from colour).
+pub fn read_gray(path: &Path, expect: Option<(u32, u32)>) -> DataResult<GrayImage> {
+    let img = open(path)?;
+    if img.color() != image::ColorType::L8 {
+        return Err(DataError::format(
+            path,
+            format!(
+                "expected an 8-bit single-channel image, found {:?}",
+                img.color()
+            ),
+        ));
+    }
+    let img = img.into_luma8();
+    check_size(path, img.dimensions(), expect)?;
+    Ok(GrayImage {
+        width: img.width(),
+        height: img.height(),
+        data: img.into_raw(),
+    })
+}
+
+/// Reads a 16-bit depth PNG in millimetres; `invalid` values (and 0) become 0.
+pub fn read_depth_mm(
+    path: &Path,
+    expect: Option<(u32, u32)>,
+    invalid: u16,
+) -> DataResult<DepthImage> {
+    let img = open(path)?;
+    if img.color() != image::ColorType::L16 {
+        return Err(DataError::format(
+            path,
+            format!(
+                "expected a 16-bit single-channel depth image, found {:?}",
+                img.color()
+            ),
+        ));
+    }
+    let img = img.into_luma16();
+    check_size(path, img.dimensions(), expect)?;
+    let data = img
+        .as_raw()
+        .iter()
+        .map(|&d| {
+            if d == 0 || d == invalid {
+                0.0
+            } else {
+                d as f32 / 1000.0
+            }
+        })
+        .collect();
+    Ok(DepthImage {
+        width: img.width(),
+        height: img.height(),
+        data,
+    })
+}
+
+fn save(path: &Path, result: image::ImageResult<()>) -> DataResult<()> {
+    result.map_err(|e| DataError::io(path, format!("cannot write the image: {e}")))
+}
+
+pub fn write_rgb_png(path: &Path, img: &RgbImage) -> DataResult<()> {
+    save(
+        path,
+        image::save_buffer(
+            path,
+            &img.data,
+            img.width,
+            img.height,
+            image::ExtendedColorType::Rgb8,
+        ),
+    )
+}
+
+pub fn write_gray_png(path: &Path, img: &GrayImage) -> DataResult<()> {
+    save(
+        path,
+        image::save_buffer(
+            path,
+            &img.data,
+            img.width,
+            img.height,
+            image::ExtendedColorType::L8,
+        ),
+    )
+}
