@@ -124,7 +124,10 @@ fn keyed<'a>(
         .ok_or_else(|| DataError::format(path, format!("no `{key}:` line")))
 }
 
-fn read_perspective(path: &Path) -> DataResult<(Matrix3x4<f64>, Matrix3<f64>, (u32, u32))> {
+/// P_rect_00, R_rect_00 and the rectified image size S_rect_00.
+type Perspective = (Matrix3x4<f64>, Matrix3<f64>, (u32, u32));
+
+fn read_perspective(path: &Path) -> DataResult<Perspective> {
     let lines = keyed_lines(path)?;
     let (line, p) = keyed(path, &lines, "P_rect_00")?;
     let p = exactly(path, *line, p, 12, "P_rect_00")?;
@@ -450,7 +453,7 @@ mod tests {
     fn timestamps_round_trip() {
         let s = "2013-05-28 08:46:02.885700346";
         let t = parse_timestamp(s).unwrap();
-        assert!((t - 1369730762.885700346).abs() < 1e-5, "{t}");
+        assert!((t - 1_369_730_762.885_700_3).abs() < 1e-5, "{t}");
         assert_eq!(format_timestamp(t)[..26], s[..26]);
         assert!(parse_timestamp("2013-13-28 08:46:02.1").is_none());
         assert!(parse_timestamp("yesterday").is_none());

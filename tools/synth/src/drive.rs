@@ -1,0 +1,326 @@
+//! The rig (camera 0, LiDAR, IMU and their calibration), the drives along the route, and
+//! each drive's lighting.
+
+use glam::{DMat3, DVec2, DVec3};
+use gsreloc::data::kitti360::Calibration;
+use gsreloc::geom::kitti360::cam0_to_world;
+use gsreloc::geom::{CameraToWorld, Se3};
+use nalgebra::{Matrix3, Matrix3x4, Vector3, Vector6};
+use rand::{Rng, SeedableRng};
+
+use crate::scene::Object;
+use crate::town::{car, cyclist, Route, LANE};
+
+/// KITTI-360's rectified camera 0: P_rect_00 at 1408x376.
+pub const KITTI_FX: f64 = 552.554261;
+pub const KITTI_CX: f64 = 682.049453;
+pub const KITTI_CY: f64 = 238.769549;
+pub const KITTI_SIZE: (u32, u32) = (1408, 376);
+
+/// The sensor rig: what the calibration files hold, and where the IMU sits.
+#[derive(Debug, Clone)]
+pub struct Rig {
+    pub calibration: Calibration,
+    /// IMU height above the road.
+    pub imu_height: f64,
+}
+
+impl Rig {
+    /// KITTI-360-like mounting: camera 1.6 m and LiDAR 1.73 m above the road; small, seeded
+    /// mounting rotations so that no transform in the chain is the identity.
+    pub fn new(scale: f64, seed: u64) -> Rig {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(seed ^ 0xca11);
+        let mut small = |deg: f64| {
+            Se3::exp(&Vector6::new(
+                0.0,
+                0.0,
+                0.0,
+                rng.random_range(-deg..deg).to_radians(),
+                rng.random_range(-deg..deg).to_radians(),
+                rng.random_range(-deg..deg).to_radians(),
+            ))
+        };
+        // IMU axes: x forward, y left, z up. Camera axes: x right, y down, z forward.
+        let cam_axes = Matrix3::from_columns(&[-Vector3::y(), -Vector3::z(), Vector3::x()]);
+        let cam_to_pose = Se3::from_rt(
+            small(0.8).rotation() * cam_axes,
+            Vector3::new(1.3, 0.25, 0.7),
+        );
+        let velo_to_pose = Se3::from_rt(small(0.5).rotation(), Vector3::new(0.8, 0.32, 0.83));
+        let cam_to_velo = velo_to_pose.inverse().compose(&cam_to_pose);
+        let r_rect_00 = small(0.3).rotation();
+        let (w, h) = (
+            (KITTI_SIZE.0 as f64 * scale).round() as u32,
+            (KITTI_SIZE.1 as f64 * scale).round() as u32,
+        );
+        // Scale about the image corner in the integer-centre convention: c' = (c + 0.5) s - 0.5.
+        let (fx, cx, cy) = (
+            KITTI_FX * scale,
+            (KITTI_CX + 0.5) * scale - 0.5,
+            (KITTI_CY + 0.5) * scale - 0.5,
+        );
+        let p_rect_00 = Matrix3x4::new(fx, 0.0, cx, 0.0, 0.0, fx, cy, 0.0, 0.0, 0.0, 1.0, 0.0);
+        Rig {
+            calibration: Calibration {
+                p_rect_00,
+                r_rect_00,
+                image_size: (w, h),
+                cam_to_pose,
+                cam_to_velo,
+            },
+            imu_height: 0.9,
+        }
+    }
+
+    pub fn camera(&self) -> gsreloc::geom::PinholeCamera {
+        self.calibration.camera()
+    }
+
+    pub fn cam0_to_world(&self, imu_to_world: &Se3) -> CameraToWorld {
+        let c = &self.calibration;
+        cam0_to_world(imu_to_world, &c.cam_to_pose, &c.r_rect_00)
+    }
+
+    /// LiDAR to world: poses · calib_cam_to_pose · inv(calib_cam_to_velo).
+    pub fn velo_to_world(&self, imu_to_world: &Se3) -> Se3 {
+        let c = &self.calibration;
+        imu_to_world
+            .compose(&c.cam_to_pose)
+            .compose(&c.cam_to_velo.inverse())
+    }
+}
+
+/// Sun, sky and camera response of one drive.
+#[derive(Debug, Clone, Copy)]
+pub struct Lighting {
+    /// Unit vector towards the sun.
+    pub sun: DVec3,
+    pub sun_colour: DVec3,
+    pub sky_colour: DVec3,
+    pub exposure: f64,
+    /// Per-channel white-balance gains (colour temperature).
+    pub white_balance: DVec3,
+}
+
+impl Lighting {
+    pub fn map_drive() -> Lighting {
+        Lighting {
+            sun: sun(135f64.to_radians(), 50f64.to_radians()),
+            sun_colour: DVec3::new(2.6, 2.5, 2.3),
+            sky_colour: DVec3::new(0.55, 0.62, 0.75),
+            exposure: 1.0,
+            white_balance: DVec3::ONE,
+        }
+    }
+
+    /// Later in the afternoon: lower, warmer sun from another side, darker exposure.
+    pub fn revisit() -> Lighting {
+        Lighting {
+            sun: sun(240f64.to_radians(), 28f64.to_radians()),
+            sun_colour: DVec3::new(2.7, 2.3, 1.8),
+            sky_colour: DVec3::new(0.5, 0.55, 0.7),
+            exposure: 0.85,
+            white_balance: DVec3::new(1.06, 1.0, 0.9),
+        }
+    }
+}
+
+fn sun(azimuth: f64, elevation: f64) -> DVec3 {
+    DVec3::new(
+        elevation.cos() * azimuth.cos(),
+        elevation.cos() * azimuth.sin(),
+        elevation.sin(),
+    )
+}
+
+/// A frame of a drive: its index in the sequence, time, and IMU pose.
+#[derive(Debug, Clone)]
+pub struct DriveFrame {
+    pub index: u32,
+    pub time: f64,
+    pub imu_to_world: Se3,
+}
+
+/// One drive: the frames, the lighting, and what moves in it.
+pub struct Drive {
+    pub name: &'static str,
+    pub description: &'static str,
+    pub frames: Vec<DriveFrame>,
+    pub lighting: Lighting,
+    pub movers: Vec<Mover>,
+}
+
+/// A car or cyclist moving along the route at constant speed.
+#[derive(Debug, Clone, Copy)]
+pub struct Mover {
+    pub s0: f64,
+    pub speed: f64,
+    pub offset: f64,
+    pub cyclist: bool,
+    pub seed: u32,
+}
+
+impl Mover {
+    pub fn objects(&self, route: &Route, time: f64) -> Vec<Object> {
+        let s = self.s0 + self.speed * time;
+        if s < 0.0 || s > route.length() {
+            return Vec::new();
+        }
+        let (p, heading) = route.at(s, self.offset);
+        if self.cyclist {
+            cyclist(p, heading, self.seed)
+        } else {
+            car(p, heading, self.seed)
+        }
+    }
+}
+
+/// IMU pose on the route at arc length `s`, lane offset `o`, driving forwards or backwards,
+/// with a little seeded pitch and roll as a real car has.
+fn imu_pose(route: &Route, rig: &Rig, s: f64, o: f64, backwards: bool, rng: &mut impl Rng) -> Se3 {
+    let (p, mut heading) = route.at(s, o);
+    if backwards {
+        heading += std::f64::consts::PI;
+    }
+    let (pitch, roll) = (
+        rng.random_range(-0.4..0.4f64).to_radians(),
+        rng.random_range(-0.3..0.3f64).to_radians(),
+    );
+    let r = DMat3::from_rotation_z(heading)
+        * DMat3::from_rotation_y(pitch)
+        * DMat3::from_rotation_x(roll);
+    let m = Matrix3::from_column_slice(&r.to_cols_array());
+    Se3::from_rt(m, Vector3::new(p.x, p.y, rig.imu_height))
+}
+
+/// The three drives: the map drive in the outer lane; the revisit one lane over in the same
+/// direction (the default query set); a short stretch the opposite way (the hard query set).
+pub fn drives(
+    route: &Route,
+    rig: &Rig,
+    map_frames: u32,
+    query_frames: u32,
+    opposite_frames: u32,
+    seed: u64,
+) -> Vec<Drive> {
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed ^ 0xd71e);
+    let length = route.length();
+    let dt = 0.1;
+    let lane_map = 1.5 * LANE;
+    let lane_query = 0.5 * LANE;
+    let along = |n: u32, a: f64, b: f64| {
+        (0..n).map(move |i| a + (b - a) * i as f64 / (n.max(2) - 1) as f64)
+    };
+    let map: Vec<DriveFrame> = along(map_frames, 3.0, length - 6.0)
+        .enumerate()
+        .map(|(i, s)| DriveFrame {
+            index: i as u32,
+            time: i as f64 * dt,
+            imu_to_world: imu_pose(route, rig, s, lane_map, false, &mut rng),
+        })
+        .collect();
+    let q0 = 1000u32.max(map_frames.div_ceil(1000) * 1000);
+    let query: Vec<DriveFrame> = along(query_frames, 5.0, length - 8.0)
+        .enumerate()
+        .map(|(i, s)| DriveFrame {
+            index: q0 + i as u32,
+            time: (q0 + i as u32) as f64 * dt,
+            imu_to_world: imu_pose(route, rig, s, lane_query, false, &mut rng),
+        })
+        .collect();
+    let o0 = q0 + 1000u32.max(query_frames.div_ceil(1000) * 1000);
+    let stretch_end = route.avenue * 0.7;
+    let stretch_start = stretch_end - (opposite_frames as f64 * 1.5).min(route.avenue * 0.5);
+    let opposite: Vec<DriveFrame> = along(opposite_frames, stretch_end, stretch_start)
+        .enumerate()
+        .map(|(i, s)| DriveFrame {
+            index: o0 + i as u32,
+            time: (o0 + i as u32) as f64 * dt,
+            imu_to_world: imu_pose(route, rig, s, -lane_query, true, &mut rng),
+        })
+        .collect();
+    // Movers in the revisit: oncoming cars, a car ahead in the outer lane, cyclists near the curb.
+    let t_q = q0 as f64 * dt;
+    let t_o = o0 as f64 * dt;
+    let mut movers = Vec::new();
+    for k in 0..6 {
+        movers.push(Mover {
+            s0: length * (0.3 + 0.12 * k as f64) + 10.0 * t_q,
+            speed: -10.0,
+            offset: -lane_query - LANE * (k % 2) as f64,
+            cyclist: false,
+            seed: 100 + k,
+        });
+    }
+    movers.push(Mover {
+        s0: 25.0 - 8.0 * t_q,
+        speed: 8.0,
+        offset: lane_map,
+        cyclist: false,
+        seed: 200,
+    });
+    for k in 0..3 {
+        movers.push(Mover {
+            s0: length * (0.2 + 0.25 * k as f64) - 4.0 * t_q,
+            speed: 4.0,
+            offset: 2.0 * LANE - 0.6,
+            cyclist: true,
+            seed: 300 + k,
+        });
+    }
+    let opposite_movers = vec![Mover {
+        s0: stretch_start - 20.0 - 9.0 * t_o,
+        speed: 9.0,
+        offset: lane_query,
+        cyclist: false,
+        seed: 400,
+    }];
+    vec![
+        Drive {
+            name: "map",
+            description: "map drive, outer lane",
+            frames: map,
+            lighting: Lighting::map_drive(),
+            movers: Vec::new(),
+        },
+        Drive {
+            name: "query",
+            description:
+                "revisit one lane over, same direction, other light, moving cars and cyclists",
+            frames: query,
+            lighting: Lighting::revisit(),
+            movers,
+        },
+        Drive {
+            name: "query_opposite",
+            description: "short stretch driven the opposite way, other light",
+            frames: opposite,
+            lighting: Lighting::revisit(),
+            movers: opposite_movers,
+        },
+    ]
+}
+
+/// glam <-> nalgebra for the ray caster.
+pub fn to_glam(t: &Se3) -> (DMat3, DVec3) {
+    let r = t.rotation();
+    let tr = t.translation();
+    (
+        DMat3::from_cols_array(&[
+            r[(0, 0)],
+            r[(1, 0)],
+            r[(2, 0)],
+            r[(0, 1)],
+            r[(1, 1)],
+            r[(2, 1)],
+            r[(0, 2)],
+            r[(1, 2)],
+            r[(2, 2)],
+        ]),
+        DVec3::new(tr.x, tr.y, tr.z),
+    )
+}
+
+pub fn xy(p: DVec3) -> DVec2 {
+    DVec2::new(p.x, p.y)
+}
