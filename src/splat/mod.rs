@@ -1,0 +1,8 @@
+//! Gaussian splatting: the record, the CPU reference renderer (forward and backward), PLY
+//! exchange, and the GPU renderer.
+
+pub mod cpu;
+pub mod gaussian;
+pub mod ply;
+
+pub use gaussian::{random_scene, Gaussian};
