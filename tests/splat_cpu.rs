@@ -8,11 +8,20 @@ use nalgebra::Vector6;
 use rand::{Rng, SeedableRng};
 
 fn camera() -> PinholeCamera {
-    PinholeCamera { fx: 60.0, fy: 58.0, cx: 32.3, cy: 23.8, width: 64, height: 48 }
+    PinholeCamera {
+        fx: 60.0,
+        fy: 58.0,
+        cx: 32.3,
+        cy: 23.8,
+        width: 64,
+        height: 48,
+    }
 }
 
 fn pose() -> WorldToCamera {
-    WorldToCamera(Se3::exp(&Vector6::new(0.05, -0.03, 0.1, 0.02, -0.03, 0.015)))
+    WorldToCamera(Se3::exp(&Vector6::new(
+        0.05, -0.03, 0.1, 0.02, -0.03, 0.015,
+    )))
 }
 
 struct Loss {
@@ -24,7 +33,9 @@ struct Loss {
 fn random_loss(n: usize, seed: u64) -> Loss {
     let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
     Loss {
-        colour: (0..n).map(|_| [0; 3].map(|_: i32| rng.random_range(-1.0..1.0))).collect(),
+        colour: (0..n)
+            .map(|_| [0; 3].map(|_: i32| rng.random_range(-1.0..1.0)))
+            .collect(),
         depth: (0..n).map(|_| rng.random_range(-0.2..0.2)).collect(),
         alpha: (0..n).map(|_| rng.random_range(-1.0..1.0)).collect(),
     }
@@ -74,9 +85,19 @@ fn backward_matches_finite_differences_for_every_parameter_kind_and_the_pose() {
         let params: Vec<[f64; 14]> = scene.iter().map(Gaussian::to_params).collect();
         let w = random_loss((cam.width * cam.height) as usize, seed + 100);
         let grads = backward_params(&params, &cam, &pose, &w.colour, &w.depth, &w.alpha);
-        let kinds: [(&str, std::ops::Range<usize>); 5] = [("mean", 0..3), ("log_scale", 3..6), ("rotation", 6..10), ("colour", 10..13), ("opacity", 13..14)];
+        let kinds: [(&str, std::ops::Range<usize>); 5] = [
+            ("mean", 0..3),
+            ("log_scale", 3..6),
+            ("rotation", 6..10),
+            ("colour", 10..13),
+            ("opacity", 13..14),
+        ];
         for (name, range) in kinds {
-            let scale = grads.gaussians.iter().flat_map(|g| g[range.clone()].iter()).fold(0.0f64, |m, v| m.max(v.abs()));
+            let scale = grads
+                .gaussians
+                .iter()
+                .flat_map(|g| g[range.clone()].iter())
+                .fold(0.0f64, |m, v| m.max(v.abs()));
             let (mut worst, mut checked) = (0.0f64, 0);
             for (i, g) in grads.gaussians.iter().enumerate() {
                 for p in range.clone() {
@@ -90,15 +111,25 @@ fn backward_matches_finite_differences_for_every_parameter_kind_and_the_pose() {
                 }
             }
             assert!(scale > 0.0, "{name}: all gradients are zero");
-            assert!(worst <= 1e-3, "seed {seed}, {name}: worst relative error {worst:.2e} over {checked} gradients");
-            eprintln!("seed {seed}, {name}: worst relative error {worst:.2e} over {checked} gradients");
+            assert!(
+                worst <= 1e-3,
+                "seed {seed}, {name}: worst relative error {worst:.2e} over {checked} gradients"
+            );
+            eprintln!(
+                "seed {seed}, {name}: worst relative error {worst:.2e} over {checked} gradients"
+            );
         }
         let scale = grads.pose.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         for k in 0..6 {
             let (numeric, err) = checked_difference(grads.pose[k], 1e-4 * scale, |h| {
                 let mut e = Vector6::zeros();
                 e[k] = h;
-                loss_value(&params, &cam, &WorldToCamera(Se3::exp(&e).compose(&pose.0)), &w)
+                loss_value(
+                    &params,
+                    &cam,
+                    &WorldToCamera(Se3::exp(&e).compose(&pose.0)),
+                    &w,
+                )
             });
             assert!(err <= 1e-3, "seed {seed}, pose component {k}: analytic {} numeric {numeric} (relative error {err:.2e})", grads.pose[k]);
         }
@@ -113,8 +144,14 @@ fn culled_gaussians_change_nothing_and_rendering_is_deterministic() {
     let a = render(&scene, &cam, &pose);
     let mut more = scene.clone();
     // Behind the camera, and far off to the side: both culled.
-    more.push(Gaussian { mean: [0.0, 0.0, -3.0], ..scene[0] });
-    more.push(Gaussian { mean: [500.0, 0.0, 3.0], ..scene[0] });
+    more.push(Gaussian {
+        mean: [0.0, 0.0, -3.0],
+        ..scene[0]
+    });
+    more.push(Gaussian {
+        mean: [500.0, 0.0, 3.0],
+        ..scene[0]
+    });
     let b = render(&more, &cam, &pose);
     assert_eq!(a.colour, b.colour);
     assert_eq!(a.depth, b.depth);
@@ -128,17 +165,34 @@ fn culled_gaussians_change_nothing_and_rendering_is_deterministic() {
             assert!((1.5..7.0).contains(&z), "pixel {k}: depth {z}");
         }
     }
-    assert!(a.alpha.iter().filter(|&&v| v > 0.5).count() > 200, "the scene covers the image");
+    assert!(
+        a.alpha.iter().filter(|&&v| v > 0.5).count() > 200,
+        "the scene covers the image"
+    );
 }
 
 #[test]
 fn an_opaque_gaussian_in_front_hides_what_is_behind() {
     let cam = camera();
     let pose = WorldToCamera(Se3::identity());
-    let back = Gaussian { mean: [0.0, 0.0, 5.0], log_scale: [0.0; 3], rotation: [1.0, 0.0, 0.0, 0.0], colour: [0.0, 0.0, 1.0], opacity_logit: 8.0 };
-    let front = Gaussian { mean: [0.0, 0.0, 2.0], colour: [1.0, 0.0, 0.0], ..back };
+    let back = Gaussian {
+        mean: [0.0, 0.0, 5.0],
+        log_scale: [0.0; 3],
+        rotation: [1.0, 0.0, 0.0, 0.0],
+        colour: [0.0, 0.0, 1.0],
+        opacity_logit: 8.0,
+    };
+    let front = Gaussian {
+        mean: [0.0, 0.0, 2.0],
+        colour: [1.0, 0.0, 0.0],
+        ..back
+    };
     let r = render(&[back, front], &cam, &pose);
     let centre = (24 * 64 + 32) as usize;
-    assert!(r.colour[centre][0] > 0.98 && r.colour[centre][2] < 0.02, "{:?}", r.colour[centre]);
+    assert!(
+        r.colour[centre][0] > 0.98 && r.colour[centre][2] < 0.02,
+        "{:?}",
+        r.colour[centre]
+    );
     assert!((r.depth[centre] - 2.0).abs() < 0.05, "{}", r.depth[centre]);
 }

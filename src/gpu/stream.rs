@@ -185,6 +185,15 @@ impl Stream {
         Ok(())
     }
 
+    /// Records filling the whole of `dst` with the 32-bit `value`.
+    pub fn fill(&mut self, dst: &Buffer, value: u32) -> GpuResult<()> {
+        self.ensure_recording("Stream::fill")?;
+        let d = &self.shared.device;
+        unsafe { d.cmd_fill_buffer(self.cmd, dst.handle(), 0, vk::WHOLE_SIZE, value) };
+        full_barrier(d, self.cmd);
+        Ok(())
+    }
+
     /// Records a dispatch of `groups` workgroups with `push` as its push constants.
     pub fn dispatch(
         &mut self,
@@ -281,6 +290,11 @@ impl Stream {
         }
         self.read_timings()?;
         Ok(&self.timings)
+    }
+
+    /// The timed dispatches of the last submission.
+    pub fn last_timings(&self) -> &[DispatchTiming] {
+        &self.timings
     }
 
     fn read_timings(&mut self) -> GpuResult<()> {

@@ -55,9 +55,15 @@ pub struct Gradients {
 fn rotation_of(q: [f64; 4]) -> Matrix3<f64> {
     let [w, x, y, z] = q;
     Matrix3::new(
-        1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y),
-        2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x),
-        2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y),
+        1.0 - 2.0 * (y * y + z * z),
+        2.0 * (x * y - w * z),
+        2.0 * (x * z + w * y),
+        2.0 * (x * y + w * z),
+        1.0 - 2.0 * (x * x + z * z),
+        2.0 * (y * z - w * x),
+        2.0 * (x * z - w * y),
+        2.0 * (y * z + w * x),
+        1.0 - 2.0 * (x * x + y * y),
     )
 }
 
@@ -86,7 +92,11 @@ fn tiles_y(cam: &PinholeCamera) -> u32 {
     cam.height.div_ceil(TILE)
 }
 
-fn project_full(g: &[f64; PARAMS], cam: &PinholeCamera, pose: &WorldToCamera) -> Option<Projection> {
+fn project_full(
+    g: &[f64; PARAMS],
+    cam: &PinholeCamera,
+    pose: &WorldToCamera,
+) -> Option<Projection> {
     let w = pose.0.rotation();
     let m = Vector3::new(g[0], g[1], g[2]);
     let p = pose.world_to_camera_point(&m);
@@ -104,7 +114,14 @@ fn project_full(g: &[f64; PARAMS], cam: &PinholeCamera, pose: &WorldToCamera) ->
     let cov = ms * ms.transpose();
     let cov_cam = w * cov * w.transpose();
     let (x, y, z) = (p.x, p.y, p.z);
-    let j = Matrix2x3::new(cam.fx / z, 0.0, -cam.fx * x / (z * z), 0.0, cam.fy / z, -cam.fy * y / (z * z));
+    let j = Matrix2x3::new(
+        cam.fx / z,
+        0.0,
+        -cam.fx * x / (z * z),
+        0.0,
+        cam.fy / z,
+        -cam.fy * y / (z * z),
+    );
     let cov2d = j * cov_cam * j.transpose() + Matrix2::identity() * DILATION;
     let (a, b, c) = (cov2d[(0, 0)], cov2d[(0, 1)], cov2d[(1, 1)]);
     let det = a * c - b * b;
@@ -129,8 +146,25 @@ fn project_full(g: &[f64; PARAMS], cam: &PinholeCamera, pose: &WorldToCamera) ->
     if tiles[0] >= tiles[1] || tiles[2] >= tiles[3] {
         return None;
     }
-    let out = Projected { mean2d, conic, depth: z, opacity, colour: [g[10], g[11], g[12]], radius, tiles };
-    Some(Projection { out, p, r, q, q_norm, scale, cov_cam, j })
+    let out = Projected {
+        mean2d,
+        conic,
+        depth: z,
+        opacity,
+        colour: [g[10], g[11], g[12]],
+        radius,
+        tiles,
+    };
+    Some(Projection {
+        out,
+        p,
+        r,
+        q,
+        q_norm,
+        scale,
+        cov_cam,
+        j,
+    })
 }
 
 /// The projection of one Gaussian, or `None` when it is culled.
@@ -152,7 +186,10 @@ fn bin(projected: &[Option<Projected>], cam: &PinholeCamera) -> Vec<Vec<usize>> 
     }
     for list in &mut tiles {
         list.sort_by(|&a, &b| {
-            let (da, db) = (projected[a].unwrap().depth as f32, projected[b].unwrap().depth as f32);
+            let (da, db) = (
+                projected[a].unwrap().depth as f32,
+                projected[b].unwrap().depth as f32,
+            );
             da.total_cmp(&db).then(a.cmp(&b))
         });
     }
@@ -168,13 +205,21 @@ struct Contribution {
     clamped: bool,
 }
 
-fn composite(list: &[usize], projected: &[Option<Projected>], px: f64, py: f64) -> Vec<Contribution> {
+fn composite(
+    list: &[usize],
+    projected: &[Option<Projected>],
+    px: f64,
+    py: f64,
+) -> Vec<Contribution> {
     let mut out = Vec::new();
     let mut t = 1.0;
     for &i in list {
-        let p = projected[i].as_ref().expect("binned Gaussians are projected");
+        let p = projected[i]
+            .as_ref()
+            .expect("binned Gaussians are projected");
         let (dx, dy) = (px - p.mean2d[0], py - p.mean2d[1]);
-        let power = -0.5 * (p.conic[0] * dx * dx + 2.0 * p.conic[1] * dx * dy + p.conic[2] * dy * dy);
+        let power =
+            -0.5 * (p.conic[0] * dx * dx + 2.0 * p.conic[1] * dx * dy + p.conic[2] * dy * dy);
         if power > 0.0 {
             continue;
         }
@@ -188,7 +233,13 @@ fn composite(list: &[usize], projected: &[Option<Projected>], px: f64, py: f64) 
         if next < T_MIN {
             break;
         }
-        out.push(Contribution { index: i, alpha, falloff, t_before: t, clamped: raw > ALPHA_MAX });
+        out.push(Contribution {
+            index: i,
+            alpha,
+            falloff,
+            t_before: t,
+            clamped: raw > ALPHA_MAX,
+        });
         t = next;
     }
     out
@@ -204,15 +255,33 @@ pub fn render(gaussians: &[Gaussian], cam: &PinholeCamera, pose: &WorldToCamera)
     render_params(&params, cam, pose)
 }
 
-pub fn render_params(params: &[[f64; PARAMS]], cam: &PinholeCamera, pose: &WorldToCamera) -> Rendered {
-    let projected: Vec<Option<Projected>> = params.iter().map(|g| project_full(g, cam, pose).map(|p| p.out)).collect();
+pub fn render_params(
+    params: &[[f64; PARAMS]],
+    cam: &PinholeCamera,
+    pose: &WorldToCamera,
+) -> Rendered {
+    let projected: Vec<Option<Projected>> = params
+        .iter()
+        .map(|g| project_full(g, cam, pose).map(|p| p.out))
+        .collect();
     let tiles = bin(&projected, cam);
     let n = (cam.width * cam.height) as usize;
-    let mut r = Rendered { width: cam.width, height: cam.height, colour: vec![[0.0; 3]; n], depth: vec![0.0; n], alpha: vec![0.0; n] };
+    let mut r = Rendered {
+        width: cam.width,
+        height: cam.height,
+        colour: vec![[0.0; 3]; n],
+        depth: vec![0.0; n],
+        alpha: vec![0.0; n],
+    };
     for y in 0..cam.height {
         for x in 0..cam.width {
             let k = (y * cam.width + x) as usize;
-            for c in composite(&tiles[tile_of(cam, x, y)], &projected, x as f64 + 0.5, y as f64 + 0.5) {
+            for c in composite(
+                &tiles[tile_of(cam, x, y)],
+                &projected,
+                x as f64 + 0.5,
+                y as f64 + 0.5,
+            ) {
                 let p = projected[c.index].unwrap();
                 let w = c.alpha * c.t_before;
                 for ch in 0..3 {
@@ -238,14 +307,29 @@ struct ProjectedGrad {
 
 /// The gradients of `L = Σ d_colour·colour + Σ d_depth·depth + Σ d_alpha·alpha`, i.e. the
 /// backward pass given the upstream image gradients.
-pub fn backward(gaussians: &[Gaussian], cam: &PinholeCamera, pose: &WorldToCamera, d_colour: &[[f64; 3]], d_depth: &[f64], d_alpha: &[f64]) -> Gradients {
+pub fn backward(
+    gaussians: &[Gaussian],
+    cam: &PinholeCamera,
+    pose: &WorldToCamera,
+    d_colour: &[[f64; 3]],
+    d_depth: &[f64],
+    d_alpha: &[f64],
+) -> Gradients {
     let params: Vec<[f64; PARAMS]> = gaussians.iter().map(Gaussian::to_params).collect();
     backward_params(&params, cam, pose, d_colour, d_depth, d_alpha)
 }
 
-pub fn backward_params(params: &[[f64; PARAMS]], cam: &PinholeCamera, pose: &WorldToCamera, d_colour: &[[f64; 3]], d_depth: &[f64], d_alpha: &[f64]) -> Gradients {
+pub fn backward_params(
+    params: &[[f64; PARAMS]],
+    cam: &PinholeCamera,
+    pose: &WorldToCamera,
+    d_colour: &[[f64; 3]],
+    d_depth: &[f64],
+    d_alpha: &[f64],
+) -> Gradients {
     let full: Vec<Option<Projection>> = params.iter().map(|g| project_full(g, cam, pose)).collect();
-    let projected: Vec<Option<Projected>> = full.iter().map(|p| p.as_ref().map(|p| p.out)).collect();
+    let projected: Vec<Option<Projected>> =
+        full.iter().map(|p| p.as_ref().map(|p| p.out)).collect();
     let tiles = bin(&projected, cam);
     let mut pg = vec![ProjectedGrad::default(); params.len()];
     for y in 0..cam.height {
@@ -263,13 +347,14 @@ pub fn backward_params(params: &[[f64; PARAMS]], cam: &PinholeCamera, pose: &Wor
                 let mut d_alpha_i = 0.0;
                 for ch in 0..3 {
                     g.colour[ch] += gc[ch] * w;
-                    d_alpha_i += gc[ch] * (p.colour[ch] * c.t_before - behind_c[ch] / (1.0 - c.alpha));
+                    d_alpha_i +=
+                        gc[ch] * (p.colour[ch] * c.t_before - behind_c[ch] / (1.0 - c.alpha));
                 }
                 g.depth += gd * w;
                 d_alpha_i += gd * (p.depth * c.t_before - behind_d / (1.0 - c.alpha));
                 d_alpha_i += ga * (c.t_before - behind_a / (1.0 - c.alpha));
-                for ch in 0..3 {
-                    behind_c[ch] += p.colour[ch] * w;
+                for (b, colour) in behind_c.iter_mut().zip(p.colour) {
+                    *b += colour * w;
                 }
                 behind_d += p.depth * w;
                 behind_a += w;
@@ -287,7 +372,10 @@ pub fn backward_params(params: &[[f64; PARAMS]], cam: &PinholeCamera, pose: &Wor
             }
         }
     }
-    let mut grads = Gradients { gaussians: vec![[0.0; PARAMS]; params.len()], pose: [0.0; 6] };
+    let mut grads = Gradients {
+        gaussians: vec![[0.0; PARAMS]; params.len()],
+        pose: [0.0; 6],
+    };
     let w = pose.0.rotation();
     for (i, f) in full.iter().enumerate() {
         let Some(f) = f else { continue };
@@ -300,7 +388,14 @@ fn hat(v: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
 }
 
-fn project_backward(f: &Projection, g: &ProjectedGrad, cam: &PinholeCamera, w: &Matrix3<f64>, out: &mut [f64; PARAMS], pose: &mut [f64; 6]) {
+fn project_backward(
+    f: &Projection,
+    g: &ProjectedGrad,
+    cam: &PinholeCamera,
+    w: &Matrix3<f64>,
+    out: &mut [f64; PARAMS],
+    pose: &mut [f64; 6],
+) {
     let (x, y, z) = (f.p.x, f.p.y, f.p.z);
     let (fx, fy) = (cam.fx, cam.fy);
     // Opacity and colour.
@@ -321,7 +416,10 @@ fn project_backward(f: &Projection, g: &ProjectedGrad, cam: &PinholeCamera, w: &
     let mut g_p = Vector3::new(0.0, 0.0, g.depth);
     g_p.x += g_j[(0, 2)] * (-fx / (z * z)) + g.mean2d[0] * fx / z;
     g_p.y += g_j[(1, 2)] * (-fy / (z * z)) + g.mean2d[1] * fy / z;
-    g_p.z += g_j[(0, 0)] * (-fx / (z * z)) + g_j[(0, 2)] * (2.0 * fx * x / (z * z * z)) + g_j[(1, 1)] * (-fy / (z * z)) + g_j[(1, 2)] * (2.0 * fy * y / (z * z * z));
+    g_p.z += g_j[(0, 0)] * (-fx / (z * z))
+        + g_j[(0, 2)] * (2.0 * fx * x / (z * z * z))
+        + g_j[(1, 1)] * (-fy / (z * z))
+        + g_j[(1, 2)] * (2.0 * fy * y / (z * z * z));
     g_p.z += -g.mean2d[0] * fx * x / (z * z) - g.mean2d[1] * fy * y / (z * z);
     // Camera point -> mean, and the pose twist (p' = p + v + w × p).
     let g_m = w.transpose() * g_p;
@@ -353,10 +451,50 @@ fn project_backward(f: &Projection, g: &ProjectedGrad, cam: &PinholeCamera, w: &
     }
     let [qw, qx, qy, qz] = f.q;
     let dr = [
-        Matrix3::new(0.0, -2.0 * qz, 2.0 * qy, 2.0 * qz, 0.0, -2.0 * qx, -2.0 * qy, 2.0 * qx, 0.0),
-        Matrix3::new(0.0, 2.0 * qy, 2.0 * qz, 2.0 * qy, -4.0 * qx, -2.0 * qw, 2.0 * qz, 2.0 * qw, -4.0 * qx),
-        Matrix3::new(-4.0 * qy, 2.0 * qx, 2.0 * qw, 2.0 * qx, 0.0, 2.0 * qz, -2.0 * qw, 2.0 * qz, -4.0 * qy),
-        Matrix3::new(-4.0 * qz, -2.0 * qw, 2.0 * qx, 2.0 * qw, -4.0 * qz, 2.0 * qy, 2.0 * qx, 2.0 * qy, 0.0),
+        Matrix3::new(
+            0.0,
+            -2.0 * qz,
+            2.0 * qy,
+            2.0 * qz,
+            0.0,
+            -2.0 * qx,
+            -2.0 * qy,
+            2.0 * qx,
+            0.0,
+        ),
+        Matrix3::new(
+            0.0,
+            2.0 * qy,
+            2.0 * qz,
+            2.0 * qy,
+            -4.0 * qx,
+            -2.0 * qw,
+            2.0 * qz,
+            2.0 * qw,
+            -4.0 * qx,
+        ),
+        Matrix3::new(
+            -4.0 * qy,
+            2.0 * qx,
+            2.0 * qw,
+            2.0 * qx,
+            0.0,
+            2.0 * qz,
+            -2.0 * qw,
+            2.0 * qz,
+            -4.0 * qy,
+        ),
+        Matrix3::new(
+            -4.0 * qz,
+            -2.0 * qw,
+            2.0 * qx,
+            2.0 * qw,
+            -4.0 * qz,
+            2.0 * qy,
+            2.0 * qx,
+            2.0 * qy,
+            0.0,
+        ),
     ];
     let g_qn: Vec<f64> = dr.iter().map(|d| g_r.component_mul(d).sum()).collect();
     let dot: f64 = (0..4).map(|k| g_qn[k] * f.q[k]).sum();

@@ -28,7 +28,12 @@ impl Gaussian {
     /// The parameters as f64 in field order: the CPU reference computes in f64.
     pub fn to_params(&self) -> [f64; PARAMS] {
         let mut p = [0.0; PARAMS];
-        for (d, s) in p.iter_mut().zip(bytemuck::cast_slice::<Gaussian, f32>(std::slice::from_ref(self))) {
+        for (d, s) in p
+            .iter_mut()
+            .zip(bytemuck::cast_slice::<Gaussian, f32>(std::slice::from_ref(
+                self,
+            )))
+        {
             *d = *s as f64;
         }
         p
@@ -36,7 +41,10 @@ impl Gaussian {
 
     pub fn from_params(p: &[f64; PARAMS]) -> Gaussian {
         let mut g = Gaussian::zeroed();
-        for (d, s) in bytemuck::cast_slice_mut::<Gaussian, f32>(std::slice::from_mut(&mut g)).iter_mut().zip(p) {
+        for (d, s) in bytemuck::cast_slice_mut::<Gaussian, f32>(std::slice::from_mut(&mut g))
+            .iter_mut()
+            .zip(p)
+        {
             *d = *s as f32;
         }
         g
@@ -61,7 +69,11 @@ pub fn random_scene(n: usize, depth: (f32, f32), spread: f32, seed: u64) -> Vec<
         .map(|_| {
             let z = rng.random_range(depth.0..depth.1);
             Gaussian {
-                mean: [rng.random_range(-spread..spread) * z, rng.random_range(-spread..spread) * z * 0.5, z],
+                mean: [
+                    rng.random_range(-spread..spread) * z,
+                    rng.random_range(-spread..spread) * z * 0.5,
+                    z,
+                ],
                 log_scale: [0; 3].map(|_: i32| rng.random_range(-3.0f32..-1.2)),
                 rotation: [0; 4].map(|_: i32| rng.random_range(-1.0f32..1.0)),
                 colour: [0; 3].map(|_: i32| rng.random_range(0.05f32..1.0)),

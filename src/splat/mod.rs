@@ -3,6 +3,7 @@
 
 pub mod cpu;
 pub mod gaussian;
+pub mod gpu;
 pub mod ply;
 
 pub use gaussian::{random_scene, Gaussian};

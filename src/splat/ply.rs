@@ -13,7 +13,8 @@ use crate::data::{DataError, DataResult};
 pub const SH_C0: f32 = 0.282_094_8;
 
 const WRITTEN: [&str; 17] = [
-    "x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3",
+    "x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1",
+    "scale_2", "rot_0", "rot_1", "rot_2", "rot_3",
 ];
 
 pub fn write_ply(path: &Path, gaussians: &[Gaussian]) -> DataResult<()> {
@@ -22,7 +23,10 @@ pub fn write_ply(path: &Path, gaussians: &[Gaussian]) -> DataResult<()> {
     {
         let file = std::fs::File::create(&tmp).map_err(io)?;
         let mut w = std::io::BufWriter::new(file);
-        let mut header = format!("ply\nformat binary_little_endian 1.0\nelement vertex {}\n", gaussians.len());
+        let mut header = format!(
+            "ply\nformat binary_little_endian 1.0\nelement vertex {}\n",
+            gaussians.len()
+        );
         for p in WRITTEN {
             header.push_str(&format!("property float {p}\n"));
         }
@@ -31,7 +35,23 @@ pub fn write_ply(path: &Path, gaussians: &[Gaussian]) -> DataResult<()> {
         for g in gaussians {
             let dc = g.colour.map(|c| (c - 0.5) / SH_C0);
             let values = [
-                g.mean[0], g.mean[1], g.mean[2], 0.0, 0.0, 0.0, dc[0], dc[1], dc[2], g.opacity_logit, g.log_scale[0], g.log_scale[1], g.log_scale[2], g.rotation[0], g.rotation[1], g.rotation[2], g.rotation[3],
+                g.mean[0],
+                g.mean[1],
+                g.mean[2],
+                0.0,
+                0.0,
+                0.0,
+                dc[0],
+                dc[1],
+                dc[2],
+                g.opacity_logit,
+                g.log_scale[0],
+                g.log_scale[1],
+                g.log_scale[2],
+                g.rotation[0],
+                g.rotation[1],
+                g.rotation[2],
+                g.rotation[3],
             ];
             for v in values {
                 w.write_all(&v.to_le_bytes()).map_err(io)?;
@@ -67,15 +87,24 @@ pub fn read_ply(path: &Path) -> DataResult<Vec<Gaussian>> {
         let f: Vec<&str> = l.split_whitespace().collect();
         match f.as_slice() {
             ["end_header"] => break,
-            ["format", fmt, _] if *fmt != "binary_little_endian" => return Err(bad(format!("format {fmt}: only binary_little_endian is read"))),
+            ["format", fmt, _] if *fmt != "binary_little_endian" => {
+                return Err(bad(format!(
+                    "format {fmt}: only binary_little_endian is read"
+                )))
+            }
             ["element", "vertex", n] => {
-                count = Some(n.parse().map_err(|_| bad(format!("vertex count `{n}` is not a number")))?);
+                count = Some(
+                    n.parse()
+                        .map_err(|_| bad(format!("vertex count `{n}` is not a number")))?,
+                );
                 in_vertex = true;
             }
             ["element", ..] => in_vertex = false,
             ["property", ty, name] if in_vertex => {
                 if *ty != "float" && *ty != "float32" {
-                    return Err(bad(format!("property {name} is {ty}; only float properties are read")));
+                    return Err(bad(format!(
+                        "property {name} is {ty}; only float properties are read"
+                    )));
                 }
                 props.push(name.to_string());
             }
@@ -83,12 +112,24 @@ pub fn read_ply(path: &Path) -> DataResult<Vec<Gaussian>> {
         }
     }
     let count = count.ok_or_else(|| bad("no `element vertex` line".into()))?;
-    let index = |name: &str| props.iter().position(|p| p == name).ok_or_else(|| DataError::format(path, format!("no `{name}` property")));
-    let want = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"];
+    let index = |name: &str| {
+        props
+            .iter()
+            .position(|p| p == name)
+            .ok_or_else(|| DataError::format(path, format!("no `{name}` property")))
+    };
+    let want = [
+        "x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
+        "rot_0", "rot_1", "rot_2", "rot_3",
+    ];
     let idx: Vec<usize> = want.iter().map(|n| index(n)).collect::<DataResult<_>>()?;
     let stride = props.len() * 4;
     let mut bytes = vec![0u8; stride * count];
-    r.read_exact(&mut bytes).map_err(|_| bad(format!("the file holds fewer than the {count} vertices its header declares")))?;
+    r.read_exact(&mut bytes).map_err(|_| {
+        bad(format!(
+            "the file holds fewer than the {count} vertices its header declares"
+        ))
+    })?;
     let mut out = Vec::with_capacity(count);
     for v in bytes.chunks_exact(stride) {
         let f = |i: usize| f32::from_le_bytes([v[4 * i], v[4 * i + 1], v[4 * i + 2], v[4 * i + 3]]);

@@ -1,0 +1,57 @@
+// Shared structs of the splatting kernels. Each mirrors a #[repr(C)] type in src/splat/gpu.rs
+// field for field; the sizes are checked there.
+
+// `Gaussian` in src/splat/gaussian.rs: 14 floats, 56 bytes.
+struct Gaussian {
+    float mean[3];
+    float log_scale[3];
+    float rotation[4];   // w, x, y, z; not necessarily normalised
+    float colour[3];
+    float opacity_logit;
+};
+
+// `GpuView`: world-to-camera of one view, rows of R with t in w. 48 bytes.
+struct View {
+    vec4 row0;
+    vec4 row1;
+    vec4 row2;
+};
+
+// `GpuProjected`: one Gaussian in one view on the image plane. 64 bytes.
+struct Projected {
+    vec2 mean2d;
+    float depth;
+    float opacity;
+    vec4 conic_radius;   // a, b, c (inverse 2D covariance [[a, b], [b, c]]), radius; radius 0 = culled
+    vec4 colour;         // rgb, unused
+    uvec4 tiles;         // x0, x1, y0, y1: tiles [x0, x1) x [y0, y1)
+};
+
+// `RenderParams`: push constants of every splatting kernel. 64 bytes.
+struct RenderParams {
+    uint gaussian_count;
+    uint view_count;
+    uint width;
+    uint height;
+    uint tiles_x;
+    uint tiles_y;
+    uint intersection_capacity;
+    uint pass_count;       // kernel-specific count (scan length, intersections, ...)
+    float fx;
+    float fy;
+    float cx;
+    float cy;
+    float max_depth;       // Gaussians at or beyond this depth are dropped (overflow)
+    float pad0;
+    float pad1;
+    float pad2;
+};
+
+#define TILE 16u
+#define NEAR 0.2
+#define ALPHA_MIN (1.0 / 255.0)
+#define ALPHA_MAX 0.99
+#define T_MIN 1e-4
+#define DILATION 0.3
+// Per-(view, Gaussian) gradients of the projected quantities, in floats.
+#define PROJ_GRAD 10u

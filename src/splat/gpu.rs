@@ -1,0 +1,731 @@
+//! The GPU renderer: project, prefix sum, emit intersections, bin by tile, sort each tile
+//! by depth, rasterise; and the backward pass (rasterise backward, project backward). It
+//! renders a batch of views in one go (the NCC search renders many poses per query).
+//!
+//! Every buffer is carved from the arena at creation for fixed capacities (Gaussians,
+//! views, image size, intersections). A frame that would exceed the intersection capacity
+//! drops its farthest intersections (by a depth histogram) and says how many.
+
+use std::sync::Arc;
+
+use crate::geom::{PinholeCamera, WorldToCamera};
+use crate::gpu::{
+    Arena, BoundKernel, Buffer, DispatchTiming, Gpu, GpuError, GpuResult, Kernel, MemoryKind,
+    Stream,
+};
+
+use super::cpu::{NEAR, TILE};
+use super::gaussian::{Gaussian, PARAMS};
+
+/// Mirrors `View` in `shaders-glsl/splat_types.glsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct GpuView {
+    pub rows: [[f32; 4]; 3],
+}
+
+/// Mirrors `Projected` in `shaders-glsl/splat_types.glsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct GpuProjected {
+    pub mean2d: [f32; 2],
+    pub depth: f32,
+    pub opacity: f32,
+    pub conic_radius: [f32; 4],
+    pub colour: [f32; 4],
+    pub tiles: [u32; 4],
+}
+
+/// Mirrors `RenderParams` in `shaders-glsl/splat_types.glsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct RenderParams {
+    pub gaussian_count: u32,
+    pub view_count: u32,
+    pub width: u32,
+    pub height: u32,
+    pub tiles_x: u32,
+    pub tiles_y: u32,
+    pub intersection_capacity: u32,
+    pub pass_count: u32,
+    pub fx: f32,
+    pub fy: f32,
+    pub cx: f32,
+    pub cy: f32,
+    pub max_depth: f32,
+    pub pad: [f32; 3],
+}
+
+const _: () = assert!(std::mem::size_of::<GpuView>() == 48);
+const _: () = assert!(std::mem::size_of::<GpuProjected>() == 64);
+const _: () = assert!(std::mem::size_of::<RenderParams>() == 64);
+const _: () = assert!(std::mem::size_of::<Gaussian>() == 56);
+
+const PUSH: u32 = std::mem::size_of::<RenderParams>() as u32;
+const PROJ_GRAD: u64 = 10;
+const HIST_BUCKETS: usize = 1024;
+/// The depth range of the overflow histogram, metres.
+const HIST_FAR: f32 = 1000.0;
+
+/// The fixed capacities of a renderer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SplatCapacities {
+    pub max_gaussians: u32,
+    pub max_views: u32,
+    pub width: u32,
+    pub height: u32,
+    /// Tile intersections in one batch, all views together.
+    pub max_intersections: u32,
+}
+
+impl SplatCapacities {
+    fn tiles_per_view(&self) -> u32 {
+        self.width.div_ceil(TILE) * self.height.div_ceil(TILE)
+    }
+
+    /// Device-local bytes these capacities take (the arena must hold them).
+    pub fn device_bytes(&self) -> u64 {
+        let nv = self.max_gaussians as u64 * self.max_views as u64;
+        let i = self.max_intersections as u64;
+        let t = self.tiles_per_view() as u64 * self.max_views as u64;
+        let px = self.width as u64 * self.height as u64 * self.max_views as u64;
+        self.max_gaussians as u64 * (56 + 56)
+            + nv * (64 + 4 + 4 + 40)
+            + i * 20
+            + t * 12
+            + px * (7 + 5) * 4
+            + 64 * 1024
+    }
+}
+
+/// What one batch render did.
+#[derive(Debug, Clone, Default)]
+pub struct RenderStats {
+    /// Intersections rendered.
+    pub intersections: u32,
+    /// Intersections dropped to stay within capacity (farthest first).
+    pub dropped: u32,
+    /// Gaussians at or beyond this depth were dropped (infinite when none).
+    pub max_depth: f32,
+    pub timings: Vec<DispatchTiming>,
+}
+
+/// Per-Gaussian gradients (field order) and per-view pose gradients (twist `[v; w]`).
+#[derive(Debug, Clone)]
+pub struct GpuGradients {
+    pub gaussians: Vec<[f32; PARAMS]>,
+    pub poses: Vec<[f32; 6]>,
+}
+
+/// A colour/depth/alpha image of one view, f32, row-major.
+#[derive(Debug, Clone)]
+pub struct GpuImage {
+    pub width: u32,
+    pub height: u32,
+    pub colour: Vec<[f32; 3]>,
+    pub depth: Vec<f32>,
+    pub alpha: Vec<f32>,
+}
+
+/// An exclusive prefix sum bound to one buffer, with its preallocated per-level sums.
+struct Scan {
+    levels: Vec<(BoundKernel, BoundKernel)>,
+}
+
+impl Scan {
+    fn new(
+        gpu: &Gpu,
+        arena: &Arena,
+        blocks: &Arc<Kernel>,
+        add: &Arc<Kernel>,
+        data: &Buffer,
+        max_len: u32,
+    ) -> GpuResult<Scan> {
+        let mut levels = Vec::new();
+        let mut target = data.clone();
+        let mut len = max_len.max(1);
+        loop {
+            let n_blocks = len.div_ceil(1024);
+            let sums = arena.buffer(MemoryKind::DeviceLocal, n_blocks as u64 * 4)?;
+            levels.push((
+                blocks.bind(&[&target, &sums])?,
+                add.bind(&[&target, &sums])?,
+            ));
+            if n_blocks <= 1 {
+                break;
+            }
+            target = sums;
+            len = n_blocks;
+        }
+        let _ = gpu;
+        Ok(Scan { levels })
+    }
+
+    fn record(&self, stream: &mut Stream, len: u32) -> GpuResult<()> {
+        self.record_level(stream, 0, len)
+    }
+
+    fn record_level(&self, stream: &mut Stream, level: usize, len: u32) -> GpuResult<()> {
+        let Some((blocks, add)) = self.levels.get(level) else {
+            return Err(GpuError::InvalidUse {
+                what: "Scan",
+                detail: format!("{len} elements exceed the scan's capacity"),
+            });
+        };
+        let n_blocks = len.div_ceil(1024).max(1);
+        let p = RenderParams {
+            pass_count: len,
+            ..Default::default()
+        };
+        stream.dispatch(blocks, bytemuck::bytes_of(&p), [n_blocks, 1, 1], "scan")?;
+        if n_blocks > 1 {
+            self.record_level(stream, level + 1, n_blocks)?;
+            stream.dispatch(add, bytemuck::bytes_of(&p), [n_blocks, 1, 1], "scan")?;
+        }
+        Ok(())
+    }
+}
+
+struct Kernels {
+    project: BoundKernel,
+    hist: BoundKernel,
+    emit: BoundKernel,
+    bin: BoundKernel,
+    tile_sort: BoundKernel,
+    raster: BoundKernel,
+    raster_bwd: BoundKernel,
+    project_bwd: BoundKernel,
+    scan_offsets: Scan,
+    scan_tiles: Scan,
+}
+
+struct Buffers {
+    gaussians: Buffer,
+    views: Buffer,
+    projected: Buffer,
+    counts: Buffer,
+    offsets: Buffer,
+    hist: Buffer,
+    tile_counts: Buffer,
+    tile_start: Buffer,
+    tile_fill: Buffer,
+    out_colour: Buffer,
+    out_depth: Buffer,
+    out_alpha: Buffer,
+    grad_colour: Buffer,
+    grad_depth: Buffer,
+    grad_alpha: Buffer,
+    proj_grad: Buffer,
+    gauss_grad: Buffer,
+    pose_grad: Buffer,
+    upload: Buffer,
+    readback: Buffer,
+}
+
+pub struct GpuSplatter {
+    caps: SplatCapacities,
+    b: Buffers,
+    k: Kernels,
+    stream: Stream,
+    gaussian_count: u32,
+    /// The batch last rendered: camera and view count.
+    last: Option<(PinholeCamera, u32)>,
+}
+
+fn kernel(gpu: &Gpu, name: &'static str, buffers: u32) -> GpuResult<Arc<Kernel>> {
+    Kernel::embedded(gpu, name, buffers, PUSH)
+}
+
+impl GpuSplatter {
+    pub fn new(gpu: &Gpu, arena: &Arena, caps: SplatCapacities) -> GpuResult<GpuSplatter> {
+        if caps.max_gaussians == 0
+            || caps.max_views == 0
+            || caps.width == 0
+            || caps.height == 0
+            || caps.max_intersections == 0
+        {
+            return Err(GpuError::InvalidUse {
+                what: "GpuSplatter::new",
+                detail: format!("every capacity must be positive: {caps:?}"),
+            });
+        }
+        let dl = |bytes: u64| arena.buffer(MemoryKind::DeviceLocal, bytes.max(4));
+        let nv = caps.max_gaussians as u64 * caps.max_views as u64;
+        let i = caps.max_intersections as u64;
+        let t = caps.tiles_per_view() as u64 * caps.max_views as u64;
+        let px = caps.width as u64 * caps.height as u64 * caps.max_views as u64;
+        let b = Buffers {
+            gaussians: dl(caps.max_gaussians as u64 * 56)?,
+            views: dl(caps.max_views as u64 * 48)?,
+            projected: dl(nv * 64)?,
+            counts: dl(nv * 4)?,
+            offsets: dl(nv * 4)?,
+            hist: dl(HIST_BUCKETS as u64 * 4)?,
+            tile_counts: dl(t * 4)?,
+            tile_start: dl(t * 4)?,
+            tile_fill: dl(t * 4)?,
+            out_colour: dl(px * 12)?,
+            out_depth: dl(px * 4)?,
+            out_alpha: dl(px * 4)?,
+            grad_colour: dl(px * 12)?,
+            grad_depth: dl(px * 4)?,
+            grad_alpha: dl(px * 4)?,
+            proj_grad: dl(nv * PROJ_GRAD * 4)?,
+            gauss_grad: dl(caps.max_gaussians as u64 * PARAMS as u64 * 4)?,
+            pose_grad: dl(caps.max_views as u64 * 24)?,
+            upload: arena.buffer(
+                MemoryKind::HostVisible,
+                (caps.max_gaussians as u64 * 56)
+                    .max(px * 20)
+                    .max(caps.max_views as u64 * 48),
+            )?,
+            readback: arena.buffer(
+                MemoryKind::HostVisible,
+                (px * 20)
+                    .max(caps.max_gaussians as u64 * PARAMS as u64 * 4 + caps.max_views as u64 * 24)
+                    .max(HIST_BUCKETS as u64 * 4),
+            )?,
+        };
+        let isect_tile = dl(i * 4)?;
+        let isect_depth = dl(i * 4)?;
+        let isect_slot = dl(i * 4)?;
+        let sorted_depth = dl(i * 4)?;
+        let sorted_slot = dl(i * 4)?;
+        let out_t = dl(px * 4)?;
+        let out_last = dl(px * 4)?;
+        let (blocks, add) = (kernel(gpu, "scan_blocks", 2)?, kernel(gpu, "scan_add", 2)?);
+        let k = Kernels {
+            project: kernel(gpu, "splat_project", 4)?.bind(&[
+                &b.gaussians,
+                &b.views,
+                &b.projected,
+                &b.counts,
+            ])?,
+            hist: kernel(gpu, "splat_depth_hist", 3)?.bind(&[&b.projected, &b.counts, &b.hist])?,
+            emit: kernel(gpu, "splat_emit", 7)?.bind(&[
+                &b.projected,
+                &b.counts,
+                &b.offsets,
+                &isect_tile,
+                &isect_depth,
+                &isect_slot,
+                &b.tile_counts,
+            ])?,
+            bin: kernel(gpu, "splat_bin", 7)?.bind(&[
+                &isect_tile,
+                &isect_depth,
+                &isect_slot,
+                &b.tile_start,
+                &b.tile_fill,
+                &sorted_depth,
+                &sorted_slot,
+            ])?,
+            tile_sort: kernel(gpu, "splat_tile_sort", 4)?.bind(&[
+                &b.tile_start,
+                &b.tile_counts,
+                &sorted_depth,
+                &sorted_slot,
+            ])?,
+            raster: kernel(gpu, "splat_raster", 9)?.bind(&[
+                &b.projected,
+                &b.tile_start,
+                &b.tile_counts,
+                &sorted_slot,
+                &b.out_colour,
+                &b.out_depth,
+                &b.out_alpha,
+                &out_t,
+                &out_last,
+            ])?,
+            raster_bwd: kernel(gpu, "splat_raster_bwd", 10)?.bind(&[
+                &b.projected,
+                &b.tile_start,
+                &b.tile_counts,
+                &sorted_slot,
+                &out_t,
+                &out_last,
+                &b.grad_colour,
+                &b.grad_depth,
+                &b.grad_alpha,
+                &b.proj_grad,
+            ])?,
+            project_bwd: kernel(gpu, "splat_project_bwd", 6)?.bind(&[
+                &b.gaussians,
+                &b.views,
+                &b.projected,
+                &b.proj_grad,
+                &b.gauss_grad,
+                &b.pose_grad,
+            ])?,
+            scan_offsets: Scan::new(gpu, arena, &blocks, &add, &b.offsets, nv as u32)?,
+            scan_tiles: Scan::new(gpu, arena, &blocks, &add, &b.tile_start, t as u32)?,
+        };
+        let stream = Stream::new(gpu, 64)?;
+        Ok(GpuSplatter {
+            caps,
+            b,
+            k,
+            stream,
+            gaussian_count: 0,
+            last: None,
+        })
+    }
+
+    pub fn capacities(&self) -> SplatCapacities {
+        self.caps
+    }
+
+    /// Uploads the scene (at set-up or on a submap swap, not per frame).
+    pub fn upload_gaussians(&mut self, gaussians: &[Gaussian]) -> GpuResult<()> {
+        if gaussians.len() > self.caps.max_gaussians as usize {
+            return Err(GpuError::CapacityExceeded {
+                arena: "splat Gaussian",
+                capacity: self.caps.max_gaussians as u64,
+                used: 0,
+                requested: gaussians.len() as u64,
+            });
+        }
+        self.gaussian_count = gaussians.len() as u32;
+        if gaussians.is_empty() {
+            return Ok(());
+        }
+        self.b.upload.write(gaussians)?;
+        self.stream.begin()?;
+        self.stream.copy(
+            &self.b.upload,
+            &self.b.gaussians,
+            (gaussians.len() * 56) as u64,
+        )?;
+        self.stream.submit_and_wait()?;
+        Ok(())
+    }
+
+    fn params(&self, cam: &PinholeCamera, views: u32, max_depth: f32) -> RenderParams {
+        RenderParams {
+            gaussian_count: self.gaussian_count,
+            view_count: views,
+            width: cam.width,
+            height: cam.height,
+            tiles_x: cam.width.div_ceil(TILE),
+            tiles_y: cam.height.div_ceil(TILE),
+            intersection_capacity: self.caps.max_intersections,
+            pass_count: 0,
+            fx: cam.fx as f32,
+            fy: cam.fy as f32,
+            cx: cam.cx as f32,
+            cy: cam.cy as f32,
+            max_depth,
+            pad: [0.0; 3],
+        }
+    }
+
+    fn groups(&self, views: u32) -> [u32; 3] {
+        [self.gaussian_count.div_ceil(256).max(1), views, 1]
+    }
+
+    /// Projects and counts; returns the total number of intersections.
+    fn project_and_count(&mut self, p: &RenderParams) -> GpuResult<u64> {
+        let n = p.gaussian_count * p.view_count;
+        self.stream.begin()?;
+        self.stream.dispatch(
+            &self.k.project,
+            bytemuck::bytes_of(p),
+            self.groups(p.view_count),
+            "project",
+        )?;
+        self.stream
+            .copy(&self.b.counts, &self.b.offsets, n as u64 * 4)?;
+        self.k.scan_offsets.record(&mut self.stream, n)?;
+        let last = (n as u64 - 1) * 4;
+        self.stream
+            .copy_region(&self.b.offsets, last, &self.b.readback, 0, 4)?;
+        self.stream
+            .copy_region(&self.b.counts, last, &self.b.readback, 4, 4)?;
+        self.stream.submit_and_wait()?;
+        let mut two = [0u32; 2];
+        self.b.readback.read(&mut two)?;
+        Ok(two[0] as u64 + two[1] as u64)
+    }
+
+    /// The depth beyond which dropping keeps the intersections within capacity.
+    fn overflow_cutoff(&mut self, p: &RenderParams) -> GpuResult<f32> {
+        let hp = RenderParams {
+            max_depth: HIST_FAR,
+            ..*p
+        };
+        self.stream.begin()?;
+        self.stream.fill(&self.b.hist, 0)?;
+        self.stream.dispatch(
+            &self.k.hist,
+            bytemuck::bytes_of(&hp),
+            self.groups(p.view_count),
+            "depth histogram",
+        )?;
+        self.stream
+            .copy(&self.b.hist, &self.b.readback, HIST_BUCKETS as u64 * 4)?;
+        self.stream.submit_and_wait()?;
+        let mut hist = [0u32; HIST_BUCKETS];
+        self.b.readback.read(&mut hist)?;
+        let mut kept = 0u64;
+        let mut cutoff = 0;
+        for (bucket, &c) in hist.iter().enumerate() {
+            if kept + c as u64 > self.caps.max_intersections as u64 {
+                break;
+            }
+            kept += c as u64;
+            cutoff = bucket + 1;
+        }
+        let edge = NEAR as f32 * (HIST_FAR / NEAR as f32).powf(cutoff as f32 / HIST_BUCKETS as f32);
+        Ok(edge)
+    }
+
+    /// Renders `poses` (one view each, all with `cam`) into the image buffers.
+    pub fn render(
+        &mut self,
+        cam: &PinholeCamera,
+        poses: &[WorldToCamera],
+    ) -> GpuResult<RenderStats> {
+        let views = poses.len() as u32;
+        if views == 0
+            || views > self.caps.max_views
+            || cam.width != self.caps.width
+            || cam.height != self.caps.height
+        {
+            return Err(GpuError::InvalidUse {
+                what: "GpuSplatter::render",
+                detail: format!(
+                    "{views} views of {}x{}; the renderer holds 1..={} views of {}x{}",
+                    cam.width, cam.height, self.caps.max_views, self.caps.width, self.caps.height
+                ),
+            });
+        }
+        if self.gaussian_count == 0 {
+            return Err(GpuError::InvalidUse {
+                what: "GpuSplatter::render",
+                detail: "no Gaussians uploaded".into(),
+            });
+        }
+        let gpu_views: Vec<GpuView> = poses.iter().map(to_gpu_view).collect();
+        self.b.upload.write(&gpu_views)?;
+        self.stream.begin()?;
+        self.stream
+            .copy(&self.b.upload, &self.b.views, (gpu_views.len() * 48) as u64)?;
+        self.stream.submit_and_wait()?;
+
+        let mut p = self.params(cam, views, f32::INFINITY);
+        let mut timings = Vec::new();
+        let total = self.project_and_count(&p)?;
+        timings.extend_from_slice(self.stream_timings());
+        let mut stats = RenderStats {
+            max_depth: f32::INFINITY,
+            ..Default::default()
+        };
+        let mut kept = total;
+        if total > self.caps.max_intersections as u64 {
+            p.max_depth = self.overflow_cutoff(&p)?;
+            kept = self
+                .project_and_count(&p)?
+                .min(self.caps.max_intersections as u64);
+            stats.max_depth = p.max_depth;
+        }
+        stats.dropped = (total - kept) as u32;
+        stats.intersections = kept as u32;
+
+        let tiles = p.tiles_x * p.tiles_y * views;
+        self.stream.begin()?;
+        self.stream.fill(&self.b.tile_counts, 0)?;
+        self.stream.fill(&self.b.tile_fill, 0)?;
+        self.stream.dispatch(
+            &self.k.emit,
+            bytemuck::bytes_of(&p),
+            self.groups(views),
+            "emit",
+        )?;
+        self.stream
+            .copy(&self.b.tile_counts, &self.b.tile_start, tiles as u64 * 4)?;
+        self.k.scan_tiles.record(&mut self.stream, tiles)?;
+        let pb = RenderParams {
+            pass_count: kept as u32,
+            ..p
+        };
+        self.stream.dispatch(
+            &self.k.bin,
+            bytemuck::bytes_of(&pb),
+            [(kept as u32).div_ceil(256).max(1), 1, 1],
+            "bin",
+        )?;
+        let ps = RenderParams {
+            pass_count: tiles,
+            ..p
+        };
+        self.stream.dispatch(
+            &self.k.tile_sort,
+            bytemuck::bytes_of(&ps),
+            [tiles.min(65535), tiles.div_ceil(65535), 1],
+            "tile sort",
+        )?;
+        self.stream.dispatch(
+            &self.k.raster,
+            bytemuck::bytes_of(&p),
+            [p.tiles_x, p.tiles_y, views],
+            "rasterise",
+        )?;
+        self.stream.submit_and_wait()?;
+        timings.extend_from_slice(self.stream_timings());
+        stats.timings = timings;
+        self.last = Some((*cam, views));
+        Ok(stats)
+    }
+
+    fn stream_timings(&self) -> &[DispatchTiming] {
+        self.stream.last_timings()
+    }
+
+    /// Reads back the colour, depth and alpha of view `v` of the last render.
+    pub fn read_view(&mut self, v: u32) -> GpuResult<GpuImage> {
+        let Some((cam, views)) = self.last else {
+            return Err(GpuError::InvalidUse {
+                what: "GpuSplatter::read_view",
+                detail: "nothing rendered yet".into(),
+            });
+        };
+        if v >= views {
+            return Err(GpuError::InvalidUse {
+                what: "GpuSplatter::read_view",
+                detail: format!("view {v} of a batch of {views}"),
+            });
+        }
+        let px = (cam.width * cam.height) as u64;
+        let base = v as u64 * px;
+        self.stream.begin()?;
+        self.stream
+            .copy_region(&self.b.out_colour, base * 12, &self.b.readback, 0, px * 12)?;
+        self.stream.copy_region(
+            &self.b.out_depth,
+            base * 4,
+            &self.b.readback,
+            px * 12,
+            px * 4,
+        )?;
+        self.stream.copy_region(
+            &self.b.out_alpha,
+            base * 4,
+            &self.b.readback,
+            px * 16,
+            px * 4,
+        )?;
+        self.stream.submit_and_wait()?;
+        let mut all = vec![0f32; px as usize * 5];
+        self.b.readback.read(&mut all)?;
+        let n = px as usize;
+        Ok(GpuImage {
+            width: cam.width,
+            height: cam.height,
+            colour: all[..3 * n]
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect(),
+            depth: all[3 * n..4 * n].to_vec(),
+            alpha: all[4 * n..5 * n].to_vec(),
+        })
+    }
+
+    /// The backward pass of the last render, given the loss gradients of every view's colour
+    /// (3 per pixel), depth and alpha, views back to back.
+    pub fn backward(
+        &mut self,
+        d_colour: &[f32],
+        d_depth: &[f32],
+        d_alpha: &[f32],
+    ) -> GpuResult<GpuGradients> {
+        let Some((cam, views)) = self.last else {
+            return Err(GpuError::InvalidUse {
+                what: "GpuSplatter::backward",
+                detail: "nothing rendered yet".into(),
+            });
+        };
+        let px = (cam.width * cam.height * views) as usize;
+        if d_colour.len() != 3 * px || d_depth.len() != px || d_alpha.len() != px {
+            return Err(GpuError::InvalidUse {
+                what: "GpuSplatter::backward",
+                detail: format!("gradients of {} colour, {} depth, {} alpha values for {views} views of {} pixels", d_colour.len(), d_depth.len(), d_alpha.len(), cam.width * cam.height),
+            });
+        }
+        self.b.upload.write_at(0, d_colour)?;
+        self.b.upload.write_at(px * 12, d_depth)?;
+        self.b.upload.write_at(px * 16, d_alpha)?;
+        let p = self.params(&cam, views, f32::INFINITY);
+        let n = self.gaussian_count as u64;
+        self.stream.begin()?;
+        self.stream
+            .copy_region(&self.b.upload, 0, &self.b.grad_colour, 0, px as u64 * 12)?;
+        self.stream.copy_region(
+            &self.b.upload,
+            px as u64 * 12,
+            &self.b.grad_depth,
+            0,
+            px as u64 * 4,
+        )?;
+        self.stream.copy_region(
+            &self.b.upload,
+            px as u64 * 16,
+            &self.b.grad_alpha,
+            0,
+            px as u64 * 4,
+        )?;
+        self.stream.fill(&self.b.proj_grad, 0)?;
+        self.stream.fill(&self.b.gauss_grad, 0)?;
+        self.stream.fill(&self.b.pose_grad, 0)?;
+        self.stream.dispatch(
+            &self.k.raster_bwd,
+            bytemuck::bytes_of(&p),
+            [p.tiles_x, p.tiles_y, views],
+            "rasterise backward",
+        )?;
+        self.stream.dispatch(
+            &self.k.project_bwd,
+            bytemuck::bytes_of(&p),
+            self.groups(views),
+            "project backward",
+        )?;
+        self.stream
+            .copy(&self.b.gauss_grad, &self.b.readback, n * PARAMS as u64 * 4)?;
+        self.stream.copy_region(
+            &self.b.pose_grad,
+            0,
+            &self.b.readback,
+            n * PARAMS as u64 * 4,
+            views as u64 * 24,
+        )?;
+        self.stream.submit_and_wait()?;
+        let mut all = vec![0f32; n as usize * PARAMS + views as usize * 6];
+        self.b.readback.read(&mut all)?;
+        let (g, poses) = all.split_at(n as usize * PARAMS);
+        Ok(GpuGradients {
+            gaussians: g
+                .chunks_exact(PARAMS)
+                .map(|c| c.try_into().expect("chunks of PARAMS"))
+                .collect(),
+            poses: poses
+                .chunks_exact(6)
+                .map(|c| c.try_into().expect("chunks of 6"))
+                .collect(),
+        })
+    }
+}
+
+fn to_gpu_view(pose: &WorldToCamera) -> GpuView {
+    let r = pose.0.rotation();
+    let t = pose.0.translation();
+    let row = |i: usize| {
+        [
+            r[(i, 0)] as f32,
+            r[(i, 1)] as f32,
+            r[(i, 2)] as f32,
+            t[i] as f32,
+        ]
+    };
+    GpuView {
+        rows: [row(0), row(1), row(2)],
+    }
+}

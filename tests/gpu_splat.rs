@@ -1,0 +1,282 @@
+//! The GPU splatting kernels against the CPU reference, on lavapipe.
+
+mod common;
+
+use common::test_gpu;
+use gsreloc::geom::{PinholeCamera, Se3, WorldToCamera};
+use gsreloc::gpu::ArenaCapacities;
+use gsreloc::splat::cpu;
+use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
+use gsreloc::splat::{random_scene, Gaussian};
+use nalgebra::Vector6;
+use rand::{Rng, SeedableRng};
+
+fn camera(width: u32, height: u32) -> PinholeCamera {
+    PinholeCamera {
+        fx: width as f64 * 0.95,
+        fy: width as f64 * 0.93,
+        cx: width as f64 * 0.5 + 0.3,
+        cy: height as f64 * 0.5 - 0.2,
+        width,
+        height,
+    }
+}
+
+fn poses(n: usize) -> Vec<WorldToCamera> {
+    (0..n)
+        .map(|i| {
+            WorldToCamera(Se3::exp(&Vector6::new(
+                0.05 * i as f64,
+                -0.03,
+                0.1,
+                0.02,
+                -0.03 + 0.02 * i as f64,
+                0.015,
+            )))
+        })
+        .collect()
+}
+
+fn arena() -> ArenaCapacities {
+    ArenaCapacities {
+        device_local: 96 << 20,
+        host_visible: 32 << 20,
+    }
+}
+
+fn assert_forward_matches(scene: &[Gaussian], cam: &PinholeCamera, views: usize) {
+    let t = test_gpu(arena());
+    let caps = SplatCapacities {
+        max_gaussians: scene.len() as u32,
+        max_views: views as u32,
+        width: cam.width,
+        height: cam.height,
+        max_intersections: 200_000,
+    };
+    let mut splat = GpuSplatter::new(&t.gpu, &t.arena, caps).unwrap();
+    splat.upload_gaussians(scene).unwrap();
+    let poses = poses(views);
+    let stats = splat.render(cam, &poses).unwrap();
+    assert_eq!(stats.dropped, 0);
+    assert!(stats.intersections > 0);
+    for (v, pose) in poses.iter().enumerate() {
+        let gpu = splat.read_view(v as u32).unwrap();
+        let cpu = cpu::render(scene, cam, pose);
+        let (mut colour_err, mut depth_err) = (0.0f64, 0.0f64);
+        for k in 0..cpu.colour.len() {
+            for c in 0..3 {
+                colour_err = colour_err.max((gpu.colour[k][c] as f64 - cpu.colour[k][c]).abs());
+            }
+            colour_err = colour_err.max((gpu.alpha[k] as f64 - cpu.alpha[k]).abs());
+            depth_err = depth_err
+                .max((gpu.depth[k] as f64 - cpu.depth[k]).abs() / cpu.depth[k].abs().max(1.0));
+        }
+        assert!(
+            colour_err <= 2e-3,
+            "view {v}: colour/alpha differs by {colour_err:.2e}"
+        );
+        assert!(
+            depth_err <= 1e-3,
+            "view {v}: depth differs by {depth_err:.2e} (relative)"
+        );
+        assert!(
+            cpu.alpha.iter().filter(|&&a| a > 0.3).count() > cpu.alpha.len() / 4,
+            "the scene should cover the image"
+        );
+    }
+    drop(splat);
+    t.finish();
+}
+
+#[test]
+fn gpu_forward_equals_cpu_forward() {
+    let cam = camera(64, 48);
+    assert_forward_matches(&random_scene(300, (2.0, 6.0), 0.45, 1), &cam, 1);
+}
+
+#[test]
+fn gpu_forward_equals_cpu_forward_on_an_odd_size_in_a_batch() {
+    let cam = camera(90, 61);
+    assert_forward_matches(&random_scene(400, (1.5, 8.0), 0.5, 2), &cam, 3);
+}
+
+#[test]
+fn gpu_backward_equals_cpu_backward() {
+    let t = test_gpu(arena());
+    let cam = camera(64, 48);
+    let scene = random_scene(120, (2.0, 6.0), 0.45, 3);
+    let views = 2;
+    let caps = SplatCapacities {
+        max_gaussians: 120,
+        max_views: views,
+        width: 64,
+        height: 48,
+        max_intersections: 100_000,
+    };
+    let mut splat = GpuSplatter::new(&t.gpu, &t.arena, caps).unwrap();
+    splat.upload_gaussians(&scene).unwrap();
+    let poses = poses(views as usize);
+    splat.render(&cam, &poses).unwrap();
+    let px = 64 * 48;
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(4);
+    let d_colour: Vec<f32> = (0..3 * px * views as usize)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let d_depth: Vec<f32> = (0..px * views as usize)
+        .map(|_| rng.random_range(-0.2..0.2))
+        .collect();
+    let d_alpha: Vec<f32> = (0..px * views as usize)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let gpu = splat.backward(&d_colour, &d_depth, &d_alpha).unwrap();
+    // The CPU reference, summed over the views.
+    let mut cpu_g = vec![[0.0f64; 14]; scene.len()];
+    let mut cpu_pose = Vec::new();
+    for (v, pose) in poses.iter().enumerate() {
+        let dc: Vec<[f64; 3]> = (0..px)
+            .map(|k| [0, 1, 2].map(|c| d_colour[3 * (v * px + k) + c] as f64))
+            .collect();
+        let dd: Vec<f64> = (0..px).map(|k| d_depth[v * px + k] as f64).collect();
+        let da: Vec<f64> = (0..px).map(|k| d_alpha[v * px + k] as f64).collect();
+        let g = cpu::backward(&scene, &cam, pose, &dc, &dd, &da);
+        for (acc, gi) in cpu_g.iter_mut().zip(&g.gaussians) {
+            for p in 0..14 {
+                acc[p] += gi[p];
+            }
+        }
+        cpu_pose.push(g.pose);
+    }
+    let kinds: [(&str, std::ops::Range<usize>); 5] = [
+        ("mean", 0..3),
+        ("log_scale", 3..6),
+        ("rotation", 6..10),
+        ("colour", 10..13),
+        ("opacity", 13..14),
+    ];
+    for (name, range) in kinds {
+        let scale = cpu_g
+            .iter()
+            .flat_map(|g| g[range.clone()].iter())
+            .fold(0.0f64, |m, v| m.max(v.abs()));
+        let mut worst = 0.0f64;
+        for (c, g) in cpu_g.iter().zip(&gpu.gaussians) {
+            for p in range.clone() {
+                let err = (g[p] as f64 - c[p]).abs() / c[p].abs().max(1e-2 * scale);
+                worst = worst.max(err);
+            }
+        }
+        eprintln!("{name}: worst relative difference GPU vs CPU {worst:.2e}");
+        assert!(
+            scale > 0.0 && worst <= 1e-2,
+            "{name}: GPU and CPU gradients differ by {worst:.2e} (relative)"
+        );
+    }
+    for (v, (g, c)) in gpu.poses.iter().zip(&cpu_pose).enumerate() {
+        let scale = c.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        for k in 0..6 {
+            let err = (g[k] as f64 - c[k]).abs() / c[k].abs().max(1e-2 * scale);
+            assert!(
+                err <= 1e-2,
+                "view {v} pose component {k}: GPU {} CPU {} ({err:.2e})",
+                g[k],
+                c[k]
+            );
+        }
+    }
+    drop(splat);
+    t.finish();
+}
+
+#[test]
+fn overflow_drops_the_farthest_and_reports_it() {
+    let t = test_gpu(arena());
+    let cam = camera(64, 48);
+    let scene = random_scene(400, (1.0, 9.0), 0.45, 5);
+    let caps = SplatCapacities {
+        max_gaussians: 400,
+        max_views: 1,
+        width: 64,
+        height: 48,
+        max_intersections: 300,
+    };
+    let mut splat = GpuSplatter::new(&t.gpu, &t.arena, caps).unwrap();
+    splat.upload_gaussians(&scene).unwrap();
+    let pose = poses(1);
+    let stats = splat.render(&cam, &pose).unwrap();
+    assert!(stats.dropped > 0, "the scene overflows a capacity of 300");
+    assert!(stats.intersections <= 300);
+    assert!(
+        stats.max_depth.is_finite() && stats.max_depth > 1.0 && stats.max_depth < 9.0,
+        "cutoff {}",
+        stats.max_depth
+    );
+    // What is drawn is exactly the scene nearer than the cutoff.
+    let near: Vec<Gaussian> = scene
+        .iter()
+        .copied()
+        .filter(|g| {
+            pose[0]
+                .world_to_camera_point(&nalgebra::Vector3::new(
+                    g.mean[0] as f64,
+                    g.mean[1] as f64,
+                    g.mean[2] as f64,
+                ))
+                .z
+                < stats.max_depth as f64
+        })
+        .collect();
+    assert!(near.len() < scene.len());
+    let gpu = splat.read_view(0).unwrap();
+    let cpu = cpu::render(&near, &cam, &pose[0]);
+    let err = (0..cpu.alpha.len())
+        .map(|k| (gpu.alpha[k] as f64 - cpu.alpha[k]).abs())
+        .fold(0.0, f64::max);
+    assert!(
+        err <= 2e-3,
+        "the kept part differs from the CPU render of the near Gaussians by {err:.2e}"
+    );
+    // The same frame again drops the same.
+    let again = splat.render(&cam, &pose).unwrap();
+    assert_eq!(
+        (again.dropped, again.intersections),
+        (stats.dropped, stats.intersections)
+    );
+    drop(splat);
+    t.finish();
+}
+
+#[test]
+fn rendering_is_deterministic_and_bad_requests_are_errors() {
+    let t = test_gpu(arena());
+    let cam = camera(48, 32);
+    let scene = random_scene(200, (2.0, 6.0), 0.45, 6);
+    let caps = SplatCapacities {
+        max_gaussians: 200,
+        max_views: 2,
+        width: 48,
+        height: 32,
+        max_intersections: 50_000,
+    };
+    let mut splat = GpuSplatter::new(&t.gpu, &t.arena, caps).unwrap();
+    assert!(splat.render(&cam, &poses(1)).is_err(), "nothing uploaded");
+    splat.upload_gaussians(&scene).unwrap();
+    splat.render(&cam, &poses(1)).unwrap();
+    let a = splat.read_view(0).unwrap();
+    splat.render(&cam, &poses(1)).unwrap();
+    let b = splat.read_view(0).unwrap();
+    assert_eq!(a.colour, b.colour);
+    assert!(splat.render(&cam, &poses(3)).is_err(), "3 views exceed 2");
+    assert!(
+        splat.render(&camera(64, 32), &poses(1)).is_err(),
+        "wrong size"
+    );
+    assert!(splat
+        .upload_gaussians(&random_scene(201, (2.0, 6.0), 0.4, 1))
+        .is_err());
+    assert!(
+        splat.read_view(1).is_err(),
+        "only one view in the last batch"
+    );
+    drop(splat);
+    t.finish();
+}
