@@ -1,7 +1,8 @@
 #version 450
-// Writes one intersection (global tile, depth, projected slot) per tile each Gaussian touches,
-// at the offsets of the prefix sum, and counts intersections per tile. Nothing is written
-// past the intersection capacity.
+// Writes one intersection per tile each Gaussian touches, at the offsets of the prefix sum:
+// the radix sort's key (global tile, depth as float bits, which order like the positive
+// floats they are) and value (projected slot); and counts intersections per tile. Nothing
+// is written past the intersection capacity.
 #extension GL_GOOGLE_include_directive : require
 #include "splat_types.glsl"
 
@@ -11,7 +12,7 @@ layout(std430, binding = 0) readonly buffer Proj { Projected projected[]; };
 layout(std430, binding = 1) readonly buffer Counts { uint counts[]; };
 layout(std430, binding = 2) readonly buffer Offsets { uint offsets[]; };
 layout(std430, binding = 3) writeonly buffer IsectTile { uint isect_tile[]; };
-layout(std430, binding = 4) writeonly buffer IsectDepth { float isect_depth[]; };
+layout(std430, binding = 4) writeonly buffer IsectDepth { uint isect_depth[]; };
 layout(std430, binding = 5) writeonly buffer IsectSlot { uint isect_slot[]; };
 layout(std430, binding = 6) buffer TileCounts { uint tile_counts[]; };
 
@@ -35,7 +36,7 @@ void main() {
             }
             uint tile = v * tiles_per_view + ty * P.tiles_x + tx;
             isect_tile[i] = tile;
-            isect_depth[i] = p.depth;
+            isect_depth[i] = floatBitsToUint(p.depth);
             isect_slot[i] = slot;
             atomicAdd(tile_counts[tile], 1u);
             i++;

@@ -19,6 +19,8 @@ struct Cli {
 enum Command {
     /// The chosen device, its limits and the engine's arena.
     Info(cmd::info::InfoArgs),
+    /// Colour, depth and alpha images of a PLY map from one pose.
+    Render(cmd::render::RenderArgs),
     /// Small end-to-end demonstrations of the kernels on real images.
     #[command(subcommand)]
     Demo(cmd::demo::DemoCommand),
@@ -38,6 +40,7 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Info(args) => cmd::info::run(&args),
+        Command::Render(args) => cmd::render::run(&args),
         Command::Demo(c) => cmd::demo::run(&c),
         Command::Bench(c) => cmd::bench::run(&c),
     };

@@ -10,6 +10,23 @@ use super::{open_gpu, ArenaArgs};
 pub enum BenchCommand {
     /// NCC of one query against a batch of candidates: candidates per second, GPU and CPU.
     Ncc(NccBenchArgs),
+    /// Gaussian splatting forward and forward+backward, GPU kernels and CPU reference.
+    Render(RenderBenchArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct RenderBenchArgs {
+    /// Scene sizes, comma-separated.
+    #[arg(long, default_value = "100000,1000000")]
+    pub gaussians: String,
+    /// Image sizes WxH, comma-separated.
+    #[arg(long, default_value = "704x188,1408x376")]
+    pub sizes: String,
+    /// Timed GPU repeats per configuration (the CPU reference runs once).
+    #[arg(long, default_value_t = 3)]
+    pub repeats: u32,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
 }
 
 #[derive(clap::Args, Debug)]
@@ -36,6 +53,7 @@ pub struct NccBenchArgs {
 pub fn run(cmd: &BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Ncc(args) => bench_ncc(args),
+        BenchCommand::Render(args) => bench_render(args),
     }
 }
 
@@ -105,6 +123,124 @@ fn bench_ncc(a: &NccBenchArgs) -> anyhow::Result<()> {
     println!(
         "ratio gpu/cpu (candidates per second): {:.2}",
         gpu_rate / cpu_rate
+    );
+    Ok(())
+}
+
+fn parse_list<T: std::str::FromStr>(s: &str, what: &str) -> anyhow::Result<Vec<T>> {
+    s.split(',')
+        .map(|x| {
+            x.trim()
+                .parse::<T>()
+                .map_err(|_| anyhow::anyhow!("{what}: `{x}` is not valid"))
+        })
+        .collect()
+}
+
+fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
+    let (w, h) = s
+        .split_once('x')
+        .ok_or_else(|| anyhow::anyhow!("--sizes: `{s}` is not WxH"))?;
+    Ok((w.trim().parse()?, h.trim().parse()?))
+}
+
+fn bench_render(a: &RenderBenchArgs) -> anyhow::Result<()> {
+    use gsreloc::geom::{PinholeCamera, WorldToCamera};
+    use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
+    use gsreloc::splat::{cpu, random_scene};
+    use rand::{Rng, SeedableRng};
+
+    let counts: Vec<u32> = parse_list(&a.gaussians, "--gaussians")?;
+    let sizes: Vec<(u32, u32)> = a
+        .sizes
+        .split(',')
+        .map(parse_size)
+        .collect::<anyhow::Result<_>>()?;
+    anyhow::ensure!(a.repeats > 0, "--repeats must be positive");
+    let max_n = *counts.iter().max().unwrap_or(&1);
+    let (max_w, max_h) = sizes
+        .iter()
+        .fold((1, 1), |m, s| (m.0.max(s.0), m.1.max(s.1)));
+    let cap = |n: u32, w: u32, h: u32| SplatCapacities {
+        max_gaussians: n,
+        max_views: 1,
+        width: w,
+        height: h,
+        max_intersections: n.saturating_mul(12).clamp(1 << 20, 30 << 20),
+    };
+    let biggest = cap(max_n, max_w, max_h);
+    let arena = super::ArenaArgs::for_bytes(
+        biggest.device_bytes() * 2,
+        max_n as u64 * 56 + (max_w * max_h) as u64 * 40,
+    );
+    let (gpu, arena) = open_gpu(&arena)?;
+    println!("device: {} ({})", gpu.info().name, gpu.info().kind);
+    let (mut gpu_total, mut cpu_total) = (0.0f64, 0.0f64);
+    for &n in &counts {
+        let scene = random_scene(n as usize, (2.0, 40.0), 0.6, a.seed);
+        for &(w, h) in &sizes {
+            // KITTI-360's P_rect_00 scaled to the image width.
+            let s = w as f64 / 1408.0;
+            let cam = PinholeCamera {
+                fx: 552.554 * s,
+                fy: 552.554 * s,
+                cx: w as f64 * 0.484,
+                cy: h as f64 * 0.636,
+                width: w,
+                height: h,
+            };
+            let pose = WorldToCamera(gsreloc::geom::Se3::identity());
+            let mut splat = GpuSplatter::new(&gpu, &arena, cap(n, w, h))?;
+            splat.upload_gaussians(&scene)?;
+            let px = (w * h) as usize;
+            let mut rng = rand_pcg::Pcg64::seed_from_u64(a.seed);
+            let d_colour: Vec<f32> = (0..3 * px).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let d_depth: Vec<f32> = (0..px).map(|_| rng.random_range(-0.01..0.01)).collect();
+            let d_alpha: Vec<f32> = (0..px).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let stats = splat.render(&cam, &[pose])?; // warm-up
+            if std::env::var_os("GSRELOC_TIMINGS").is_some() {
+                for t in &stats.timings {
+                    eprintln!("  {:>18}: {:8.2} ms", t.label, t.nanoseconds * 1e-6);
+                }
+            }
+            let start = Instant::now();
+            for _ in 0..a.repeats {
+                splat.render(&cam, &[pose])?;
+            }
+            let gpu_fwd = start.elapsed().as_secs_f64() / a.repeats as f64;
+            let start = Instant::now();
+            for _ in 0..a.repeats {
+                splat.render(&cam, &[pose])?;
+                splat.backward(&d_colour, &d_depth, &d_alpha)?;
+            }
+            let gpu_both = start.elapsed().as_secs_f64() / a.repeats as f64;
+            drop(splat);
+            let start = Instant::now();
+            let rendered = cpu::render(&scene, &cam, &pose);
+            let cpu_fwd = start.elapsed().as_secs_f64();
+            let dc: Vec<[f64; 3]> = d_colour
+                .chunks_exact(3)
+                .map(|c| [c[0] as f64, c[1] as f64, c[2] as f64])
+                .collect();
+            let dd: Vec<f64> = d_depth.iter().map(|&v| v as f64).collect();
+            let da: Vec<f64> = d_alpha.iter().map(|&v| v as f64).collect();
+            let start = Instant::now();
+            let _ = cpu::render(&scene, &cam, &pose);
+            let _ = cpu::backward(&scene, &cam, &pose, &dc, &dd, &da);
+            let cpu_both = start.elapsed().as_secs_f64();
+            let coverage = rendered.alpha.iter().filter(|&&v| v > 0.5).count() as f64 / px as f64;
+            println!(
+                "{n} Gaussians at {w}x{h}: {} intersections ({} dropped), {:.0}% covered | GPU forward {:.1} ms, forward+backward {:.1} ms | CPU forward {:.1} ms, forward+backward {:.1} ms | CPU/GPU {:.1}x, {:.1}x",
+                stats.intersections, stats.dropped, 100.0 * coverage, 1e3 * gpu_fwd, 1e3 * gpu_both, 1e3 * cpu_fwd, 1e3 * cpu_both, cpu_fwd / gpu_fwd, cpu_both / gpu_both
+            );
+            gpu_total += gpu_both;
+            cpu_total += cpu_both;
+        }
+    }
+    super::save_pipeline_cache(&gpu);
+    println!(
+        "ratio cpu/gpu (forward+backward, all configurations): {:.2}",
+        cpu_total / gpu_total
     );
     Ok(())
 }

@@ -4,6 +4,9 @@ use std::path::PathBuf;
 
 #[derive(clap::Subcommand, Debug)]
 pub enum DemoCommand {
+    /// Gaussians from one real RGB-D frame (one per depth pixel), rendered on the GPU from the
+    /// frame's pose and from a moved pose, beside the real image; also writes the PLY.
+    Splat(SplatDemoArgs),
     /// Finds where a window of the query image lies in a reference image by GPU NCC over a
     /// grid of shifts, checks it against the CPU reference, and writes the score map as a PNG.
     Ncc(NccDemoArgs),
@@ -33,8 +36,131 @@ pub struct NccDemoArgs {
     pub arena: super::ArenaArgs,
 }
 
+#[derive(clap::Args, Debug)]
+pub struct SplatDemoArgs {
+    /// A 7-Scenes-layout folder.
+    #[arg(long, default_value = "../shared/data/7scenes-chess")]
+    pub rgbd: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    pub frame: u32,
+    /// One Gaussian every `stride` pixels.
+    #[arg(long, default_value_t = 2)]
+    pub stride: u32,
+    /// The picture: real image | render at its pose | render 15 cm right, 8 degrees left.
+    #[arg(long, default_value = "out/splat_demo.png")]
+    pub out: PathBuf,
+    /// The Gaussians, as a 3DGS PLY.
+    #[arg(long, default_value = "out/splat_demo.ply")]
+    pub ply: PathBuf,
+}
+
+fn demo_splat(a: &SplatDemoArgs) -> anyhow::Result<()> {
+    use gsreloc::data::image::{write_rgb_png, RgbImage};
+    use gsreloc::data::rgbd::RgbdDataset;
+    use gsreloc::geom::{CameraToWorld, PinholeCamera, Se3};
+    use gsreloc::splat::{ply, Gaussian};
+    use nalgebra::Vector6;
+
+    let data = RgbdDataset::open(&a.rgbd, Some(a.frame..=a.frame))?;
+    let frame = data
+        .frames
+        .first()
+        .ok_or_else(|| anyhow::anyhow!("{}: no frame {}", a.rgbd.display(), a.frame))?;
+    let colour = data.load_color(frame.index)?;
+    let depth = data.load_depth(frame.index)?;
+    let cam = data.camera;
+    let stride = a.stride.max(1);
+    let mut gaussians = Vec::new();
+    for y in (0..cam.height).step_by(stride as usize) {
+        for x in (0..cam.width).step_by(stride as usize) {
+            let k = (y * cam.width + x) as usize;
+            let z = depth.data[k] as f64;
+            if z <= 0.0 {
+                continue;
+            }
+            let p = frame
+                .cam_to_world
+                .camera_to_world_point(&cam.unproject(&PinholeCamera::pixel_centre(x, y), z));
+            let rgb = &colour.data[3 * k..3 * k + 3];
+            let s = (0.6 * stride as f64 * z / cam.fx).ln() as f32;
+            gaussians.push(Gaussian {
+                mean: [p.x as f32, p.y as f32, p.z as f32],
+                log_scale: [s; 3],
+                rotation: [1.0, 0.0, 0.0, 0.0],
+                colour: [0, 1, 2].map(|c| rgb[c] as f32 / 255.0),
+                opacity_logit: 2.0,
+            });
+        }
+    }
+    anyhow::ensure!(
+        !gaussians.is_empty(),
+        "frame {} has no valid depth",
+        frame.index
+    );
+    if let Some(dir) = a.ply.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
+    }
+    ply::write_ply(&a.ply, &gaussians)?;
+    let moved = CameraToWorld(frame.cam_to_world.0.compose(&Se3::exp(&Vector6::new(
+        0.15,
+        0.0,
+        0.0,
+        0.0,
+        -8f64.to_radians(),
+        0.0,
+    ))));
+    let (same, _, _) = super::render::render_images(&gaussians, &cam, &frame.cam_to_world, false)?;
+    let (other, _, _) = super::render::render_images(&gaussians, &cam, &moved, false)?;
+    let (w, h) = (cam.width, cam.height);
+    let mut strip = RgbImage::new(3 * w, h);
+    let mut psnr_sum = 0.0;
+    let mut n = 0usize;
+    for y in 0..h {
+        for x in 0..w {
+            let k = (y * w + x) as usize;
+            let put = |strip: &mut RgbImage, col: u32, rgb: [u8; 3]| {
+                let o = 3 * (y * 3 * w + col * w + x) as usize;
+                strip.data[o..o + 3].copy_from_slice(&rgb);
+            };
+            let real = [
+                colour.data[3 * k],
+                colour.data[3 * k + 1],
+                colour.data[3 * k + 2],
+            ];
+            let to8 = |c: [f32; 3]| c.map(|v| (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8);
+            put(&mut strip, 0, real);
+            put(&mut strip, 1, to8(same[k]));
+            put(&mut strip, 2, to8(other[k]));
+            if depth.data[k] > 0.0 {
+                for c in 0..3 {
+                    let d = same[k][c] as f64 - real[c] as f64 / 255.0;
+                    psnr_sum += d * d;
+                    n += 1;
+                }
+            }
+        }
+    }
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
+    }
+    write_rgb_png(&a.out, &strip)?;
+    let psnr = 10.0 * (1.0 / (psnr_sum / n.max(1) as f64)).log10();
+    println!(
+        "{} Gaussians from frame {} of {} ({}x{}, stride {stride})",
+        gaussians.len(),
+        frame.index,
+        a.rgbd.display(),
+        w,
+        h
+    );
+    println!("render at the frame's own pose: PSNR {psnr:.1} dB against the real image where depth exists");
+    println!("picture: {} (real | rendered at its pose | rendered 15 cm right, turned 8 degrees); map: {}", a.out.display(), a.ply.display());
+    Ok(())
+}
+
 pub fn run(cmd: &DemoCommand) -> anyhow::Result<()> {
     match cmd {
+        DemoCommand::Splat(args) => demo_splat(args),
         DemoCommand::Ncc(args) => imp::demo_ncc(args),
     }
 }

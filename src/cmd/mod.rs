@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod demo;
 pub mod info;
+pub mod render;
 
 use gsreloc::gpu::{Arena, ArenaCapacities, Gpu, GpuConfig};
 
@@ -18,6 +19,15 @@ pub struct ArenaArgs {
 }
 
 impl ArenaArgs {
+    /// Capacities that hold `device` and `host` bytes with room for the engine's own buffers.
+    pub fn for_bytes(device: u64, host: u64) -> ArenaArgs {
+        let mib = |b: u64| (b >> 20) + 16;
+        ArenaArgs {
+            device_local_mib: mib(device + device / 8),
+            host_visible_mib: mib(host + host / 8),
+        }
+    }
+
     pub fn capacities(&self) -> ArenaCapacities {
         ArenaCapacities {
             device_local: self.device_local_mib << 20,

@@ -1,5 +1,5 @@
-//! The GPU renderer: project, prefix sum, emit intersections, bin by tile, sort each tile
-//! by depth, rasterise; and the backward pass (rasterise backward, project backward). It
+//! The GPU renderer: project, prefix sum, emit intersections keyed by (tile, depth), radix
+//! sort them, rasterise; and the backward pass (rasterise backward, project backward). It
 //! renders a batch of views in one go (the NCC search renders many poses per query).
 //!
 //! Every buffer is carved from the arena at creation for fixed capacities (Gaussians,
@@ -56,6 +56,17 @@ pub struct RenderParams {
     pub pad: [f32; 3],
 }
 
+/// Mirrors `RadixParams` in `shaders-glsl/radix_types.glsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct RadixParams {
+    pub count: u32,
+    pub shift: u32,
+    pub word: u32,
+    pub blocks: u32,
+}
+
+const _: () = assert!(std::mem::size_of::<RadixParams>() == 16);
 const _: () = assert!(std::mem::size_of::<GpuView>() == 48);
 const _: () = assert!(std::mem::size_of::<GpuProjected>() == 64);
 const _: () = assert!(std::mem::size_of::<RenderParams>() == 64);
@@ -186,12 +197,89 @@ impl Scan {
     }
 }
 
+/// A stable LSD radix sort of (tile, depth-bits) keys with a slot value, 4 bits a pass:
+/// all 32 depth bits, then as many tile bits as the capacity's tile count needs.
+struct RadixSort {
+    /// Histogram of the keys in set A, of set B.
+    hist: [BoundKernel; 2],
+    /// Scatter A to B, B to A.
+    scatter: [BoundKernel; 2],
+    scan: Scan,
+    passes: Vec<(u32, u32)>,
+}
+
+impl RadixSort {
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        gpu: &Gpu,
+        arena: &Arena,
+        blocks: &Arc<Kernel>,
+        add: &Arc<Kernel>,
+        a: &[Buffer; 3],
+        b: &[Buffer; 3],
+        max_keys: u32,
+        max_tiles: u32,
+    ) -> GpuResult<RadixSort> {
+        let max_blocks = max_keys.div_ceil(1024).max(1);
+        let hist_buf = arena.buffer(MemoryKind::DeviceLocal, 16 * max_blocks as u64 * 4)?;
+        let push = std::mem::size_of::<RadixParams>() as u32;
+        let hist = Kernel::embedded(gpu, "radix_hist", 3, push)?;
+        let scatter = Kernel::embedded(gpu, "radix_scatter", 7, push)?;
+        let tile_bits = 32 - max_tiles.saturating_sub(1).leading_zeros();
+        let mut passes: Vec<(u32, u32)> = (0..8).map(|k| (4 * k, 0)).collect();
+        passes.extend((0..tile_bits.div_ceil(4)).map(|k| (4 * k, 1)));
+        if passes.len() % 2 == 1 {
+            passes.push((4 * (tile_bits.div_ceil(4)), 1)); // a no-op digit keeps the count even
+        }
+        Ok(RadixSort {
+            hist: [
+                hist.bind(&[&a[0], &a[1], &hist_buf])?,
+                hist.bind(&[&b[0], &b[1], &hist_buf])?,
+            ],
+            scatter: [
+                scatter.bind(&[&a[0], &a[1], &a[2], &hist_buf, &b[0], &b[1], &b[2]])?,
+                scatter.bind(&[&b[0], &b[1], &b[2], &hist_buf, &a[0], &a[1], &a[2]])?,
+            ],
+            scan: Scan::new(gpu, arena, blocks, add, &hist_buf, 16 * max_blocks)?,
+            passes,
+        })
+    }
+
+    fn record(&self, stream: &mut Stream, count: u32) -> GpuResult<()> {
+        if count < 2 {
+            return Ok(());
+        }
+        let blocks = count.div_ceil(1024);
+        for (i, &(shift, word)) in self.passes.iter().enumerate() {
+            let r = RadixParams {
+                count,
+                shift,
+                word,
+                blocks,
+            };
+            stream.dispatch(
+                &self.hist[i % 2],
+                bytemuck::bytes_of(&r),
+                [blocks, 1, 1],
+                "sort histogram",
+            )?;
+            self.scan.record(stream, 16 * blocks)?;
+            stream.dispatch(
+                &self.scatter[i % 2],
+                bytemuck::bytes_of(&r),
+                [blocks, 1, 1],
+                "sort scatter",
+            )?;
+        }
+        Ok(())
+    }
+}
+
 struct Kernels {
     project: BoundKernel,
     hist: BoundKernel,
     emit: BoundKernel,
-    bin: BoundKernel,
-    tile_sort: BoundKernel,
+    sort: RadixSort,
     raster: BoundKernel,
     raster_bwd: BoundKernel,
     project_bwd: BoundKernel,
@@ -208,7 +296,6 @@ struct Buffers {
     hist: Buffer,
     tile_counts: Buffer,
     tile_start: Buffer,
-    tile_fill: Buffer,
     out_colour: Buffer,
     out_depth: Buffer,
     out_alpha: Buffer,
@@ -263,7 +350,6 @@ impl GpuSplatter {
             hist: dl(HIST_BUCKETS as u64 * 4)?,
             tile_counts: dl(t * 4)?,
             tile_start: dl(t * 4)?,
-            tile_fill: dl(t * 4)?,
             out_colour: dl(px * 12)?,
             out_depth: dl(px * 4)?,
             out_alpha: dl(px * 4)?,
@@ -286,11 +372,21 @@ impl GpuSplatter {
                     .max(HIST_BUCKETS as u64 * 4),
             )?,
         };
-        let isect_tile = dl(i * 4)?;
-        let isect_depth = dl(i * 4)?;
-        let isect_slot = dl(i * 4)?;
-        let sorted_depth = dl(i * 4)?;
-        let sorted_slot = dl(i * 4)?;
+        if caps.max_intersections > 65535 * 1024 {
+            return Err(GpuError::InvalidUse {
+                what: "GpuSplatter::new",
+                detail: format!(
+                    "{} intersections exceed the sort's 67,107,840",
+                    caps.max_intersections
+                ),
+            });
+        }
+        // Keys (tile, depth bits) and values (projected slot), sorted back and forth between
+        // two sets; an even number of passes leaves the result in the first.
+        let keys_a = [dl(i * 4)?, dl(i * 4)?, dl(i * 4)?];
+        let keys_b = [dl(i * 4)?, dl(i * 4)?, dl(i * 4)?];
+        let [isect_tile, isect_depth, isect_slot] = keys_a.clone();
+        let sorted_slot = isect_slot.clone();
         let out_t = dl(px * 4)?;
         let out_last = dl(px * 4)?;
         let (blocks, add) = (kernel(gpu, "scan_blocks", 2)?, kernel(gpu, "scan_add", 2)?);
@@ -311,21 +407,16 @@ impl GpuSplatter {
                 &isect_slot,
                 &b.tile_counts,
             ])?,
-            bin: kernel(gpu, "splat_bin", 7)?.bind(&[
-                &isect_tile,
-                &isect_depth,
-                &isect_slot,
-                &b.tile_start,
-                &b.tile_fill,
-                &sorted_depth,
-                &sorted_slot,
-            ])?,
-            tile_sort: kernel(gpu, "splat_tile_sort", 4)?.bind(&[
-                &b.tile_start,
-                &b.tile_counts,
-                &sorted_depth,
-                &sorted_slot,
-            ])?,
+            sort: RadixSort::new(
+                gpu,
+                arena,
+                &blocks,
+                &add,
+                &keys_a,
+                &keys_b,
+                caps.max_intersections,
+                t as u32,
+            )?,
             raster: kernel(gpu, "splat_raster", 9)?.bind(&[
                 &b.projected,
                 &b.tile_start,
@@ -534,7 +625,6 @@ impl GpuSplatter {
         let tiles = p.tiles_x * p.tiles_y * views;
         self.stream.begin()?;
         self.stream.fill(&self.b.tile_counts, 0)?;
-        self.stream.fill(&self.b.tile_fill, 0)?;
         self.stream.dispatch(
             &self.k.emit,
             bytemuck::bytes_of(&p),
@@ -544,26 +634,7 @@ impl GpuSplatter {
         self.stream
             .copy(&self.b.tile_counts, &self.b.tile_start, tiles as u64 * 4)?;
         self.k.scan_tiles.record(&mut self.stream, tiles)?;
-        let pb = RenderParams {
-            pass_count: kept as u32,
-            ..p
-        };
-        self.stream.dispatch(
-            &self.k.bin,
-            bytemuck::bytes_of(&pb),
-            [(kept as u32).div_ceil(256).max(1), 1, 1],
-            "bin",
-        )?;
-        let ps = RenderParams {
-            pass_count: tiles,
-            ..p
-        };
-        self.stream.dispatch(
-            &self.k.tile_sort,
-            bytemuck::bytes_of(&ps),
-            [tiles.min(65535), tiles.div_ceil(65535), 1],
-            "tile sort",
-        )?;
+        self.k.sort.record(&mut self.stream, kept as u32)?;
         self.stream.dispatch(
             &self.k.raster,
             bytemuck::bytes_of(&p),
