@@ -196,3 +196,96 @@ fn an_opaque_gaussian_in_front_hides_what_is_behind() {
     );
     assert!((r.depth[centre] - 2.0).abs() < 0.05, "{}", r.depth[centre]);
 }
+
+#[test]
+fn ply_round_trips_and_bad_files_are_errors() {
+    use gsreloc::splat::ply::{read_ply, write_ply};
+    let dir = std::env::temp_dir().join(format!("gsreloc-ply-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let scene = random_scene(100, (2.0, 6.0), 0.45, 4);
+    let path = dir.join("scene.ply");
+    write_ply(&path, &scene).unwrap();
+    let back = read_ply(&path).unwrap();
+    assert_eq!(back.len(), scene.len());
+    for (a, b) in scene.iter().zip(&back) {
+        assert_eq!(a.mean, b.mean);
+        assert_eq!(a.rotation, b.rotation);
+        assert_eq!(a.log_scale, b.log_scale);
+        assert_eq!(a.opacity_logit, b.opacity_logit);
+        for c in 0..3 {
+            assert!(
+                (a.colour[c] - b.colour[c]).abs() < 1e-6,
+                "colour through SH band 0"
+            );
+        }
+    }
+    let bytes = std::fs::read(&path).unwrap();
+    let header_end = bytes
+        .windows(11)
+        .position(|w| w == b"end_header\n")
+        .unwrap()
+        + 11;
+    assert!(std::str::from_utf8(&bytes[..header_end])
+        .unwrap()
+        .contains("property float f_dc_0\n"));
+    std::fs::write(&path, &bytes[..bytes.len() - 10]).unwrap();
+    let err = read_ply(&path).unwrap_err().to_string();
+    assert!(
+        err.contains("scene.ply") && err.contains("fewer than the 100 vertices"),
+        "{err}"
+    );
+    std::fs::write(&path, b"ply\nformat ascii 1.0\nend_header\n").unwrap();
+    let err = read_ply(&path).unwrap_err().to_string();
+    assert!(err.contains("binary_little_endian"), "{err}");
+    let err = read_ply(&dir.join("missing.ply")).unwrap_err().to_string();
+    assert!(err.contains("missing.ply"), "{err}");
+}
+
+#[test]
+fn the_render_command_writes_colour_depth_and_alpha() {
+    let dir = std::env::temp_dir().join(format!("gsreloc-render-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let ply = dir.join("scene.ply");
+    gsreloc::splat::ply::write_ply(&ply, &random_scene(200, (2.0, 6.0), 0.45, 5)).unwrap();
+    let out = dir.join("view.png");
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_gsreloc"))
+        .args([
+            "render",
+            "--cpu",
+            "--intrinsics",
+            "60,58,32,24,64,48",
+            "--pose",
+            "0,0,0,0,0,0,1",
+            "--ply",
+        ])
+        .arg(&ply)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        status.status.success(),
+        "{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
+    let colour = gsreloc::data::image::read_rgb(&out, Some((64, 48))).unwrap();
+    assert!(colour.data.iter().any(|&v| v > 30), "something is drawn");
+    let depth = image::open(dir.join("view_depth.png"))
+        .unwrap()
+        .into_luma16();
+    let mm: Vec<u16> = depth.as_raw().iter().copied().filter(|&d| d > 0).collect();
+    assert!(
+        !mm.is_empty() && mm.iter().all(|&d| (1500..7000).contains(&d)),
+        "depths in mm within the scene"
+    );
+    assert!(dir.join("view_alpha.png").is_file());
+    let bad = std::process::Command::new(env!("CARGO_BIN_EXE_gsreloc"))
+        .args([
+            "render", "--cpu", "--pose", "1,2,3", "--out", "x.png", "--ply",
+        ])
+        .arg(&ply)
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("expected 7 comma-separated numbers"));
+}

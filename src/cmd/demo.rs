@@ -109,8 +109,8 @@ fn demo_splat(a: &SplatDemoArgs) -> anyhow::Result<()> {
         -8f64.to_radians(),
         0.0,
     ))));
-    let (same, _, _) = super::render::render_images(&gaussians, &cam, &frame.cam_to_world, false)?;
-    let (other, _, _) = super::render::render_images(&gaussians, &cam, &moved, false)?;
+    let same = super::render::render_images(&gaussians, &cam, &frame.cam_to_world, false)?.colour;
+    let other = super::render::render_images(&gaussians, &cam, &moved, false)?.colour;
     let (w, h) = (cam.width, cam.height);
     let mut strip = RgbImage::new(3 * w, h);
     let mut psnr_sum = 0.0;

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use gsreloc::data::image::{write_gray_png, write_rgb_png, GrayImage, RgbImage};
 use gsreloc::geom::{CameraToWorld, PinholeCamera, Se3};
-use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
+use gsreloc::splat::gpu::{GpuImage, GpuSplatter, SplatCapacities};
 use gsreloc::splat::{cpu, ply, Gaussian};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 
@@ -89,15 +89,17 @@ pub fn render_images(
     cam: &PinholeCamera,
     pose: &CameraToWorld,
     on_cpu: bool,
-) -> anyhow::Result<(Vec<[f32; 3]>, Vec<f32>, Vec<f32>)> {
+) -> anyhow::Result<GpuImage> {
     let w2c = pose.inverse();
     if on_cpu {
         let r = cpu::render(gaussians, cam, &w2c);
-        return Ok((
-            r.colour.iter().map(|c| c.map(|v| v as f32)).collect(),
-            r.depth.iter().map(|&v| v as f32).collect(),
-            r.alpha.iter().map(|&v| v as f32).collect(),
-        ));
+        return Ok(GpuImage {
+            width: r.width,
+            height: r.height,
+            colour: r.colour.iter().map(|c| c.map(|v| v as f32)).collect(),
+            depth: r.depth.iter().map(|&v| v as f32).collect(),
+            alpha: r.alpha.iter().map(|&v| v as f32).collect(),
+        });
     }
     let caps = SplatCapacities {
         max_gaussians: gaussians.len().max(1) as u32,
@@ -124,7 +126,7 @@ pub fn render_images(
     }
     let img = splat.read_view(0)?;
     super::save_pipeline_cache(&gpu);
-    Ok((img.colour, img.depth, img.alpha))
+    Ok(img)
 }
 
 fn sibling(out: &Path, suffix: &str) -> PathBuf {
@@ -144,8 +146,8 @@ pub fn run(a: &RenderArgs) -> anyhow::Result<()> {
     );
     let cam = parse_camera(a.intrinsics.as_deref(), a.scale)?;
     let pose = parse_pose(&a.pose)?;
-    let (colour, depth, alpha) = render_images(&gaussians, &cam, &pose, a.cpu)?;
-    write_outputs(&a.out, &cam, &colour, &depth, &alpha)?;
+    let img = render_images(&gaussians, &cam, &pose, a.cpu)?;
+    write_outputs(&a.out, &cam, &img.colour, &img.depth, &img.alpha)?;
     println!(
         "rendered {} Gaussians at {}x{}: {}, {}, {}",
         gaussians.len(),
