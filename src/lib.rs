@@ -5,6 +5,7 @@ pub mod features;
 pub mod geom;
 pub mod gpu;
 pub mod loc;
+pub mod map;
 pub mod splat;
 
 #[cfg(feature = "onnx")]

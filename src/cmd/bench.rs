@@ -157,27 +157,38 @@ fn bench_render(a: &RenderBenchArgs) -> anyhow::Result<()> {
         .map(parse_size)
         .collect::<anyhow::Result<_>>()?;
     anyhow::ensure!(a.repeats > 0, "--repeats must be positive");
-    let max_n = *counts.iter().max().unwrap_or(&1);
     let (max_w, max_h) = sizes
         .iter()
         .fold((1, 1), |m, s| (m.0.max(s.0), m.1.max(s.1)));
-    let cap = |n: u32, w: u32, h: u32| SplatCapacities {
+    // Room for about 30 tiles per Gaussian, within the 128 MiB a storage buffer may span
+    // on lavapipe.
+    let cap = |n: u32| SplatCapacities {
         max_gaussians: n,
         max_views: 1,
-        width: w,
-        height: h,
-        max_intersections: n.saturating_mul(12).clamp(1 << 20, 30 << 20),
+        width: max_w,
+        height: max_h,
+        max_intersections: n.saturating_mul(30).clamp(1 << 20, 30 << 20),
     };
-    let biggest = cap(max_n, max_w, max_h);
-    let arena = super::ArenaArgs::for_bytes(
-        biggest.device_bytes() * 2,
-        max_n as u64 * 56 + (max_w * max_h) as u64 * 40,
-    );
-    let (gpu, arena) = open_gpu(&arena)?;
+    let (gpu, _) = open_gpu(&super::ArenaArgs {
+        device_local_mib: 1,
+        host_visible_mib: 1,
+    })?;
     println!("device: {} ({})", gpu.info().name, gpu.info().kind);
     let (mut gpu_total, mut cpu_total) = (0.0f64, 0.0f64);
     for &n in &counts {
         let scene = random_scene(n as usize, (2.0, 40.0), 0.6, a.seed);
+        // One arena and renderer per scene size, for every image size.
+        let caps = cap(n);
+        let host = n as u64 * 56 + (max_w * max_h) as u64 * 40;
+        let arena = gsreloc::gpu::Arena::new(
+            &gpu,
+            gsreloc::gpu::ArenaCapacities {
+                device_local: caps.device_bytes() + (64 << 20),
+                host_visible: host + host / 4 + (16 << 20),
+            },
+        )?;
+        let mut splat = GpuSplatter::new(&gpu, &arena, caps)?;
+        splat.upload_gaussians(&scene)?;
         for &(w, h) in &sizes {
             // KITTI-360's P_rect_00 scaled to the image width.
             let s = w as f64 / 1408.0;
@@ -190,8 +201,6 @@ fn bench_render(a: &RenderBenchArgs) -> anyhow::Result<()> {
                 height: h,
             };
             let pose = WorldToCamera(gsreloc::geom::Se3::identity());
-            let mut splat = GpuSplatter::new(&gpu, &arena, cap(n, w, h))?;
-            splat.upload_gaussians(&scene)?;
             let px = (w * h) as usize;
             let mut rng = rand_pcg::Pcg64::seed_from_u64(a.seed);
             let d_colour: Vec<f32> = (0..3 * px).map(|_| rng.random_range(-1.0..1.0)).collect();
@@ -214,7 +223,6 @@ fn bench_render(a: &RenderBenchArgs) -> anyhow::Result<()> {
                 splat.backward(&d_colour, &d_depth, &d_alpha)?;
             }
             let gpu_both = start.elapsed().as_secs_f64() / a.repeats as f64;
-            drop(splat);
             let start = Instant::now();
             let rendered = cpu::render(&scene, &cam, &pose);
             let cpu_fwd = start.elapsed().as_secs_f64();

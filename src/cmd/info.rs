@@ -11,6 +11,51 @@ pub struct InfoArgs {
     /// Print one JSON object instead of text.
     #[arg(long)]
     pub json: bool,
+    /// Check a tile set (every checksum) and summarise it instead of the device.
+    #[arg(long)]
+    pub map: Option<std::path::PathBuf>,
+}
+
+fn map_info(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
+    let set = gsreloc::map::TileSet::open(dir)?;
+    set.verify_all()?;
+    let m = &set.manifest;
+    let bytes = m.voxel_file.bytes + m.gaussian_file.bytes;
+    let per = bytes as f64 / m.gaussians.max(1) as f64;
+    if json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(
+                &serde_json::json!({ "map": dir.display().to_string(), "manifest": m, "bytes_per_gaussian": per, "checked": true })
+            )?
+        );
+        return Ok(());
+    }
+    println!(
+        "map:                {} ({} version {}, every checksum checked)",
+        dir.display(),
+        m.format,
+        m.version
+    );
+    println!("voxels:             {} of {} m", m.voxels, m.voxel_size);
+    println!(
+        "gaussians:          {} ({per:.1} bytes each with the voxel table)",
+        m.gaussians
+    );
+    println!(
+        "bounds:             x {:.1}..{:.1}, y {:.1}..{:.1}, z {:.1}..{:.1} m",
+        m.bounds_min[0],
+        m.bounds_max[0],
+        m.bounds_min[1],
+        m.bounds_max[1],
+        m.bounds_min[2],
+        m.bounds_max[2]
+    );
+    println!(
+        "source:             {} {} frames {}",
+        m.source.dataset, m.source.sequence, m.source.frames
+    );
+    Ok(())
 }
 
 fn mib(bytes: u64) -> String {
@@ -18,6 +63,9 @@ fn mib(bytes: u64) -> String {
 }
 
 pub fn run(args: &InfoArgs) -> anyhow::Result<()> {
+    if let Some(dir) = &args.map {
+        return map_info(dir, args.json);
+    }
     let devices = gsreloc::gpu::list_devices()?;
     let (gpu, arena) = open_gpu(&args.arena)?;
     let info = gpu.info();

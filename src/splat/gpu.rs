@@ -83,6 +83,7 @@ const HIST_FAR: f32 = 1000.0;
 pub struct SplatCapacities {
     pub max_gaussians: u32,
     pub max_views: u32,
+    /// The largest image; smaller ones render too (the search renders at reduced size).
     pub width: u32,
     pub height: u32,
     /// Tile intersections in one batch, all views together.
@@ -102,7 +103,8 @@ impl SplatCapacities {
         let px = self.width as u64 * self.height as u64 * self.max_views as u64;
         self.max_gaussians as u64 * (56 + 56)
             + nv * (64 + 4 + 4 + 40)
-            + i * 20
+            + i * 24
+            + i.div_ceil(1024) * 64
             + t * 12
             + px * (7 + 5) * 4
             + 64 * 1024
@@ -579,13 +581,15 @@ impl GpuSplatter {
         let views = poses.len() as u32;
         if views == 0
             || views > self.caps.max_views
-            || cam.width != self.caps.width
-            || cam.height != self.caps.height
+            || cam.width == 0
+            || cam.height == 0
+            || cam.width > self.caps.width
+            || cam.height > self.caps.height
         {
             return Err(GpuError::InvalidUse {
                 what: "GpuSplatter::render",
                 detail: format!(
-                    "{views} views of {}x{}; the renderer holds 1..={} views of {}x{}",
+                    "{views} views of {}x{}; the renderer holds 1..={} views of up to {}x{}",
                     cam.width, cam.height, self.caps.max_views, self.caps.width, self.caps.height
                 ),
             });

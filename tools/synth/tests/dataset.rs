@@ -16,11 +16,23 @@ use nalgebra::Vector2;
 struct Generated {
     root: PathBuf,
     stdout: String,
+    config: SynthConfig,
 }
 
+/// The small preset, written by the binary into a temporary folder; or, when
+/// `GSRELOC_SYNTH_DEFAULT` names a folder that `gsreloc-synth --out` wrote with the default
+/// preset, that dataset (to check the full-size town the same way).
 fn generated() -> &'static Generated {
     static ONCE: OnceLock<Generated> = OnceLock::new();
     ONCE.get_or_init(|| {
+        if let Some(root) = std::env::var_os("GSRELOC_SYNTH_DEFAULT") {
+            let stdout = "time: (not run)\ndataset size: (not run)\n".to_string();
+            return Generated {
+                root: PathBuf::from(root),
+                stdout,
+                config: SynthConfig::default_preset(),
+            };
+        }
         let root = std::env::temp_dir().join(format!("gsreloc-synth-test-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_gsreloc-synth"))
@@ -36,6 +48,7 @@ fn generated() -> &'static Generated {
         Generated {
             root,
             stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
+            config: SynthConfig::small_preset(),
         }
     })
 }
@@ -52,7 +65,7 @@ fn the_generator_reports_its_time_and_size() {
     assert!(g.stdout.contains("dataset size: "), "{}", g.stdout);
     let m = Manifest::read(&g.root).unwrap();
     assert_eq!(m.sequence, SEQUENCE);
-    let c = SynthConfig::small_preset();
+    let c = &g.config;
     assert_eq!(open(&g.root, "map").frames.len(), c.map_frames as usize);
     assert_eq!(open(&g.root, "query").frames.len(), c.query_frames as usize);
     assert_eq!(
@@ -65,7 +78,7 @@ fn the_generator_reports_its_time_and_size() {
 fn lidar_points_land_on_the_surfaces_the_camera_sees() {
     let g = generated();
     let data = open(&g.root, "map");
-    let town = Town::new(SynthConfig::small_preset());
+    let town = Town::new(g.config.clone());
     let cam: PinholeCamera = data.camera();
     let velo_to_cam = data.calibration.velo_to_cam();
     let (mut checked, mut agree) = (0usize, 0usize);
@@ -163,6 +176,10 @@ fn the_drives_overlap() {
         close as f64 / q.frames.len() as f64
     };
     let revisit = near("query");
+    eprintln!(
+        "{:.1}% of the revisit frames have a map frame within 5 m",
+        100.0 * revisit
+    );
     assert!(
         revisit >= 0.9,
         "only {:.0}% of the revisit frames have a map frame within 5 m",

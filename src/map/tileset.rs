@@ -1,0 +1,444 @@
+//! The tile-set format (`maptiles/<name>/`), little-endian and fixed-width so that the
+//! reader casts memory-mapped bytes without copying:
+//!
+//! ```text
+//! manifest.toml   format, version, voxel size, bounds, counts, per-file sizes and CRC-32s, source
+//! voxels.bin      32-byte header (b"GSRVOX\0\0", version, count, voxel size, record size),
+//!                 then VoxelRecord x count, sorted by key
+//! gaussians.bin   32-byte header (b"GSRGAU\0\0", version, count, record size),
+//!                 then Gaussian (56 bytes) x count, grouped by voxel
+//! ```
+//! Opening checks the manifest, the voxel table (size and CRC) and the Gaussian file's header
+//! and size, and reads no Gaussian: each voxel's range carries its own CRC, checked when the
+//! range is taken. `verify_all` reads everything. Writing goes to a temporary folder whose
+//! files are synced before it is renamed into place, so a crash never leaves a half map under
+//! the real name.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::grid::{VoxelGrid, VoxelKey};
+use crate::splat::Gaussian;
+
+pub const FORMAT: &str = "gsreloc-tiles";
+pub const VERSION: u32 = 1;
+const VOXEL_MAGIC: &[u8; 8] = b"GSRVOX\0\0";
+const GAUSS_MAGIC: &[u8; 8] = b"GSRGAU\0\0";
+const HEADER: usize = 32;
+
+/// One voxel of the table. 32 bytes.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct VoxelRecord {
+    /// `VoxelKey::hash`: sorts like (ix, iy).
+    pub key: u64,
+    pub centre: [f32; 2],
+    /// First Gaussian of the voxel in gaussians.bin, and how many.
+    pub first: u32,
+    pub count: u32,
+    /// CRC-32 of the voxel's Gaussian records.
+    pub crc32: u32,
+    pub pad: u32,
+}
+
+const _: () = assert!(std::mem::size_of::<VoxelRecord>() == 32);
+
+#[derive(Debug, thiserror::Error)]
+pub enum TileSetError {
+    #[error("{path}: {message}")]
+    Io { path: String, message: String },
+    #[error("{path}: {message}")]
+    Format { path: String, message: String },
+    #[error("{path}: checksum mismatch ({what}: expected {expected:08x}, found {found:08x}); the file is corrupted")]
+    Checksum {
+        path: String,
+        what: String,
+        expected: u32,
+        found: u32,
+    },
+}
+
+fn io_err(path: &Path, e: impl std::fmt::Display) -> TileSetError {
+    TileSetError::Io {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    }
+}
+
+fn format_err(path: &Path, message: impl Into<String>) -> TileSetError {
+    TileSetError::Format {
+        path: path.display().to_string(),
+        message: message.into(),
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FileEntry {
+    pub name: String,
+    pub bytes: u64,
+    pub crc32: u32,
+}
+
+/// Where the map came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct Source {
+    pub dataset: String,
+    pub sequence: String,
+    pub frames: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub version: u32,
+    pub voxel_size: f64,
+    pub bounds_min: [f64; 3],
+    pub bounds_max: [f64; 3],
+    pub voxels: u64,
+    pub gaussians: u64,
+    pub voxel_file: FileEntry,
+    pub gaussian_file: FileEntry,
+    pub source: Source,
+}
+
+fn header(magic: &[u8; 8], count: u32, a: u32, b: u32) -> [u8; HEADER] {
+    let mut h = [0u8; HEADER];
+    h[..8].copy_from_slice(magic);
+    h[8..12].copy_from_slice(&VERSION.to_le_bytes());
+    h[12..16].copy_from_slice(&count.to_le_bytes());
+    h[16..20].copy_from_slice(&a.to_le_bytes());
+    h[20..24].copy_from_slice(&b.to_le_bytes());
+    h
+}
+
+fn write_synced(path: &Path, parts: &[&[u8]]) -> Result<(u64, u32), TileSetError> {
+    let mut f = std::fs::File::create(path).map_err(|e| io_err(path, e))?;
+    let mut crc = crc32fast::Hasher::new();
+    let mut bytes = 0u64;
+    for p in parts {
+        f.write_all(p).map_err(|e| io_err(path, e))?;
+        crc.update(p);
+        bytes += p.len() as u64;
+    }
+    f.sync_all().map_err(|e| io_err(path, e))?;
+    Ok((bytes, crc.finalize()))
+}
+
+/// Writes `gaussians` as a tile set at `dir`, replacing what was there only once the new set
+/// is complete on disk.
+pub fn write_tileset(
+    dir: &Path,
+    gaussians: &[Gaussian],
+    voxel_size: f64,
+    source: Source,
+) -> Result<Manifest, TileSetError> {
+    if !voxel_size.is_finite() || voxel_size <= 0.0 {
+        return Err(format_err(
+            dir,
+            format!("voxel size {voxel_size}: expected a positive size"),
+        ));
+    }
+    if gaussians.len() > u32::MAX as usize {
+        return Err(format_err(dir, "more than 2^32 Gaussians"));
+    }
+    // Group by voxel, keys in order, Gaussians in their original order within a voxel.
+    let mut order: Vec<(u64, usize)> = gaussians
+        .iter()
+        .enumerate()
+        .map(|(i, g)| {
+            (
+                VoxelKey::of(g.mean[0] as f64, g.mean[1] as f64, voxel_size).hash(),
+                i,
+            )
+        })
+        .collect();
+    order.sort();
+    let sorted: Vec<Gaussian> = order.iter().map(|&(_, i)| gaussians[i]).collect();
+    let mut records: Vec<VoxelRecord> = Vec::new();
+    for (pos, &(key, _)) in order.iter().enumerate() {
+        match records.last_mut() {
+            Some(r) if r.key == key => r.count += 1,
+            _ => {
+                let c = VoxelKey::from_hash(key).centre(voxel_size);
+                records.push(VoxelRecord {
+                    key,
+                    centre: [c[0] as f32, c[1] as f32],
+                    first: pos as u32,
+                    count: 1,
+                    crc32: 0,
+                    pad: 0,
+                });
+            }
+        }
+    }
+    for r in &mut records {
+        let range = &sorted[r.first as usize..(r.first + r.count) as usize];
+        r.crc32 = crc32fast::hash(bytemuck::cast_slice(range));
+    }
+    let (mut lo, mut hi) = ([f64::MAX; 3], [f64::MIN; 3]);
+    for g in gaussians {
+        for k in 0..3 {
+            lo[k] = lo[k].min(g.mean[k] as f64);
+            hi[k] = hi[k].max(g.mean[k] as f64);
+        }
+    }
+    if gaussians.is_empty() {
+        (lo, hi) = ([0.0; 3], [0.0; 3]);
+    }
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "tiles".into());
+    let tmp = dir.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(|e| io_err(&tmp, e))?;
+    let vh = header(
+        VOXEL_MAGIC,
+        records.len() as u32,
+        (voxel_size as f32).to_bits(),
+        32,
+    );
+    let (vbytes, vcrc) = write_synced(
+        &tmp.join("voxels.bin"),
+        &[&vh, bytemuck::cast_slice(&records)],
+    )?;
+    let gh = header(GAUSS_MAGIC, sorted.len() as u32, 56, 0);
+    let (gbytes, gcrc) = write_synced(
+        &tmp.join("gaussians.bin"),
+        &[&gh, bytemuck::cast_slice(&sorted)],
+    )?;
+    let manifest = Manifest {
+        format: FORMAT.into(),
+        version: VERSION,
+        voxel_size,
+        bounds_min: lo,
+        bounds_max: hi,
+        voxels: records.len() as u64,
+        gaussians: sorted.len() as u64,
+        voxel_file: FileEntry {
+            name: "voxels.bin".into(),
+            bytes: vbytes,
+            crc32: vcrc,
+        },
+        gaussian_file: FileEntry {
+            name: "gaussians.bin".into(),
+            bytes: gbytes,
+            crc32: gcrc,
+        },
+        source,
+    };
+    let text = toml::to_string_pretty(&manifest).map_err(|e| format_err(&tmp, e.to_string()))?;
+    write_synced(&tmp.join("manifest.toml"), &[text.as_bytes()])?;
+    if let Ok(d) = std::fs::File::open(&tmp) {
+        let _ = d.sync_all();
+    }
+    // Swap in: the old set (if any) moves aside first and is removed last.
+    let old = dir.with_file_name(format!(".{name}.old-{}", std::process::id()));
+    let had_old = dir.exists();
+    if had_old {
+        std::fs::rename(dir, &old).map_err(|e| io_err(dir, e))?;
+    }
+    std::fs::rename(&tmp, dir).map_err(|e| io_err(dir, e))?;
+    if had_old {
+        let _ = std::fs::remove_dir_all(&old);
+    }
+    Ok(manifest)
+}
+
+/// An open tile set: the manifest, the mapped voxel table and Gaussian file, the KD-tree.
+pub struct TileSet {
+    pub dir: PathBuf,
+    pub manifest: Manifest,
+    voxels: memmap2::Mmap,
+    gaussians: memmap2::Mmap,
+    grid: VoxelGrid,
+}
+
+fn map_file(path: &Path) -> Result<memmap2::Mmap, TileSetError> {
+    let f = std::fs::File::open(path).map_err(|e| io_err(path, e))?;
+    // SAFETY: the map is read-only and tile sets are replaced by rename, never rewritten in place.
+    unsafe { memmap2::Mmap::map(&f) }.map_err(|e| io_err(path, e))
+}
+
+fn check_header(
+    path: &Path,
+    bytes: &[u8],
+    magic: &[u8; 8],
+    record: usize,
+    expected_count: u64,
+) -> Result<(), TileSetError> {
+    if bytes.len() < HEADER || &bytes[..8] != magic {
+        return Err(format_err(
+            path,
+            format!(
+                "not a gsreloc tile file (expected magic {:?})",
+                String::from_utf8_lossy(&magic[..6])
+            ),
+        ));
+    }
+    let word = |o: usize| u32::from_le_bytes([bytes[o], bytes[o + 1], bytes[o + 2], bytes[o + 3]]);
+    if word(8) != VERSION {
+        return Err(format_err(
+            path,
+            format!(
+                "format version {}, this build reads version {VERSION}",
+                word(8)
+            ),
+        ));
+    }
+    let count = word(12) as u64;
+    if count != expected_count {
+        return Err(format_err(
+            path,
+            format!("holds {count} records, the manifest says {expected_count}"),
+        ));
+    }
+    let want = HEADER as u64 + count * record as u64;
+    if bytes.len() as u64 != want {
+        return Err(format_err(
+            path,
+            format!(
+                "{} bytes, expected {want} for {count} records (truncated or padded)",
+                bytes.len()
+            ),
+        ));
+    }
+    Ok(())
+}
+
+impl TileSet {
+    pub fn open(dir: &Path) -> Result<TileSet, TileSetError> {
+        let mpath = dir.join("manifest.toml");
+        let text = std::fs::read_to_string(&mpath).map_err(|e| io_err(&mpath, e))?;
+        let manifest: Manifest =
+            toml::from_str(&text).map_err(|e| format_err(&mpath, e.to_string()))?;
+        if manifest.format != FORMAT || manifest.version != VERSION {
+            return Err(format_err(
+                &mpath,
+                format!(
+                    "{} version {}, this build reads {FORMAT} version {VERSION}",
+                    manifest.format, manifest.version
+                ),
+            ));
+        }
+        let vpath = dir.join(&manifest.voxel_file.name);
+        let voxels = map_file(&vpath)?;
+        check_header(&vpath, &voxels, VOXEL_MAGIC, 32, manifest.voxels)?;
+        let found = crc32fast::hash(&voxels);
+        if found != manifest.voxel_file.crc32 {
+            return Err(TileSetError::Checksum {
+                path: vpath.display().to_string(),
+                what: "whole file".into(),
+                expected: manifest.voxel_file.crc32,
+                found,
+            });
+        }
+        let gpath = dir.join(&manifest.gaussian_file.name);
+        let gaussians = map_file(&gpath)?;
+        check_header(&gpath, &gaussians, GAUSS_MAGIC, 56, manifest.gaussians)?;
+        let records: &[VoxelRecord] = bytemuck::try_cast_slice(&voxels[HEADER..])
+            .map_err(|e| format_err(&vpath, format!("voxel table not castable: {e}")))?;
+        let mut end = 0u64;
+        for (i, r) in records.iter().enumerate() {
+            if i > 0 && records[i - 1].key >= r.key {
+                return Err(format_err(&vpath, format!("voxel {i} is out of key order")));
+            }
+            if r.first as u64 != end || r.count == 0 {
+                return Err(format_err(
+                    &vpath,
+                    format!(
+                        "voxel {i} covers Gaussians {}..{}, expected to start at {end}",
+                        r.first,
+                        r.first as u64 + r.count as u64
+                    ),
+                ));
+            }
+            end += r.count as u64;
+        }
+        if end != manifest.gaussians {
+            return Err(format_err(
+                &vpath,
+                format!(
+                    "the voxels cover {end} Gaussians, the manifest says {}",
+                    manifest.gaussians
+                ),
+            ));
+        }
+        let grid = VoxelGrid::new(
+            records
+                .iter()
+                .map(|r| [r.centre[0] as f64, r.centre[1] as f64])
+                .collect(),
+        );
+        Ok(TileSet {
+            dir: dir.to_path_buf(),
+            manifest,
+            voxels,
+            gaussians,
+            grid,
+        })
+    }
+
+    pub fn voxels(&self) -> &[VoxelRecord] {
+        // Checked castable in `open`.
+        bytemuck::cast_slice(&self.voxels[HEADER..])
+    }
+
+    fn all_gaussians(&self) -> &[Gaussian] {
+        bytemuck::cast_slice(&self.gaussians[HEADER..])
+    }
+
+    /// The Gaussians of voxel `index`, straight from the mapped file, checked against the
+    /// voxel's CRC.
+    pub fn gaussians_of(&self, index: usize) -> Result<&[Gaussian], TileSetError> {
+        let path = || {
+            self.dir
+                .join(&self.manifest.gaussian_file.name)
+                .display()
+                .to_string()
+        };
+        let r = self
+            .voxels()
+            .get(index)
+            .ok_or_else(|| TileSetError::Format {
+                path: path(),
+                message: format!("no voxel {index}"),
+            })?;
+        let range = &self.all_gaussians()[r.first as usize..(r.first + r.count) as usize];
+        let found = crc32fast::hash(bytemuck::cast_slice(range));
+        if found != r.crc32 {
+            return Err(TileSetError::Checksum {
+                path: path(),
+                what: format!("voxel {index}"),
+                expected: r.crc32,
+                found,
+            });
+        }
+        Ok(range)
+    }
+
+    /// Voxels within `radius` of `(x, y)`, nearest first, with their distances.
+    pub fn within(&self, x: f64, y: f64, radius: f64) -> Vec<(usize, f64)> {
+        self.grid.within(x, y, radius)
+    }
+
+    /// Reads and checks everything: the Gaussian file's CRC and every voxel's.
+    pub fn verify_all(&self) -> Result<(), TileSetError> {
+        let gpath = self.dir.join(&self.manifest.gaussian_file.name);
+        let found = crc32fast::hash(&self.gaussians);
+        if found != self.manifest.gaussian_file.crc32 {
+            return Err(TileSetError::Checksum {
+                path: gpath.display().to_string(),
+                what: "whole file".into(),
+                expected: self.manifest.gaussian_file.crc32,
+                found,
+            });
+        }
+        for i in 0..self.voxels().len() {
+            self.gaussians_of(i)?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,188 @@
+//! The tile-set format: round trip through the memory-mapped reader, radius queries, and
+//! refusal of corrupted files by name.
+
+use std::path::PathBuf;
+
+use gsreloc::map::tileset::{write_tileset, Source};
+use gsreloc::map::{TileSet, VoxelKey};
+use gsreloc::splat::Gaussian;
+use rand::{Rng, SeedableRng};
+
+fn street(n: usize, seed: u64) -> Vec<Gaussian> {
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+    (0..n)
+        .map(|_| Gaussian {
+            mean: [
+                rng.random_range(0.0..120.0),
+                rng.random_range(-12.0..12.0),
+                rng.random_range(0.0..10.0),
+            ],
+            log_scale: [-2.5; 3],
+            rotation: [1.0, 0.0, 0.0, 0.0],
+            colour: [rng.random(), rng.random(), rng.random()],
+            opacity_logit: 1.0,
+        })
+        .collect()
+}
+
+fn folder(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("gsreloc-tiles-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d.join("town")
+}
+
+fn source() -> Source {
+    Source {
+        dataset: "synthetic".into(),
+        sequence: "synth_town_0000_sync".into(),
+        frames: "0-349".into(),
+    }
+}
+
+#[test]
+fn a_tile_set_round_trips_through_the_mapped_reader() {
+    let dir = folder("rt");
+    let gaussians = street(20_000, 1);
+    let m = write_tileset(&dir, &gaussians, 1.0, source()).unwrap();
+    assert_eq!(m.gaussians, 20_000);
+    let set = TileSet::open(&dir).unwrap();
+    assert_eq!(set.voxels().len() as u64, m.voxels);
+    let mut seen = 0;
+    for (i, v) in set.voxels().iter().enumerate() {
+        let key = VoxelKey::from_hash(v.key);
+        for g in set.gaussians_of(i).unwrap() {
+            assert_eq!(
+                VoxelKey::of(g.mean[0] as f64, g.mean[1] as f64, 1.0),
+                key,
+                "a Gaussian sits in its mean's voxel"
+            );
+            seen += 1;
+        }
+    }
+    assert_eq!(seen, 20_000);
+    // The multiset of Gaussians is unchanged.
+    let mut a: Vec<[u32; 3]> = gaussians.iter().map(|g| g.mean.map(f32::to_bits)).collect();
+    let mut b: Vec<[u32; 3]> = (0..set.voxels().len())
+        .flat_map(|i| {
+            set.gaussians_of(i)
+                .unwrap()
+                .iter()
+                .map(|g| g.mean.map(f32::to_bits))
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    a.sort();
+    b.sort();
+    assert_eq!(a, b);
+    // Radius queries: nearest first, all within the radius.
+    let hits = set.within(60.0, 0.0, 10.0);
+    assert!(!hits.is_empty());
+    assert!(hits.windows(2).all(|w| w[0].1 <= w[1].1));
+    assert!(hits.iter().all(|h| h.1 <= 10.0));
+    set.verify_all().unwrap();
+    // Writing again over it replaces it whole and leaves no temporary folder.
+    write_tileset(&dir, &gaussians[..1000], 1.0, source()).unwrap();
+    assert_eq!(TileSet::open(&dir).unwrap().manifest.gaussians, 1000);
+    let leftovers: Vec<_> = std::fs::read_dir(dir.parent().unwrap())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with('.'))
+        .collect();
+    assert!(leftovers.is_empty());
+}
+
+fn flip_byte(path: &std::path::Path, offset: usize) {
+    let mut bytes = std::fs::read(path).unwrap();
+    bytes[offset] ^= 0x40;
+    std::fs::write(path, bytes).unwrap();
+}
+
+#[test]
+fn corrupted_files_are_refused_by_name() {
+    let dir = folder("bad");
+    write_tileset(&dir, &street(5000, 2), 1.0, source()).unwrap();
+
+    flip_byte(&dir.join("voxels.bin"), 100);
+    let err = TileSet::open(&dir).err().unwrap().to_string();
+    assert!(
+        err.contains("voxels.bin") && err.contains("checksum"),
+        "{err}"
+    );
+
+    write_tileset(&dir, &street(5000, 2), 1.0, source()).unwrap();
+    flip_byte(&dir.join("gaussians.bin"), 32 + 56 * 10 + 4);
+    // Opening reads no Gaussian, so it succeeds; the damaged voxel is refused when read.
+    let set = TileSet::open(&dir).unwrap();
+    let bad: Vec<String> = (0..set.voxels().len())
+        .filter_map(|i| set.gaussians_of(i).err())
+        .map(|e| e.to_string())
+        .collect();
+    assert_eq!(bad.len(), 1, "exactly one voxel is damaged");
+    assert!(
+        bad[0].contains("gaussians.bin") && bad[0].contains("voxel"),
+        "{}",
+        bad[0]
+    );
+    assert!(set
+        .verify_all()
+        .unwrap_err()
+        .to_string()
+        .contains("gaussians.bin"));
+    drop(set);
+
+    write_tileset(&dir, &street(5000, 2), 1.0, source()).unwrap();
+    let g = dir.join("gaussians.bin");
+    let bytes = std::fs::read(&g).unwrap();
+    std::fs::write(&g, &bytes[..bytes.len() - 56]).unwrap();
+    let err = TileSet::open(&dir).err().unwrap().to_string();
+    assert!(
+        err.contains("gaussians.bin") && err.contains("truncated"),
+        "{err}"
+    );
+
+    write_tileset(&dir, &street(5000, 2), 1.0, source()).unwrap();
+    let m = dir.join("manifest.toml");
+    let text = std::fs::read_to_string(&m)
+        .unwrap()
+        .replace("version = 1", "version = 9");
+    std::fs::write(&m, text).unwrap();
+    let err = TileSet::open(&dir).err().unwrap().to_string();
+    assert!(
+        err.contains("manifest.toml") && err.contains("version 9"),
+        "{err}"
+    );
+
+    std::fs::remove_file(&m).unwrap();
+    let err = TileSet::open(&dir).err().unwrap().to_string();
+    assert!(err.contains("manifest.toml"), "{err}");
+}
+
+#[test]
+fn info_checks_and_summarises_a_map() {
+    let dir = folder("info");
+    write_tileset(&dir, &street(3000, 3), 1.0, source()).unwrap();
+    let run = || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_gsreloc"))
+            .arg("info")
+            .arg("--map")
+            .arg(&dir)
+            .output()
+            .unwrap()
+    };
+    let ok = run();
+    let text = String::from_utf8_lossy(&ok.stdout);
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    assert!(
+        text.contains("gaussians:          3000") && text.contains("frames 0-349"),
+        "{text}"
+    );
+    flip_byte(&dir.join("gaussians.bin"), 40);
+    let bad = run();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("gaussians.bin"));
+}
