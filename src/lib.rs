@@ -1,6 +1,7 @@
 //! gsreloc: visual relocalization and tracking on 3D Gaussian Splatting maps, on Vulkan compute.
 
 pub mod data;
+pub mod eval;
 pub mod features;
 pub mod geom;
 pub mod gpu;

@@ -1,7 +1,10 @@
-//! The map on disk and in memory: a 2D voxel grid on x, y, a KD-tree over voxel centres, and
-//! the memory-mapped tile-set format `tools/pack` writes.
+//! The map: the colourised point cloud and the Gaussians initialised from it; on disk and in
+//! memory, a 2D voxel grid on x, y, a KD-tree over voxel centres, and the memory-mapped
+//! tile-set format `tools/pack` writes.
 
+pub mod cloud;
 pub mod grid;
+pub mod init;
 pub mod tileset;
 
 pub use grid::{VoxelGrid, VoxelKey};

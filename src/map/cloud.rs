@@ -1,0 +1,280 @@
+//! The colourised point cloud a map starts from: LiDAR scans (or RGB-D depth) accumulated in
+//! the world frame and voxel-downsampled; each point coloured from the nearest image that sees
+//! it, with a depth test against that frame's own scan so that occluded points are not
+//! painted; points whose pixel is sky or a movable class are dropped.
+
+use std::collections::HashMap;
+
+use kiddo::{KdTree, SquaredEuclidean};
+use nalgebra::Vector3;
+
+use crate::data::image::{GrayImage, RgbImage};
+use crate::data::kitti360::{labels, Kitti360};
+use crate::data::rgbd::RgbdDataset;
+use crate::data::DataResult;
+use crate::geom::{CameraToWorld, PinholeCamera};
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ColouredPoint {
+    pub position: [f32; 3],
+    pub colour: [f32; 3],
+}
+
+#[derive(Debug, Clone)]
+pub struct CloudConfig {
+    /// Voxel edge of the downsampling, metres.
+    pub voxel: f64,
+    /// Use every n-th scan (consecutive scans overlap almost entirely).
+    pub scan_stride: usize,
+    /// Ignore returns nearer or farther than this (metres).
+    pub min_range: f64,
+    pub max_range: f64,
+    /// Candidate images per point, nearest camera first.
+    pub colour_candidates: usize,
+    /// A point is occluded in an image when it lies this much (relative) behind the depth
+    /// the frame's own scan saw at that pixel.
+    pub occlusion_tolerance: f64,
+}
+
+impl Default for CloudConfig {
+    fn default() -> Self {
+        CloudConfig {
+            voxel: 0.05,
+            scan_stride: 2,
+            min_range: 2.0,
+            max_range: 45.0,
+            colour_candidates: 6,
+            occlusion_tolerance: 0.08,
+        }
+    }
+}
+
+/// One image the cloud is coloured from.
+pub struct ColourSource {
+    pub pose: CameraToWorld,
+    pub image: RgbImage,
+    /// Semantic labels (KITTI-360 ids), when the dataset has them.
+    pub labels: Option<GrayImage>,
+    /// Depth along the optical axis seen by this frame's own range sensor, at 1/`ZBUF` size;
+    /// infinite where it saw nothing.
+    zbuf: Vec<f32>,
+}
+
+const ZBUF: u32 = 4;
+
+fn zbuffer(cam: &PinholeCamera, points_cam: impl Iterator<Item = Vector3<f64>>) -> Vec<f32> {
+    let (w, h) = (cam.width.div_ceil(ZBUF), cam.height.div_ceil(ZBUF));
+    let mut z = vec![f32::INFINITY; (w * h) as usize];
+    for p in points_cam {
+        if let Some(uv) = cam.project(&p) {
+            if cam.contains(&uv) {
+                let k = ((uv.y as u32 / ZBUF) * w + uv.x as u32 / ZBUF) as usize;
+                z[k] = z[k].min(p.z as f32);
+            }
+        }
+    }
+    // One cell of dilation: LiDAR rings leave gaps between them.
+    let src = z.clone();
+    for y in 0..h as i64 {
+        for x in 0..w as i64 {
+            let mut m = src[(y * w as i64 + x) as usize];
+            for (dx, dy) in [(-1, 0), (1, 0), (0, -1), (0, 1)] {
+                let (nx, ny) = (x + dx, y + dy);
+                if nx >= 0 && ny >= 0 && nx < w as i64 && ny < h as i64 {
+                    m = m.min(src[(ny * w as i64 + nx) as usize]);
+                }
+            }
+            z[(y * w as i64 + x) as usize] = m;
+        }
+    }
+    z
+}
+
+/// Accumulates world points into voxels (mean position per voxel).
+#[derive(Default)]
+pub struct VoxelAccumulator {
+    cells: HashMap<(i64, i64, i64), ([f64; 3], u32)>,
+}
+
+impl VoxelAccumulator {
+    pub fn add(&mut self, p: &Vector3<f64>, voxel: f64) {
+        let key = (
+            (p.x / voxel).floor() as i64,
+            (p.y / voxel).floor() as i64,
+            (p.z / voxel).floor() as i64,
+        );
+        let e = self.cells.entry(key).or_insert(([0.0; 3], 0));
+        e.0[0] += p.x;
+        e.0[1] += p.y;
+        e.0[2] += p.z;
+        e.1 += 1;
+    }
+
+    pub fn len(&self) -> usize {
+        self.cells.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.cells.is_empty()
+    }
+
+    /// Voxel means in key order (deterministic).
+    pub fn points(&self) -> Vec<Vector3<f64>> {
+        let mut keys: Vec<_> = self.cells.keys().copied().collect();
+        keys.sort_unstable();
+        keys.iter()
+            .map(|k| {
+                let (s, n) = self.cells[k];
+                Vector3::new(s[0] / n as f64, s[1] / n as f64, s[2] / n as f64)
+            })
+            .collect()
+    }
+}
+
+/// Colours `points` from `sources`; drops the ones no image sees, and the sky and movable.
+pub fn colourise(
+    points: &[Vector3<f64>],
+    cam: &PinholeCamera,
+    sources: &[ColourSource],
+    cfg: &CloudConfig,
+) -> Vec<ColouredPoint> {
+    let mut centres: KdTree<f64, 3> = KdTree::with_capacity(sources.len().max(1));
+    for (i, s) in sources.iter().enumerate() {
+        let c = s.pose.centre();
+        centres.add(&[c.x, c.y, c.z], i as u64);
+    }
+    let zw = cam.width.div_ceil(ZBUF);
+    let mut out = Vec::with_capacity(points.len());
+    for p in points {
+        for n in centres.nearest_n::<SquaredEuclidean>(&[p.x, p.y, p.z], cfg.colour_candidates) {
+            let s = &sources[n.item as usize];
+            let pc = s.pose.inverse().world_to_camera_point(p);
+            let Some(uv) = cam.project(&pc) else { continue };
+            if pc.z < 0.5 || !cam.contains(&uv) {
+                continue;
+            }
+            let (x, y) = (uv.x as u32, uv.y as u32);
+            let seen = s.zbuf[((y / ZBUF) * zw + x / ZBUF) as usize] as f64;
+            if pc.z > seen * (1.0 + cfg.occlusion_tolerance) + 0.05 {
+                continue; // something nearer stands in front of it in this view
+            }
+            if let Some(l) = &s.labels {
+                let id = l.get(x, y);
+                if id == labels::SKY || labels::is_movable(id) {
+                    break; // the point lies on something that moves (or is a sky artefact)
+                }
+            }
+            let k = 3 * (y * s.image.width + x) as usize;
+            let c = &s.image.data[k..k + 3];
+            out.push(ColouredPoint {
+                position: [p.x as f32, p.y as f32, p.z as f32],
+                colour: [
+                    c[0] as f32 / 255.0,
+                    c[1] as f32 / 255.0,
+                    c[2] as f32 / 255.0,
+                ],
+            });
+            break;
+        }
+    }
+    out
+}
+
+/// The colourised cloud of KITTI-360 frames `colour_frames` (images) from the scans of
+/// `scan_frames`.
+pub fn kitti360_cloud(
+    data: &Kitti360,
+    scan_frames: &[u32],
+    colour_frames: &[u32],
+    cfg: &CloudConfig,
+    progress: &dyn Fn(&str, u64, u64),
+) -> DataResult<Vec<ColouredPoint>> {
+    let cam = data.camera();
+    let velo_to_cam = data.calibration.velo_to_cam();
+    let mut acc = VoxelAccumulator::default();
+    let scans: Vec<u32> = scan_frames
+        .iter()
+        .copied()
+        .step_by(cfg.scan_stride.max(1))
+        .collect();
+    for (i, &f) in scans.iter().enumerate() {
+        let Some(frame) = data.frame(f) else { continue };
+        for p in data.load_scan(f)? {
+            let pv = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+            let r = pv.norm();
+            if r < cfg.min_range || r > cfg.max_range {
+                continue;
+            }
+            acc.add(
+                &frame
+                    .cam_to_world
+                    .camera_to_world_point(&velo_to_cam.transform_point(&pv)),
+                cfg.voxel,
+            );
+        }
+        progress("accumulating scans", i as u64 + 1, scans.len() as u64);
+    }
+    let mut sources = Vec::new();
+    for (i, &f) in colour_frames.iter().enumerate() {
+        let Some(frame) = data.frame(f) else { continue };
+        let scan = data.load_scan(f)?;
+        let zbuf = zbuffer(
+            &cam,
+            scan.iter().map(|p| {
+                velo_to_cam.transform_point(&Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+            }),
+        );
+        sources.push(ColourSource {
+            pose: frame.cam_to_world,
+            image: data.load_image(f)?,
+            labels: data.load_semantic(f)?,
+            zbuf,
+        });
+        progress("loading images", i as u64 + 1, colour_frames.len() as u64);
+    }
+    let points = acc.points();
+    progress("colouring points", 0, points.len() as u64);
+    Ok(colourise(&points, &cam, &sources, cfg))
+}
+
+/// The same for RGB-D frames: the depth images stand in for the scans.
+pub fn rgbd_cloud(
+    data: &RgbdDataset,
+    scan_frames: &[u32],
+    colour_frames: &[u32],
+    cfg: &CloudConfig,
+    progress: &dyn Fn(&str, u64, u64),
+) -> DataResult<Vec<ColouredPoint>> {
+    let cam = data.camera;
+    let mut acc = VoxelAccumulator::default();
+    let frame = |f: u32| data.frames.iter().find(|x| x.index == f);
+    let scans: Vec<u32> = scan_frames
+        .iter()
+        .copied()
+        .step_by(cfg.scan_stride.max(1))
+        .collect();
+    for (i, &f) in scans.iter().enumerate() {
+        let Some(fr) = frame(f) else { continue };
+        for p in data.depth_points(f, 2)? {
+            if p.z >= cfg.min_range && p.z <= cfg.max_range {
+                acc.add(&fr.cam_to_world.camera_to_world_point(&p), cfg.voxel);
+            }
+        }
+        progress("accumulating depth", i as u64 + 1, scans.len() as u64);
+    }
+    let mut sources = Vec::new();
+    for (i, &f) in colour_frames.iter().enumerate() {
+        let Some(fr) = frame(f) else { continue };
+        let zbuf = zbuffer(&cam, data.depth_points(f, 2)?.into_iter());
+        sources.push(ColourSource {
+            pose: fr.cam_to_world,
+            image: data.load_color(f)?,
+            labels: None,
+            zbuf,
+        });
+        progress("loading images", i as u64 + 1, colour_frames.len() as u64);
+    }
+    let points = acc.points();
+    progress("colouring points", 0, points.len() as u64);
+    Ok(colourise(&points, &cam, &sources, cfg))
+}

@@ -1,0 +1,355 @@
+//! `gsreloc-pack`: a drive in, a map out. Stages: the colourised point cloud, the initial
+//! Gaussians, the tile set (and optionally a PLY), then the held-out frames rendered and
+//! compared with the real ones.
+//!
+//! Training (Adam, L1 + D-SSIM, the reprojection loss, densification, submaps) is not built
+//! yet: the map this writes is the LiDAR initialisation, and the summary says so.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::Parser;
+use gsreloc::data::kitti360::{labels, Kitti360};
+use gsreloc::data::manifest::{parse_range, Manifest};
+use gsreloc::data::rgbd::RgbdDataset;
+use gsreloc::eval::photometric::{median_depth_error, psnr};
+use gsreloc::geom::{CameraToWorld, PinholeCamera};
+use gsreloc::gpu::{Arena, ArenaCapacities, Gpu, GpuConfig};
+use gsreloc::map::cloud::{kitti360_cloud, rgbd_cloud, CloudConfig};
+use gsreloc::map::init::gaussians_from_points;
+use gsreloc::map::tileset::{write_tileset, Source};
+use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
+use gsreloc::splat::{ply, Gaussian};
+
+#[derive(Parser)]
+#[command(
+    name = "gsreloc-pack",
+    about = "Builds a gsreloc map from a drive and bakes its tiles"
+)]
+struct Args {
+    /// Dataset root: KITTI-360 layout (or 7-Scenes with --rgbd).
+    #[arg(long)]
+    dataset: PathBuf,
+    /// The dataset is a 7-Scenes RGB-D folder.
+    #[arg(long)]
+    rgbd: bool,
+    /// KITTI-360 sequence (default: the dataset manifest's).
+    #[arg(long)]
+    seq: Option<String>,
+    /// Frames `a-b` (default: the manifest's map drive; all frames for RGB-D).
+    #[arg(long)]
+    frames: Option<String>,
+    /// The tile set to write, e.g. maptiles/town.
+    #[arg(long)]
+    out: PathBuf,
+    /// Also export the Gaussians as a 3DGS PLY.
+    #[arg(long)]
+    ply: Option<PathBuf>,
+    /// Voxel edge of the point cloud, metres.
+    #[arg(long, default_value_t = 0.05)]
+    voxel: f64,
+    /// Use every n-th scan.
+    #[arg(long, default_value_t = 2)]
+    scan_stride: usize,
+    /// Farthest range return used, metres.
+    #[arg(long, default_value_t = 45.0)]
+    max_range: f64,
+    /// Initial opacity of every Gaussian.
+    #[arg(long, default_value_t = 0.1)]
+    init_opacity: f64,
+    /// Every n-th frame is held out (used neither for geometry nor colour) and evaluated.
+    #[arg(long, default_value_t = 10)]
+    holdout: usize,
+}
+
+fn bar(stage: &str) -> indicatif::ProgressBar {
+    let b = indicatif::ProgressBar::new(0);
+    b.set_style(
+        indicatif::ProgressStyle::with_template("{prefix:>20} [{bar:30}] {pos}/{len} {elapsed}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    b.set_prefix(stage.to_string());
+    b
+}
+
+/// Frames of a drive split into the ones used and the held-out ones.
+fn split(frames: &[u32], holdout: usize) -> (Vec<u32>, Vec<u32>) {
+    let h = holdout.max(2);
+    let (mut used, mut held) = (Vec::new(), Vec::new());
+    for (i, &f) in frames.iter().enumerate() {
+        if i % h == h / 2 {
+            held.push(f);
+        } else {
+            used.push(f);
+        }
+    }
+    (used, held)
+}
+
+struct Eval {
+    psnr: Vec<f64>,
+    depth: Vec<f64>,
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v[v.len() / 2]
+    }
+}
+
+fn main() -> anyhow::Result<()> {
+    let a = Args::parse();
+    let cfg = CloudConfig {
+        voxel: a.voxel,
+        scan_stride: a.scan_stride,
+        max_range: a.max_range,
+        ..CloudConfig::default()
+    };
+    let t0 = Instant::now();
+    let progress_bar = bar("point cloud");
+    let progress = |stage: &str, pos: u64, len: u64| {
+        progress_bar.set_prefix(stage.to_string());
+        progress_bar.set_length(len);
+        progress_bar.set_position(pos);
+    };
+
+    // The drive, its frames, and what is held out.
+    enum Data {
+        Kitti(Kitti360),
+        Rgbd(RgbdDataset),
+    }
+    let (data, source) = if a.rgbd {
+        let range = a
+            .frames
+            .as_deref()
+            .map(parse_range)
+            .transpose()
+            .map_err(anyhow::Error::msg)?;
+        let d = RgbdDataset::open(&a.dataset, range)?;
+        let frames = a.frames.clone().unwrap_or_else(|| {
+            format!(
+                "{}-{}",
+                d.frames.first().map(|f| f.index).unwrap_or(0),
+                d.frames.last().map(|f| f.index).unwrap_or(0)
+            )
+        });
+        (
+            Data::Rgbd(d),
+            Source {
+                dataset: a.dataset.display().to_string(),
+                sequence: "rgbd".into(),
+                frames,
+            },
+        )
+    } else {
+        let manifest = Manifest::read(&a.dataset).ok();
+        let seq = a
+            .seq
+            .clone()
+            .or_else(|| manifest.as_ref().map(|m| m.sequence.clone()))
+            .context("--seq is needed: the dataset has no gsreloc_dataset.toml")?;
+        let frames = a
+            .frames
+            .clone()
+            .or_else(|| {
+                manifest
+                    .as_ref()
+                    .and_then(|m| m.drives.get("map").map(|d| d.frames.clone()))
+            })
+            .context("--frames is needed: the manifest names no map drive")?;
+        let d = Kitti360::open(
+            &a.dataset,
+            &seq,
+            Some(parse_range(&frames).map_err(anyhow::Error::msg)?),
+        )?;
+        (
+            Data::Kitti(d),
+            Source {
+                dataset: a.dataset.display().to_string(),
+                sequence: seq,
+                frames,
+            },
+        )
+    };
+    let all: Vec<u32> = match &data {
+        Data::Kitti(d) => d.frames.iter().map(|f| f.index).collect(),
+        Data::Rgbd(d) => d.frames.iter().map(|f| f.index).collect(),
+    };
+    anyhow::ensure!(
+        all.len() >= 2,
+        "{}: fewer than two posed frames in {}",
+        a.dataset.display(),
+        source.frames
+    );
+    let (used, held) = split(&all, a.holdout);
+
+    let cloud = match &data {
+        Data::Kitti(d) => kitti360_cloud(d, &used, &used, &cfg, &progress)?,
+        Data::Rgbd(d) => rgbd_cloud(d, &used, &used, &cfg, &progress)?,
+    };
+    progress_bar.finish_and_clear();
+    let t_cloud = t0.elapsed().as_secs_f64();
+    anyhow::ensure!(!cloud.is_empty(), "no point of the drive could be coloured");
+
+    let t1 = Instant::now();
+    let gaussians = gaussians_from_points(&cloud, a.init_opacity);
+    let t_init = t1.elapsed().as_secs_f64();
+
+    let t2 = Instant::now();
+    let manifest = write_tileset(&a.out, &gaussians, 1.0, source)?;
+    if let Some(p) = &a.ply {
+        ply::write_ply(p, &gaussians)?;
+    }
+    let t_write = t2.elapsed().as_secs_f64();
+
+    let t3 = Instant::now();
+    let mut eval = Eval {
+        psnr: Vec::new(),
+        depth: Vec::new(),
+    };
+    let bar_eval = bar("held-out frames");
+    bar_eval.set_length(held.len() as u64);
+    match &data {
+        Data::Kitti(d) => {
+            let cam = d.camera();
+            let mut r = Renderer::new(&gaussians, &cam)?;
+            let velo_to_cam = d.calibration.velo_to_cam();
+            for &f in &held {
+                let frame = d.frame(f).context("held-out frame")?;
+                let img = r.render(&cam, &frame.cam_to_world)?;
+                let real = d.load_image(f)?;
+                let sky = d.load_semantic(f)?;
+                let p = psnr(&img.colour, &real, |k| {
+                    sky.as_ref().is_none_or(|s| s.data[k] != labels::SKY)
+                });
+                eval.psnr.extend(p);
+                let measured: Vec<(usize, f32)> = d
+                    .load_scan(f)?
+                    .iter()
+                    .filter_map(|p| {
+                        let pc = velo_to_cam.transform_point(&nalgebra::Vector3::new(
+                            p[0] as f64,
+                            p[1] as f64,
+                            p[2] as f64,
+                        ));
+                        let uv = cam.project(&pc)?;
+                        cam.contains(&uv).then(|| {
+                            (
+                                (uv.y as u32 * cam.width + uv.x as u32) as usize,
+                                pc.z as f32,
+                            )
+                        })
+                    })
+                    .collect();
+                eval.depth
+                    .extend(median_depth_error(&img.depth, &img.alpha, &measured));
+                bar_eval.inc(1);
+            }
+        }
+        Data::Rgbd(d) => {
+            let cam = d.camera;
+            let mut r = Renderer::new(&gaussians, &cam)?;
+            for &f in &held {
+                let frame = d
+                    .frames
+                    .iter()
+                    .find(|x| x.index == f)
+                    .context("held-out frame")?;
+                let img = r.render(&cam, &frame.cam_to_world)?;
+                eval.psnr
+                    .extend(psnr(&img.colour, &d.load_color(f)?, |_| true));
+                let depth = d.load_depth(f)?;
+                let measured: Vec<(usize, f32)> = depth
+                    .data
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, z)| **z > 0.0)
+                    .map(|(k, z)| (k, *z))
+                    .collect();
+                eval.depth
+                    .extend(median_depth_error(&img.depth, &img.alpha, &measured));
+                bar_eval.inc(1);
+            }
+        }
+    }
+    bar_eval.finish_and_clear();
+    let t_eval = t3.elapsed().as_secs_f64();
+
+    let bytes = manifest.voxel_file.bytes + manifest.gaussian_file.bytes;
+    println!(
+        "map: {} (untrained: LiDAR initialisation only; training is not built yet)",
+        a.out.display()
+    );
+    println!(
+        "  {} Gaussians in {} voxels, {:.1} bytes per Gaussian, {:.1} MiB",
+        manifest.gaussians,
+        manifest.voxels,
+        bytes as f64 / manifest.gaussians as f64,
+        bytes as f64 / (1u64 << 20) as f64
+    );
+    println!(
+        "  frames: {} used, {} held out (every {}th)",
+        used.len(),
+        held.len(),
+        a.holdout
+    );
+    println!("  time: point cloud {t_cloud:.1} s, initialisation {t_init:.1} s, writing {t_write:.1} s, evaluation {t_eval:.1} s");
+    println!(
+        "  held-out frames: PSNR median {:.2} dB (min {:.2}){}; depth median relative error {:.2}%",
+        median(&mut eval.psnr.clone()),
+        eval.psnr.iter().cloned().fold(f64::INFINITY, f64::min),
+        if a.rgbd { "" } else { " over non-sky pixels" },
+        100.0 * median(&mut eval.depth)
+    );
+    Ok(())
+}
+
+/// The GPU renderer sized for the map.
+struct Renderer {
+    splat: GpuSplatter,
+    _arena: Arena,
+    _gpu: Gpu,
+}
+
+impl Renderer {
+    fn new(gaussians: &[Gaussian], cam: &PinholeCamera) -> anyhow::Result<Renderer> {
+        let gpu = Gpu::new(&GpuConfig::default())?;
+        let caps = SplatCapacities {
+            max_gaussians: gaussians.len() as u32,
+            max_views: 1,
+            width: cam.width,
+            height: cam.height,
+            max_intersections: (gaussians.len() as u32)
+                .saturating_mul(30)
+                .clamp(1 << 20, 30 << 20),
+        };
+        let host = gaussians.len() as u64 * 56 + (cam.width * cam.height) as u64 * 40;
+        let arena = Arena::new(
+            &gpu,
+            ArenaCapacities {
+                device_local: caps.device_bytes() + (64 << 20),
+                host_visible: host + host / 4 + (16 << 20),
+            },
+        )?;
+        let mut splat = GpuSplatter::new(&gpu, &arena, caps)?;
+        splat.upload_gaussians(gaussians)?;
+        Ok(Renderer {
+            splat,
+            _arena: arena,
+            _gpu: gpu,
+        })
+    }
+
+    fn render(
+        &mut self,
+        cam: &PinholeCamera,
+        pose: &CameraToWorld,
+    ) -> anyhow::Result<gsreloc::splat::gpu::GpuImage> {
+        self.splat.render(cam, &[pose.inverse()])?;
+        Ok(self.splat.read_view(0)?)
+    }
+}
