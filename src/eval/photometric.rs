@@ -11,8 +11,8 @@ pub fn psnr(rendered: &[[f32; 3]], real: &RgbImage, keep: impl Fn(usize) -> bool
         if !keep(k) {
             continue;
         }
-        for ch in 0..3 {
-            let d = c[ch].clamp(0.0, 1.0) as f64 - real.data[3 * k + ch] as f64 / 255.0;
+        for (v, &r) in c.iter().zip(&real.data[3 * k..3 * k + 3]) {
+            let d = v.clamp(0.0, 1.0) as f64 - r as f64 / 255.0;
             sum += d * d;
         }
         n += 3;
