@@ -119,7 +119,7 @@ fn main() -> anyhow::Result<()> {
 
     // The drive, its frames, and what is held out.
     enum Data {
-        Kitti(Kitti360),
+        Kitti(Box<Kitti360>),
         Rgbd(RgbdDataset),
     }
     let (data, source) = if a.rgbd {
