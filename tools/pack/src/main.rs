@@ -167,7 +167,7 @@ fn main() -> anyhow::Result<()> {
             Some(parse_range(&frames).map_err(anyhow::Error::msg)?),
         )?;
         (
-            Data::Kitti(d),
+            Data::Kitti(Box::new(d)),
             Source {
                 dataset: a.dataset.display().to_string(),
                 sequence: seq,
