@@ -8,6 +8,7 @@ pub mod gpu;
 pub mod loc;
 pub mod map;
 pub mod splat;
+pub mod train;
 
 #[cfg(feature = "onnx")]
 pub use features::onnx;

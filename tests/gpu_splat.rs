@@ -280,3 +280,72 @@ fn rendering_is_deterministic_and_bad_requests_are_errors() {
     drop(splat);
     t.finish();
 }
+
+#[test]
+fn gpu_adam_equals_the_cpu_reference_and_training_lowers_the_loss() {
+    use gsreloc::train::adam::{adam_cpu, AdamConfig, GpuAdam};
+    let t = test_gpu(arena());
+    let cam = camera(48, 32);
+    let scene = random_scene(150, (2.0, 6.0), 0.45, 8);
+    let caps = SplatCapacities {
+        max_gaussians: 150,
+        max_views: 1,
+        width: 48,
+        height: 32,
+        max_intersections: 50_000,
+    };
+    let mut splat = GpuSplatter::new(&t.gpu, &t.arena, caps).unwrap();
+    splat.upload_gaussians(&scene).unwrap();
+    let mut adam = GpuAdam::new(&t.gpu, &t.arena, &splat).unwrap();
+    let cfg = AdamConfig::default();
+    // The target: the same scene with other colours; the loss is plain L2 on colour.
+    let target_scene: Vec<Gaussian> = scene
+        .iter()
+        .map(|g| Gaussian {
+            colour: [g.colour[2], g.colour[0], g.colour[1]],
+            ..*g
+        })
+        .collect();
+    let target = cpu::render(&target_scene, &cam, &poses(1)[0]);
+    let px = 48 * 32;
+    let mut params: Vec<f32> = bytemuck::cast_slice(&scene).to_vec();
+    let (mut m1, mut m2) = (vec![0.0f32; params.len()], vec![0.0f32; params.len()]);
+    let mut losses = Vec::new();
+    for step in 1..=5u32 {
+        splat.render(&cam, &poses(1)).unwrap();
+        let img = splat.read_view(0).unwrap();
+        let mut d_colour = vec![0.0f32; 3 * px];
+        let mut loss = 0.0;
+        for k in 0..px {
+            for c in 0..3 {
+                let d = img.colour[k][c] - target.colour[k][c] as f32;
+                loss += (d * d) as f64;
+                d_colour[3 * k + c] = 2.0 * d;
+            }
+        }
+        losses.push(loss);
+        let grads = splat
+            .backward(&d_colour, &vec![0.0; px], &vec![0.0; px])
+            .unwrap();
+        adam.step(&cfg, 150).unwrap();
+        let flat: Vec<f32> = grads.gaussians.iter().flatten().copied().collect();
+        adam_cpu(&cfg, step, &mut params, &flat, &mut m1, &mut m2);
+        let gpu_params: Vec<f32> =
+            bytemuck::cast_slice(&splat.download_gaussians().unwrap()).to_vec();
+        let err = gpu_params
+            .iter()
+            .zip(&params)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            err < 1e-5,
+            "step {step}: GPU Adam differs from the reference by {err}"
+        );
+    }
+    assert!(
+        losses.windows(2).all(|w| w[1] < w[0]) && losses[4] < 0.9 * losses[0],
+        "the loss falls: {losses:?}"
+    );
+    drop((adam, splat));
+    t.finish();
+}

@@ -705,14 +705,15 @@ impl GpuSplatter {
         })
     }
 
-    /// The backward pass of the last render, given the loss gradients of every view's colour
-    /// (3 per pixel), depth and alpha, views back to back.
-    pub fn backward(
+    /// Begins a submission that runs the backward pass of the last render, given the loss
+    /// gradients of every view's colour (3 per pixel), depth and alpha, views back to back.
+    /// Returns the Gaussian and view counts.
+    fn record_backward(
         &mut self,
         d_colour: &[f32],
         d_depth: &[f32],
         d_alpha: &[f32],
-    ) -> GpuResult<GpuGradients> {
+    ) -> GpuResult<(u64, u32)> {
         let Some((cam, views)) = self.last else {
             return Err(GpuError::InvalidUse {
                 what: "GpuSplatter::backward",
@@ -763,6 +764,29 @@ impl GpuSplatter {
             self.groups(views),
             "project backward",
         )?;
+        Ok((n, views))
+    }
+
+    /// The backward pass, leaving the Gaussians' gradients on the device (for Adam).
+    pub fn backward_on_device(
+        &mut self,
+        d_colour: &[f32],
+        d_depth: &[f32],
+        d_alpha: &[f32],
+    ) -> GpuResult<()> {
+        self.record_backward(d_colour, d_depth, d_alpha)?;
+        self.stream.submit_and_wait()?;
+        Ok(())
+    }
+
+    /// The backward pass, with the gradients read back.
+    pub fn backward(
+        &mut self,
+        d_colour: &[f32],
+        d_depth: &[f32],
+        d_alpha: &[f32],
+    ) -> GpuResult<GpuGradients> {
+        let (n, views) = self.record_backward(d_colour, d_depth, d_alpha)?;
         self.stream
             .copy(&self.b.gauss_grad, &self.b.readback, n * PARAMS as u64 * 4)?;
         self.stream.copy_region(
@@ -786,6 +810,37 @@ impl GpuSplatter {
                 .map(|c| c.try_into().expect("chunks of 6"))
                 .collect(),
         })
+    }
+}
+
+impl GpuSplatter {
+    /// The Gaussians on the device (Adam updates them in place).
+    pub fn gaussian_buffer(&self) -> &Buffer {
+        &self.b.gaussians
+    }
+
+    /// The Gaussians' gradients of the last backward pass, 14 floats each.
+    pub fn gradient_buffer(&self) -> &Buffer {
+        &self.b.gauss_grad
+    }
+
+    pub fn gaussian_count(&self) -> u32 {
+        self.gaussian_count
+    }
+
+    /// Reads the (trained) Gaussians back.
+    pub fn download_gaussians(&mut self) -> GpuResult<Vec<Gaussian>> {
+        let n = self.gaussian_count as usize;
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        self.stream.begin()?;
+        self.stream
+            .copy(&self.b.gaussians, &self.b.readback, n as u64 * 56)?;
+        self.stream.submit_and_wait()?;
+        let mut out = vec![Gaussian::from_params(&[0.0; PARAMS]); n];
+        self.b.readback.read(&mut out)?;
+        Ok(out)
     }
 }
 
