@@ -23,6 +23,22 @@ vec4 gaussian_quat(Gaussian gs) {
     return vec4(gs.rotation[0], gs.rotation[1], gs.rotation[2], gs.rotation[3]);
 }
 
+// t = clamp(x / z, -lim, lim) z, with dt/dx and dt/dz (see clamp_off_axis in cpu.rs).
+vec3 clamp_off_axis(float x, float z, float lim) {
+    float r = x / z;
+    if (r > lim) {
+        return vec3(lim * z, 0.0, lim);
+    }
+    if (r < -lim) {
+        return vec3(-lim * z, 0.0, -lim);
+    }
+    return vec3(x, 1.0, 0.0);
+}
+
+vec2 fov_limits(RenderParams P) {
+    return JACOBIAN_FOV_LIMIT * 0.5 * vec2(float(P.width) / P.fx, float(P.height) / P.fy);
+}
+
 // Returns false when the Gaussian is culled (and p.conic_radius.w = 0).
 bool project_gaussian(Gaussian gs, View view, RenderParams P, out Projected p) {
     p.mean2d = vec2(0.0);
@@ -49,7 +65,10 @@ bool project_gaussian(Gaussian gs, View view, RenderParams P, out Projected p) {
     mat3 cov_cam = W * (M * transpose(M)) * transpose(W);
     float z = pc.z;
     // J as a 3x2 (column-major: 3 columns of 2 rows).
-    mat3x2 J = mat3x2(P.fx / z, 0.0, 0.0, P.fy / z, -P.fx * pc.x / (z * z), -P.fy * pc.y / (z * z));
+    vec2 lim = fov_limits(P);
+    float tx = clamp_off_axis(pc.x, z, lim.x).x;
+    float ty = clamp_off_axis(pc.y, z, lim.y).x;
+    mat3x2 J = mat3x2(P.fx / z, 0.0, 0.0, P.fy / z, -P.fx * tx / (z * z), -P.fy * ty / (z * z));
     mat2 cov2d = J * cov_cam * transpose(J) + mat2(DILATION, 0.0, 0.0, DILATION);
     float a = cov2d[0][0], b = cov2d[1][0], c = cov2d[1][1];
     float det = a * c - b * b;

@@ -55,7 +55,11 @@ void main() {
         mat3 cov_cam = W * (M * transpose(M)) * transpose(W);
         float x = pc.x, y = pc.y, z = pc.z;
         float fx = P.fx, fy = P.fy;
-        mat3x2 J = mat3x2(fx / z, 0.0, 0.0, fy / z, -fx * x / (z * z), -fy * y / (z * z));
+        vec2 lim = fov_limits(P);
+        vec3 cx3 = clamp_off_axis(x, z, lim.x);   // tx, dtx/dx, dtx/dz
+        vec3 cy3 = clamp_off_axis(y, z, lim.y);
+        float tx = cx3.x, ty = cy3.x;
+        mat3x2 J = mat3x2(fx / z, 0.0, 0.0, fy / z, -fx * tx / (z * z), -fy * ty / (z * z));
 
         float o = pr.opacity;
         uint out_base = g * 14u;
@@ -72,10 +76,10 @@ void main() {
         mat3x2 g_j = 2.0 * g_cov2d * J * cov_cam;   // element (row r, column c) = g_j[c][r]
 
         vec3 g_p = vec3(0.0, 0.0, g_depth);
-        g_p.x += g_j[2][0] * (-fx / (z * z)) + g_mean.x * fx / z;
-        g_p.y += g_j[2][1] * (-fy / (z * z)) + g_mean.y * fy / z;
-        g_p.z += g_j[0][0] * (-fx / (z * z)) + g_j[2][0] * (2.0 * fx * x / (z * z * z))
-               + g_j[1][1] * (-fy / (z * z)) + g_j[2][1] * (2.0 * fy * y / (z * z * z));
+        g_p.x += g_j[2][0] * (-fx / (z * z)) * cx3.y + g_mean.x * fx / z;
+        g_p.y += g_j[2][1] * (-fy / (z * z)) * cy3.y + g_mean.y * fy / z;
+        g_p.z += g_j[0][0] * (-fx / (z * z)) + g_j[2][0] * (2.0 * fx * tx / (z * z * z) - fx * cx3.z / (z * z))
+               + g_j[1][1] * (-fy / (z * z)) + g_j[2][1] * (2.0 * fy * ty / (z * z * z) - fy * cy3.z / (z * z));
         g_p.z += -g_mean.x * fx * x / (z * z) - g_mean.y * fy * y / (z * z);
 
         vec3 g_m = transpose(W) * g_p;

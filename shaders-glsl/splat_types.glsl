@@ -53,5 +53,7 @@ struct RenderParams {
 #define ALPHA_MAX 0.99
 #define T_MIN 1e-4
 #define DILATION 0.3
+// The Jacobian's off-axis clamp, in half fields of view (JACOBIAN_FOV_LIMIT in cpu.rs).
+#define JACOBIAN_FOV_LIMIT 1.3
 // Per-(view, Gaussian) gradients of the projected quantities, in floats.
 #define PROJ_GRAD 10u

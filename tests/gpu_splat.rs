@@ -104,7 +104,8 @@ fn gpu_forward_equals_cpu_forward_on_an_odd_size_in_a_batch() {
 fn gpu_backward_equals_cpu_backward() {
     let t = test_gpu(arena());
     let cam = camera(64, 48);
-    let scene = random_scene(120, (2.0, 6.0), 0.45, 3);
+    // A wide spread: part of the scene lies where the Jacobian is clamped.
+    let scene = random_scene(120, (2.0, 6.0), 1.0, 3);
     let views = 2;
     let caps = SplatCapacities {
         max_gaussians: 120,

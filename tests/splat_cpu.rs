@@ -80,8 +80,9 @@ fn checked_difference(analytic: f64, floor: f64, f: impl Fn(f64) -> f64) -> (f64
 fn backward_matches_finite_differences_for_every_parameter_kind_and_the_pose() {
     let cam = camera();
     let pose = pose();
-    for seed in [1u64, 2, 3] {
-        let scene = random_scene(40, (2.0, 6.0), 0.45, seed);
+    // Seed 4 spreads Gaussians past 1.3 half fields of view, where the Jacobian is clamped.
+    for (seed, spread) in [(1u64, 0.45f32), (2, 0.45), (3, 0.45), (4, 1.1)] {
+        let scene = random_scene(40, (2.0, 6.0), spread, seed);
         let params: Vec<[f64; 14]> = scene.iter().map(Gaussian::to_params).collect();
         let w = random_loss((cam.width * cam.height) as usize, seed + 100);
         let grads = backward_params(&params, &cam, &pose, &w.colour, &w.depth, &w.alpha);

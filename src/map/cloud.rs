@@ -43,7 +43,7 @@ impl Default for CloudConfig {
             scan_stride: 2,
             min_range: 2.0,
             max_range: 45.0,
-            colour_candidates: 6,
+            colour_candidates: 24,
             occlusion_tolerance: 0.08,
         }
     }

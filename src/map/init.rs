@@ -29,7 +29,8 @@ pub fn gaussians_from_points(points: &[ColouredPoint], opacity: f64) -> Vec<Gaus
             } else {
                 others.iter().sum::<f32>() / others.len() as f32
             };
-            let s = mean.clamp(0.005, 1.0).ln();
+            // Isolated points would otherwise grow into blobs that veil whole views.
+            let s = mean.clamp(0.005, 0.3).ln();
             Gaussian {
                 mean: p.position,
                 log_scale: [s; 3],

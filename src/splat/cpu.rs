@@ -20,6 +20,29 @@ pub const ALPHA_MIN: f64 = 1.0 / 255.0;
 pub const ALPHA_MAX: f64 = 0.99;
 pub const T_MIN: f64 = 1e-4;
 pub const DILATION: f64 = 0.3;
+/// The Jacobian is taken at a point no farther off the optical axis than this many times the
+/// half field of view (as 3DGS does): beyond it the linearisation blows a Gaussian near the
+/// camera plane up over the whole image.
+pub const JACOBIAN_FOV_LIMIT: f64 = 1.3;
+
+/// `(t, dt/dx, dt/dz)` for the clamped `t = clamp(x / z, -lim, lim) · z` the Jacobian uses.
+fn clamp_off_axis(x: f64, z: f64, lim: f64) -> (f64, f64, f64) {
+    let r = x / z;
+    if r > lim {
+        (lim * z, 0.0, lim)
+    } else if r < -lim {
+        (-lim * z, 0.0, -lim)
+    } else {
+        (x, 1.0, 0.0)
+    }
+}
+
+fn fov_limits(cam: &PinholeCamera) -> (f64, f64) {
+    (
+        JACOBIAN_FOV_LIMIT * 0.5 * cam.width as f64 / cam.fx,
+        JACOBIAN_FOV_LIMIT * 0.5 * cam.height as f64 / cam.fy,
+    )
+}
 
 /// A Gaussian on the image plane.
 #[derive(Debug, Clone, Copy)]
@@ -114,13 +137,16 @@ fn project_full(
     let cov = ms * ms.transpose();
     let cov_cam = w * cov * w.transpose();
     let (x, y, z) = (p.x, p.y, p.z);
+    let (lim_x, lim_y) = fov_limits(cam);
+    let (tx, _, _) = clamp_off_axis(x, z, lim_x);
+    let (ty, _, _) = clamp_off_axis(y, z, lim_y);
     let j = Matrix2x3::new(
         cam.fx / z,
         0.0,
-        -cam.fx * x / (z * z),
+        -cam.fx * tx / (z * z),
         0.0,
         cam.fy / z,
-        -cam.fy * y / (z * z),
+        -cam.fy * ty / (z * z),
     );
     let cov2d = j * cov_cam * j.transpose() + Matrix2::identity() * DILATION;
     let (a, b, c) = (cov2d[(0, 0)], cov2d[(0, 1)], cov2d[(1, 1)]);
@@ -413,13 +439,16 @@ fn project_backward(
     let g_cov_cam = f.j.transpose() * g_cov2d * f.j;
     let g_j = 2.0 * g_cov2d * f.j * f.cov_cam;
     // Jacobian and mean -> camera point.
+    let (lim_x, lim_y) = fov_limits(cam);
+    let (tx, dtx_dx, dtx_dz) = clamp_off_axis(x, z, lim_x);
+    let (ty, dty_dy, dty_dz) = clamp_off_axis(y, z, lim_y);
     let mut g_p = Vector3::new(0.0, 0.0, g.depth);
-    g_p.x += g_j[(0, 2)] * (-fx / (z * z)) + g.mean2d[0] * fx / z;
-    g_p.y += g_j[(1, 2)] * (-fy / (z * z)) + g.mean2d[1] * fy / z;
+    g_p.x += g_j[(0, 2)] * (-fx / (z * z)) * dtx_dx + g.mean2d[0] * fx / z;
+    g_p.y += g_j[(1, 2)] * (-fy / (z * z)) * dty_dy + g.mean2d[1] * fy / z;
     g_p.z += g_j[(0, 0)] * (-fx / (z * z))
-        + g_j[(0, 2)] * (2.0 * fx * x / (z * z * z))
+        + g_j[(0, 2)] * (2.0 * fx * tx / (z * z * z) - fx * dtx_dz / (z * z))
         + g_j[(1, 1)] * (-fy / (z * z))
-        + g_j[(1, 2)] * (2.0 * fy * y / (z * z * z));
+        + g_j[(1, 2)] * (2.0 * fy * ty / (z * z * z) - fy * dty_dz / (z * z));
     g_p.z += -g.mean2d[0] * fx * x / (z * z) - g.mean2d[1] * fy * y / (z * z);
     // Camera point -> mean, and the pose twist (p' = p + v + w × p).
     let g_m = w.transpose() * g_p;

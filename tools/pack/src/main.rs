@@ -2,14 +2,16 @@
 //! Gaussians, the tile set (and optionally a PLY), then the held-out frames rendered and
 //! compared with the real ones.
 //!
-//! Training (Adam, L1 + D-SSIM, the reprojection loss, densification, submaps) is not built
-//! yet: the map this writes is the LiDAR initialisation, and the summary says so.
+//! Training renders a random training frame at reduced size on the GPU, takes
+//! `L = 0.8 L1 + 0.2 D-SSIM` over its static pixels (not sky, not movable) and steps Adam on
+//! the GPU. Not built yet: the reprojection loss, densification and pruning, 120 m submaps.
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
 use clap::Parser;
+use gsreloc::data::image::RgbImage;
 use gsreloc::data::kitti360::{labels, Kitti360};
 use gsreloc::data::manifest::{parse_range, Manifest};
 use gsreloc::data::rgbd::RgbdDataset;
@@ -21,6 +23,9 @@ use gsreloc::map::init::gaussians_from_points;
 use gsreloc::map::tileset::{write_tileset, Source};
 use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
 use gsreloc::splat::{ply, Gaussian};
+use gsreloc::train::adam::{AdamConfig, GpuAdam};
+use gsreloc::train::loss::photometric_loss;
+use rand::{Rng, SeedableRng};
 
 #[derive(Parser)]
 #[command(
@@ -52,6 +57,9 @@ struct Args {
     /// Use every n-th scan.
     #[arg(long, default_value_t = 2)]
     scan_stride: usize,
+    /// Nearest range return used, metres (default 2 for LiDAR, 0.3 for RGB-D).
+    #[arg(long)]
+    min_range: Option<f64>,
     /// Farthest range return used, metres.
     #[arg(long, default_value_t = 45.0)]
     max_range: f64,
@@ -61,6 +69,52 @@ struct Args {
     /// Every n-th frame is held out (used neither for geometry nor colour) and evaluated.
     #[arg(long, default_value_t = 10)]
     holdout: usize,
+    /// Training iterations (0: the map is the initialisation).
+    #[arg(long, default_value_t = 1000)]
+    iterations: u32,
+    /// Training renders at 1/n of the image size.
+    #[arg(long, default_value_t = 2)]
+    train_downsample: u32,
+    /// Weight of D-SSIM in the photometric loss.
+    #[arg(long, default_value_t = 0.2)]
+    lambda: f64,
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+}
+
+/// A training frame at training size.
+struct TrainFrame {
+    pose: CameraToWorld,
+    target: RgbImage,
+    mask: Vec<bool>,
+}
+
+/// Box-filters an image by an integer factor; a mask pixel survives if its whole block does.
+fn downsample(img: &RgbImage, keep: &dyn Fn(usize) -> bool, f: u32) -> (RgbImage, Vec<bool>) {
+    let (w, h) = (img.width / f, img.height / f);
+    let mut out = RgbImage::new(w, h);
+    let mut mask = vec![true; (w * h) as usize];
+    for y in 0..h {
+        for x in 0..w {
+            let mut acc = [0u32; 3];
+            let mut all = true;
+            for dy in 0..f {
+                for dx in 0..f {
+                    let k = ((y * f + dy) * img.width + x * f + dx) as usize;
+                    for (a, &v) in acc.iter_mut().zip(&img.data[3 * k..3 * k + 3]) {
+                        *a += v as u32;
+                    }
+                    all &= keep(k);
+                }
+            }
+            let o = (y * w + x) as usize;
+            for (d, a) in out.data[3 * o..3 * o + 3].iter_mut().zip(acc) {
+                *d = (a / (f * f)) as u8;
+            }
+            mask[o] = all;
+        }
+    }
+    (out, mask)
 }
 
 fn bar(stage: &str) -> indicatif::ProgressBar {
@@ -107,6 +161,7 @@ fn main() -> anyhow::Result<()> {
         voxel: a.voxel,
         scan_stride: a.scan_stride,
         max_range: a.max_range,
+        min_range: a.min_range.unwrap_or(if a.rgbd { 0.3 } else { 2.0 }),
         ..CloudConfig::default()
     };
     let t0 = Instant::now();
@@ -199,6 +254,87 @@ fn main() -> anyhow::Result<()> {
     let gaussians = gaussians_from_points(&cloud, a.init_opacity);
     let t_init = t1.elapsed().as_secs_f64();
 
+    let cam_full = match &data {
+        Data::Kitti(d) => d.camera(),
+        Data::Rgbd(d) => d.camera,
+    };
+    let mut r = Renderer::new(&gaussians, &cam_full)?;
+    let t_train_start = Instant::now();
+    let mut last_loss = f64::NAN;
+    if a.iterations > 0 {
+        let f = a.train_downsample.max(1);
+        let cam = cam_full.scaled(1.0 / f as f64);
+        let mut frames = Vec::new();
+        let load_bar = bar("training images");
+        load_bar.set_length(used.len() as u64);
+        for &i in &used {
+            let (pose, img, keep): (CameraToWorld, RgbImage, Box<dyn Fn(usize) -> bool>) =
+                match &data {
+                    Data::Kitti(d) => {
+                        let fr = d.frame(i).context("training frame")?;
+                        let sem = d.load_semantic(i)?;
+                        (
+                            fr.cam_to_world,
+                            d.load_image(i)?,
+                            Box::new(move |k| {
+                                sem.as_ref().is_none_or(|s| {
+                                    s.data[k] != labels::SKY && !labels::is_movable(s.data[k])
+                                })
+                            }),
+                        )
+                    }
+                    Data::Rgbd(d) => {
+                        let fr = d
+                            .frames
+                            .iter()
+                            .find(|x| x.index == i)
+                            .context("training frame")?;
+                        (fr.cam_to_world, d.load_color(i)?, Box::new(|_| true))
+                    }
+                };
+            let (target, mask) = downsample(&img, &*keep, f);
+            anyhow::ensure!(
+                target.width == cam.width && target.height == cam.height,
+                "training image {}x{} against a camera of {}x{}",
+                target.width,
+                target.height,
+                cam.width,
+                cam.height
+            );
+            frames.push(TrainFrame { pose, target, mask });
+            load_bar.inc(1);
+        }
+        load_bar.finish_and_clear();
+        let mut adam = GpuAdam::new(&r.gpu, &r.arena, &r.splat)?;
+        let cfg = AdamConfig::default();
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(a.seed);
+        let px = (cam.width * cam.height) as usize;
+        let (zeros, mut d_colour) = (vec![0.0f32; px], vec![0.0f32; 3 * px]);
+        let train_bar = bar("training");
+        train_bar.set_length(a.iterations as u64);
+        for it in 0..a.iterations {
+            let tf = &frames[rng.random_range(0..frames.len())];
+            let img = r.render(&cam, &tf.pose)?;
+            let loss = photometric_loss(&img.colour, &tf.target, &tf.mask, a.lambda, &mut d_colour);
+            r.splat.backward_on_device(&d_colour, &zeros, &zeros)?;
+            adam.step(&cfg, r.splat.gaussian_count())?;
+            last_loss = if last_loss.is_nan() {
+                loss.total
+            } else {
+                0.95 * last_loss + 0.05 * loss.total
+            };
+            train_bar.set_position(it as u64 + 1);
+            train_bar.set_message(format!("loss {last_loss:.4}"));
+        }
+        train_bar.finish_and_clear();
+    }
+    let t_train = t_train_start.elapsed().as_secs_f64();
+    let gaussians = if a.iterations > 0 {
+        r.splat.download_gaussians()?
+    } else {
+        gaussians
+    };
+
     let t2 = Instant::now();
     let manifest = write_tileset(&a.out, &gaussians, 1.0, source)?;
     if let Some(p) = &a.ply {
@@ -216,7 +352,6 @@ fn main() -> anyhow::Result<()> {
     match &data {
         Data::Kitti(d) => {
             let cam = d.camera();
-            let mut r = Renderer::new(&gaussians, &cam)?;
             let velo_to_cam = d.calibration.velo_to_cam();
             for &f in &held {
                 let frame = d.frame(f).context("held-out frame")?;
@@ -245,6 +380,15 @@ fn main() -> anyhow::Result<()> {
                         })
                     })
                     .collect();
+                if std::env::var_os("GSRELOC_DEBUG").is_some() {
+                    for (k, z) in measured.iter().step_by(measured.len().max(8) / 8) {
+                        eprintln!(
+                            "pixel {k}: range sensor {z:.2} m, rendered {:.2} m (alpha {:.2})",
+                            img.depth[*k] / img.alpha[*k].max(1e-6),
+                            img.alpha[*k]
+                        );
+                    }
+                }
                 eval.depth
                     .extend(median_depth_error(&img.depth, &img.alpha, &measured));
                 bar_eval.inc(1);
@@ -252,7 +396,6 @@ fn main() -> anyhow::Result<()> {
         }
         Data::Rgbd(d) => {
             let cam = d.camera;
-            let mut r = Renderer::new(&gaussians, &cam)?;
             for &f in &held {
                 let frame = d
                     .frames
@@ -280,10 +423,19 @@ fn main() -> anyhow::Result<()> {
     let t_eval = t3.elapsed().as_secs_f64();
 
     let bytes = manifest.voxel_file.bytes + manifest.gaussian_file.bytes;
-    println!(
-        "map: {} (untrained: LiDAR initialisation only; training is not built yet)",
-        a.out.display()
-    );
+    if a.iterations > 0 {
+        println!(
+            "map: {} ({} training iterations at 1/{} size, final loss {last_loss:.4})",
+            a.out.display(),
+            a.iterations,
+            a.train_downsample
+        );
+    } else {
+        println!(
+            "map: {} (untrained: the LiDAR initialisation)",
+            a.out.display()
+        );
+    }
     println!(
         "  {} Gaussians in {} voxels, {:.1} bytes per Gaussian, {:.1} MiB",
         manifest.gaussians,
@@ -297,7 +449,10 @@ fn main() -> anyhow::Result<()> {
         held.len(),
         a.holdout
     );
-    println!("  time: point cloud {t_cloud:.1} s, initialisation {t_init:.1} s, writing {t_write:.1} s, evaluation {t_eval:.1} s");
+    println!(
+        "  time: point cloud {t_cloud:.1} s, initialisation {t_init:.1} s, training {t_train:.1} s ({:.2} iterations/s), writing {t_write:.1} s, evaluation {t_eval:.1} s",
+        a.iterations as f64 / t_train.max(1e-9)
+    );
     println!(
         "  held-out frames: PSNR median {:.2} dB (min {:.2}){}; depth median relative error {:.2}%",
         median(&mut eval.psnr.clone()),
@@ -311,8 +466,8 @@ fn main() -> anyhow::Result<()> {
 /// The GPU renderer sized for the map.
 struct Renderer {
     splat: GpuSplatter,
-    _arena: Arena,
-    _gpu: Gpu,
+    arena: Arena,
+    gpu: Gpu,
 }
 
 impl Renderer {
@@ -331,17 +486,13 @@ impl Renderer {
         let arena = Arena::new(
             &gpu,
             ArenaCapacities {
-                device_local: caps.device_bytes() + (64 << 20),
+                device_local: caps.device_bytes() + 2 * gaussians.len() as u64 * 56 + (64 << 20),
                 host_visible: host + host / 4 + (16 << 20),
             },
         )?;
         let mut splat = GpuSplatter::new(&gpu, &arena, caps)?;
         splat.upload_gaussians(gaussians)?;
-        Ok(Renderer {
-            splat,
-            _arena: arena,
-            _gpu: gpu,
-        })
+        Ok(Renderer { splat, arena, gpu })
     }
 
     fn render(

@@ -1,0 +1,79 @@
+//! gsreloc-pack end to end on the small synthetic town: it writes a tile set that opens and
+//! renders, and a run killed midway leaves no map under the target name.
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::sync::OnceLock;
+
+fn dataset() -> &'static PathBuf {
+    static ONCE: OnceLock<PathBuf> = OnceLock::new();
+    ONCE.get_or_init(|| {
+        let root =
+            std::env::temp_dir().join(format!("gsreloc-pack-test-data-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let town =
+            gsreloc_synth::dataset::Town::new(gsreloc_synth::dataset::SynthConfig::small_preset());
+        gsreloc_synth::dataset::write_dataset(&town, &root, false).unwrap();
+        root
+    })
+}
+
+#[test]
+fn pack_writes_a_map_that_opens_and_reports_held_out_quality() {
+    let out = std::env::temp_dir().join(format!("gsreloc-pack-test-map-{}", std::process::id()));
+    let run = Command::new(env!("CARGO_BIN_EXE_gsreloc-pack"))
+        .arg("--dataset")
+        .arg(dataset())
+        .arg("--out")
+        .arg(&out)
+        .args([
+            "--voxel",
+            "0.1",
+            "--iterations",
+            "5",
+            "--train-downsample",
+            "2",
+        ])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(
+        text.contains("5 training iterations")
+            && text.contains("PSNR median")
+            && text.contains("iterations/s"),
+        "{text}"
+    );
+    let set = gsreloc::map::TileSet::open(&out).unwrap();
+    set.verify_all().unwrap();
+    assert!(
+        set.manifest.gaussians > 1000,
+        "{} Gaussians",
+        set.manifest.gaussians
+    );
+    assert_eq!(set.manifest.source.frames, "0-39");
+}
+
+#[test]
+fn a_pack_killed_midway_leaves_no_map() {
+    let out = std::env::temp_dir().join(format!("gsreloc-pack-test-killed-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_gsreloc-pack"))
+        .arg("--dataset")
+        .arg(dataset())
+        .arg("--out")
+        .arg(&out)
+        .args(["--voxel", "0.1", "--iterations", "100000"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_secs(4));
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(!out.exists(), "a killed pack left {}", out.display());
+}
