@@ -232,15 +232,6 @@ fn bench_render(a: &RenderBenchArgs) -> anyhow::Result<()> {
     let (max_w, max_h) = sizes
         .iter()
         .fold((1, 1), |m, s| (m.0.max(s.0), m.1.max(s.1)));
-    // Room for about 30 tiles per Gaussian, within the 128 MiB a storage buffer may span
-    // on lavapipe.
-    let cap = |n: u32| SplatCapacities {
-        max_gaussians: n,
-        max_views: 1,
-        width: max_w,
-        height: max_h,
-        max_intersections: n.saturating_mul(30).clamp(1 << 20, 30 << 20),
-    };
     let (gpu, _) = open_gpu(&super::ArenaArgs {
         device_local_mib: 1,
         host_visible_mib: 1,
@@ -250,15 +241,8 @@ fn bench_render(a: &RenderBenchArgs) -> anyhow::Result<()> {
     for &n in &counts {
         let scene = random_scene(n as usize, (2.0, 40.0), 0.6, a.seed);
         // One arena and renderer per scene size, for every image size.
-        let caps = cap(n);
-        let host = n as u64 * 56 + (max_w * max_h) as u64 * 40;
-        let arena = gsreloc::gpu::Arena::new(
-            &gpu,
-            gsreloc::gpu::ArenaCapacities {
-                device_local: caps.device_bytes() + (64 << 20),
-                host_visible: host + host / 4 + (16 << 20),
-            },
-        )?;
+        let caps = SplatCapacities::single_view(n as usize, max_w, max_h);
+        let arena = gsreloc::gpu::Arena::new(&gpu, caps.arena(0))?;
         let mut splat = GpuSplatter::new(&gpu, &arena, caps)?;
         splat.upload_gaussians(&scene)?;
         for &(w, h) in &sizes {

@@ -19,15 +19,6 @@ pub struct ArenaArgs {
 }
 
 impl ArenaArgs {
-    /// Capacities that hold `device` and `host` bytes with room for the engine's own buffers.
-    pub fn for_bytes(device: u64, host: u64) -> ArenaArgs {
-        let mib = |b: u64| (b >> 20) + 16;
-        ArenaArgs {
-            device_local_mib: mib(device + device / 8),
-            host_visible_mib: mib(host + host / 8),
-        }
-    }
-
     pub fn capacities(&self) -> ArenaCapacities {
         ArenaCapacities {
             device_local: self.device_local_mib << 20,
@@ -51,12 +42,17 @@ pub fn pipeline_cache_file() -> Option<std::path::PathBuf> {
 
 /// The device (by `GSRELOC_DEVICE` or the default ranking) and its arena.
 pub fn open_gpu(arena: &ArenaArgs) -> anyhow::Result<(Gpu, Arena)> {
+    open_gpu_with(arena.capacities())
+}
+
+/// The same with capacities computed by the caller.
+pub fn open_gpu_with(capacities: ArenaCapacities) -> anyhow::Result<(Gpu, Arena)> {
     let config = GpuConfig {
         pipeline_cache_file: pipeline_cache_file(),
         ..GpuConfig::default()
     };
     let gpu = Gpu::new(&config)?;
-    let arena = Arena::new(&gpu, arena.capacities())?;
+    let arena = Arena::new(&gpu, capacities)?;
     Ok((gpu, arena))
 }
 

@@ -101,20 +101,8 @@ pub fn render_images(
             alpha: r.alpha.iter().map(|&v| v as f32).collect(),
         });
     }
-    let caps = SplatCapacities {
-        max_gaussians: gaussians.len().max(1) as u32,
-        max_views: 1,
-        width: cam.width,
-        height: cam.height,
-        max_intersections: (gaussians.len() as u32)
-            .saturating_mul(16)
-            .clamp(1 << 16, 1 << 25),
-    };
-    let arena = super::ArenaArgs::for_bytes(
-        caps.device_bytes(),
-        gaussians.len() as u64 * 56 + cam.width as u64 * cam.height as u64 * 24,
-    );
-    let (gpu, arena) = super::open_gpu(&arena)?;
+    let caps = SplatCapacities::single_view(gaussians.len(), cam.width, cam.height);
+    let (gpu, arena) = super::open_gpu_with(caps.arena(0))?;
     let mut splat = GpuSplatter::new(&gpu, &arena, caps)?;
     splat.upload_gaussians(gaussians)?;
     let stats = splat.render(cam, &[w2c])?;

@@ -95,6 +95,29 @@ impl SplatCapacities {
         self.width.div_ceil(TILE) * self.height.div_ceil(TILE)
     }
 
+    /// One view of up to `width x height` over `gaussians`, with room for about 30 tiles per
+    /// Gaussian (at most 30 M, within the 128 MiB one storage buffer may span on lavapipe).
+    pub fn single_view(gaussians: usize, width: u32, height: u32) -> SplatCapacities {
+        let n = gaussians.max(1) as u32;
+        SplatCapacities {
+            max_gaussians: n,
+            max_views: 1,
+            width,
+            height,
+            max_intersections: n.saturating_mul(30).clamp(1 << 20, 30 << 20),
+        }
+    }
+
+    /// An arena that holds these capacities plus `extra_device` bytes (Adam's moments, say).
+    pub fn arena(&self, extra_device: u64) -> crate::gpu::ArenaCapacities {
+        let host = self.max_gaussians as u64 * 56
+            + self.width as u64 * self.height as u64 * self.max_views as u64 * 40;
+        crate::gpu::ArenaCapacities {
+            device_local: self.device_bytes() + extra_device + (64 << 20),
+            host_visible: host + host / 4 + (16 << 20),
+        }
+    }
+
     /// Device-local bytes these capacities take (the arena must hold them).
     pub fn device_bytes(&self) -> u64 {
         let nv = self.max_gaussians as u64 * self.max_views as u64;

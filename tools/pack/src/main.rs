@@ -17,7 +17,7 @@ use gsreloc::data::manifest::{parse_range, Manifest};
 use gsreloc::data::rgbd::RgbdDataset;
 use gsreloc::eval::photometric::{median_depth_error, psnr};
 use gsreloc::geom::{CameraToWorld, PinholeCamera};
-use gsreloc::gpu::{Arena, ArenaCapacities, Gpu, GpuConfig};
+use gsreloc::gpu::{Arena, Gpu, GpuConfig};
 use gsreloc::map::cloud::{kitti360_cloud, rgbd_cloud, CloudConfig};
 use gsreloc::map::init::gaussians_from_points;
 use gsreloc::map::tileset::{write_tileset, Source};
@@ -473,23 +473,9 @@ struct Renderer {
 impl Renderer {
     fn new(gaussians: &[Gaussian], cam: &PinholeCamera) -> anyhow::Result<Renderer> {
         let gpu = Gpu::new(&GpuConfig::default())?;
-        let caps = SplatCapacities {
-            max_gaussians: gaussians.len() as u32,
-            max_views: 1,
-            width: cam.width,
-            height: cam.height,
-            max_intersections: (gaussians.len() as u32)
-                .saturating_mul(30)
-                .clamp(1 << 20, 30 << 20),
-        };
-        let host = gaussians.len() as u64 * 56 + (cam.width * cam.height) as u64 * 40;
-        let arena = Arena::new(
-            &gpu,
-            ArenaCapacities {
-                device_local: caps.device_bytes() + 2 * gaussians.len() as u64 * 56 + (64 << 20),
-                host_visible: host + host / 4 + (16 << 20),
-            },
-        )?;
+        let caps = SplatCapacities::single_view(gaussians.len(), cam.width, cam.height);
+        // Room for Adam's two moments as well.
+        let arena = Arena::new(&gpu, caps.arena(2 * gaussians.len() as u64 * 56))?;
         let mut splat = GpuSplatter::new(&gpu, &arena, caps)?;
         splat.upload_gaussians(gaussians)?;
         Ok(Renderer { splat, arena, gpu })
