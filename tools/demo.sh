@@ -9,4 +9,5 @@ DATA="${GSRELOC_DATA:-../shared/data/7scenes-chess}"
 cargo build --release --quiet
 ./target/release/gsreloc info
 ./target/release/gsreloc demo ncc --query "$DATA/frame-000000.color.jpg" --reference "$DATA/frame-000010.color.jpg" --out out/ncc_demo.png
+./target/release/gsreloc demo splat --rgbd "$DATA" --out out/splat_demo.png --ply out/splat_demo.ply
 ./target/release/gsreloc bench ncc
