@@ -88,18 +88,31 @@ pub fn read_rgb(path: &Path, expect: Option<(u32, u32)>) -> DataResult<RgbImage>
     })
 }
 
+/// Refuses an image whose pixel type is not `want`, naming the file.
+fn expect_type(
+    path: &Path,
+    img: &image::DynamicImage,
+    want: image::ColorType,
+    what: &str,
+) -> DataResult<()> {
+    if img.color() != want {
+        return Err(DataError::format(
+            path,
+            format!("expected {what}, found {:?}", img.color()),
+        ));
+    }
+    Ok(())
+}
+
 /// Reads an 8-bit single-channel PNG (label ids must not be converted from colour).
 pub fn read_gray(path: &Path, expect: Option<(u32, u32)>) -> DataResult<GrayImage> {
     let img = open(path)?;
-    if img.color() != image::ColorType::L8 {
-        return Err(DataError::format(
-            path,
-            format!(
-                "expected an 8-bit single-channel image, found {:?}",
-                img.color()
-            ),
-        ));
-    }
+    expect_type(
+        path,
+        &img,
+        image::ColorType::L8,
+        "an 8-bit single-channel image",
+    )?;
     let img = img.into_luma8();
     check_size(path, img.dimensions(), expect)?;
     Ok(GrayImage {
@@ -116,15 +129,12 @@ pub fn read_depth_mm(
     invalid: u16,
 ) -> DataResult<DepthImage> {
     let img = open(path)?;
-    if img.color() != image::ColorType::L16 {
-        return Err(DataError::format(
-            path,
-            format!(
-                "expected a 16-bit single-channel depth image, found {:?}",
-                img.color()
-            ),
-        ));
-    }
+    expect_type(
+        path,
+        &img,
+        image::ColorType::L16,
+        "a 16-bit single-channel depth image",
+    )?;
     let img = img.into_luma16();
     check_size(path, img.dimensions(), expect)?;
     let data = img

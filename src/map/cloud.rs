@@ -180,6 +180,57 @@ pub fn colourise(
     out
 }
 
+/// A frame's points in its camera frame, each with its range as the sensor measures it.
+type FramePoints = (CameraToWorld, Vec<(Vector3<f64>, f64)>);
+
+/// Reads every frame once: the scan frames (every `scan_stride`-th of `scan_frames`) feed
+/// the voxels, the colour frames give images and the depth buffers of the occlusion test.
+fn build_cloud(
+    cam: &PinholeCamera,
+    scan_frames: &[u32],
+    colour_frames: &[u32],
+    cfg: &CloudConfig,
+    progress: &dyn Fn(&str, u64, u64),
+    points_of: &dyn Fn(u32) -> DataResult<Option<FramePoints>>,
+    image_of: &dyn Fn(u32) -> DataResult<(RgbImage, Option<GrayImage>)>,
+) -> DataResult<Vec<ColouredPoint>> {
+    let scans: std::collections::BTreeSet<u32> = scan_frames
+        .iter()
+        .copied()
+        .step_by(cfg.scan_stride.max(1))
+        .collect();
+    let colours: std::collections::BTreeSet<u32> = colour_frames.iter().copied().collect();
+    let all: Vec<u32> = scans.union(&colours).copied().collect();
+    let mut acc = VoxelAccumulator::default();
+    let mut sources = Vec::new();
+    for (i, &f) in all.iter().enumerate() {
+        let Some((pose, points)) = points_of(f)? else {
+            continue;
+        };
+        if scans.contains(&f) {
+            for (p, range) in &points {
+                if *range >= cfg.min_range && *range <= cfg.max_range {
+                    acc.add(&pose.camera_to_world_point(p), cfg.voxel);
+                }
+            }
+        }
+        if colours.contains(&f) {
+            let zbuf = zbuffer(cam, points.iter().map(|(p, _)| *p));
+            let (image, labels) = image_of(f)?;
+            sources.push(ColourSource {
+                pose,
+                image,
+                labels,
+                zbuf,
+            });
+        }
+        progress("reading frames", i as u64 + 1, all.len() as u64);
+    }
+    let points = acc.points();
+    progress("colouring points", 0, points.len() as u64);
+    Ok(colourise(&points, cam, &sources, cfg))
+}
+
 /// The colourised cloud of KITTI-360 frames `colour_frames` (images) from the scans of
 /// `scan_frames`.
 pub fn kitti360_cloud(
@@ -189,55 +240,34 @@ pub fn kitti360_cloud(
     cfg: &CloudConfig,
     progress: &dyn Fn(&str, u64, u64),
 ) -> DataResult<Vec<ColouredPoint>> {
-    let cam = data.camera();
     let velo_to_cam = data.calibration.velo_to_cam();
-    let mut acc = VoxelAccumulator::default();
-    let scans: Vec<u32> = scan_frames
-        .iter()
-        .copied()
-        .step_by(cfg.scan_stride.max(1))
-        .collect();
-    for (i, &f) in scans.iter().enumerate() {
-        let Some(frame) = data.frame(f) else { continue };
-        for p in data.load_scan(f)? {
-            let pv = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-            let r = pv.norm();
-            if r < cfg.min_range || r > cfg.max_range {
-                continue;
-            }
-            acc.add(
-                &frame
-                    .cam_to_world
-                    .camera_to_world_point(&velo_to_cam.transform_point(&pv)),
-                cfg.voxel,
-            );
-        }
-        progress("accumulating scans", i as u64 + 1, scans.len() as u64);
-    }
-    let mut sources = Vec::new();
-    for (i, &f) in colour_frames.iter().enumerate() {
-        let Some(frame) = data.frame(f) else { continue };
-        let scan = data.load_scan(f)?;
-        let zbuf = zbuffer(
-            &cam,
-            scan.iter().map(|p| {
-                velo_to_cam.transform_point(&Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-            }),
-        );
-        sources.push(ColourSource {
-            pose: frame.cam_to_world,
-            image: data.load_image(f)?,
-            labels: data.load_semantic(f)?,
-            zbuf,
-        });
-        progress("loading images", i as u64 + 1, colour_frames.len() as u64);
-    }
-    let points = acc.points();
-    progress("colouring points", 0, points.len() as u64);
-    Ok(colourise(&points, &cam, &sources, cfg))
+    let points_of = |f: u32| -> DataResult<Option<FramePoints>> {
+        let Some(frame) = data.frame(f) else {
+            return Ok(None);
+        };
+        let points = data
+            .load_scan(f)?
+            .iter()
+            .map(|p| {
+                let pv = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                (velo_to_cam.transform_point(&pv), pv.norm())
+            })
+            .collect();
+        Ok(Some((frame.cam_to_world, points)))
+    };
+    let image_of = |f: u32| Ok((data.load_image(f)?, data.load_semantic(f)?));
+    build_cloud(
+        &data.camera(),
+        scan_frames,
+        colour_frames,
+        cfg,
+        progress,
+        &points_of,
+        &image_of,
+    )
 }
 
-/// The same for RGB-D frames: the depth images stand in for the scans.
+/// The same for RGB-D frames: the depth images stand in for the scans (range = depth).
 pub fn rgbd_cloud(
     data: &RgbdDataset,
     scan_frames: &[u32],
@@ -245,36 +275,25 @@ pub fn rgbd_cloud(
     cfg: &CloudConfig,
     progress: &dyn Fn(&str, u64, u64),
 ) -> DataResult<Vec<ColouredPoint>> {
-    let cam = data.camera;
-    let mut acc = VoxelAccumulator::default();
-    let frame = |f: u32| data.frames.iter().find(|x| x.index == f);
-    let scans: Vec<u32> = scan_frames
-        .iter()
-        .copied()
-        .step_by(cfg.scan_stride.max(1))
-        .collect();
-    for (i, &f) in scans.iter().enumerate() {
-        let Some(fr) = frame(f) else { continue };
-        for p in data.depth_points(f, 2)? {
-            if p.z >= cfg.min_range && p.z <= cfg.max_range {
-                acc.add(&fr.cam_to_world.camera_to_world_point(&p), cfg.voxel);
-            }
-        }
-        progress("accumulating depth", i as u64 + 1, scans.len() as u64);
-    }
-    let mut sources = Vec::new();
-    for (i, &f) in colour_frames.iter().enumerate() {
-        let Some(fr) = frame(f) else { continue };
-        let zbuf = zbuffer(&cam, data.depth_points(f, 2)?.into_iter());
-        sources.push(ColourSource {
-            pose: fr.cam_to_world,
-            image: data.load_color(f)?,
-            labels: None,
-            zbuf,
-        });
-        progress("loading images", i as u64 + 1, colour_frames.len() as u64);
-    }
-    let points = acc.points();
-    progress("colouring points", 0, points.len() as u64);
-    Ok(colourise(&points, &cam, &sources, cfg))
+    let points_of = |f: u32| -> DataResult<Option<FramePoints>> {
+        let Some(frame) = data.frames.iter().find(|x| x.index == f) else {
+            return Ok(None);
+        };
+        let points = data
+            .depth_points(f, 2)?
+            .into_iter()
+            .map(|p| (p, p.z))
+            .collect();
+        Ok(Some((frame.cam_to_world, points)))
+    };
+    let image_of = |f: u32| Ok((data.load_color(f)?, None));
+    build_cloud(
+        &data.camera,
+        scan_frames,
+        colour_frames,
+        cfg,
+        progress,
+        &points_of,
+        &image_of,
+    )
 }

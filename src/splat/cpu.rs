@@ -275,6 +275,21 @@ fn tile_of(cam: &PinholeCamera, x: u32, y: u32) -> usize {
     ((y / TILE) * tiles_x(cam) + x / TILE) as usize
 }
 
+/// Projections (kept for the backward pass), their image-plane part, and the tile lists.
+type Prepared = (
+    Vec<Option<Projection>>,
+    Vec<Option<Projected>>,
+    Vec<Vec<usize>>,
+);
+
+fn prepare(params: &[[f64; PARAMS]], cam: &PinholeCamera, pose: &WorldToCamera) -> Prepared {
+    let full: Vec<Option<Projection>> = params.iter().map(|g| project_full(g, cam, pose)).collect();
+    let projected: Vec<Option<Projected>> =
+        full.iter().map(|p| p.as_ref().map(|p| p.out)).collect();
+    let tiles = bin(&projected, cam);
+    (full, projected, tiles)
+}
+
 /// Renders colour, depth and alpha (no background: colour is premultiplied by alpha).
 pub fn render(gaussians: &[Gaussian], cam: &PinholeCamera, pose: &WorldToCamera) -> Rendered {
     let params: Vec<[f64; PARAMS]> = gaussians.iter().map(Gaussian::to_params).collect();
@@ -286,11 +301,7 @@ pub fn render_params(
     cam: &PinholeCamera,
     pose: &WorldToCamera,
 ) -> Rendered {
-    let projected: Vec<Option<Projected>> = params
-        .iter()
-        .map(|g| project_full(g, cam, pose).map(|p| p.out))
-        .collect();
-    let tiles = bin(&projected, cam);
+    let (_, projected, tiles) = prepare(params, cam, pose);
     let n = (cam.width * cam.height) as usize;
     let mut r = Rendered {
         width: cam.width,
@@ -353,10 +364,7 @@ pub fn backward_params(
     d_depth: &[f64],
     d_alpha: &[f64],
 ) -> Gradients {
-    let full: Vec<Option<Projection>> = params.iter().map(|g| project_full(g, cam, pose)).collect();
-    let projected: Vec<Option<Projected>> =
-        full.iter().map(|p| p.as_ref().map(|p| p.out)).collect();
-    let tiles = bin(&projected, cam);
+    let (full, projected, tiles) = prepare(params, cam, pose);
     let mut pg = vec![ProjectedGrad::default(); params.len()];
     for y in 0..cam.height {
         for x in 0..cam.width {

@@ -170,7 +170,6 @@ struct Scan {
 
 impl Scan {
     fn new(
-        gpu: &Gpu,
         arena: &Arena,
         blocks: &Arc<Kernel>,
         add: &Arc<Kernel>,
@@ -193,7 +192,6 @@ impl Scan {
             target = sums;
             len = n_blocks;
         }
-        let _ = gpu;
         Ok(Scan { levels })
     }
 
@@ -265,7 +263,7 @@ impl RadixSort {
                 scatter.bind(&[&a[0], &a[1], &a[2], &hist_buf, &b[0], &b[1], &b[2]])?,
                 scatter.bind(&[&b[0], &b[1], &b[2], &hist_buf, &a[0], &a[1], &a[2]])?,
             ],
-            scan: Scan::new(gpu, arena, blocks, add, &hist_buf, 16 * max_blocks)?,
+            scan: Scan::new(arena, blocks, add, &hist_buf, 16 * max_blocks)?,
             passes,
         })
     }
@@ -473,8 +471,8 @@ impl GpuSplatter {
                 &b.gauss_grad,
                 &b.pose_grad,
             ])?,
-            scan_offsets: Scan::new(gpu, arena, &blocks, &add, &b.offsets, nv as u32)?,
-            scan_tiles: Scan::new(gpu, arena, &blocks, &add, &b.tile_start, t as u32)?,
+            scan_offsets: Scan::new(arena, &blocks, &add, &b.offsets, nv as u32)?,
+            scan_tiles: Scan::new(arena, &blocks, &add, &b.tile_start, t as u32)?,
         };
         let stream = Stream::new(gpu, 64)?;
         Ok(GpuSplatter {

@@ -73,6 +73,11 @@ fn a_pack_killed_midway_leaves_no_map() {
         .spawn()
         .unwrap();
     std::thread::sleep(std::time::Duration::from_secs(4));
+    // Still running, so the kill lands midway (it trains for far longer than this).
+    assert!(
+        child.try_wait().unwrap().is_none(),
+        "the pack ended before it could be killed"
+    );
     child.kill().unwrap();
     child.wait().unwrap();
     assert!(!out.exists(), "a killed pack left {}", out.display());
