@@ -1,7 +1,8 @@
 #version 450
 // Writes one intersection per tile each Gaussian touches, at the offsets of the prefix sum:
-// the radix sort's key (global tile, depth as float bits, which order like the positive
-// floats they are) and value (projected slot); and counts intersections per tile. Nothing
+// the radix sort's key (global tile, and depth as a 16-bit log-spaced code: steps of 1.7e-4
+// relative, fine enough for front-to-back order and half the sort passes of the float's 32
+// bits) and value (projected slot); and counts intersections per tile. Nothing
 // is written past the intersection capacity.
 #extension GL_GOOGLE_include_directive : require
 #include "splat_types.glsl"
@@ -29,6 +30,8 @@ void main() {
     Projected p = projected[slot];
     uint i = offsets[slot];
     uint tiles_per_view = P.tiles_x * P.tiles_y;
+    float code = log(p.depth / NEAR) / log(DEPTH_CODE_FAR / NEAR);
+    uint depth_code = uint(clamp(code, 0.0, 1.0) * 65535.0 + 0.5);
     for (uint ty = p.tiles.z; ty < p.tiles.w; ty++) {
         for (uint tx = p.tiles.x; tx < p.tiles.y; tx++) {
             if (i >= P.intersection_capacity) {
@@ -36,7 +39,7 @@ void main() {
             }
             uint tile = v * tiles_per_view + ty * P.tiles_x + tx;
             isect_tile[i] = tile;
-            isect_depth[i] = floatBitsToUint(p.depth);
+            isect_depth[i] = depth_code;
             isect_slot[i] = slot;
             atomicAdd(tile_counts[tile], 1u);
             i++;

@@ -49,6 +49,8 @@ struct RenderParams {
 
 #define TILE 16u
 #define NEAR 0.2
+// Depths past this share the last sort code (metres).
+#define DEPTH_CODE_FAR 10000.0
 #define ALPHA_MIN (1.0 / 255.0)
 #define ALPHA_MAX 0.99
 #define T_MIN 1e-4

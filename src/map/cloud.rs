@@ -34,6 +34,11 @@ pub struct CloudConfig {
     /// A point is occluded in an image when it lies this much (relative) behind the depth
     /// the frame's own scan saw at that pixel.
     pub occlusion_tolerance: f64,
+    /// Complete building facades above what the range sensor saw (see `complete_facades`);
+    /// the voxel edge of those points, metres (0 turns it off).
+    pub facade_voxel: f64,
+    /// Complete facades from every n-th colour frame.
+    pub facade_stride: usize,
 }
 
 impl Default for CloudConfig {
@@ -45,6 +50,8 @@ impl Default for CloudConfig {
             max_range: 45.0,
             colour_candidates: 24,
             occlusion_tolerance: 0.08,
+            facade_voxel: 0.2,
+            facade_stride: 4,
         }
     }
 }
@@ -98,11 +105,7 @@ pub struct VoxelAccumulator {
 
 impl VoxelAccumulator {
     pub fn add(&mut self, p: &Vector3<f64>, voxel: f64) {
-        let key = (
-            (p.x / voxel).floor() as i64,
-            (p.y / voxel).floor() as i64,
-            (p.z / voxel).floor() as i64,
-        );
+        let key = voxel_key(p, voxel);
         let e = self.cells.entry(key).or_insert(([0.0; 3], 0));
         e.0[0] += p.x;
         e.0[1] += p.y;
@@ -228,7 +231,106 @@ fn build_cloud(
     }
     let points = acc.points();
     progress("colouring points", 0, points.len() as u64);
-    Ok(colourise(&points, cam, &sources, cfg))
+    let mut cloud = colourise(&points, cam, &sources, cfg);
+    if cfg.facade_voxel > 0.0 {
+        progress("completing facades", 0, sources.len() as u64);
+        let extra = complete_facades(cam, &sources, &cloud, cfg);
+        cloud.extend(extra);
+    }
+    Ok(cloud)
+}
+
+fn voxel_key(p: &Vector3<f64>, voxel: f64) -> (i64, i64, i64) {
+    (
+        (p.x / voxel).floor() as i64,
+        (p.y / voxel).floor() as i64,
+        (p.z / voxel).floor() as i64,
+    )
+}
+
+/// Points for the parts of building facades the range sensor never sees. A car's LiDAR
+/// looks at most a few degrees up, so above the first floor or two a facade has no return,
+/// while the camera sees it whole. Walls are vertical: in an image column, the facade pixels
+/// above the highest one the sensor saw lie at the same horizontal distance from the camera
+/// (world z is up). Each such pixel labelled building becomes a point coloured by the image;
+/// a point whose voxel (`facade_voxel`) already holds a sensed point is left out. Frames
+/// without semantic labels contribute nothing.
+pub fn complete_facades(
+    cam: &PinholeCamera,
+    sources: &[ColourSource],
+    sensed: &[ColouredPoint],
+    cfg: &CloudConfig,
+) -> Vec<ColouredPoint> {
+    let v = cfg.facade_voxel;
+    let mut taken: std::collections::HashSet<(i64, i64, i64)> = sensed
+        .iter()
+        .map(|p| {
+            let q = Vector3::new(
+                p.position[0] as f64,
+                p.position[1] as f64,
+                p.position[2] as f64,
+            );
+            voxel_key(&q, v)
+        })
+        .collect();
+    let (zw, zh) = (cam.width.div_ceil(ZBUF), cam.height.div_ceil(ZBUF));
+    let mut out = Vec::new();
+    for s in sources.iter().step_by(cfg.facade_stride.max(1)) {
+        let Some(lab) = &s.labels else { continue };
+        let centre = s.pose.centre();
+        let pixel = |cx: u32, cy: u32| (cx * ZBUF + ZBUF / 2, cy * ZBUF + ZBUF / 2);
+        let is_building = |cx: u32, cy: u32| {
+            let (x, y) = pixel(cx, cy);
+            x < cam.width && y < cam.height && lab.get(x, y) == labels::BUILDING
+        };
+        for cx in 0..zw {
+            // The highest cell of this column where the sensor saw the building.
+            let Some(support) = (0..zh)
+                .find(|&cy| s.zbuf[(cy * zw + cx) as usize].is_finite() && is_building(cx, cy))
+            else {
+                continue;
+            };
+            let (sx, sy) = pixel(cx, support);
+            let z = s.zbuf[(support * zw + cx) as usize] as f64;
+            let ps = s
+                .pose
+                .camera_to_world_point(&cam.unproject(&PinholeCamera::pixel_centre(sx, sy), z));
+            let horizontal = ((ps.x - centre.x).powi(2) + (ps.y - centre.y).powi(2)).sqrt();
+            if horizontal > cfg.max_range {
+                continue;
+            }
+            // Upwards from the support while the pixels stay on the building.
+            for cy in (0..support).rev() {
+                if !is_building(cx, cy) {
+                    break;
+                }
+                let (x, y) = pixel(cx, cy);
+                let ray = s
+                    .pose
+                    .camera_to_world_point(&cam.unproject(&PinholeCamera::pixel_centre(x, y), 1.0))
+                    - centre;
+                let rh = (ray.x * ray.x + ray.y * ray.y).sqrt();
+                if rh < 1e-6 {
+                    break;
+                }
+                let p = centre + ray * (horizontal / rh);
+                if !taken.insert(voxel_key(&p, v)) {
+                    continue;
+                }
+                let k = 3 * (y * s.image.width + x) as usize;
+                let c = &s.image.data[k..k + 3];
+                out.push(ColouredPoint {
+                    position: [p.x as f32, p.y as f32, p.z as f32],
+                    colour: [
+                        c[0] as f32 / 255.0,
+                        c[1] as f32 / 255.0,
+                        c[2] as f32 / 255.0,
+                    ],
+                });
+            }
+        }
+    }
+    out
 }
 
 /// The colourised cloud of KITTI-360 frames `colour_frames` (images) from the scans of

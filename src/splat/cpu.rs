@@ -211,15 +211,21 @@ fn bin(projected: &[Option<Projected>], cam: &PinholeCamera) -> Vec<Vec<usize>> 
         }
     }
     for list in &mut tiles {
-        list.sort_by(|&a, &b| {
-            let (da, db) = (
-                projected[a].unwrap().depth as f32,
-                projected[b].unwrap().depth as f32,
-            );
-            da.total_cmp(&db).then(a.cmp(&b))
-        });
+        list.sort_by_key(|&i| (depth_code(projected[i].unwrap().depth as f32), i));
     }
     tiles
+}
+
+/// Depths past this share the last sort code (metres).
+pub const DEPTH_CODE_FAR: f32 = 10000.0;
+
+/// The order key of a depth: log-spaced 16-bit codes from `NEAR` to `DEPTH_CODE_FAR`, steps
+/// of 1.7e-4 relative. Gaussians are blended front to back by this code, then by index:
+/// fine enough for the order, and half the GPU sort's passes of the float's 32 bits.
+pub fn depth_code(depth: f32) -> u32 {
+    let near = NEAR as f32;
+    let code = (depth / near).ln() / (DEPTH_CODE_FAR / near).ln();
+    (code.clamp(0.0, 1.0) * 65535.0 + 0.5) as u32
 }
 
 /// One contribution to a pixel: Gaussian, its alpha, its Gaussian falloff, T before it.

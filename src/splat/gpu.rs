@@ -110,12 +110,29 @@ impl SplatCapacities {
 
     /// An arena that holds these capacities plus `extra_device` bytes (Adam's moments, say).
     pub fn arena(&self, extra_device: u64) -> crate::gpu::ArenaCapacities {
-        let host = self.max_gaussians as u64 * 56
-            + self.width as u64 * self.height as u64 * self.max_views as u64 * 40;
+        let host = self.upload_bytes() + self.readback_bytes();
         crate::gpu::ArenaCapacities {
             device_local: self.device_bytes() + extra_device + (64 << 20),
             host_visible: host + host / 4 + (16 << 20),
         }
+    }
+
+    fn pixels(&self) -> u64 {
+        self.width as u64 * self.height as u64 * self.max_views as u64
+    }
+
+    /// The staging buffer for uploads: Gaussians, pixel gradients or view matrices.
+    fn upload_bytes(&self) -> u64 {
+        (self.max_gaussians as u64 * 56)
+            .max(self.pixels() * 20)
+            .max(self.max_views as u64 * 48)
+    }
+
+    /// The staging buffer for read-backs: images, gradients or the depth histogram.
+    fn readback_bytes(&self) -> u64 {
+        (self.pixels() * 20)
+            .max(self.max_gaussians as u64 * PARAMS as u64 * 4 + self.max_views as u64 * 24)
+            .max(HIST_BUCKETS as u64 * 4)
     }
 
     /// Device-local bytes these capacities take (the arena must hold them).
@@ -220,8 +237,8 @@ impl Scan {
     }
 }
 
-/// A stable LSD radix sort of (tile, depth-bits) keys with a slot value, 4 bits a pass:
-/// all 32 depth bits, then as many tile bits as the capacity's tile count needs.
+/// A stable LSD radix sort of (tile, depth code) keys with a slot value, 4 bits a pass:
+/// the 16 bits of the depth code, then as many tile bits as the capacity's tile count needs.
 struct RadixSort {
     /// Histogram of the keys in set A, of set B.
     hist: [BoundKernel; 2],
@@ -249,7 +266,7 @@ impl RadixSort {
         let hist = Kernel::embedded(gpu, "radix_hist", 3, push)?;
         let scatter = Kernel::embedded(gpu, "radix_scatter", 7, push)?;
         let tile_bits = 32 - max_tiles.saturating_sub(1).leading_zeros();
-        let mut passes: Vec<(u32, u32)> = (0..8).map(|k| (4 * k, 0)).collect();
+        let mut passes: Vec<(u32, u32)> = (0..4).map(|k| (4 * k, 0)).collect();
         passes.extend((0..tile_bits.div_ceil(4)).map(|k| (4 * k, 1)));
         if passes.len() % 2 == 1 {
             passes.push((4 * (tile_bits.div_ceil(4)), 1)); // a no-op digit keeps the count even
@@ -382,18 +399,8 @@ impl GpuSplatter {
             proj_grad: dl(nv * PROJ_GRAD * 4)?,
             gauss_grad: dl(caps.max_gaussians as u64 * PARAMS as u64 * 4)?,
             pose_grad: dl(caps.max_views as u64 * 24)?,
-            upload: arena.buffer(
-                MemoryKind::HostVisible,
-                (caps.max_gaussians as u64 * 56)
-                    .max(px * 20)
-                    .max(caps.max_views as u64 * 48),
-            )?,
-            readback: arena.buffer(
-                MemoryKind::HostVisible,
-                (px * 20)
-                    .max(caps.max_gaussians as u64 * PARAMS as u64 * 4 + caps.max_views as u64 * 24)
-                    .max(HIST_BUCKETS as u64 * 4),
-            )?,
+            upload: arena.buffer(MemoryKind::HostVisible, caps.upload_bytes())?,
+            readback: arena.buffer(MemoryKind::HostVisible, caps.readback_bytes())?,
         };
         if caps.max_intersections > 65535 * 1024 {
             return Err(GpuError::InvalidUse {

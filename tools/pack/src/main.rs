@@ -63,6 +63,9 @@ struct Args {
     /// Farthest range return used, metres.
     #[arg(long, default_value_t = 45.0)]
     max_range: f64,
+    /// Voxel edge of the facade points completed above the LiDAR's view, metres (0: none).
+    #[arg(long, default_value_t = 0.2)]
+    facade_voxel: f64,
     /// Initial opacity of every Gaussian.
     #[arg(long, default_value_t = 0.1)]
     init_opacity: f64,
@@ -80,6 +83,27 @@ struct Args {
     lambda: f64,
     #[arg(long, default_value_t = 7)]
     seed: u64,
+    /// Write each held-out frame, the real image above the render, as a PNG into this folder.
+    #[arg(long)]
+    renders: Option<PathBuf>,
+}
+
+/// The real image above the rendered one.
+fn write_comparison(
+    path: &std::path::Path,
+    real: &RgbImage,
+    rendered: &[[f32; 3]],
+) -> anyhow::Result<()> {
+    let (w, h) = (real.width, real.height);
+    let mut out = image::RgbImage::new(w, 2 * h);
+    for (k, px) in real.data.chunks_exact(3).enumerate() {
+        let (x, y) = (k as u32 % w, k as u32 / w);
+        out.put_pixel(x, y, image::Rgb([px[0], px[1], px[2]]));
+        let c = rendered[k].map(|v| (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8);
+        out.put_pixel(x, y + h, image::Rgb(c));
+    }
+    out.save(path)
+        .with_context(|| format!("{}: cannot write", path.display()))
 }
 
 /// A training frame at training size.
@@ -162,6 +186,7 @@ fn main() -> anyhow::Result<()> {
         scan_stride: a.scan_stride,
         max_range: a.max_range,
         min_range: a.min_range.unwrap_or(if a.rgbd { 0.3 } else { 2.0 }),
+        facade_voxel: a.facade_voxel,
         ..CloudConfig::default()
     };
     let t0 = Instant::now();
@@ -357,9 +382,15 @@ fn main() -> anyhow::Result<()> {
                 let frame = d.frame(f).context("held-out frame")?;
                 let img = r.render(&cam, &frame.cam_to_world)?;
                 let real = d.load_image(f)?;
+                if let Some(dir) = &a.renders {
+                    std::fs::create_dir_all(dir)?;
+                    write_comparison(&dir.join(format!("{f:06}.png")), &real, &img.colour)?;
+                }
                 let sky = d.load_semantic(f)?;
+                // The map leaves out what moves, so the score does too.
                 let p = psnr(&img.colour, &real, |k| {
-                    sky.as_ref().is_none_or(|s| s.data[k] != labels::SKY)
+                    sky.as_ref()
+                        .is_none_or(|s| s.data[k] != labels::SKY && !labels::is_movable(s.data[k]))
                 });
                 eval.psnr.extend(p);
                 let measured: Vec<(usize, f32)> = d
@@ -403,8 +434,12 @@ fn main() -> anyhow::Result<()> {
                     .find(|x| x.index == f)
                     .context("held-out frame")?;
                 let img = r.render(&cam, &frame.cam_to_world)?;
-                eval.psnr
-                    .extend(psnr(&img.colour, &d.load_color(f)?, |_| true));
+                let real = d.load_color(f)?;
+                if let Some(dir) = &a.renders {
+                    std::fs::create_dir_all(dir)?;
+                    write_comparison(&dir.join(format!("{f:06}.png")), &real, &img.colour)?;
+                }
+                eval.psnr.extend(psnr(&img.colour, &real, |_| true));
                 let depth = d.load_depth(f)?;
                 let measured: Vec<(usize, f32)> = depth
                     .data
@@ -457,7 +492,11 @@ fn main() -> anyhow::Result<()> {
         "  held-out frames: PSNR median {:.2} dB (min {:.2}){}; depth median relative error {:.2}%",
         median(&mut eval.psnr.clone()),
         eval.psnr.iter().cloned().fold(f64::INFINITY, f64::min),
-        if a.rgbd { "" } else { " over non-sky pixels" },
+        if a.rgbd {
+            ""
+        } else {
+            " over static non-sky pixels"
+        },
         100.0 * median(&mut eval.depth)
     );
     Ok(())
