@@ -350,3 +350,76 @@ fn gpu_adam_equals_the_cpu_reference_and_training_lowers_the_loss() {
     drop((adam, splat));
     t.finish();
 }
+
+#[test]
+fn densification_statistics_and_adam_moments_come_back_from_the_gpu() {
+    use gsreloc::train::adam::{AdamConfig, GpuAdam};
+    let t = test_gpu(arena());
+    let cam = camera(64, 48);
+    let mut scene = random_scene(90, (2.0, 6.0), 0.6, 12);
+    // One Gaussian behind the camera: not in view, so no statistic.
+    scene[0].mean = [0.0, 0.0, -3.0];
+    let caps = SplatCapacities {
+        max_gaussians: 90,
+        max_views: 1,
+        width: 64,
+        height: 48,
+        max_intersections: 50_000,
+    };
+    let mut splat = GpuSplatter::new(&t.gpu, &t.arena, caps).unwrap();
+    splat.upload_gaussians(&scene).unwrap();
+    let pose = poses(1)[0];
+    splat.render(&cam, &[pose]).unwrap();
+    let px = 64 * 48;
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
+    let d_colour: Vec<f32> = (0..3 * px).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let (zeros, d_alpha): (Vec<f32>, Vec<f32>) = (
+        vec![0.0; px],
+        (0..px).map(|_| rng.random_range(-1.0..1.0)).collect(),
+    );
+    splat
+        .backward_on_device(&d_colour, &zeros, &d_alpha)
+        .unwrap();
+    let (mut grads, mut visible) = (Vec::new(), Vec::new());
+    splat.read_mean_gradients(&mut grads, &mut visible).unwrap();
+    let dc: Vec<[f64; 3]> = d_colour
+        .chunks_exact(3)
+        .map(|c| [c[0] as f64, c[1] as f64, c[2] as f64])
+        .collect();
+    let da: Vec<f64> = d_alpha.iter().map(|&v| v as f64).collect();
+    let cpu_g = cpu::backward(&scene, &cam, &pose, &dc, &vec![0.0; px], &da);
+    assert!(!visible[0]);
+    let scale = cpu_g
+        .mean2d
+        .iter()
+        .flatten()
+        .fold(0.0f64, |m, v| m.max(v.abs()));
+    assert!(scale > 0.0);
+    for i in 0..scene.len() {
+        let in_view = cpu::project(&scene[i], &cam, &pose)
+            .is_some_and(|p| p.tiles[0] < p.tiles[1] && p.tiles[2] < p.tiles[3]);
+        assert_eq!(visible[i], in_view, "Gaussian {i}");
+        for c in 0..2 {
+            let err = (grads[i][c] as f64 - cpu_g.mean2d[i][c]).abs() / scale;
+            assert!(
+                err < 1e-3,
+                "Gaussian {i}: {:?} against {:?}",
+                grads[i],
+                cpu_g.mean2d[i]
+            );
+        }
+    }
+    // Adam's moments: one step, read back, replaced, read back again.
+    let mut adam = GpuAdam::new(&t.gpu, &t.arena, &splat).unwrap();
+    adam.step(&AdamConfig::default(), 90).unwrap();
+    let [m1, m2] = adam.download_moments(90).unwrap();
+    assert!(m1.iter().flatten().any(|&v| v != 0.0));
+    assert!(m2.iter().flatten().all(|&v| v >= 0.0));
+    let swapped = [m2.clone(), m1.clone()];
+    adam.upload_moments([&swapped[0], &swapped[1]]).unwrap();
+    let [a, b] = adam.download_moments(90).unwrap();
+    assert_eq!(a, m2);
+    assert_eq!(b, m1);
+    drop((adam, splat));
+    t.finish();
+}

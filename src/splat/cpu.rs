@@ -73,6 +73,8 @@ pub struct Rendered {
 pub struct Gradients {
     pub gaussians: Vec<[f64; PARAMS]>,
     pub pose: [f64; 6],
+    /// By each Gaussian's projected 2D mean (pixels): what densification watches.
+    pub mean2d: Vec<[f64; 2]>,
 }
 
 fn rotation_of(q: [f64; 4]) -> Matrix3<f64> {
@@ -415,6 +417,7 @@ pub fn backward_params(
     let mut grads = Gradients {
         gaussians: vec![[0.0; PARAMS]; params.len()],
         pose: [0.0; 6],
+        mean2d: pg.iter().map(|g| g.mean2d).collect(),
     };
     let w = pose.0.rotation();
     for (i, f) in full.iter().enumerate() {

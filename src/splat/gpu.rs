@@ -856,6 +856,34 @@ impl GpuSplatter {
         self.gaussian_count
     }
 
+    /// The gradient of the last backward pass by each Gaussian's projected 2D mean in view 0
+    /// (pixels), and whether the Gaussian was in that view: densification's statistic.
+    pub fn read_mean_gradients(
+        &mut self,
+        grads: &mut Vec<[f32; 2]>,
+        visible: &mut Vec<bool>,
+    ) -> GpuResult<()> {
+        let n = self.gaussian_count as usize;
+        grads.clear();
+        visible.clear();
+        if n == 0 {
+            return Ok(());
+        }
+        let g_bytes = n as u64 * PROJ_GRAD * 4;
+        self.stream.begin()?;
+        self.stream
+            .copy(&self.b.proj_grad, &self.b.readback, g_bytes)?;
+        self.stream
+            .copy_region(&self.b.counts, 0, &self.b.readback, g_bytes, n as u64 * 4)?;
+        self.stream.submit_and_wait()?;
+        let mut all = vec![0f32; n * (PROJ_GRAD as usize + 1)];
+        self.b.readback.read(&mut all)?;
+        let (g, counts) = all.split_at(n * PROJ_GRAD as usize);
+        grads.extend(g.chunks_exact(PROJ_GRAD as usize).map(|c| [c[0], c[1]]));
+        visible.extend(counts.iter().map(|c| c.to_bits() > 0));
+        Ok(())
+    }
+
     /// Reads the (trained) Gaussians back.
     pub fn download_gaussians(&mut self) -> GpuResult<Vec<Gaussian>> {
         let n = self.gaussian_count as usize;

@@ -92,6 +92,8 @@ pub struct GpuAdam {
     stream: Stream,
     m1: Buffer,
     m2: Buffer,
+    /// Host-visible, one moment array large: densification reads and rewrites the moments.
+    staging: Buffer,
     step: u32,
 }
 
@@ -100,6 +102,7 @@ impl GpuAdam {
         let n = splat.capacities().max_gaussians as u64 * PARAMS as u64 * 4;
         let m1 = arena.buffer(MemoryKind::DeviceLocal, n)?;
         let m2 = arena.buffer(MemoryKind::DeviceLocal, n)?;
+        let staging = arena.buffer(MemoryKind::HostVisible, n)?;
         let kernel = Kernel::embedded(gpu, "adam", 4, std::mem::size_of::<AdamParams>() as u32)?;
         let bound = kernel.bind(&[splat.gaussian_buffer(), splat.gradient_buffer(), &m1, &m2])?;
         let mut stream = Stream::new(gpu, 4)?;
@@ -112,8 +115,46 @@ impl GpuAdam {
             stream,
             m1,
             m2,
+            staging,
             step: 0,
         })
+    }
+
+    /// Host-visible bytes [`GpuAdam::new`] takes for `max_gaussians` (add them to the arena).
+    pub fn host_bytes(max_gaussians: u32) -> u64 {
+        max_gaussians as u64 * PARAMS as u64 * 4
+    }
+
+    /// The two moments of the first `gaussians` Gaussians.
+    pub fn download_moments(&mut self, gaussians: u32) -> GpuResult<[Vec<[f32; PARAMS]>; 2]> {
+        let bytes = gaussians as u64 * PARAMS as u64 * 4;
+        let mut out = [Vec::new(), Vec::new()];
+        for (m, dst) in [&self.m1, &self.m2].into_iter().zip(out.iter_mut()) {
+            if bytes == 0 {
+                continue;
+            }
+            self.stream.begin()?;
+            self.stream.copy(m, &self.staging, bytes)?;
+            self.stream.submit_and_wait()?;
+            *dst = vec![[0.0; PARAMS]; gaussians as usize];
+            self.staging.read(dst)?;
+        }
+        Ok(out)
+    }
+
+    /// Replaces the moments (after densification changed the set of Gaussians).
+    pub fn upload_moments(&mut self, moments: [&[[f32; PARAMS]]; 2]) -> GpuResult<()> {
+        for (src, m) in moments.into_iter().zip([&self.m1, &self.m2]) {
+            if src.is_empty() {
+                continue;
+            }
+            self.staging.write(src)?;
+            self.stream.begin()?;
+            self.stream
+                .copy(&self.staging, m, std::mem::size_of_val(src) as u64)?;
+            self.stream.submit_and_wait()?;
+        }
+        Ok(())
     }
 
     /// One step over the first `gaussians` Gaussians with the gradients of the last backward pass.

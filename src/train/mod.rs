@@ -1,4 +1,7 @@
-//! Training the map: the photometric loss and its gradient, and Adam on the GPU.
+//! Training the map: the photometric and reprojection losses and their gradients, Adam on
+//! the GPU, and densification.
 
 pub mod adam;
+pub mod densify;
 pub mod loss;
+pub mod reproj;
