@@ -2,9 +2,10 @@
 //! Gaussians, the tile set (and optionally a PLY), then the held-out frames rendered and
 //! compared with the real ones.
 //!
-//! Training renders a random training frame at reduced size on the GPU, takes
-//! `L = 0.8 L1 + 0.2 D-SSIM` over its static pixels (not sky, not movable) and steps Adam on
-//! the GPU. Not built yet: the reprojection loss, densification and pruning, 120 m submaps.
+//! Training (see `train.rs`) runs on submaps along the drive: photometric and reprojection
+//! losses over static pixels, backward and Adam on the GPU, 3DGS densification.
+
+mod train;
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -23,9 +24,8 @@ use gsreloc::map::init::gaussians_from_points;
 use gsreloc::map::tileset::{write_tileset, Source};
 use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
 use gsreloc::splat::{ply, Gaussian};
-use gsreloc::train::adam::{AdamConfig, GpuAdam};
-use gsreloc::train::loss::photometric_loss;
-use rand::{Rng, SeedableRng};
+use gsreloc::train::adam::AdamConfig;
+use gsreloc::train::densify::DensifyConfig;
 
 #[derive(Parser)]
 #[command(
@@ -81,6 +81,34 @@ struct Args {
     /// Weight of D-SSIM in the photometric loss.
     #[arg(long, default_value_t = 0.2)]
     lambda: f64,
+    /// Weight of the photometric loss (w1).
+    #[arg(long, default_value_t = 1.0)]
+    w_photo: f64,
+    /// Weight of the reprojection loss (w2; 0 turns it off).
+    #[arg(long, default_value_t = 0.5)]
+    w_reproj: f64,
+    /// Submap length along the drive, metres.
+    #[arg(long, default_value_t = 120.0)]
+    submap_length: f64,
+    /// Gaussians this far beyond a submap's ends train with it, metres.
+    #[arg(long, default_value_t = 30.0)]
+    overlap: f64,
+    /// Densify every n iterations from --densify-from until --densify-until.
+    #[arg(long, default_value_t = 100)]
+    densify_every: u32,
+    #[arg(long, default_value_t = 300)]
+    densify_from: u32,
+    #[arg(long, default_value_t = 15000)]
+    densify_until: u32,
+    /// View-space positional gradient above which a Gaussian densifies.
+    #[arg(long, default_value_t = 2e-4)]
+    grad_threshold: f32,
+    /// Reset opacities every n iterations (0: never).
+    #[arg(long, default_value_t = 3000)]
+    opacity_reset_every: u32,
+    /// Densification may grow a submap's Gaussians to this many times their number.
+    #[arg(long, default_value_t = 1.5)]
+    growth: f64,
     #[arg(long, default_value_t = 7)]
     seed: u64,
     /// Write each held-out frame, the real image above the render, as a PNG into this folder.
@@ -104,13 +132,6 @@ fn write_comparison(
     }
     out.save(path)
         .with_context(|| format!("{}: cannot write", path.display()))
-}
-
-/// A training frame at training size.
-struct TrainFrame {
-    pose: CameraToWorld,
-    target: RgbImage,
-    mask: Vec<bool>,
 }
 
 /// Box-filters an image by an integer factor; a mask pixel survives if its whole block does.
@@ -165,6 +186,68 @@ fn split(frames: &[u32], holdout: usize) -> (Vec<u32>, Vec<u32>) {
     (used, held)
 }
 
+/// The drive being packed.
+enum Data {
+    Kitti(Box<Kitti360>),
+    Rgbd(RgbdDataset),
+}
+
+/// The training frames at 1/`f` size, in drive order, with their static-pixel masks.
+fn load_training_frames(
+    data: &Data,
+    used: &[u32],
+    cam: &PinholeCamera,
+    f: u32,
+) -> anyhow::Result<Vec<train::TrainFrame>> {
+    let load_bar = bar("training images");
+    load_bar.set_length(used.len() as u64);
+    let mut frames = Vec::new();
+    for &i in used {
+        let (pose, img, keep): (CameraToWorld, RgbImage, Box<dyn Fn(usize) -> bool>) = match data {
+            Data::Kitti(d) => {
+                let fr = d.frame(i).context("training frame")?;
+                let sem = d.load_semantic(i)?;
+                (
+                    fr.cam_to_world,
+                    d.load_image(i)?,
+                    Box::new(move |k| {
+                        sem.as_ref().is_none_or(|s| {
+                            s.data[k] != labels::SKY && !labels::is_movable(s.data[k])
+                        })
+                    }),
+                )
+            }
+            Data::Rgbd(d) => {
+                let fr = d
+                    .frames
+                    .iter()
+                    .find(|x| x.index == i)
+                    .context("training frame")?;
+                (fr.cam_to_world, d.load_color(i)?, Box::new(|_| true))
+            }
+        };
+        let (target, mask) = downsample(&img, &*keep, f);
+        anyhow::ensure!(
+            target.width == cam.width && target.height == cam.height,
+            "training image {}x{} against a camera of {}x{}",
+            target.width,
+            target.height,
+            cam.width,
+            cam.height
+        );
+        let target_f = target.data.iter().map(|&v| v as f32 / 255.0).collect();
+        frames.push(train::TrainFrame {
+            pose,
+            target,
+            target_f,
+            mask,
+        });
+        load_bar.inc(1);
+    }
+    load_bar.finish_and_clear();
+    Ok(frames)
+}
+
 struct Eval {
     psnr: Vec<f64>,
     depth: Vec<f64>,
@@ -198,10 +281,6 @@ fn main() -> anyhow::Result<()> {
     };
 
     // The drive, its frames, and what is held out.
-    enum Data {
-        Kitti(Box<Kitti360>),
-        Rgbd(RgbdDataset),
-    }
     let (data, source) = if a.rgbd {
         let range = a
             .frames
@@ -283,82 +362,43 @@ fn main() -> anyhow::Result<()> {
         Data::Kitti(d) => d.camera(),
         Data::Rgbd(d) => d.camera,
     };
-    let mut r = Renderer::new(&gaussians, &cam_full)?;
+    let gpu = Gpu::new(&GpuConfig::default())?;
     let t_train_start = Instant::now();
-    let mut last_loss = f64::NAN;
-    if a.iterations > 0 {
+    let mut submaps = Vec::new();
+    let gaussians = if a.iterations > 0 {
         let f = a.train_downsample.max(1);
         let cam = cam_full.scaled(1.0 / f as f64);
-        let mut frames = Vec::new();
-        let load_bar = bar("training images");
-        load_bar.set_length(used.len() as u64);
-        for &i in &used {
-            let (pose, img, keep): (CameraToWorld, RgbImage, Box<dyn Fn(usize) -> bool>) =
-                match &data {
-                    Data::Kitti(d) => {
-                        let fr = d.frame(i).context("training frame")?;
-                        let sem = d.load_semantic(i)?;
-                        (
-                            fr.cam_to_world,
-                            d.load_image(i)?,
-                            Box::new(move |k| {
-                                sem.as_ref().is_none_or(|s| {
-                                    s.data[k] != labels::SKY && !labels::is_movable(s.data[k])
-                                })
-                            }),
-                        )
-                    }
-                    Data::Rgbd(d) => {
-                        let fr = d
-                            .frames
-                            .iter()
-                            .find(|x| x.index == i)
-                            .context("training frame")?;
-                        (fr.cam_to_world, d.load_color(i)?, Box::new(|_| true))
-                    }
-                };
-            let (target, mask) = downsample(&img, &*keep, f);
-            anyhow::ensure!(
-                target.width == cam.width && target.height == cam.height,
-                "training image {}x{} against a camera of {}x{}",
-                target.width,
-                target.height,
-                cam.width,
-                cam.height
-            );
-            frames.push(TrainFrame { pose, target, mask });
-            load_bar.inc(1);
-        }
-        load_bar.finish_and_clear();
-        let mut adam = GpuAdam::new(&r.gpu, &r.arena, &r.splat)?;
-        let cfg = AdamConfig::default();
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(a.seed);
-        let px = (cam.width * cam.height) as usize;
-        let (zeros, mut d_colour) = (vec![0.0f32; px], vec![0.0f32; 3 * px]);
-        let train_bar = bar("training");
-        train_bar.set_length(a.iterations as u64);
-        for it in 0..a.iterations {
-            let tf = &frames[rng.random_range(0..frames.len())];
-            let img = r.render(&cam, &tf.pose)?;
-            let loss = photometric_loss(&img.colour, &tf.target, &tf.mask, a.lambda, &mut d_colour);
-            r.splat.backward_on_device(&d_colour, &zeros, &zeros)?;
-            adam.step(&cfg, r.splat.gaussian_count())?;
-            last_loss = if last_loss.is_nan() {
-                loss.total
-            } else {
-                0.95 * last_loss + 0.05 * loss.total
-            };
-            train_bar.set_position(it as u64 + 1);
-            train_bar.set_message(format!("loss {last_loss:.4}"));
-        }
-        train_bar.finish_and_clear();
-    }
-    let t_train = t_train_start.elapsed().as_secs_f64();
-    let gaussians = if a.iterations > 0 {
-        r.splat.download_gaussians()?
+        let frames = load_training_frames(&data, &used, &cam, f)?;
+        let cfg = train::TrainConfig {
+            iterations: a.iterations,
+            lambda: a.lambda,
+            w_photo: a.w_photo,
+            w_reproj: a.w_reproj,
+            densify: DensifyConfig {
+                start: a.densify_from,
+                stop: a.densify_until,
+                every: a.densify_every,
+                grad_threshold: a.grad_threshold,
+                reset_every: a.opacity_reset_every,
+                ..DensifyConfig::default()
+            },
+            adam: AdamConfig::default(),
+            mean_lr_final: 0.01,
+            submap_length: a.submap_length,
+            overlap: a.overlap,
+            growth: a.growth,
+            seed: a.seed,
+        };
+        let b = bar("training");
+        let (trained, reports) = train::train_submaps(&gpu, gaussians, &frames, &cam, &cfg, &b)?;
+        b.finish_and_clear();
+        submaps = reports;
+        trained
     } else {
         gaussians
     };
+    let t_train = t_train_start.elapsed().as_secs_f64();
+    let mut r = Renderer::new(&gpu, &gaussians, &cam_full)?;
 
     let t2 = Instant::now();
     let manifest = write_tileset(&a.out, &gaussians, 1.0, source)?;
@@ -460,11 +500,26 @@ fn main() -> anyhow::Result<()> {
     let bytes = manifest.voxel_file.bytes + manifest.gaussian_file.bytes;
     if a.iterations > 0 {
         println!(
-            "map: {} ({} training iterations at 1/{} size, final loss {last_loss:.4})",
+            "map: {} ({} submaps of {} m, {} iterations each at 1/{} size, w1 {}, w2 {})",
             a.out.display(),
+            submaps.len(),
+            a.submap_length,
             a.iterations,
-            a.train_downsample
+            a.train_downsample,
+            a.w_photo,
+            a.w_reproj
         );
+        for (k, s) in submaps.iter().enumerate() {
+            println!(
+                "  submap {k}: {} frames, {} Gaussians in, {} owned out; cloned {}, split {}, pruned {}, refused {}; loss {:.4}; {:.0} s",
+                s.frames, s.gaussians_in, s.gaussians_out, s.densify.cloned, s.densify.split, s.densify.pruned, s.densify.refused, s.final_loss, s.seconds
+            );
+            let st = s.stage_seconds;
+            println!(
+                "    seconds in render {:.1}, losses {:.1}, backward {:.1}, statistics {:.1}, Adam {:.1}, densify {:.1}",
+                st[0], st[1], st[2], st[3], st[4], st[5]
+            );
+        }
     } else {
         println!(
             "map: {} (untrained: the LiDAR initialisation)",
@@ -486,7 +541,7 @@ fn main() -> anyhow::Result<()> {
     );
     println!(
         "  time: point cloud {t_cloud:.1} s, initialisation {t_init:.1} s, training {t_train:.1} s ({:.2} iterations/s), writing {t_write:.1} s, evaluation {t_eval:.1} s",
-        a.iterations as f64 / t_train.max(1e-9)
+        (a.iterations as usize * submaps.len()) as f64 / t_train.max(1e-9)
     );
     println!(
         "  held-out frames: PSNR median {:.2} dB (min {:.2}){}; depth median relative error {:.2}%",
@@ -505,19 +560,19 @@ fn main() -> anyhow::Result<()> {
 /// The GPU renderer sized for the map.
 struct Renderer {
     splat: GpuSplatter,
-    arena: Arena,
-    gpu: Gpu,
+    _arena: Arena,
 }
 
 impl Renderer {
-    fn new(gaussians: &[Gaussian], cam: &PinholeCamera) -> anyhow::Result<Renderer> {
-        let gpu = Gpu::new(&GpuConfig::default())?;
+    fn new(gpu: &Gpu, gaussians: &[Gaussian], cam: &PinholeCamera) -> anyhow::Result<Renderer> {
         let caps = SplatCapacities::single_view(gaussians.len(), cam.width, cam.height);
-        // Room for Adam's two moments as well.
-        let arena = Arena::new(&gpu, caps.arena(2 * gaussians.len() as u64 * 56))?;
-        let mut splat = GpuSplatter::new(&gpu, &arena, caps)?;
+        let arena = Arena::new(gpu, caps.arena(0))?;
+        let mut splat = GpuSplatter::new(gpu, &arena, caps)?;
         splat.upload_gaussians(gaussians)?;
-        Ok(Renderer { splat, arena, gpu })
+        Ok(Renderer {
+            splat,
+            _arena: arena,
+        })
     }
 
     fn render(
