@@ -109,10 +109,13 @@ fn max_scale(g: &Gaussian) -> f32 {
 }
 
 /// One densification step over `gaussians` and their moments (kept for the survivors, zero
-/// for the new); `extent` is the radius of the training cameras around their centre.
+/// for the new) and tags (a new Gaussian inherits its parent's); `extent` is the radius of
+/// the training cameras around their centre.
+#[allow(clippy::too_many_arguments)]
 pub fn densify(
     gaussians: &mut Vec<Gaussian>,
     moments: &mut [&mut Moments; 2],
+    tags: &mut Vec<u32>,
     stats: &DensifyStats,
     cfg: &DensifyConfig,
     extent: f32,
@@ -144,34 +147,39 @@ pub fn densify(
     }
     let zero = [0.0f32; PARAMS];
     let (mut out, mut m1, mut m2) = (Vec::with_capacity(count), Vec::new(), Vec::new());
+    let mut out_tags = Vec::with_capacity(count);
     let mut new = Vec::new();
     for (i, g) in gaussians.iter().enumerate() {
         if !keep[i] {
             continue;
         }
+        if !grow[i] || max_scale(g) <= big {
+            out.push(*g);
+            m1.push(moments[0][i]);
+            m2.push(moments[1][i]);
+            out_tags.push(tags[i]);
+        }
         if !grow[i] {
-            out.push(*g);
-            m1.push(moments[0][i]);
-            m2.push(moments[1][i]);
-        } else if max_scale(g) <= big {
+            continue;
+        }
+        if max_scale(g) <= big {
             report.cloned += 1;
-            out.push(*g);
-            m1.push(moments[0][i]);
-            m2.push(moments[1][i]);
-            new.push(*g);
+            new.push((*g, tags[i]));
         } else {
             report.split += 1;
-            new.extend(split(g, rng));
+            new.extend(split(g, rng).map(|h| (h, tags[i])));
         }
     }
-    for g in new {
+    for (g, tag) in new {
         out.push(g);
         m1.push(zero);
         m2.push(zero);
+        out_tags.push(tag);
     }
     *gaussians = out;
     *moments[0] = m1;
     *moments[1] = m2;
+    *tags = out_tags;
     report
 }
 
@@ -239,9 +247,11 @@ mod tests {
             vec![[1.0; PARAMS]; n],
         );
         let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
+        let mut tags: Vec<u32> = (0..n as u32).collect();
         let r = densify(
             gs,
             &mut [&mut m1, &mut m2],
+            &mut tags,
             &stats,
             &DensifyConfig::default(),
             10.0,
@@ -250,6 +260,11 @@ mod tests {
         );
         assert_eq!(m1.len(), gs.len());
         assert_eq!(m2.len(), gs.len());
+        // Every Gaussian carries the tag of the one it came from.
+        assert_eq!(tags.len(), gs.len());
+        for (g, &t) in gs.iter().zip(&tags) {
+            assert!((g.mean[0] - t as f32).abs() < 1.0, "{g:?} tagged {t}");
+        }
         // Survivors keep their moments, the new start from zero.
         assert_eq!(m1[0][0], 1.0);
         assert!(m1

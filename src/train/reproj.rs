@@ -162,7 +162,7 @@ mod tests {
                 0.5 + 0.3 * (p.x + p.y).sin(),
             ]
         };
-        let mut render = |pose: &CameraToWorld| {
+        let render = |pose: &CameraToWorld| {
             let mut img = vec![0.0f32; 3 * 48 * 32];
             for y in 0..32u32 {
                 for x in 0..48u32 {

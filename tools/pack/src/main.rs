@@ -367,7 +367,12 @@ fn main() -> anyhow::Result<()> {
     let mut submaps = Vec::new();
     let gaussians = if a.iterations > 0 {
         let f = a.train_downsample.max(1);
-        let cam = cam_full.scaled(1.0 / f as f64);
+        // Box filtering drops the last rows and columns that do not fill a block.
+        let cam = PinholeCamera {
+            width: cam_full.width / f,
+            height: cam_full.height / f,
+            ..cam_full.scaled(1.0 / f as f64)
+        };
         let frames = load_training_frames(&data, &used, &cam, f)?;
         let cfg = train::TrainConfig {
             iterations: a.iterations,

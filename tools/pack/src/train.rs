@@ -117,11 +117,21 @@ pub fn train_submaps(
         if frame_ids.is_empty() {
             continue;
         }
+        // Ownership is decided before training and inherited through densification, so that
+        // no Gaussian is lost or doubled by moving across a cut while it trains.
         let arc = gaussian_arc(&current, &tree, &s);
-        let (mut inside, mut outside) = (Vec::new(), Vec::new());
+        let (mut inside, mut owner, mut outside) = (Vec::new(), Vec::new(), Vec::new());
+        let mut margins = Vec::new();
         for (g, a) in current.iter().zip(&arc) {
-            if *a >= lo - cfg.overlap && *a < hi + cfg.overlap {
+            if *a >= lo && *a < hi {
                 inside.push(*g);
+                owner.push(1);
+            } else if *a >= lo - cfg.overlap && *a < hi + cfg.overlap {
+                inside.push(*g);
+                owner.push(0);
+                // The left margin as the previous stretch trained it, the right one for the
+                // next stretch to train: this stretch's changes to them are not kept.
+                margins.push(*g);
             } else {
                 outside.push(*g);
             }
@@ -131,29 +141,20 @@ pub fn train_submaps(
         bar.set_position(0);
         let start = std::time::Instant::now();
         let gaussians_in = inside.len();
-        let (trained, mut report) = train_one(gpu, inside, frames, &frame_ids, cam, cfg, k, bar)?;
+        let (trained, owner, mut report) =
+            train_one(gpu, inside, owner, frames, &frame_ids, cam, cfg, k, bar)?;
         report.frames = frame_ids.len();
         report.gaussians_in = gaussians_in;
-        // Keep what this stretch owns; the margins return to the rest untouched by it.
-        let arc_trained = gaussian_arc(&trained, &tree, &s);
         let owned: Vec<Gaussian> = trained
             .iter()
-            .zip(&arc_trained)
-            .filter(|(_, a)| **a >= lo && **a < hi)
-            .map(|(g, _)| *g)
-            .collect();
-        // The margins stay as they were: the left one as the previous stretch trained it, the
-        // right one for the next stretch to train.
-        let untouched_margins: Vec<Gaussian> = current
-            .iter()
-            .zip(&arc)
-            .filter(|(_, a)| (**a >= lo - cfg.overlap && **a < lo) || (**a >= hi && **a < hi + cfg.overlap))
+            .zip(&owner)
+            .filter(|(_, &o)| o == 1)
             .map(|(g, _)| *g)
             .collect();
         report.gaussians_out = owned.len();
         report.seconds = start.elapsed().as_secs_f64();
         current = outside;
-        current.extend(untouched_margins);
+        current.extend(margins);
         current.extend(owned);
         reports.push(report);
     }
@@ -171,16 +172,17 @@ struct Trainer {
 fn train_one(
     gpu: &Gpu,
     gaussians: Vec<Gaussian>,
+    mut owner: Vec<u32>,
     frames: &[TrainFrame],
     ids: &[usize],
     cam: &PinholeCamera,
     cfg: &TrainConfig,
     submap: usize,
     bar: &indicatif::ProgressBar,
-) -> anyhow::Result<(Vec<Gaussian>, SubmapReport)> {
+) -> anyhow::Result<(Vec<Gaussian>, Vec<u32>, SubmapReport)> {
     let mut report = SubmapReport::default();
     if gaussians.is_empty() || cfg.iterations == 0 {
-        return Ok((gaussians, report));
+        return Ok((gaussians, owner, report));
     }
     let capacity = ((gaussians.len() as f64 * cfg.growth) as usize).max(gaussians.len());
     let caps = SplatCapacities::single_view(capacity, cam.width, cam.height);
@@ -224,7 +226,11 @@ fn train_one(
         let mut loss = cfg.w_photo * photo.total;
         if cfg.w_reproj > 0.0 {
             // The next frame of the drive (the previous one at its end).
-            let ni = if fi + 1 < frames.len() { fi + 1 } else { fi.saturating_sub(1) };
+            let ni = if fi + 1 < frames.len() {
+                fi + 1
+            } else {
+                fi.saturating_sub(1)
+            };
             if ni != fi {
                 let nf = &frames[ni];
                 let r = reprojection_loss(
@@ -260,7 +266,7 @@ fn train_one(
         t.adam.step(&adam_cfg, t.splat.gaussian_count())?;
         lap(4, &mut report);
         if cfg.densify.densifies_at(it) {
-            let r = densify_on_gpu(&mut t, &stats, cfg, extent, capacity, &mut rng)?;
+            let r = densify_on_gpu(&mut t, &stats, &mut owner, cfg, extent, capacity, &mut rng)?;
             report.densify.cloned += r.cloned;
             report.densify.split += r.split;
             report.densify.pruned += r.pruned;
@@ -279,11 +285,17 @@ fn train_one(
             0.95 * smoothed + 0.05 * loss
         };
         bar.set_position(it as u64);
-        bar.set_message(format!("loss {smoothed:.4}, {} Gaussians", t.splat.gaussian_count()));
+        bar.set_message(format!(
+            "loss {smoothed:.4}, {} Gaussians",
+            t.splat.gaussian_count()
+        ));
     }
     report.final_loss = smoothed;
-    let out = t.splat.download_gaussians().context("reading the trained Gaussians")?;
-    Ok((out, report))
+    let out = t
+        .splat
+        .download_gaussians()
+        .context("reading the trained Gaussians")?;
+    Ok((out, owner, report))
 }
 
 fn float_image(f: &TrainFrame) -> FloatImage<'_> {
@@ -297,6 +309,7 @@ fn float_image(f: &TrainFrame) -> FloatImage<'_> {
 fn densify_on_gpu(
     t: &mut Trainer,
     stats: &DensifyStats,
+    owner: &mut Vec<u32>,
     cfg: &TrainConfig,
     extent: f32,
     capacity: usize,
@@ -308,7 +321,16 @@ fn densify_on_gpu(
     let mut s = stats.clone();
     s.grad_sum.truncate(n as usize);
     s.seen.truncate(n as usize);
-    let r = densify(&mut g, &mut [&mut m1, &mut m2], &s, &cfg.densify, extent, capacity, rng);
+    let r = densify(
+        &mut g,
+        &mut [&mut m1, &mut m2],
+        owner,
+        &s,
+        &cfg.densify,
+        extent,
+        capacity,
+        rng,
+    );
     t.splat.upload_gaussians(&g)?;
     t.adam.upload_moments([&m1, &m2])?;
     Ok(r)

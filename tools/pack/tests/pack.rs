@@ -43,7 +43,7 @@ fn pack_writes_a_map_that_opens_and_reports_held_out_quality() {
         String::from_utf8_lossy(&run.stderr)
     );
     assert!(
-        text.contains("5 training iterations")
+        text.contains("5 iterations each")
             && text.contains("PSNR median")
             && text.contains("iterations/s"),
         "{text}"
@@ -56,6 +56,56 @@ fn pack_writes_a_map_that_opens_and_reports_held_out_quality() {
         set.manifest.gaussians
     );
     assert_eq!(set.manifest.source.frames, "0-39");
+}
+
+fn gaussians_packed(name: &str, extra: &[&str]) -> (u64, String) {
+    let out = std::env::temp_dir().join(format!("gsreloc-pack-{name}-{}", std::process::id()));
+    let run = Command::new(env!("CARGO_BIN_EXE_gsreloc-pack"))
+        .arg("--dataset")
+        .arg(dataset())
+        .arg("--out")
+        .arg(&out)
+        .args(["--voxel", "0.15", "--train-downsample", "4"])
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let set = gsreloc::map::TileSet::open(&out).unwrap();
+    let _ = std::fs::remove_dir_all(&out);
+    (
+        set.manifest.gaussians,
+        String::from_utf8_lossy(&run.stdout).into_owned(),
+    )
+}
+
+#[test]
+fn submaps_partition_the_gaussians_without_loss_or_duplicates() {
+    // Without densification, training on submaps changes no count: every Gaussian is owned
+    // by exactly one stretch, and the margins return untouched.
+    let (untrained, _) = gaussians_packed("untrained", &["--iterations", "0"]);
+    let (trained, text) = gaussians_packed(
+        "submaps",
+        &[
+            "--iterations",
+            "2",
+            "--submap-length",
+            "12",
+            "--overlap",
+            "4",
+            "--densify-from",
+            "1000",
+        ],
+    );
+    let submaps = text
+        .lines()
+        .filter(|l| l.trim_start().starts_with("submap "))
+        .count();
+    assert!(submaps >= 2, "{text}");
+    assert_eq!(trained, untrained, "{text}");
 }
 
 #[test]
