@@ -37,6 +37,7 @@ fn source() -> Source {
         dataset: "synthetic".into(),
         sequence: "synth_town_0000_sync".into(),
         frames: "0-349".into(),
+        camera: None,
     }
 }
 

@@ -55,6 +55,12 @@ fn map_info(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
         "source:             {} {} frames {}",
         m.source.dataset, m.source.sequence, m.source.frames
     );
+    if let Some(c) = &m.source.camera {
+        println!(
+            "camera:             {}x{}, fx {:.2} fy {:.2} cx {:.2} cy {:.2}",
+            c.width, c.height, c.fx, c.fy, c.cx, c.cy
+        );
+    }
     Ok(())
 }
 

@@ -44,6 +44,19 @@ impl RgbImage {
             .map(|p| (0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32) / 255.0)
             .collect()
     }
+
+    /// The same luma as 8-bit (the input of the OpenCV features).
+    pub fn to_gray(&self) -> GrayImage {
+        GrayImage {
+            width: self.width,
+            height: self.height,
+            data: self
+                .to_gray_f32()
+                .iter()
+                .map(|v| (v * 255.0 + 0.5).clamp(0.0, 255.0) as u8)
+                .collect(),
+        }
+    }
 }
 
 impl GrayImage {

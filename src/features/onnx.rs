@@ -146,4 +146,26 @@ impl OnnxModel {
         }
         Ok(shapes)
     }
+
+    /// Runs a model with one f32 input; every output as (name, shape, values).
+    #[allow(clippy::type_complexity)]
+    pub fn run_f32(
+        &mut self,
+        input: Vec<f32>,
+        shape: &[usize],
+    ) -> Result<Vec<(String, Vec<i64>, Vec<f32>)>, OnnxError> {
+        let name = self.path.display().to_string();
+        let run_err = |e: ort::Error| OnnxError::Run {
+            path: name.clone(),
+            message: e.to_string(),
+        };
+        let tensor = ort::value::Tensor::from_array((shape.to_vec(), input)).map_err(run_err)?;
+        let outputs = self.session.run(ort::inputs![tensor]).map_err(run_err)?;
+        let mut out = Vec::new();
+        for (n, value) in outputs.iter() {
+            let (s, data) = value.try_extract_tensor::<f32>().map_err(run_err)?;
+            out.push((n.to_string(), s.iter().copied().collect(), data.to_vec()));
+        }
+        Ok(out)
+    }
 }

@@ -87,6 +87,46 @@ pub struct Source {
     pub dataset: String,
     pub sequence: String,
     pub frames: String,
+    /// The camera of the drive (query images must match it).
+    #[serde(default)]
+    pub camera: Option<MapCamera>,
+}
+
+/// Pinhole intrinsics as the manifest stores them.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MapCamera {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl From<&crate::geom::PinholeCamera> for MapCamera {
+    fn from(c: &crate::geom::PinholeCamera) -> Self {
+        MapCamera {
+            fx: c.fx,
+            fy: c.fy,
+            cx: c.cx,
+            cy: c.cy,
+            width: c.width,
+            height: c.height,
+        }
+    }
+}
+
+impl From<MapCamera> for crate::geom::PinholeCamera {
+    fn from(c: MapCamera) -> Self {
+        crate::geom::PinholeCamera {
+            fx: c.fx,
+            fy: c.fy,
+            cx: c.cx,
+            cy: c.cy,
+            width: c.width,
+            height: c.height,
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -106,6 +106,11 @@ struct Args {
     /// Reset opacities every n iterations (0: never).
     #[arg(long, default_value_t = 3000)]
     opacity_reset_every: u32,
+    /// Learning rate of the Gaussian means at the first iteration, metres per step (it decays
+    /// to 1/100 by the last): LiDAR places the points to centimetres, so they should not
+    /// wander far.
+    #[arg(long, default_value_t = 1.6e-4 * 20.0)]
+    lr_mean: f32,
     /// Densification may grow a submap's Gaussians to this many times their number.
     #[arg(long, default_value_t = 1.5)]
     growth: f64,
@@ -302,6 +307,7 @@ fn main() -> anyhow::Result<()> {
                 dataset: a.dataset.display().to_string(),
                 sequence: "rgbd".into(),
                 frames,
+                camera: None,
             },
         )
     } else {
@@ -331,6 +337,7 @@ fn main() -> anyhow::Result<()> {
                 dataset: a.dataset.display().to_string(),
                 sequence: seq,
                 frames,
+                camera: None,
             },
         )
     };
@@ -362,6 +369,10 @@ fn main() -> anyhow::Result<()> {
         Data::Kitti(d) => d.camera(),
         Data::Rgbd(d) => d.camera,
     };
+    let source = Source {
+        camera: Some((&cam_full).into()),
+        ..source
+    };
     let gpu = Gpu::new(&GpuConfig::default())?;
     let t_train_start = Instant::now();
     let mut submaps = Vec::new();
@@ -387,7 +398,10 @@ fn main() -> anyhow::Result<()> {
                 reset_every: a.opacity_reset_every,
                 ..DensifyConfig::default()
             },
-            adam: AdamConfig::default(),
+            adam: AdamConfig {
+                lr_mean: a.lr_mean,
+                ..AdamConfig::default()
+            },
             mean_lr_final: 0.01,
             submap_length: a.submap_length,
             overlap: a.overlap,

@@ -1,0 +1,10 @@
+// Mirrors `MatchParams` in src/features/matching.rs, field for field (#[repr(C)], 16 bytes).
+struct MatchParams {
+    uint count_a;  // rows of A (one invocation each)
+    uint count_b;  // rows of B
+    uint dim;      // floats per descriptor row, a multiple of 4
+    uint pad0;
+};
+
+// Rows of B one invocation scores (mirrors CHUNK_ROWS in matching.rs).
+#define MATCH_CHUNK_ROWS 256u

@@ -1,0 +1,43 @@
+//! Submap selection: the voxels within a radius of a position, nearest first, filled into a
+//! fixed capacity of Gaussians (the GPU submap). What does not fit is the farthest and is
+//! counted, never silently lost.
+
+use super::tileset::{TileSet, TileSetError};
+use crate::splat::Gaussian;
+
+#[derive(Debug, Clone, Default)]
+pub struct Submap {
+    pub gaussians: Vec<Gaussian>,
+    /// Voxels taken whole.
+    pub voxels: usize,
+    /// Voxels within the radius left out for want of capacity (the farthest).
+    pub voxels_left_out: usize,
+    /// Distance of the farthest voxel taken, metres.
+    pub reach: f64,
+}
+
+/// The Gaussians of the voxels within `radius` of `(x, y)`, nearest voxel first, up to
+/// `capacity`; a voxel is taken whole or not at all.
+pub fn select(
+    set: &TileSet,
+    x: f64,
+    y: f64,
+    radius: f64,
+    capacity: usize,
+) -> Result<Submap, TileSetError> {
+    let mut out = Submap::default();
+    let mut full = false;
+    for (index, distance) in set.within(x, y, radius) {
+        let count = set.voxels()[index].count as usize;
+        full |= out.gaussians.len() + count > capacity;
+        if full {
+            out.voxels_left_out += 1;
+            continue;
+        }
+        let g = set.gaussians_of(index)?;
+        out.gaussians.extend_from_slice(g);
+        out.voxels += 1;
+        out.reach = distance;
+    }
+    Ok(out)
+}
