@@ -24,6 +24,8 @@ enum Command {
     /// Small end-to-end demonstrations of the kernels on real images.
     #[command(subcommand)]
     Demo(cmd::demo::DemoCommand),
+    /// The camera pose of one image in a map, from a coarse prior.
+    Localize(cmd::localize::LocalizeArgs),
     /// Benchmarks: GPU kernels against their CPU reference, measured in one run.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
@@ -43,6 +45,7 @@ fn main() -> std::process::ExitCode {
         Command::Render(args) => cmd::render::run(&args),
         Command::Demo(c) => cmd::demo::run(&c),
         Command::Bench(c) => cmd::bench::run(&c),
+        Command::Localize(args) => cmd::localize::run(&args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

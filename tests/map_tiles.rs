@@ -38,6 +38,7 @@ fn source() -> Source {
         sequence: "synth_town_0000_sync".into(),
         frames: "0-349".into(),
         camera: None,
+        background: None,
     }
 }
 

@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod demo;
 pub mod info;
+pub mod localize;
 pub mod render;
 
 use gsreloc::gpu::{Arena, ArenaCapacities, Gpu, GpuConfig};

@@ -90,6 +90,10 @@ pub struct Source {
     /// The camera of the drive (query images must match it).
     #[serde(default)]
     pub camera: Option<MapCamera>,
+    /// The colour behind every Gaussian: the mean sky of the drive (renders are composited
+    /// on it so that they compare with real images, sky included).
+    #[serde(default)]
+    pub background: Option<[f32; 3]>,
 }
 
 /// Pinhole intrinsics as the manifest stores them.

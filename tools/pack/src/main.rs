@@ -197,6 +197,30 @@ enum Data {
     Rgbd(RgbdDataset),
 }
 
+/// The mean colour of the sky pixels of every 10th frame (None without semantics): the
+/// background the map's renders are composited on.
+fn sky_colour(data: &Data, frames: &[u32]) -> anyhow::Result<Option<[f32; 3]>> {
+    let Data::Kitti(d) = data else {
+        return Ok(None);
+    };
+    let (mut sum, mut n) = ([0f64; 3], 0u64);
+    for &f in frames.iter().step_by(10) {
+        let Some(sem) = d.load_semantic(f)? else {
+            continue;
+        };
+        let img = d.load_image(f)?;
+        for (k, &l) in sem.data.iter().enumerate() {
+            if l == labels::SKY {
+                for (c, s) in sum.iter_mut().enumerate() {
+                    *s += img.data[3 * k + c] as f64 / 255.0;
+                }
+                n += 1;
+            }
+        }
+    }
+    Ok((n > 0).then(|| sum.map(|s| (s / n as f64) as f32)))
+}
+
 /// The training frames at 1/`f` size, in drive order, with their static-pixel masks.
 fn load_training_frames(
     data: &Data,
@@ -308,6 +332,7 @@ fn main() -> anyhow::Result<()> {
                 sequence: "rgbd".into(),
                 frames,
                 camera: None,
+                background: None,
             },
         )
     } else {
@@ -338,6 +363,7 @@ fn main() -> anyhow::Result<()> {
                 sequence: seq,
                 frames,
                 camera: None,
+                background: None,
             },
         )
     };
@@ -371,6 +397,7 @@ fn main() -> anyhow::Result<()> {
     };
     let source = Source {
         camera: Some((&cam_full).into()),
+        background: sky_colour(&data, &used)?,
         ..source
     };
     let gpu = Gpu::new(&GpuConfig::default())?;

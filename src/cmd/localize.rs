@@ -1,0 +1,173 @@
+//! `gsreloc localize`: one image and a coarse prior in, the pose and a JSON report out.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+/// Search and refinement settings shared by `localize` and `eval single`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct RelocArgs {
+    /// Features: sift, orb or xfeat.
+    #[arg(long, default_value = "xfeat")]
+    pub features: String,
+    /// The XFeat backbone (ONNX).
+    #[arg(long, default_value = "../shared/models/xfeat_backbone.onnx")]
+    pub model: PathBuf,
+    #[arg(long, default_value_t = 1024)]
+    pub max_keypoints: usize,
+    /// Search range around the prior in x and y, metres.
+    #[arg(long, default_value_t = 15.0)]
+    pub range: f64,
+    #[arg(long, default_value_t = 2.0)]
+    pub step_xy: f64,
+    #[arg(long, default_value_t = 10.0)]
+    pub step_yaw: f64,
+    /// Coarse grid first, then the fine grid around its best.
+    #[arg(long)]
+    pub coarse_to_fine: bool,
+    /// NCC renders at 1/n size.
+    #[arg(long, default_value_t = 8)]
+    pub search_downsample: u32,
+    /// Refinement renders at 1/n size.
+    #[arg(long, default_value_t = 2)]
+    pub refine_downsample: u32,
+    /// Submap radius, metres.
+    #[arg(long, default_value_t = 150.0)]
+    pub radius: f64,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct LocalizeArgs {
+    #[arg(long)]
+    pub map: PathBuf,
+    #[arg(long)]
+    pub image: PathBuf,
+    /// x,y,yaw (metres, metres, degrees) and optionally z; without z the camera is put
+    /// `--camera-height` above the lowest map points near (x, y).
+    #[arg(long)]
+    pub prior: String,
+    #[arg(long, default_value_t = 1.55)]
+    pub camera_height: f64,
+    #[command(flatten)]
+    pub reloc: RelocArgs,
+}
+
+#[cfg(not(feature = "opencv"))]
+pub fn run(_: &LocalizeArgs) -> anyhow::Result<()> {
+    anyhow::bail!("localize uses OpenCV (PnP): build with the `opencv` feature")
+}
+
+#[cfg(feature = "opencv")]
+pub use imp::*;
+
+#[cfg(feature = "opencv")]
+mod imp {
+    use super::*;
+    use gsreloc::data::image::read_rgb;
+    use gsreloc::features::{extractor, FeatureKind};
+    use gsreloc::geom::kitti360::level_camera;
+    use gsreloc::geom::PinholeCamera;
+    use gsreloc::loc::relocalize::{RelocConfig, Relocalizer, SearchConfig};
+    use gsreloc::map::TileSet;
+    use nalgebra::Vector3;
+
+    pub fn config(a: &RelocArgs) -> RelocConfig {
+        RelocConfig {
+            search: SearchConfig {
+                range_xy: a.range,
+                step_xy: a.step_xy,
+                step_yaw_deg: a.step_yaw,
+                coarse_to_fine: a.coarse_to_fine,
+                downsample: a.search_downsample.max(1),
+                seed: a.seed,
+                ..SearchConfig::default()
+            },
+            submap_radius: a.radius,
+            refine_downsample: a.refine_downsample.max(1),
+            ..RelocConfig::default()
+        }
+    }
+
+    /// The map's camera, and the relocalizer for it.
+    pub fn relocalizer(
+        gpu: &gsreloc::gpu::Gpu,
+        set: &TileSet,
+        a: &RelocArgs,
+    ) -> anyhow::Result<(PinholeCamera, Relocalizer)> {
+        let cam: PinholeCamera = set
+            .manifest
+            .source
+            .camera
+            .with_context(|| {
+                format!(
+                    "{}: the map records no camera (rebake it with this gsreloc-pack)",
+                    set.dir.display()
+                )
+            })?
+            .into();
+        let kind: FeatureKind = a.features.parse()?;
+        let f = extractor(kind, a.max_keypoints, Some(&a.model))?;
+        let mut cfg = config(a);
+        cfg.background = set.manifest.source.background.unwrap_or([0.0; 3]);
+        cfg.max_gaussians = (set.manifest.gaussians as usize).clamp(1, cfg.max_gaussians);
+        Ok((cam, Relocalizer::new(gpu, cam, cfg, f)?))
+    }
+
+    fn parse_prior(s: &str) -> anyhow::Result<(f64, f64, f64, Option<f64>)> {
+        let v: Vec<f64> = s
+            .split(',')
+            .map(|x| x.trim().parse::<f64>())
+            .collect::<Result<_, _>>()
+            .with_context(|| format!("--prior {s:?}: expected x,y,yaw[,z] as numbers"))?;
+        match v.as_slice() {
+            [x, y, yaw] => Ok((*x, *y, yaw.to_radians(), None)),
+            [x, y, yaw, z] => Ok((*x, *y, yaw.to_radians(), Some(*z))),
+            _ => anyhow::bail!("--prior {s:?}: expected 3 or 4 numbers, got {}", v.len()),
+        }
+    }
+
+    /// The height of the lowest map points within 5 m of (x, y) (the road), plus `above`.
+    fn camera_z(set: &TileSet, x: f64, y: f64, above: f64) -> anyhow::Result<f64> {
+        let mut z: Vec<f32> = Vec::new();
+        for (i, _) in set.within(x, y, 5.0) {
+            z.extend(set.gaussians_of(i)?.iter().map(|g| g.mean[2]));
+        }
+        anyhow::ensure!(
+            !z.is_empty(),
+            "the prior ({x:.1}, {y:.1}) lies outside every tile of {}",
+            set.dir.display()
+        );
+        z.sort_by(f32::total_cmp);
+        Ok(z[z.len() / 20] as f64 + above)
+    }
+
+    pub fn run(a: &LocalizeArgs) -> anyhow::Result<()> {
+        let set = TileSet::open(&a.map)?;
+        let (x, y, yaw, z) = parse_prior(&a.prior)?;
+        let z = match z {
+            Some(z) => z,
+            None => camera_z(&set, x, y, a.camera_height)?,
+        };
+        let (gpu, _arena) = crate::cmd::open_gpu_with(gsreloc::gpu::ArenaCapacities {
+            device_local: 1 << 20,
+            host_visible: 1 << 20,
+        })?;
+        let (cam, mut reloc) = relocalizer(&gpu, &set, &a.reloc)?;
+        let image = read_rgb(&a.image, Some((cam.width, cam.height)))?;
+        let prior = level_camera(Vector3::new(x, y, z), yaw);
+        let report = reloc.localize(&set, &image, &prior)?;
+        println!(
+            "{}: {:?} x {:.3} y {:.3} yaw {:.2} deg",
+            a.image.display(),
+            report.status,
+            report.x,
+            report.y,
+            report.yaw_deg
+        );
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        crate::cmd::save_pipeline_cache(&gpu);
+        Ok(())
+    }
+}

@@ -1,0 +1,316 @@
+//! Refinement: features on the query and on the render at the current estimate, matched;
+//! the render's keypoints lifted to 3D with the rendered depth (low alpha and depth edges
+//! rejected); PnP with RANSAC, then Levenberg-Marquardt on the inliers (OpenCV); render at
+//! the new pose and repeat until the update is below the stopping thresholds.
+//!
+//! The 3D points are expressed in the frame of the current render's camera, so PnP solves
+//! for the small motion from the render to the query and world coordinates of hundreds of
+//! metres never enter the solver.
+
+use nalgebra::{Matrix3, Vector3};
+use opencv::calib3d;
+use opencv::core::{Mat, Point2d, Point3d, TermCriteria, TermCriteria_Type, Vector};
+use opencv::prelude::*;
+
+use crate::data::image::GrayImage;
+use crate::features::matching::Match;
+use crate::features::Features;
+use crate::geom::{CameraToWorld, PinholeCamera, Se3, WorldToCamera};
+
+#[derive(Debug, Clone)]
+pub struct RefineConfig {
+    pub max_iterations: u32,
+    /// Stop when an update moves the camera less than this (metres, degrees).
+    pub stop_translation: f64,
+    pub stop_rotation_deg: f64,
+    /// Rendered pixels with less alpha than this carry no reliable depth.
+    pub min_alpha: f32,
+    /// A pixel whose 3x3 neighbourhood spans more than this relative depth sits on an edge.
+    pub max_depth_jump: f32,
+    /// RANSAC inlier threshold in pixels of the render.
+    pub ransac_px: f32,
+    pub ransac_iterations: i32,
+    /// Fewer inliers than this is a failure.
+    pub min_inliers: usize,
+}
+
+impl Default for RefineConfig {
+    fn default() -> Self {
+        RefineConfig {
+            max_iterations: 6,
+            stop_translation: 0.01,
+            stop_rotation_deg: 0.05,
+            min_alpha: 0.6,
+            max_depth_jump: 0.15,
+            ransac_px: 3.0,
+            ransac_iterations: 500,
+            min_inliers: 30,
+        }
+    }
+}
+
+/// What one PnP step found.
+#[derive(Debug, Clone, Copy)]
+pub struct PnpStep {
+    pub pose: CameraToWorld,
+    pub matches: usize,
+    /// Matches with a usable rendered depth.
+    pub lifted: usize,
+    pub inliers: usize,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RefineError {
+    #[error("too few correspondences: {lifted} of {matches} matches have a rendered depth (PnP needs {needed})")]
+    TooFew {
+        matches: usize,
+        lifted: usize,
+        needed: usize,
+    },
+    #[error("PnP found {inliers} inliers, fewer than the {needed} required")]
+    TooFewInliers { inliers: usize, needed: usize },
+    #[error("OpenCV: {0}")]
+    OpenCv(String),
+}
+
+fn cv(e: opencv::Error) -> RefineError {
+    RefineError::OpenCv(e.to_string())
+}
+
+/// The rendered depth at a pixel, or `None` where alpha is low or the depth jumps.
+pub fn depth_at(
+    depth: &[f32],
+    alpha: &[f32],
+    width: u32,
+    height: u32,
+    x: f32,
+    y: f32,
+    cfg: &RefineConfig,
+) -> Option<f32> {
+    let (u, v) = (x.floor() as i64, y.floor() as i64);
+    if u < 1 || v < 1 || u >= width as i64 - 1 || v >= height as i64 - 1 {
+        return None;
+    }
+    let at = |uu: i64, vv: i64| {
+        let k = (vv * width as i64 + uu) as usize;
+        (alpha[k], depth[k] / alpha[k].max(1e-6))
+    };
+    let (a, z) = at(u, v);
+    if a < cfg.min_alpha || z <= 0.0 {
+        return None;
+    }
+    let (mut lo, mut hi) = (z, z);
+    for dv in -1..=1 {
+        for du in -1..=1 {
+            let (an, zn) = at(u + du, v + dv);
+            if an < cfg.min_alpha {
+                return None;
+            }
+            lo = lo.min(zn);
+            hi = hi.max(zn);
+        }
+    }
+    ((hi - lo) <= cfg.max_depth_jump * z).then_some(z)
+}
+
+/// One PnP step: `matches` pair query keypoints (`a`) with render keypoints (`b`); the render
+/// is of `render_pose` through `cam` with its depth and alpha.
+#[allow(clippy::too_many_arguments)]
+pub fn pnp_step(
+    cam: &PinholeCamera,
+    render_pose: &CameraToWorld,
+    depth: &[f32],
+    alpha: &[f32],
+    query: &Features,
+    render: &Features,
+    matches: &[Match],
+    cfg: &RefineConfig,
+) -> Result<PnpStep, RefineError> {
+    let mut object = Vector::<Point3d>::new();
+    let mut image = Vector::<Point2d>::new();
+    for m in matches {
+        let r = render.keypoints[m.b as usize];
+        let Some(z) = depth_at(depth, alpha, cam.width, cam.height, r.x, r.y, cfg) else {
+            continue;
+        };
+        let p = cam.unproject(&nalgebra::Vector2::new(r.x as f64, r.y as f64), z as f64);
+        object.push(Point3d::new(p.x, p.y, p.z));
+        let q = query.keypoints[m.a as usize];
+        // OpenCV's pixel centres are at integers.
+        image.push(Point2d::new(q.x as f64 - 0.5, q.y as f64 - 0.5));
+    }
+    let needed = cfg.min_inliers.max(6);
+    if object.len() < needed {
+        return Err(RefineError::TooFew {
+            matches: matches.len(),
+            lifted: object.len(),
+            needed,
+        });
+    }
+    let k = cam.to_opencv_k();
+    let kmat = Mat::from_slice_2d(&[
+        [k[(0, 0)], k[(0, 1)], k[(0, 2)]],
+        [k[(1, 0)], k[(1, 1)], k[(1, 2)]],
+        [k[(2, 0)], k[(2, 1)], k[(2, 2)]],
+    ])
+    .map_err(cv)?;
+    let dist = Mat::default();
+    // The render's camera is the starting guess: the motion to the query is small.
+    let mut rvec = Mat::from_slice_2d(&[[0.0f64], [0.0], [0.0]]).map_err(cv)?;
+    let mut tvec = Mat::from_slice_2d(&[[0.0f64], [0.0], [0.0]]).map_err(cv)?;
+    let mut inliers = Vector::<i32>::new();
+    let found = calib3d::solve_pnp_ransac(
+        &object,
+        &image,
+        &kmat,
+        &dist,
+        &mut rvec,
+        &mut tvec,
+        true,
+        cfg.ransac_iterations,
+        cfg.ransac_px,
+        0.999,
+        &mut inliers,
+        calib3d::SOLVEPNP_ITERATIVE,
+    )
+    .map_err(cv)?;
+    if !found || inliers.len() < needed {
+        return Err(RefineError::TooFewInliers {
+            inliers: inliers.len(),
+            needed,
+        });
+    }
+    let (mut obj_in, mut img_in) = (Vector::<Point3d>::new(), Vector::<Point2d>::new());
+    for i in inliers.iter() {
+        obj_in.push(object.get(i as usize).map_err(cv)?);
+        img_in.push(image.get(i as usize).map_err(cv)?);
+    }
+    let criteria = TermCriteria::new(
+        TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32,
+        20,
+        1e-10,
+    )
+    .map_err(cv)?;
+    calib3d::solve_pnp_refine_lm(
+        &obj_in, &img_in, &kmat, &dist, &mut rvec, &mut tvec, criteria,
+    )
+    .map_err(cv)?;
+    let mut rmat = Mat::default();
+    calib3d::rodrigues_def(&rvec, &mut rmat).map_err(cv)?;
+    let mut r = Matrix3::zeros();
+    for i in 0..3 {
+        for j in 0..3 {
+            r[(i, j)] = *rmat.at_2d::<f64>(i as i32, j as i32).map_err(cv)?;
+        }
+    }
+    let t = Vector3::new(
+        *tvec.at::<f64>(0).map_err(cv)?,
+        *tvec.at::<f64>(1).map_err(cv)?,
+        *tvec.at::<f64>(2).map_err(cv)?,
+    );
+    // query <- render camera, then render camera <- world.
+    let query_from_render = Se3::from_rt(r, t);
+    let w2c = WorldToCamera(query_from_render.compose(&render_pose.inverse().0));
+    Ok(PnpStep {
+        pose: w2c.inverse(),
+        matches: matches.len(),
+        lifted: object.len(),
+        inliers: inliers.len(),
+    })
+}
+
+/// Translation (metres) and rotation (degrees) between two poses.
+pub fn pose_delta(a: &CameraToWorld, b: &CameraToWorld) -> (f64, f64) {
+    let d = a.0.inverse().compose(&b.0);
+    (d.translation().norm(), d.angle().to_degrees())
+}
+
+/// A grayscale u8 image from rendered colour (clamped).
+pub fn rendered_gray(colour: &[[f32; 3]], width: u32, height: u32) -> GrayImage {
+    GrayImage {
+        width,
+        height,
+        data: colour
+            .iter()
+            .map(|c| {
+                let l = 0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2];
+                (l.clamp(0.0, 1.0) * 255.0 + 0.5) as u8
+            })
+            .collect(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::features::Keypoint;
+    use nalgebra::{Vector2, Vector6};
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn pnp_recovers_a_known_motion_from_exact_correspondences() {
+        let cam = PinholeCamera {
+            fx: 500.0,
+            fy: 500.0,
+            cx: 320.0,
+            cy: 240.0,
+            width: 640,
+            height: 480,
+        };
+        let render_pose = CameraToWorld(Se3::exp(&Vector6::new(120.0, -40.0, 1.6, 0.3, -1.2, 0.4)));
+        let motion = Se3::exp(&Vector6::new(0.12, -0.05, 0.2, 0.01, -0.03, 0.02));
+        // The query camera: moved by `motion` in the render camera's frame.
+        let query_pose = CameraToWorld(render_pose.0.compose(&motion));
+        let n = 640 * 480;
+        // A scene of two depths: left half at 4 m, right half at 9 m.
+        let depth: Vec<f32> = (0..n)
+            .map(|k| if k % 640 < 320 { 4.0 } else { 9.0 })
+            .collect();
+        let alpha = vec![1.0f32; n];
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(2);
+        let (mut render, mut query, mut matches) =
+            (Features::default(), Features::default(), Vec::new());
+        for i in 0..200u32 {
+            let (x, y) = (
+                rng.random_range(10.0..630.0f32),
+                rng.random_range(10.0..470.0f32),
+            );
+            let z = if x < 320.0 { 4.0 } else { 9.0 };
+            let p_render = cam.unproject(&Vector2::new(x as f64, y as f64), z);
+            let p_world = render_pose.camera_to_world_point(&p_render);
+            let Some(uv) = cam.project(&query_pose.inverse().world_to_camera_point(&p_world))
+            else {
+                continue;
+            };
+            render.keypoints.push(Keypoint { x, y, score: 1.0 });
+            query.keypoints.push(Keypoint {
+                x: uv.x as f32,
+                y: uv.y as f32,
+                score: 1.0,
+            });
+            matches.push(Match {
+                a: i,
+                b: i,
+                similarity: 1.0,
+            });
+            if matches.len() as u32 != i + 1 {
+                break;
+            }
+        }
+        let cfg = RefineConfig::default();
+        let step = pnp_step(
+            &cam,
+            &render_pose,
+            &depth,
+            &alpha,
+            &query,
+            &render,
+            &matches,
+            &cfg,
+        )
+        .unwrap();
+        let (dt, dr) = pose_delta(&step.pose, &query_pose);
+        assert!(step.inliers > 150, "{step:?}");
+        assert!(dt < 2e-3 && dr < 0.02, "off by {dt} m, {dr} deg");
+    }
+}

@@ -1,0 +1,514 @@
+//! The relocalizer: from one image and a coarse prior (metres and tens of degrees off) to a
+//! pose, as the paper does it. The submap around the prior is loaded into the GPU renderer;
+//! candidate poses on a grid around the prior are rendered in batches at reduced size and
+//! scored by NCC on the GPU; the best candidates are refined by features and PnP against the
+//! render. Every outcome is a report: a failure says why and never carries a success status.
+
+use std::time::Instant;
+
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use serde::Serialize;
+
+use super::ncc::GpuNcc;
+use super::refine::{pnp_step, pose_delta, rendered_gray, RefineConfig};
+use crate::data::image::{GrayImage, RgbImage};
+use crate::features::matching::GpuMatcher;
+use crate::features::{FeatureExtractor, Features};
+use crate::geom::kitti360::{perturb, yaw};
+use crate::geom::{CameraToWorld, PinholeCamera};
+use crate::gpu::{Arena, ArenaCapacities, Gpu};
+use crate::map::submap;
+use crate::map::TileSet;
+use crate::splat::gpu::{GpuSplatter, SplatCapacities};
+
+#[derive(Debug, Clone)]
+pub struct SearchConfig {
+    /// Grid around the prior: ±`range_xy` metres in steps of `step_xy`, the full turn in
+    /// steps of `step_yaw_deg` (the paper: 2 m, 10 degrees, ±15 m).
+    pub range_xy: f64,
+    pub step_xy: f64,
+    pub step_yaw_deg: f64,
+    /// Renders for NCC at 1/`downsample` of the image size.
+    pub downsample: u32,
+    /// Candidates rendered per batch.
+    pub batch: u32,
+    /// The paper's early stop: the first `early_fraction` of the candidates are visited in a
+    /// random order; if the best of them scores at least `early_ncc` and its refinement
+    /// succeeds, the search ends there.
+    pub early_fraction: f64,
+    pub early_ncc: f32,
+    /// Coarse-to-fine: the grid at `coarse_factor` times the steps, then the fine grid only
+    /// within one coarse step of the `coarse_keep` best.
+    pub coarse_to_fine: bool,
+    pub coarse_factor: f64,
+    pub coarse_keep: usize,
+    /// Refine the best this many candidates in turn until one succeeds.
+    pub refine_tries: usize,
+    pub seed: u64,
+}
+
+impl Default for SearchConfig {
+    fn default() -> Self {
+        SearchConfig {
+            range_xy: 15.0,
+            step_xy: 2.0,
+            step_yaw_deg: 10.0,
+            downsample: 8,
+            batch: 4,
+            early_fraction: 0.2,
+            early_ncc: 0.5,
+            coarse_to_fine: false,
+            coarse_factor: 2.5,
+            coarse_keep: 3,
+            refine_tries: 3,
+            seed: 1,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct RelocConfig {
+    pub search: SearchConfig,
+    pub refine: RefineConfig,
+    /// Submap radius around the prior, metres.
+    pub submap_radius: f64,
+    pub max_gaussians: usize,
+    /// Refinement renders at 1/`refine_downsample` of the image size.
+    pub refine_downsample: u32,
+    /// The map's background (its sky): renders are composited on it.
+    pub background: [f32; 3],
+}
+
+impl Default for RelocConfig {
+    fn default() -> Self {
+        RelocConfig {
+            search: SearchConfig::default(),
+            refine: RefineConfig::default(),
+            submap_radius: 150.0,
+            max_gaussians: 1_500_000,
+            refine_downsample: 2,
+            background: [0.0; 3],
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Status {
+    Success,
+    Failed,
+}
+
+/// The JSON report of one localization.
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub status: Status,
+    /// Why it failed (empty on success).
+    pub reason: String,
+    /// Camera-to-world as a row-major 4x4, when a pose was found.
+    pub pose: Option<[[f64; 4]; 4]>,
+    pub x: f64,
+    pub y: f64,
+    pub yaw_deg: f64,
+    pub candidates_scored: usize,
+    pub best_ncc: f32,
+    pub matches: usize,
+    pub inliers: usize,
+    pub iterations: u32,
+    pub gaussians: usize,
+    /// Seconds per stage: submap, search, refine, total.
+    pub seconds: StageTimes,
+}
+
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct StageTimes {
+    pub submap: f64,
+    pub search: f64,
+    pub refine: f64,
+    pub total: f64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RelocError {
+    #[error("the query image is {got_w}x{got_h}; the map's camera expects {want_w}x{want_h}")]
+    WrongSize {
+        got_w: u32,
+        got_h: u32,
+        want_w: u32,
+        want_h: u32,
+    },
+    #[error("the prior ({x:.1}, {y:.1}) lies outside every tile of the map (no voxel within {radius} m)")]
+    OutsideMap { x: f64, y: f64, radius: f64 },
+    #[error(transparent)]
+    Gpu(#[from] crate::gpu::GpuError),
+    #[error(transparent)]
+    Map(#[from] crate::map::TileSetError),
+    #[error(transparent)]
+    Features(#[from] crate::features::FeatureError),
+}
+
+/// An image at 1/`f` size by box filtering, and the camera that sees it.
+fn reduce(cam: &PinholeCamera, f: u32) -> PinholeCamera {
+    PinholeCamera {
+        width: cam.width / f,
+        height: cam.height / f,
+        ..cam.scaled(1.0 / f as f64)
+    }
+}
+
+fn box_gray(img: &RgbImage, f: u32) -> GrayImage {
+    let (w, h) = (img.width / f, img.height / f);
+    let full = img.to_gray_f32();
+    let mut out = GrayImage::new(w, h);
+    for y in 0..h {
+        for x in 0..w {
+            let mut s = 0.0;
+            for dy in 0..f {
+                for dx in 0..f {
+                    s += full[((y * f + dy) * img.width + x * f + dx) as usize];
+                }
+            }
+            out.data[(y * w + x) as usize] = (s / (f * f) as f32 * 255.0 + 0.5) as u8;
+        }
+    }
+    out
+}
+
+/// With `GSRELOC_DEBUG_DIR` set, the images the relocalizer compares are written there.
+fn debug_dump(name: &str, img: &GrayImage) {
+    if let Some(dir) = std::env::var_os("GSRELOC_DEBUG_DIR") {
+        let path = std::path::Path::new(&dir).join(name);
+        if let Err(e) = crate::data::image::write_gray_png(&path, img) {
+            tracing::warn!("debug image not written: {e}");
+        }
+    }
+}
+
+fn to_f32(g: &GrayImage) -> Vec<f32> {
+    g.data.iter().map(|&v| v as f32 / 255.0).collect()
+}
+
+/// Candidate poses on the grid around `prior`: offsets in x, y and yaw.
+pub fn grid(
+    prior: &CameraToWorld,
+    range: f64,
+    step_xy: f64,
+    step_yaw_deg: f64,
+) -> Vec<CameraToWorld> {
+    let n = (range / step_xy).floor() as i64;
+    let turns = (360.0 / step_yaw_deg).round().max(1.0) as i64;
+    let mut out = Vec::new();
+    for iy in -n..=n {
+        for ix in -n..=n {
+            for k in 0..turns {
+                out.push(perturb(
+                    prior,
+                    ix as f64 * step_xy,
+                    iy as f64 * step_xy,
+                    (k as f64 * step_yaw_deg).to_radians(),
+                ));
+            }
+        }
+    }
+    out
+}
+
+pub struct Relocalizer {
+    cam: PinholeCamera,
+    cfg: RelocConfig,
+    splat: GpuSplatter,
+    ncc: GpuNcc,
+    matcher: GpuMatcher,
+    features: Box<dyn FeatureExtractor>,
+    gaussians: usize,
+    _arena: Arena,
+}
+
+impl Relocalizer {
+    pub fn new(
+        gpu: &Gpu,
+        cam: PinholeCamera,
+        cfg: RelocConfig,
+        features: Box<dyn FeatureExtractor>,
+    ) -> Result<Relocalizer, RelocError> {
+        let caps = SplatCapacities {
+            max_views: cfg.search.batch.max(1),
+            ..SplatCapacities::single_view(cfg.max_gaussians, cam.width, cam.height)
+        };
+        let small = reduce(&cam, cfg.search.downsample);
+        let ncc_bytes = (small.width * small.height) as u64 * 4 * (cfg.search.batch as u64 + 1);
+        let (md, mh) = GpuMatcher::bytes(4096, 256);
+        let base = caps.arena(ncc_bytes + md);
+        let arena = Arena::new(
+            gpu,
+            ArenaCapacities {
+                device_local: base.device_local,
+                host_visible: base.host_visible + 2 * ncc_bytes + mh,
+            },
+        )?;
+        let splat = GpuSplatter::new(gpu, &arena, caps)?;
+        let ncc = GpuNcc::new(
+            gpu,
+            &arena,
+            small.width,
+            small.height,
+            cfg.search.batch.max(1),
+        )?;
+        let matcher = GpuMatcher::new(gpu, &arena, 4096, 256)?;
+        Ok(Relocalizer {
+            cam,
+            cfg,
+            splat,
+            ncc,
+            matcher,
+            features,
+            gaussians: 0,
+            _arena: arena,
+        })
+    }
+
+    /// Loads the voxels around `(x, y)`; an empty neighbourhood is an error.
+    pub fn load_submap(&mut self, set: &TileSet, x: f64, y: f64) -> Result<usize, RelocError> {
+        let s = submap::select(set, x, y, self.cfg.submap_radius, self.cfg.max_gaussians)?;
+        if s.gaussians.is_empty() {
+            return Err(RelocError::OutsideMap {
+                x,
+                y,
+                radius: self.cfg.submap_radius,
+            });
+        }
+        self.splat.upload_gaussians(&s.gaussians)?;
+        self.gaussians = s.gaussians.len();
+        Ok(self.gaussians)
+    }
+
+    /// NCC of each candidate against the small query, in batches.
+    fn score(
+        &mut self,
+        query: &[f32],
+        candidates: &[CameraToWorld],
+    ) -> Result<Vec<f32>, RelocError> {
+        let small = reduce(&self.cam, self.cfg.search.downsample);
+        let mut scores = Vec::with_capacity(candidates.len());
+        let mut batch = Vec::new();
+        for chunk in candidates.chunks(self.cfg.search.batch.max(1) as usize) {
+            let views: Vec<_> = chunk.iter().map(|p| p.inverse()).collect();
+            self.splat.render(&small, &views)?;
+            batch.clear();
+            let bg = self.cfg.background;
+            for v in 0..chunk.len() as u32 {
+                let img = self.splat.read_view(v)?;
+                batch.extend(img.colour.iter().zip(&img.alpha).map(|(c, a)| {
+                    let t = 1.0 - a;
+                    0.299 * (c[0] + t * bg[0])
+                        + 0.587 * (c[1] + t * bg[1])
+                        + 0.114 * (c[2] + t * bg[2])
+                }));
+            }
+            let mut s = vec![0.0f32; chunk.len()];
+            self.ncc.score(query, &batch, &mut s)?;
+            scores.extend(s);
+        }
+        Ok(scores)
+    }
+
+    /// Feature matching and PnP from `start` until the pose stops moving.
+    fn refine(
+        &mut self,
+        query: &Features,
+        start: CameraToWorld,
+        report: &mut Report,
+    ) -> Result<Option<CameraToWorld>, RelocError> {
+        let cam = reduce(&self.cam, self.cfg.refine_downsample);
+        let mut pose = start;
+        for it in 1..=self.cfg.refine.max_iterations {
+            self.splat.render(&cam, &[pose.inverse()])?;
+            let img = self.splat.read_view(0)?;
+            let composited: Vec<[f32; 3]> = img
+                .colour
+                .iter()
+                .zip(&img.alpha)
+                .map(|(c, a)| [0, 1, 2].map(|k| c[k] + (1.0 - a) * self.cfg.background[k]))
+                .collect();
+            let gray = rendered_gray(&composited, cam.width, cam.height);
+            debug_dump(&format!("refine_{it}.png"), &gray);
+            let rf = self.features.extract(&gray)?;
+            let m = self
+                .matcher
+                .match_mutual(query, &rf, self.features.min_similarity())?;
+            report.matches = m.len();
+            report.iterations = it;
+            match pnp_step(
+                &cam,
+                &pose,
+                &img.depth,
+                &img.alpha,
+                query,
+                &rf,
+                &m,
+                &self.cfg.refine,
+            ) {
+                Ok(step) => {
+                    report.inliers = step.inliers;
+                    let (dt, dr) = pose_delta(&pose, &step.pose);
+                    tracing::debug!(
+                        "refine {it}: {} matches, {} lifted, {} inliers, update {dt:.4} m {dr:.3} deg",
+                        step.matches,
+                        step.lifted,
+                        step.inliers
+                    );
+                    pose = step.pose;
+                    if dt < self.cfg.refine.stop_translation
+                        && dr < self.cfg.refine.stop_rotation_deg
+                    {
+                        break;
+                    }
+                }
+                Err(e) => {
+                    report.reason = e.to_string();
+                    return Ok(None);
+                }
+            }
+        }
+        Ok(Some(pose))
+    }
+
+    /// Localizes `query` from `prior`. Bad input is an error; a search that finds nothing
+    /// is a report with status failed.
+    pub fn localize(
+        &mut self,
+        set: &TileSet,
+        query: &RgbImage,
+        prior: &CameraToWorld,
+    ) -> Result<Report, RelocError> {
+        let t0 = Instant::now();
+        if query.width != self.cam.width || query.height != self.cam.height {
+            return Err(RelocError::WrongSize {
+                got_w: query.width,
+                got_h: query.height,
+                want_w: self.cam.width,
+                want_h: self.cam.height,
+            });
+        }
+        let c = prior.centre();
+        let mut report = Report {
+            status: Status::Failed,
+            reason: String::new(),
+            pose: None,
+            x: f64::NAN,
+            y: f64::NAN,
+            yaw_deg: f64::NAN,
+            candidates_scored: 0,
+            best_ncc: f32::NAN,
+            matches: 0,
+            inliers: 0,
+            iterations: 0,
+            gaussians: 0,
+            seconds: StageTimes::default(),
+        };
+        report.gaussians = self.load_submap(set, c.x, c.y)?;
+        report.seconds.submap = t0.elapsed().as_secs_f64();
+        let gray = query.to_gray_f32();
+        let mean = gray.iter().sum::<f32>() / gray.len().max(1) as f32;
+        let var = gray.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / gray.len().max(1) as f32;
+        if var < 1e-4 {
+            report.reason = format!("the image is blank (intensity spread {:.4})", var.sqrt());
+            report.seconds.total = t0.elapsed().as_secs_f64();
+            return Ok(report);
+        }
+        let t1 = Instant::now();
+        let small = to_f32(&box_gray(query, self.cfg.search.downsample));
+        let query_refine = box_gray(query, self.cfg.refine_downsample);
+        debug_dump("query.png", &query_refine);
+        let query_features = self.features.extract(&query_refine)?;
+        let ranked = self.search(&small, prior, &query_features, &mut report)?;
+        report.seconds.search = t1.elapsed().as_secs_f64() - report.seconds.refine;
+        if let Some(pose) = ranked {
+            report.status = Status::Success;
+            report.reason.clear();
+            let m = pose.0.to_matrix();
+            report.pose = Some(std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)])));
+            let p = pose.centre();
+            report.x = p.x;
+            report.y = p.y;
+            report.yaw_deg = yaw(&pose).to_degrees();
+        } else if report.reason.is_empty() {
+            report.reason = "no candidate refined to a pose".into();
+        }
+        report.seconds.total = t0.elapsed().as_secs_f64();
+        Ok(report)
+    }
+
+    /// Scores candidates and refines the best until one succeeds.
+    fn search(
+        &mut self,
+        small: &[f32],
+        prior: &CameraToWorld,
+        query_features: &Features,
+        report: &mut Report,
+    ) -> Result<Option<CameraToWorld>, RelocError> {
+        let s = self.cfg.search.clone();
+        let mut scored: Vec<(CameraToWorld, f32)> = Vec::new();
+        if s.coarse_to_fine {
+            let coarse = grid(
+                prior,
+                s.range_xy,
+                s.step_xy * s.coarse_factor,
+                s.step_yaw_deg * s.coarse_factor,
+            );
+            let scores = self.score(small, &coarse)?;
+            let mut order: Vec<usize> = (0..coarse.len()).collect();
+            order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
+            scored.extend(coarse.iter().copied().zip(scores.iter().copied()));
+            for &i in order.iter().take(s.coarse_keep) {
+                let fine = grid(
+                    &coarse[i],
+                    s.step_xy * s.coarse_factor / 2.0,
+                    s.step_xy,
+                    s.step_yaw_deg,
+                )
+                .into_iter()
+                .filter(|p| {
+                    let (_, dr) = pose_delta(p, &coarse[i]);
+                    dr <= s.step_yaw_deg * s.coarse_factor / 2.0 + 1e-6
+                })
+                .collect::<Vec<_>>();
+                let fs = self.score(small, &fine)?;
+                scored.extend(fine.into_iter().zip(fs));
+            }
+        } else {
+            let mut all = grid(prior, s.range_xy, s.step_xy, s.step_yaw_deg);
+            let mut rng = rand_pcg::Pcg64::seed_from_u64(s.seed);
+            let early = ((all.len() as f64 * s.early_fraction).ceil() as usize).min(all.len());
+            all.shuffle(&mut rng);
+            let first = self.score(small, &all[..early])?;
+            scored.extend(all[..early].iter().copied().zip(first));
+            let best = scored.iter().copied().max_by(|a, b| a.1.total_cmp(&b.1));
+            if let Some((pose, ncc)) = best.filter(|b| b.1 >= s.early_ncc) {
+                report.candidates_scored = scored.len();
+                report.best_ncc = ncc;
+                let t = Instant::now();
+                let refined = self.refine(query_features, pose, report)?;
+                report.seconds.refine += t.elapsed().as_secs_f64();
+                if refined.is_some() {
+                    return Ok(refined);
+                }
+            }
+            let rest = self.score(small, &all[early..])?;
+            scored.extend(all[early..].iter().copied().zip(rest));
+        }
+        scored.sort_by(|a, b| b.1.total_cmp(&a.1));
+        report.candidates_scored = scored.len();
+        report.best_ncc = scored.first().map(|s| s.1).unwrap_or(f32::NAN);
+        for &(pose, _) in scored.iter().take(s.refine_tries.max(1)) {
+            let t = Instant::now();
+            let refined = self.refine(query_features, pose, report)?;
+            report.seconds.refine += t.elapsed().as_secs_f64();
+            if refined.is_some() {
+                return Ok(refined);
+            }
+        }
+        Ok(None)
+    }
+}

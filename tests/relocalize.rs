@@ -1,0 +1,161 @@
+//! Relocalization on real data: a map of 7-Scenes frames (RGB-D initialisation, no
+//! training), a query frame from a perturbed prior; PnP refinement against the render must
+//! bring the pose close to the ground truth. Failures are reported as failures.
+#![cfg(feature = "opencv")]
+
+mod common;
+
+use std::path::PathBuf;
+
+use common::test_gpu;
+use gsreloc::data::image::RgbImage;
+use gsreloc::data::rgbd::RgbdDataset;
+use gsreloc::features::{extractor, FeatureKind};
+use gsreloc::geom::kitti360::perturb;
+use gsreloc::geom::CameraToWorld;
+use gsreloc::gpu::ArenaCapacities;
+use gsreloc::loc::refine::pose_delta;
+use gsreloc::loc::relocalize::{RelocConfig, RelocError, Relocalizer, SearchConfig, Status};
+use gsreloc::map::cloud::{rgbd_cloud, CloudConfig};
+use gsreloc::map::init::gaussians_from_points;
+use gsreloc::map::tileset::{write_tileset, Source};
+use gsreloc::map::TileSet;
+
+fn chess_map() -> (RgbdDataset, TileSet) {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/7scenes-chess");
+    let d = RgbdDataset::open(&root, Some(0..=80)).unwrap();
+    let frames: Vec<u32> = d
+        .frames
+        .iter()
+        .map(|f| f.index)
+        .filter(|i| i % 20 != 10)
+        .collect();
+    let cfg = CloudConfig {
+        voxel: 0.01,
+        scan_stride: 3,
+        min_range: 0.3,
+        max_range: 4.0,
+        facade_voxel: 0.0,
+        ..CloudConfig::default()
+    };
+    let cloud = rgbd_cloud(&d, &frames, &frames, &cfg, &|_, _, _| {}).unwrap();
+    let gaussians = gaussians_from_points(&cloud, 0.9);
+    let dir = std::env::temp_dir().join(format!("gsreloc-reloc-map-{}", std::process::id()));
+    write_tileset(
+        &dir,
+        &gaussians,
+        0.25,
+        Source {
+            camera: Some((&d.camera).into()),
+            ..Source::default()
+        },
+    )
+    .unwrap();
+    (d, TileSet::open(&dir).unwrap())
+}
+
+/// Frame 50 (held out of the map): its true pose, a prior 7.8 cm and 3 degrees off, and
+/// its image.
+fn held_out_query(d: &RgbdDataset) -> (CameraToWorld, CameraToWorld, RgbImage) {
+    let truth = d
+        .frames
+        .iter()
+        .find(|f| f.index == 50)
+        .unwrap()
+        .cam_to_world;
+    let prior = perturb(&truth, 0.06, -0.05, 3f64.to_radians());
+    (truth, prior, d.load_color(50).unwrap())
+}
+
+/// The prior as the only candidate: relocalization reduced to the refinement.
+fn refine_only(set: &TileSet, refine_downsample: u32) -> RelocConfig {
+    RelocConfig {
+        search: SearchConfig {
+            range_xy: 0.0,
+            step_yaw_deg: 360.0,
+            batch: 1,
+            early_ncc: -1.0,
+            ..SearchConfig::default()
+        },
+        submap_radius: 10.0,
+        max_gaussians: set.manifest.gaussians as usize,
+        refine_downsample,
+        ..RelocConfig::default()
+    }
+}
+
+#[test]
+#[ignore = "open (issue 6): on this untrained map PnP refinement holds 7.8 cm / 3.0 deg at \
+            7.3 cm / 2.7 deg (20% RANSAC inliers against a blurred render) instead of converging"]
+fn refinement_brings_a_perturbed_prior_to_the_truth() {
+    let (d, set) = chess_map();
+    let t = test_gpu(ArenaCapacities {
+        device_local: 1 << 20,
+        host_visible: 1 << 20,
+    });
+    // No search: the prior is the only candidate, so this tests the refinement.
+    let cfg = refine_only(&set, 1);
+    let model =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/models/xfeat_backbone.onnx");
+    let f = extractor(FeatureKind::Xfeat, 2048, Some(&model)).unwrap();
+    let mut reloc = Relocalizer::new(&t.gpu, d.camera, cfg, f).unwrap();
+    let (truth, prior, query) = held_out_query(&d);
+    let report = reloc.localize(&set, &query, &prior).unwrap();
+    println!("{}", serde_json::to_string(&report).unwrap());
+    assert_eq!(report.status, Status::Success, "{}", report.reason);
+    let m = report.pose.unwrap();
+    let pose = gsreloc::geom::CameraToWorld(gsreloc::geom::Se3::from_matrix(
+        &nalgebra::Matrix4::from_fn(|i, j| m[i][j]),
+    ));
+    let (dt0, dr0) = pose_delta(&prior, &truth);
+    let (dt, dr) = pose_delta(&pose, &truth);
+    println!("prior {dt0:.3} m {dr0:.2} deg -> refined {dt:.3} m {dr:.2} deg");
+    assert!(
+        dt < 0.025 && dt < dt0 / 3.0,
+        "translation {dt0:.3} -> {dt:.3} m"
+    );
+    assert!(
+        dr < 1.0 && dr < dr0 / 2.0,
+        "rotation {dr0:.2} -> {dr:.2} deg"
+    );
+    assert!(report.inliers >= 30);
+
+    drop(reloc);
+    t.finish();
+}
+
+#[test]
+fn failures_are_reported_as_failures_with_their_reason() {
+    let (d, set) = chess_map();
+    let t = test_gpu(ArenaCapacities {
+        device_local: 1 << 20,
+        host_visible: 1 << 20,
+    });
+    let cfg = refine_only(&set, 2);
+    let f = extractor(FeatureKind::Orb, 1000, None).unwrap();
+    let mut reloc = Relocalizer::new(&t.gpu, d.camera, cfg, f).unwrap();
+    let (truth, prior, query) = held_out_query(&d);
+    // A black image: failed, with the reason.
+    let black = RgbImage::new(query.width, query.height);
+    let r = reloc.localize(&set, &black, &prior).unwrap();
+    assert_eq!(r.status, Status::Failed);
+    assert!(r.reason.contains("blank"), "{}", r.reason);
+    assert!(r.pose.is_none());
+    // A prior far outside the map: an error that says so.
+    let far = perturb(&truth, 500.0, 0.0, 0.0);
+    match reloc.localize(&set, &query, &far) {
+        Err(RelocError::OutsideMap { .. }) => {}
+        other => panic!("expected OutsideMap, got {other:?}"),
+    }
+    // An image of the wrong size: the error says what is expected.
+    let small = RgbImage::new(320, 240);
+    let e = reloc.localize(&set, &small, &prior).err().unwrap();
+    assert!(e.to_string().contains("expects 640x480"), "{e}");
+    // Too few inliers: the prior turned half a turn shows the wrong side of the room.
+    let away = perturb(&truth, 0.0, 0.0, 180f64.to_radians());
+    let r = reloc.localize(&set, &query, &away).unwrap();
+    assert_eq!(r.status, Status::Failed);
+    assert!(r.pose.is_none() && !r.reason.is_empty(), "{r:?}");
+    drop(reloc);
+    t.finish();
+}
