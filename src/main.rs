@@ -24,6 +24,9 @@ enum Command {
     /// Small end-to-end demonstrations of the kernels on real images.
     #[command(subcommand)]
     Demo(cmd::demo::DemoCommand),
+    /// Evaluations: the paper's tables on any dataset.
+    #[command(subcommand)]
+    Eval(cmd::eval::EvalCommand),
     /// The camera pose of one image in a map, from a coarse prior.
     Localize(cmd::localize::LocalizeArgs),
     /// Benchmarks: GPU kernels against their CPU reference, measured in one run.
@@ -46,6 +49,7 @@ fn main() -> std::process::ExitCode {
         Command::Demo(c) => cmd::demo::run(&c),
         Command::Bench(c) => cmd::bench::run(&c),
         Command::Localize(args) => cmd::localize::run(&args),
+        Command::Eval(c) => cmd::eval::run(&c),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

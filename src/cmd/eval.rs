@@ -1,0 +1,246 @@
+//! `gsreloc eval single`: the paper's single-image protocol. Each query's ground-truth pose
+//! is moved by uniform noise (±10 m in x and y, ±90 degrees in yaw, seeded); the relocalizer
+//! starts from there. Success: the system reports success and the final error is under 1 m
+//! and 5 degrees. Prints the paper's Table I layout, writes a CSV row per query and
+//! histograms of the initial and refined errors.
+
+use std::io::Write;
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use super::localize::RelocArgs;
+
+#[derive(clap::Subcommand, Debug)]
+pub enum EvalCommand {
+    /// Single-image relocalization from noisy priors (the paper's Table I).
+    Single(SingleArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct SingleArgs {
+    #[arg(long)]
+    pub map: PathBuf,
+    /// KITTI-360 root (or 7-Scenes with --rgbd).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    #[arg(long)]
+    pub rgbd: bool,
+    /// Query frames `a-b` (default: the manifest's query drive).
+    #[arg(long)]
+    pub frames: Option<String>,
+    /// Use every n-th query frame.
+    #[arg(long, default_value_t = 1)]
+    pub every: usize,
+    /// Prior noise: uniform in ±xy metres and ±yaw degrees.
+    #[arg(long, default_value_t = 10.0)]
+    pub noise_xy: f64,
+    #[arg(long, default_value_t = 90.0)]
+    pub noise_yaw: f64,
+    /// Folder for the CSV and the histograms.
+    #[arg(long, default_value = "out/eval_single")]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub reloc: RelocArgs,
+}
+
+pub fn run(c: &EvalCommand) -> anyhow::Result<()> {
+    match c {
+        EvalCommand::Single(a) => single(a),
+    }
+}
+
+/// Mean and standard deviation.
+fn mean_std(v: &[f64]) -> (f64, f64) {
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let m = v.iter().sum::<f64>() / v.len() as f64;
+    let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64;
+    (m, var.sqrt())
+}
+
+/// A bar histogram of `values` in `bins` bins over [0, max], as a PNG.
+pub fn histogram_png(
+    path: &std::path::Path,
+    values: &[f64],
+    max: f64,
+    bins: usize,
+) -> anyhow::Result<()> {
+    let (w, h) = (40 * bins as u32, 200u32);
+    let mut counts = vec![0usize; bins];
+    for &v in values {
+        let b = ((v / max * bins as f64) as usize).min(bins - 1);
+        counts[b] += 1;
+    }
+    let top = counts.iter().copied().max().unwrap_or(1).max(1);
+    let mut img = image::RgbImage::from_pixel(w, h, image::Rgb([255, 255, 255]));
+    for (b, &c) in counts.iter().enumerate() {
+        let bar = (c as f64 / top as f64 * (h - 10) as f64) as u32;
+        for x in (b as u32 * 40 + 4)..(b as u32 * 40 + 36) {
+            for y in (h - bar)..h {
+                img.put_pixel(x, y, image::Rgb([40, 90, 170]));
+            }
+        }
+    }
+    img.save(path)
+        .with_context(|| format!("{}: cannot write", path.display()))
+}
+
+#[cfg(not(feature = "opencv"))]
+fn single(_: &SingleArgs) -> anyhow::Result<()> {
+    anyhow::bail!("eval single uses OpenCV (PnP): build with the `opencv` feature")
+}
+
+#[cfg(feature = "opencv")]
+fn single(a: &SingleArgs) -> anyhow::Result<()> {
+    use gsreloc::data::kitti360::Kitti360;
+    use gsreloc::data::manifest::{parse_range, Manifest};
+    use gsreloc::data::rgbd::RgbdDataset;
+    use gsreloc::geom::kitti360::{perturb, wrap_angle, yaw};
+    use gsreloc::loc::relocalize::Status;
+    use gsreloc::map::TileSet;
+    use rand::{Rng, SeedableRng};
+
+    let set = TileSet::open(&a.map)?;
+    let (gpu, _arena) = super::open_gpu_with(gsreloc::gpu::ArenaCapacities {
+        device_local: 1 << 20,
+        host_visible: 1 << 20,
+    })?;
+    let (_, mut reloc) = super::localize::relocalizer(&gpu, &set, &a.reloc)?;
+    // The queries: (frame, pose, image loader).
+    let mut queries: Vec<(u32, gsreloc::geom::CameraToWorld)> = Vec::new();
+    let kitti;
+    let rgbd;
+    if a.rgbd {
+        let range = a
+            .frames
+            .as_deref()
+            .map(parse_range)
+            .transpose()
+            .map_err(anyhow::Error::msg)?;
+        rgbd = Some(RgbdDataset::open(&a.dataset, range)?);
+        kitti = None;
+        for f in &rgbd.as_ref().unwrap().frames {
+            queries.push((f.index, f.cam_to_world));
+        }
+    } else {
+        let m = Manifest::read(&a.dataset)?;
+        let frames = a
+            .frames
+            .clone()
+            .or_else(|| m.drives.get("query").map(|d| d.frames.clone()))
+            .context("--frames is needed: the manifest names no query drive")?;
+        let d = Kitti360::open(
+            &a.dataset,
+            &m.sequence,
+            Some(parse_range(&frames).map_err(anyhow::Error::msg)?),
+        )?;
+        for f in &d.frames {
+            queries.push((f.index, f.cam_to_world));
+        }
+        kitti = Some(d);
+        rgbd = None;
+    }
+    let queries: Vec<_> = queries.into_iter().step_by(a.every.max(1)).collect();
+    anyhow::ensure!(!queries.is_empty(), "no query frames");
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("{}: cannot create", a.out.display()))?;
+    let csv_path = a.out.join("queries.csv");
+    let mut csv = std::fs::File::create(&csv_path)
+        .with_context(|| format!("{}: cannot create", csv_path.display()))?;
+    writeln!(csv, "frame,status,reason,init_dx,init_dy,init_dyaw_deg,err_dx,err_dy,err_dyaw_deg,candidates,best_ncc,matches,inliers,iterations,seconds")?;
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(a.reloc.seed);
+    let bar = indicatif::ProgressBar::new(queries.len() as u64);
+    let (mut init, mut refined) = (Vec::new(), Vec::new());
+    let mut successes = 0;
+    for (frame, truth) in &queries {
+        let (nx, ny, nyaw) = (
+            rng.random_range(-a.noise_xy..=a.noise_xy),
+            rng.random_range(-a.noise_xy..=a.noise_xy),
+            rng.random_range(-a.noise_yaw..=a.noise_yaw).to_radians(),
+        );
+        let prior = perturb(truth, nx, ny, nyaw);
+        let image = match (&kitti, &rgbd) {
+            (Some(d), _) => d.load_image(*frame)?,
+            (_, Some(d)) => d.load_color(*frame)?,
+            _ => unreachable!("one dataset is open"),
+        };
+        let r = reloc.localize(&set, &image, &prior)?;
+        let tc = truth.centre();
+        let (ex, ey, eyaw) = match &r.pose {
+            Some(_) => (
+                (r.x - tc.x).abs(),
+                (r.y - tc.y).abs(),
+                wrap_angle(r.yaw_deg.to_radians() - yaw(truth))
+                    .abs()
+                    .to_degrees(),
+            ),
+            None => (f64::NAN, f64::NAN, f64::NAN),
+        };
+        let ok = r.status == Status::Success && ex.hypot(ey) < 1.0 && eyaw < 5.0;
+        if ok {
+            successes += 1;
+            refined.push([ex, ey, eyaw]);
+        }
+        init.push([nx.abs(), ny.abs(), nyaw.abs().to_degrees()]);
+        writeln!(
+            csv,
+            "{frame},{:?},\"{}\",{nx:.4},{ny:.4},{:.4},{ex:.4},{ey:.4},{eyaw:.4},{},{:.4},{},{},{},{:.3}",
+            r.status,
+            r.reason.replace('"', "'"),
+            nyaw.to_degrees(),
+            r.candidates_scored,
+            r.best_ncc,
+            r.matches,
+            r.inliers,
+            r.iterations,
+            r.seconds.total
+        )?;
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let col = |v: &[[f64; 3]], k: usize| -> Vec<f64> { v.iter().map(|e| e[k]).collect() };
+    println!(
+        "Success: {successes}/{} ({:.1}%)",
+        queries.len(),
+        100.0 * successes as f64 / queries.len() as f64
+    );
+    println!("| | X (m) | Y (m) | Yaw (deg) |");
+    println!("| --- | --- | --- | --- |");
+    for (name, v) in [("Init", &init), ("Refine", &refined)] {
+        let cells: Vec<String> = (0..3)
+            .map(|k| {
+                let (m, s) = mean_std(&col(v, k));
+                format!("{m:.3} ({s:.3})")
+            })
+            .collect();
+        println!("| {name} | {} | {} | {} |", cells[0], cells[1], cells[2]);
+    }
+    for (name, v, max) in [
+        ("init", &init, a.noise_xy.max(a.noise_yaw)),
+        ("refine", &refined, 1.0),
+    ] {
+        let xy: Vec<f64> = v.iter().map(|e| e[0].hypot(e[1])).collect();
+        histogram_png(
+            &a.out.join(format!("{name}_xy.png")),
+            &xy,
+            max.min(a.noise_xy * 1.5),
+            12,
+        )?;
+        let yw: Vec<f64> = v.iter().map(|e| e[2]).collect();
+        histogram_png(
+            &a.out.join(format!("{name}_yaw.png")),
+            &yw,
+            if name == "init" { a.noise_yaw } else { 5.0 },
+            12,
+        )?;
+    }
+    println!(
+        "per query: {}; histograms in {}",
+        csv_path.display(),
+        a.out.display()
+    );
+    super::save_pipeline_cache(&gpu);
+    Ok(())
+}
