@@ -28,7 +28,8 @@ void main() {
     bool inside = pix.x < P.width && pix.y < P.height;
     uint tile = v * P.tiles_x * P.tiles_y + gl_WorkGroupID.y * P.tiles_x + gl_WorkGroupID.x;
     uint start = tile_start[tile];
-    uint n = tile_counts[tile];
+    // A tile blends at most its MAX_TILE_ENTRIES nearest (see splat_types.glsl).
+    uint n = min(tile_counts[tile], MAX_TILE_ENTRIES);
     uint t_local = gl_LocalInvocationIndex;
     vec2 px = vec2(pix) + 0.5;
 

@@ -49,6 +49,10 @@ struct RenderParams {
 
 #define TILE 16u
 #define NEAR 0.2
+// A tile blends at most this many of its nearest intersections (mirrors MAX_TILE_ENTRIES in
+// src/splat/cpu.rs). A fixed budget per tile, and within llvmpipe's limit: it stops every
+// invocation after 65535 loop iterations, all loops of the shader counted together.
+#define MAX_TILE_ENTRIES 60000u
 // Depths past this share the last sort code (metres).
 #define DEPTH_CODE_FAR 10000.0
 #define ALPHA_MIN (1.0 / 255.0)

@@ -214,9 +214,15 @@ fn bin(projected: &[Option<Projected>], cam: &PinholeCamera) -> Vec<Vec<usize>> 
     }
     for list in &mut tiles {
         list.sort_by_key(|&i| (depth_code(projected[i].unwrap().depth as f32), i));
+        list.truncate(MAX_TILE_ENTRIES);
     }
     tiles
 }
+
+/// A tile blends at most this many of its nearest intersections: a fixed budget per tile,
+/// within llvmpipe's limit of 65535 loop iterations per shader invocation (all loops
+/// counted together), past which it silently stops a loop.
+pub const MAX_TILE_ENTRIES: usize = 60_000;
 
 /// Depths past this share the last sort code (metres).
 pub const DEPTH_CODE_FAR: f32 = 10000.0;
