@@ -14,6 +14,163 @@ pub enum BenchCommand {
     Render(RenderBenchArgs),
     /// Opening a tile set through mmap against reading its files whole.
     Map(MapBenchArgs),
+    /// The pose search: candidates rendered at reduced size and scored by NCC, per second,
+    /// GPU kernels against the CPU reference.
+    Search(SearchBenchArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct SearchBenchArgs {
+    /// The tile set (it records its camera).
+    #[arg(long)]
+    pub map: std::path::PathBuf,
+    /// Candidates scored on the GPU (the CPU reference scores `--cpu-candidates`).
+    #[arg(long, default_value_t = 32)]
+    pub candidates: u32,
+    #[arg(long, default_value_t = 4)]
+    pub cpu_candidates: u32,
+    /// Candidates rendered per batch.
+    #[arg(long, default_value_t = 4)]
+    pub batch: u32,
+    /// Renders at 1/n of the camera's size.
+    #[arg(long, default_value_t = 8)]
+    pub downsample: u32,
+    #[arg(long, default_value_t = 150.0)]
+    pub radius: f64,
+}
+
+/// Candidates around the map's middle: a level camera 1.6 m above its lowest points nearby,
+/// turned in steps of 10 degrees and moved in 2 m steps.
+fn search_candidates(
+    set: &gsreloc::map::TileSet,
+    n: u32,
+) -> anyhow::Result<Vec<gsreloc::geom::CameraToWorld>> {
+    let m = &set.manifest;
+    let (x, y) = (
+        (m.bounds_min[0] + m.bounds_max[0]) / 2.0,
+        (m.bounds_min[1] + m.bounds_max[1]) / 2.0,
+    );
+    let mut z: Vec<f32> = Vec::new();
+    for (i, _) in set.within(x, y, 10.0) {
+        z.extend(set.gaussians_of(i)?.iter().map(|g| g.mean[2]));
+    }
+    z.sort_by(f32::total_cmp);
+    let ground = z.get(z.len() / 20).copied().unwrap_or(0.0) as f64;
+    let base =
+        gsreloc::geom::kitti360::level_camera(nalgebra::Vector3::new(x, y, ground + 1.6), 0.0);
+    Ok((0..n)
+        .map(|k| {
+            gsreloc::geom::kitti360::perturb(
+                &base,
+                2.0 * (k / 36) as f64,
+                0.0,
+                (10.0 * (k % 36) as f64).to_radians(),
+            )
+        })
+        .collect())
+}
+
+fn bench_search(a: &SearchBenchArgs) -> anyhow::Result<()> {
+    use anyhow::Context;
+    use gsreloc::geom::PinholeCamera;
+    use gsreloc::map::{submap, TileSet};
+    use gsreloc::splat::cpu;
+    use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
+    let set = TileSet::open(&a.map)?;
+    let cam: PinholeCamera = set
+        .manifest
+        .source
+        .camera
+        .with_context(|| format!("{}: the map records no camera", a.map.display()))?
+        .into();
+    let f = a.downsample.max(1);
+    let small = PinholeCamera {
+        width: cam.width / f,
+        height: cam.height / f,
+        ..cam.scaled(1.0 / f as f64)
+    };
+    let candidates = search_candidates(&set, a.candidates.max(1))?;
+    let c = candidates[0].centre();
+    let sub = submap::select(&set, c.x, c.y, a.radius, set.manifest.gaussians as usize)?;
+    anyhow::ensure!(
+        !sub.gaussians.is_empty(),
+        "the map is empty around its middle"
+    );
+    let batch = a.batch.max(1);
+    let caps = SplatCapacities {
+        max_views: batch,
+        ..SplatCapacities::single_view(sub.gaussians.len(), small.width, small.height)
+    };
+    let px = (small.width * small.height) as usize;
+    let ncc_bytes = px as u64 * 4 * (batch as u64 + 1);
+    let base = caps.arena(ncc_bytes);
+    let (gpu, arena) = super::open_gpu_with(gsreloc::gpu::ArenaCapacities {
+        device_local: base.device_local,
+        host_visible: base.host_visible + 2 * ncc_bytes,
+    })?;
+    println!("device: {} ({})", gpu.info().name, gpu.info().kind);
+    println!(
+        "workload: {} Gaussians within {} m, candidates at {}x{}, batches of {batch}",
+        sub.gaussians.len(),
+        a.radius,
+        small.width,
+        small.height
+    );
+    let mut splat = GpuSplatter::new(&gpu, &arena, caps)?;
+    splat.upload_gaussians(&sub.gaussians)?;
+    let mut ncc = GpuNcc::new(&gpu, &arena, small.width, small.height, batch)?;
+    // The query: the first candidate's own render, so the scores are meaningful.
+    splat.render(&small, &[candidates[0].inverse()])?;
+    let luma = |img: &gsreloc::splat::gpu::GpuImage| -> Vec<f32> {
+        img.colour
+            .iter()
+            .map(|c| 0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2])
+            .collect()
+    };
+    let query = luma(&splat.read_view(0)?);
+    let start = Instant::now();
+    let mut gpu_scores = Vec::new();
+    for chunk in candidates.chunks(batch as usize) {
+        let views: Vec<_> = chunk.iter().map(|p| p.inverse()).collect();
+        splat.render(&small, &views)?;
+        let mut all = Vec::with_capacity(px * chunk.len());
+        for v in 0..chunk.len() as u32 {
+            all.extend(luma(&splat.read_view(v)?));
+        }
+        let mut s = vec![0.0f32; chunk.len()];
+        ncc.score(&query, &all, &mut s)?;
+        gpu_scores.extend(s);
+    }
+    let gpu_rate = candidates.len() as f64 / start.elapsed().as_secs_f64();
+    let n_cpu = (a.cpu_candidates.max(1) as usize).min(candidates.len());
+    let start = Instant::now();
+    let mut cpu_scores = vec![0.0f32; n_cpu];
+    let mut all = Vec::with_capacity(px * n_cpu);
+    for p in &candidates[..n_cpu] {
+        let r = cpu::render(&sub.gaussians, &small, &p.inverse());
+        all.extend(
+            r.colour
+                .iter()
+                .map(|c| (0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2]) as f32),
+        );
+    }
+    ncc_cpu(&query, &all, &mut cpu_scores);
+    let cpu_rate = n_cpu as f64 / start.elapsed().as_secs_f64();
+    let diff = cpu_scores
+        .iter()
+        .zip(&gpu_scores)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    println!(
+        "GPU: {} candidates, {gpu_rate:.2} candidates/s (render, read-back, NCC) | CPU reference: {n_cpu} candidates, {cpu_rate:.2} candidates/s | scores agree within {diff:.1e}",
+        candidates.len()
+    );
+    println!(
+        "ratio gpu/cpu (candidates per second): {:.2}",
+        gpu_rate / cpu_rate
+    );
+    super::save_pipeline_cache(&gpu);
+    Ok(())
 }
 
 #[derive(clap::Args, Debug)]
@@ -126,6 +283,7 @@ pub fn run(cmd: &BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Ncc(args) => bench_ncc(args),
         BenchCommand::Render(args) => bench_render(args),
         BenchCommand::Map(args) => bench_map(args),
+        BenchCommand::Search(args) => bench_search(args),
     }
 }
 
