@@ -1,8 +1,12 @@
 //! The reprojection loss of training: image t warped into frame t+1 through the rendered
 //! depth of t and the relative pose, compared with image t+1 (mean L1 over the pixels that
-//! land inside t+1 on both masks), and its gradient with respect to the rendered depth and
-//! alpha of t. Geometry the photometric loss alone leaves loose (a wall drifting along its
-//! own texture) is held by it: a wrong depth sends the pixel to the wrong place in t+1.
+//! land inside t+1 on both masks), and its gradient with respect to the rendered depth of t.
+//! Geometry the photometric loss alone leaves loose (a wall drifting along its own texture)
+//! is held by it: a wrong depth sends the pixel to the wrong place in t+1.
+//!
+//! The warp uses the normalised depth `Σ z α T / Σ α T`, but the gradient flows through the
+//! numerator only, alpha held fixed: through alpha the loss could lower the normalised depth
+//! by making a surface transparent, and in training it did (the near road was pruned away).
 
 use nalgebra::{Matrix3, Vector3};
 
@@ -53,7 +57,7 @@ pub const MIN_ALPHA: f32 = 0.5;
 
 /// The loss of warping `image_t` (seen at `pose_t`, rendered `depth`/`alpha` there, the
 /// depth un-normalised as the renderer writes it: Σ z α T) into `image_next` at
-/// `pose_next`. Adds its gradient, times `weight`, to `d_depth` and `d_alpha`.
+/// `pose_next`. Adds its gradient, times `weight`, to `d_depth` (alpha held fixed).
 #[allow(clippy::too_many_arguments)]
 pub fn reprojection_loss(
     cam: &PinholeCamera,
@@ -67,7 +71,6 @@ pub fn reprojection_loss(
     pose_next: &CameraToWorld,
     weight: f64,
     d_depth: &mut [f32],
-    d_alpha: &mut [f32],
 ) -> ReprojValue {
     let rel = pose_next.inverse().0.compose(&pose_t.0);
     let (r, t): (Matrix3<f64>, Vector3<f64>) = (rel.rotation(), rel.translation());
@@ -119,11 +122,9 @@ pub fn reprojection_loss(
     let mut loss = 0.0;
     for &(k, sum, g) in &hits {
         loss += sum * norm;
-        // z = depth / alpha.
+        // z = depth / alpha, alpha held fixed.
         let g_z = weight * g * norm;
-        let a = alpha[k] as f64;
-        d_depth[k] += (g_z / a) as f32;
-        d_alpha[k] += (-g_z * depth[k] as f64 / (a * a)) as f32;
+        d_depth[k] += (g_z / alpha[k] as f64) as f32;
     }
     ReprojValue {
         loss,
@@ -201,9 +202,9 @@ mod tests {
         let alpha = vec![0.9f32; n];
         let score = |z: f32| {
             let depth = vec![z * 0.9; n];
-            let (mut dd, mut da) = (vec![0.0; n], vec![0.0; n]);
+            let mut dd = vec![0.0; n];
             reprojection_loss(
-                &cam, &depth, &alpha, &a, &mask, &pt, &b, &mask, &pn, 1.0, &mut dd, &mut da,
+                &cam, &depth, &alpha, &a, &mask, &pt, &b, &mask, &pn, 1.0, &mut dd,
             )
         };
         let right = score(6.0);
@@ -232,14 +233,14 @@ mod tests {
         );
         let depth: Vec<f32> = (0..n).map(|k| 0.8 * (5.0 + (k % 7) as f32 * 0.1)).collect();
         let alpha: Vec<f32> = (0..n).map(|k| 0.8 + (k % 5) as f32 * 0.02).collect();
-        let eval = |d: &[f32], al: &[f32]| {
-            let (mut dd, mut da) = (vec![0.0; n], vec![0.0; n]);
+        let eval = |d: &[f32]| {
+            let mut dd = vec![0.0; n];
             let v = reprojection_loss(
-                &cam, d, al, &a, &mask, &pt, &b, &mask, &pn, 1.0, &mut dd, &mut da,
+                &cam, d, &alpha, &a, &mask, &pt, &b, &mask, &pn, 1.0, &mut dd,
             );
-            (v, dd, da)
+            (v, dd)
         };
-        let (base, dd, da) = eval(&depth, &alpha);
+        let (base, dd) = eval(&depth);
         assert!(base.pixels > n / 2);
         let mut checked = 0;
         for k in (0..n).step_by(37) {
@@ -247,31 +248,22 @@ mod tests {
                 continue;
             }
             let h = 1e-3f32;
-            for (which, analytic) in [(0, dd[k]), (1, da[k])] {
-                let (mut dp, mut dm, mut ap, mut am) =
-                    (depth.clone(), depth.clone(), alpha.clone(), alpha.clone());
-                if which == 0 {
-                    dp[k] += h;
-                    dm[k] -= h;
-                } else {
-                    ap[k] += h;
-                    am[k] -= h;
-                }
-                let (lp, lm) = (eval(&dp, &ap).0, eval(&dm, &am).0);
-                if lp.pixels != base.pixels || lm.pixels != base.pixels {
-                    continue; // the step moved a pixel across the image border
-                }
-                let numeric = (lp.loss - lm.loss) / (2.0 * h as f64);
-                let err = (numeric - analytic as f64).abs()
-                    / numeric.abs().max(analytic.abs() as f64).max(1e-7);
-                assert!(
-                    err < 5e-2,
-                    "pixel {k} ({}): analytic {analytic} numeric {numeric}",
-                    if which == 0 { "depth" } else { "alpha" }
-                );
-                checked += 1;
+            let (mut dp, mut dm) = (depth.clone(), depth.clone());
+            dp[k] += h;
+            dm[k] -= h;
+            let (lp, lm) = (eval(&dp).0, eval(&dm).0);
+            if lp.pixels != base.pixels || lm.pixels != base.pixels {
+                continue; // the step moved a pixel across the image border
             }
+            let numeric = (lp.loss - lm.loss) / (2.0 * h as f64);
+            let analytic = dd[k] as f64;
+            let err = (numeric - analytic).abs() / numeric.abs().max(analytic.abs()).max(1e-7);
+            assert!(
+                err < 5e-2,
+                "pixel {k}: analytic {analytic} numeric {numeric}"
+            );
+            checked += 1;
         }
-        assert!(checked > 40, "only {checked} checks");
+        assert!(checked > 20, "only {checked} checks");
     }
 }

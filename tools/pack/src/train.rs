@@ -245,7 +245,6 @@ fn train_one(
                     &nf.pose,
                     cfg.w_reproj,
                     &mut d_depth,
-                    &mut d_alpha,
                 );
                 loss += cfg.w_reproj * r.loss;
             }
