@@ -15,6 +15,35 @@ use super::localize::RelocArgs;
 pub enum EvalCommand {
     /// Single-image relocalization from noisy priors (the paper's Table I).
     Single(SingleArgs),
+    /// NCC against offsets in x and in yaw around a frame's true pose, as a picture (the
+    /// paper's Fig. 4).
+    NccProfile(ProfileArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ProfileArgs {
+    #[arg(long)]
+    pub map: PathBuf,
+    #[arg(long)]
+    pub dataset: PathBuf,
+    #[arg(long)]
+    pub rgbd: bool,
+    #[arg(long)]
+    pub frame: u32,
+    /// Offsets in x: ±range metres in steps.
+    #[arg(long, default_value_t = 10.0)]
+    pub x_range: f64,
+    #[arg(long, default_value_t = 0.5)]
+    pub x_step: f64,
+    /// Offsets in yaw: ±range degrees in steps.
+    #[arg(long, default_value_t = 90.0)]
+    pub yaw_range: f64,
+    #[arg(long, default_value_t = 5.0)]
+    pub yaw_step: f64,
+    #[arg(long, default_value = "out/ncc_profile.png")]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub reloc: RelocArgs,
 }
 
 #[derive(clap::Args, Debug)]
@@ -47,6 +76,7 @@ pub struct SingleArgs {
 pub fn run(c: &EvalCommand) -> anyhow::Result<()> {
     match c {
         EvalCommand::Single(a) => single(a),
+        EvalCommand::NccProfile(a) => ncc_profile(a),
     }
 }
 
@@ -85,6 +115,186 @@ pub fn histogram_png(
     }
     img.save(path)
         .with_context(|| format!("{}: cannot write", path.display()))
+}
+
+/// Draws `curve` (x, score) into `img` inside the box at `(x0, y0)` of `w x h`: axes at zero
+/// offset and zero score, the curve, and a dot at its maximum.
+fn plot_curve(img: &mut image::RgbImage, x0: u32, y0: u32, w: u32, h: u32, curve: &[(f64, f32)]) {
+    let grey = image::Rgb([200, 200, 200]);
+    let (xmin, xmax) = (
+        curve.first().map(|c| c.0).unwrap_or(-1.0),
+        curve.last().map(|c| c.0).unwrap_or(1.0),
+    );
+    let px = |x: f64| x0 + (((x - xmin) / (xmax - xmin).max(1e-9)) * (w - 1) as f64) as u32;
+    let py = |s: f32| y0 + (((1.0 - (s.clamp(-1.0, 1.0) + 1.0) / 2.0) * (h - 1) as f32) as u32);
+    for x in x0..x0 + w {
+        img.put_pixel(x, py(0.0), grey);
+    }
+    for y in y0..y0 + h {
+        img.put_pixel(px(0.0).min(x0 + w - 1), y, grey);
+    }
+    for pair in curve.windows(2) {
+        let (a, b) = (
+            (px(pair[0].0), py(pair[0].1)),
+            (px(pair[1].0), py(pair[1].1)),
+        );
+        let steps = (a.0.abs_diff(b.0)).max(a.1.abs_diff(b.1)).max(1);
+        for t in 0..=steps {
+            let f = t as f64 / steps as f64;
+            let x = a.0 as f64 + f * (b.0 as f64 - a.0 as f64);
+            let y = a.1 as f64 + f * (b.1 as f64 - a.1 as f64);
+            img.put_pixel(x as u32, y as u32, image::Rgb([30, 80, 200]));
+        }
+    }
+    if let Some(best) = curve.iter().max_by(|a, b| a.1.total_cmp(&b.1)) {
+        let (cx, cy) = (px(best.0) as i64, py(best.1) as i64);
+        for dy in -3..=3i64 {
+            for dx in -3..=3i64 {
+                let (x, y) = (cx + dx, cy + dy);
+                if x >= x0 as i64 && y >= y0 as i64 && x < (x0 + w) as i64 && y < (y0 + h) as i64 {
+                    img.put_pixel(x as u32, y as u32, image::Rgb([220, 40, 40]));
+                }
+            }
+        }
+    }
+}
+
+fn paste(
+    img: &mut image::RgbImage,
+    g: &gsreloc::data::image::GrayImage,
+    x0: u32,
+    y0: u32,
+    scale: u32,
+) {
+    for y in 0..g.height * scale {
+        for x in 0..g.width * scale {
+            let v = g.get(x / scale, y / scale);
+            if x0 + x < img.width() && y0 + y < img.height() {
+                img.put_pixel(x0 + x, y0 + y, image::Rgb([v, v, v]));
+            }
+        }
+    }
+}
+
+#[cfg(not(feature = "opencv"))]
+fn ncc_profile(_: &ProfileArgs) -> anyhow::Result<()> {
+    anyhow::bail!("eval ncc-profile builds the relocalizer, which uses OpenCV")
+}
+
+#[cfg(feature = "opencv")]
+fn ncc_profile(a: &ProfileArgs) -> anyhow::Result<()> {
+    use gsreloc::data::kitti360::Kitti360;
+    use gsreloc::data::manifest::Manifest;
+    use gsreloc::data::rgbd::RgbdDataset;
+    use gsreloc::geom::kitti360::perturb;
+    use gsreloc::map::TileSet;
+
+    let set = TileSet::open(&a.map)?;
+    let (gpu, _arena) = super::open_gpu_with(gsreloc::gpu::ArenaCapacities {
+        device_local: 1 << 20,
+        host_visible: 1 << 20,
+    })?;
+    let (_, mut reloc) = super::localize::relocalizer(&gpu, &set, &a.reloc)?;
+    let (truth, query) = if a.rgbd {
+        let d = RgbdDataset::open(&a.dataset, Some(a.frame..=a.frame))?;
+        let f = d
+            .frames
+            .first()
+            .with_context(|| format!("no posed frame {}", a.frame))?;
+        (f.cam_to_world, d.load_color(a.frame)?)
+    } else {
+        let m = Manifest::read(&a.dataset)?;
+        let d = Kitti360::open(&a.dataset, &m.sequence, Some(a.frame..=a.frame))?;
+        let f = d
+            .frame(a.frame)
+            .with_context(|| format!("no posed frame {}", a.frame))?;
+        (f.cam_to_world, d.load_image(a.frame)?)
+    };
+    let offsets = |range: f64, step: f64| -> Vec<f64> {
+        let n = (range / step).floor() as i64;
+        (-n..=n).map(|k| k as f64 * step).collect()
+    };
+    let xs = offsets(a.x_range, a.x_step);
+    let yaws = offsets(a.yaw_range, a.yaw_step);
+    let along_x: Vec<_> = xs.iter().map(|&dx| perturb(&truth, dx, 0.0, 0.0)).collect();
+    let along_yaw: Vec<_> = yaws
+        .iter()
+        .map(|&dy| perturb(&truth, 0.0, 0.0, dy.to_radians()))
+        .collect();
+    let sx = reloc.ncc_profile(&set, &query, &along_x)?;
+    let syaw = reloc.ncc_profile(&set, &query, &along_yaw)?;
+    println!("offset x (m), NCC");
+    for (x, s) in xs.iter().zip(&sx) {
+        println!("{x:.2}, {s:.4}");
+    }
+    println!("offset yaw (deg), NCC");
+    for (y, s) in yaws.iter().zip(&syaw) {
+        println!("{y:.1}, {s:.4}");
+    }
+    let all: Vec<(gsreloc::geom::CameraToWorld, f32)> = along_x
+        .iter()
+        .chain(&along_yaw)
+        .copied()
+        .zip(sx.iter().chain(&syaw).copied())
+        .collect();
+    let best = all
+        .iter()
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|b| b.0)
+        .unwrap_or(truth);
+    let worst = all
+        .iter()
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|b| b.0)
+        .unwrap_or(truth);
+    let (best_img, query_small) = reloc.search_view(&best, &query)?;
+    let (worst_img, _) = reloc.search_view(&worst, &query)?;
+    // Top: the two curves; below: query | best | worst, at twice the search size.
+    let (tw, th) = (query_small.width * 2, query_small.height * 2);
+    let (w, h) = (3 * tw + 20, 220 + th);
+    let mut img = image::RgbImage::from_pixel(w, h, image::Rgb([255, 255, 255]));
+    let half = (w - 30) / 2;
+    plot_curve(
+        &mut img,
+        10,
+        10,
+        half,
+        200,
+        &xs.iter()
+            .copied()
+            .zip(sx.iter().copied())
+            .collect::<Vec<_>>(),
+    );
+    plot_curve(
+        &mut img,
+        20 + half,
+        10,
+        half,
+        200,
+        &yaws
+            .iter()
+            .copied()
+            .zip(syaw.iter().copied())
+            .collect::<Vec<_>>(),
+    );
+    paste(&mut img, &query_small, 0, 220, 2);
+    paste(&mut img, &best_img, tw + 10, 220, 2);
+    paste(&mut img, &worst_img, 2 * tw + 20, 220, 2);
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
+    }
+    img.save(&a.out)
+        .with_context(|| format!("{}: cannot write", a.out.display()))?;
+    println!(
+        "{}: NCC against x (left, {:.1}..{:.1} m) and yaw (right, {:.0}..{:.0} deg), y from -1 to 1, red: the best; below: query | best | worst render",
+        a.out.display(),
+        -a.x_range,
+        a.x_range,
+        -a.yaw_range,
+        a.yaw_range
+    );
+    super::save_pipeline_cache(&gpu);
+    Ok(())
 }
 
 #[cfg(not(feature = "opencv"))]

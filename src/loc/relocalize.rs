@@ -283,6 +283,46 @@ impl Relocalizer {
         Ok(self.gaussians)
     }
 
+    /// NCC of each of `poses` against `query` (the submap around the first pose): the
+    /// search's scoring, for profiles and diagnostics.
+    pub fn ncc_profile(
+        &mut self,
+        set: &TileSet,
+        query: &RgbImage,
+        poses: &[CameraToWorld],
+    ) -> Result<Vec<f32>, RelocError> {
+        let Some(first) = poses.first() else {
+            return Ok(Vec::new());
+        };
+        let c = first.centre();
+        self.load_submap(set, c.x, c.y)?;
+        let small = to_f32(&box_gray(query, self.cfg.search.downsample));
+        self.score(&small, poses)
+    }
+
+    /// The render at `pose` as the search sees it (reduced size, on the map's sky), and the
+    /// query reduced the same way.
+    pub fn search_view(
+        &mut self,
+        pose: &CameraToWorld,
+        query: &RgbImage,
+    ) -> Result<(GrayImage, GrayImage), RelocError> {
+        let small = reduce(&self.cam, self.cfg.search.downsample);
+        self.splat.render(&small, &[pose.inverse()])?;
+        let img = self.splat.read_view(0)?;
+        let bg = self.cfg.background;
+        let composited: Vec<[f32; 3]> = img
+            .colour
+            .iter()
+            .zip(&img.alpha)
+            .map(|(c, a)| [0, 1, 2].map(|k| c[k] + (1.0 - a) * bg[k]))
+            .collect();
+        Ok((
+            rendered_gray(&composited, small.width, small.height),
+            box_gray(query, self.cfg.search.downsample),
+        ))
+    }
+
     /// NCC of each candidate against the small query, in batches.
     fn score(
         &mut self,
