@@ -187,14 +187,8 @@ fn ncc_profile(a: &ProfileArgs) -> anyhow::Result<()> {
     use gsreloc::data::manifest::Manifest;
     use gsreloc::data::rgbd::RgbdDataset;
     use gsreloc::geom::kitti360::perturb;
-    use gsreloc::map::TileSet;
 
-    let set = TileSet::open(&a.map)?;
-    let (gpu, _arena) = super::open_gpu_with(gsreloc::gpu::ArenaCapacities {
-        device_local: 1 << 20,
-        host_visible: 1 << 20,
-    })?;
-    let (_, mut reloc) = super::localize::relocalizer(&gpu, &set, &a.reloc)?;
+    let (set, gpu, _, mut reloc) = super::localize::open(&a.map, &a.reloc)?;
     let (truth, query) = if a.rgbd {
         let d = RgbdDataset::open(&a.dataset, Some(a.frame..=a.frame))?;
         let f = d
@@ -309,15 +303,9 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
     use gsreloc::data::rgbd::RgbdDataset;
     use gsreloc::geom::kitti360::{perturb, wrap_angle, yaw};
     use gsreloc::loc::relocalize::Status;
-    use gsreloc::map::TileSet;
     use rand::{Rng, SeedableRng};
 
-    let set = TileSet::open(&a.map)?;
-    let (gpu, _arena) = super::open_gpu_with(gsreloc::gpu::ArenaCapacities {
-        device_local: 1 << 20,
-        host_visible: 1 << 20,
-    })?;
-    let (_, mut reloc) = super::localize::relocalizer(&gpu, &set, &a.reloc)?;
+    let (set, gpu, _, mut reloc) = super::localize::open(&a.map, &a.reloc)?;
     // The queries: (frame, pose, image loader).
     let mut queries: Vec<(u32, gsreloc::geom::CameraToWorld)> = Vec::new();
     let kitti;

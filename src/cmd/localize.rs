@@ -90,6 +90,17 @@ mod imp {
         }
     }
 
+    /// The map, the device, and the relocalizer for the map's camera.
+    pub fn open(
+        map: &std::path::Path,
+        a: &RelocArgs,
+    ) -> anyhow::Result<(TileSet, gsreloc::gpu::Gpu, PinholeCamera, Relocalizer)> {
+        let set = TileSet::open(map)?;
+        let gpu = crate::cmd::open_device()?;
+        let (cam, reloc) = relocalizer(&gpu, &set, a)?;
+        Ok((set, gpu, cam, reloc))
+    }
+
     /// The map's camera, and the relocalizer for it.
     pub fn relocalizer(
         gpu: &gsreloc::gpu::Gpu,
@@ -144,17 +155,12 @@ mod imp {
     }
 
     pub fn run(a: &LocalizeArgs) -> anyhow::Result<()> {
-        let set = TileSet::open(&a.map)?;
         let (x, y, yaw, z) = parse_prior(&a.prior)?;
+        let (set, gpu, cam, mut reloc) = open(&a.map, &a.reloc)?;
         let z = match z {
             Some(z) => z,
             None => camera_z(&set, x, y, a.camera_height)?,
         };
-        let (gpu, _arena) = crate::cmd::open_gpu_with(gsreloc::gpu::ArenaCapacities {
-            device_local: 1 << 20,
-            host_visible: 1 << 20,
-        })?;
-        let (cam, mut reloc) = relocalizer(&gpu, &set, &a.reloc)?;
         let image = read_rgb(&a.image, Some((cam.width, cam.height)))?;
         let prior = level_camera(Vector3::new(x, y, z), yaw);
         let report = reloc.localize(&set, &image, &prior)?;

@@ -49,13 +49,18 @@ pub fn open_gpu(arena: &ArenaArgs) -> anyhow::Result<(Gpu, Arena)> {
 
 /// The same with capacities computed by the caller.
 pub fn open_gpu_with(capacities: ArenaCapacities) -> anyhow::Result<(Gpu, Arena)> {
+    let gpu = open_device()?;
+    let arena = Arena::new(&gpu, capacities)?;
+    Ok((gpu, arena))
+}
+
+/// The device alone, for callers whose parts carve their own arenas.
+pub fn open_device() -> anyhow::Result<Gpu> {
     let config = GpuConfig {
         pipeline_cache_file: pipeline_cache_file(),
         ..GpuConfig::default()
     };
-    let gpu = Gpu::new(&config)?;
-    let arena = Arena::new(&gpu, capacities)?;
-    Ok((gpu, arena))
+    Ok(Gpu::new(&config)?)
 }
 
 /// Saves the pipeline cache for the next run; a failure only warns (the cache is an
