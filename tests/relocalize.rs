@@ -21,7 +21,7 @@ use gsreloc::map::init::gaussians_from_points;
 use gsreloc::map::tileset::{write_tileset, Source};
 use gsreloc::map::TileSet;
 
-fn chess_map() -> (RgbdDataset, TileSet) {
+fn chess_map(name: &str) -> (RgbdDataset, TileSet) {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/7scenes-chess");
     let d = RgbdDataset::open(&root, Some(0..=80)).unwrap();
     let frames: Vec<u32> = d
@@ -40,7 +40,7 @@ fn chess_map() -> (RgbdDataset, TileSet) {
     };
     let cloud = rgbd_cloud(&d, &frames, &frames, &cfg, &|_, _, _| {}).unwrap();
     let gaussians = gaussians_from_points(&cloud, 0.9);
-    let dir = std::env::temp_dir().join(format!("gsreloc-reloc-map-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!("gsreloc-reloc-map-{name}-{}", std::process::id()));
     write_tileset(
         &dir,
         &gaussians,
@@ -88,7 +88,7 @@ fn refine_only(set: &TileSet, refine_downsample: u32) -> RelocConfig {
 #[ignore = "open (issue 6): on this untrained map PnP refinement holds 7.8 cm / 3.0 deg at \
             7.3 cm / 2.7 deg (20% RANSAC inliers against a blurred render) instead of converging"]
 fn refinement_brings_a_perturbed_prior_to_the_truth() {
-    let (d, set) = chess_map();
+    let (d, set) = chess_map("refine");
     let t = test_gpu(ArenaCapacities {
         device_local: 1 << 20,
         host_visible: 1 << 20,
@@ -126,7 +126,7 @@ fn refinement_brings_a_perturbed_prior_to_the_truth() {
 
 #[test]
 fn failures_are_reported_as_failures_with_their_reason() {
-    let (d, set) = chess_map();
+    let (d, set) = chess_map("failures");
     let t = test_gpu(ArenaCapacities {
         device_local: 1 << 20,
         host_visible: 1 << 20,
@@ -158,4 +158,50 @@ fn failures_are_reported_as_failures_with_their_reason() {
     assert!(r.pose.is_none() && !r.reason.is_empty(), "{r:?}");
     drop(reloc);
     t.finish();
+}
+
+/// `gsreloc localize` on bad input: each a clear error naming what is wrong.
+#[test]
+fn localize_rejects_bad_input_with_clear_errors() {
+    let (d, set) = chess_map("cli");
+    let dir = std::env::temp_dir().join(format!("gsreloc-reloc-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let small = dir.join("small.png");
+    gsreloc::data::image::write_rgb_png(&small, &RgbImage::new(320, 240)).unwrap();
+    let garbage = dir.join("garbage.png");
+    std::fs::write(&garbage, b"not an image").unwrap();
+    let real = d.color_path(50);
+    let c = d.frames[0].cam_to_world.centre();
+    let near = format!("{},{},0,{}", c.x, c.y, c.z);
+    let run = |image: &std::path::Path, prior: &str| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_gsreloc"))
+            .args(["localize", "--map"])
+            .arg(&set.dir)
+            .arg("--image")
+            .arg(image)
+            .args([
+                "--prior",
+                prior,
+                "--features",
+                "orb",
+                "--range",
+                "0",
+                "--step-yaw",
+                "360",
+            ])
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{image:?} {prior} was accepted");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let e = run(&dir.join("missing.png"), &near);
+    assert!(e.contains("missing.png"), "{e}");
+    let e = run(&garbage, &near);
+    assert!(e.contains("garbage.png"), "{e}");
+    let e = run(&small, &near);
+    assert!(e.contains("640x480"), "{e}");
+    let e = run(&real, "900,900,0,1");
+    assert!(e.contains("outside every tile"), "{e}");
+    let e = run(&real, "1,2");
+    assert!(e.contains("x,y,yaw"), "{e}");
 }

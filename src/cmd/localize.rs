@@ -46,7 +46,7 @@ pub struct LocalizeArgs {
     pub image: PathBuf,
     /// x,y,yaw (metres, metres, degrees) and optionally z; without z the camera is put
     /// `--camera-height` above the lowest map points near (x, y).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     pub prior: String,
     #[arg(long, default_value_t = 1.55)]
     pub camera_height: f64,
@@ -135,7 +135,10 @@ mod imp {
         match v.as_slice() {
             [x, y, yaw] => Ok((*x, *y, yaw.to_radians(), None)),
             [x, y, yaw, z] => Ok((*x, *y, yaw.to_radians(), Some(*z))),
-            _ => anyhow::bail!("--prior {s:?}: expected 3 or 4 numbers, got {}", v.len()),
+            _ => anyhow::bail!(
+                "--prior {s:?}: expected x,y,yaw[,z] (3 or 4 numbers), got {}",
+                v.len()
+            ),
         }
     }
 
