@@ -32,6 +32,10 @@ pub struct RefineConfig {
     pub ransac_iterations: i32,
     /// Fewer inliers than this is a failure.
     pub min_inliers: usize,
+    /// A refinement that ends farther than this from where it started (metres, degrees) has
+    /// locked onto something else: a failure, not a pose.
+    pub max_shift: f64,
+    pub max_turn_deg: f64,
 }
 
 impl Default for RefineConfig {
@@ -45,6 +49,8 @@ impl Default for RefineConfig {
             ransac_px: 3.0,
             ransac_iterations: 500,
             min_inliers: 30,
+            max_shift: 3.0,
+            max_turn_deg: 15.0,
         }
     }
 }

@@ -392,6 +392,13 @@ impl Relocalizer {
                 Ok(step) => {
                     report.inliers = step.inliers;
                     let (dt, dr) = pose_delta(&pose, &step.pose);
+                    let (st, sr) = pose_delta(&start, &step.pose);
+                    if st > self.cfg.refine.max_shift || sr > self.cfg.refine.max_turn_deg {
+                        report.reason = format!(
+                            "refinement diverged: {st:.2} m and {sr:.1} degrees from its candidate"
+                        );
+                        return Ok(None);
+                    }
                     tracing::debug!(
                         "refine {it}: {} matches, {} lifted, {} inliers, update {dt:.4} m {dr:.3} deg",
                         step.matches,
