@@ -46,7 +46,7 @@ fn chess_map(name: &str) -> (RgbdDataset, TileSet) {
         &gaussians,
         0.25,
         Source {
-            camera: Some((&d.camera).into()),
+            camera: Some(d.camera),
             ..Source::default()
         },
     )

@@ -71,18 +71,12 @@ fn search_candidates(
 }
 
 fn bench_search(a: &SearchBenchArgs) -> anyhow::Result<()> {
-    use anyhow::Context;
     use gsreloc::geom::PinholeCamera;
     use gsreloc::map::{submap, TileSet};
     use gsreloc::splat::cpu;
     use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
     let set = TileSet::open(&a.map)?;
-    let cam: PinholeCamera = set
-        .manifest
-        .source
-        .camera
-        .with_context(|| format!("{}: the map records no camera", a.map.display()))?
-        .into();
+    let cam = set.camera()?;
     let f = a.downsample.max(1);
     let small = PinholeCamera {
         width: cam.width / f,
@@ -121,13 +115,7 @@ fn bench_search(a: &SearchBenchArgs) -> anyhow::Result<()> {
     let mut ncc = GpuNcc::new(&gpu, &arena, small.width, small.height, batch)?;
     // The query: the first candidate's own render, so the scores are meaningful.
     splat.render(&small, &[candidates[0].inverse()])?;
-    let luma = |img: &gsreloc::splat::gpu::GpuImage| -> Vec<f32> {
-        img.colour
-            .iter()
-            .map(|c| 0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2])
-            .collect()
-    };
-    let query = luma(&splat.read_view(0)?);
+    let query = splat.read_view(0)?.luma_over([0.0; 3]);
     let start = Instant::now();
     let mut gpu_scores = Vec::new();
     for chunk in candidates.chunks(batch as usize) {
@@ -135,7 +123,7 @@ fn bench_search(a: &SearchBenchArgs) -> anyhow::Result<()> {
         splat.render(&small, &views)?;
         let mut all = Vec::with_capacity(px * chunk.len());
         for v in 0..chunk.len() as u32 {
-            all.extend(luma(&splat.read_view(v)?));
+            all.extend(splat.read_view(v)?.luma_over([0.0; 3]));
         }
         let mut s = vec![0.0f32; chunk.len()];
         ncc.score(&query, &all, &mut s)?;

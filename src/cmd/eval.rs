@@ -176,6 +176,51 @@ fn paste(
     }
 }
 
+/// The frames an evaluation localizes: a KITTI-360 drive or 7-Scenes RGB-D frames.
+#[cfg(feature = "opencv")]
+enum QueryData {
+    Kitti(Box<gsreloc::data::kitti360::Kitti360>),
+    Rgbd(gsreloc::data::rgbd::RgbdDataset),
+}
+
+#[cfg(feature = "opencv")]
+impl QueryData {
+    /// `frames` (a-b) of the dataset at `root`; by default the manifest's query drive, or
+    /// every RGB-D frame.
+    fn open(root: &std::path::Path, rgbd: bool, frames: Option<&str>) -> anyhow::Result<Self> {
+        use gsreloc::data::manifest::{parse_range, Manifest};
+        let range = |f: &str| parse_range(f).map_err(anyhow::Error::msg);
+        if rgbd {
+            let r = frames.map(range).transpose()?;
+            return Ok(QueryData::Rgbd(gsreloc::data::rgbd::RgbdDataset::open(
+                root, r,
+            )?));
+        }
+        let m = Manifest::read(root)?;
+        let frames = frames
+            .map(str::to_string)
+            .or_else(|| m.drives.get("query").map(|d| d.frames.clone()))
+            .context("--frames is needed: the manifest names no query drive")?;
+        let d = gsreloc::data::kitti360::Kitti360::open(root, &m.sequence, Some(range(&frames)?))?;
+        Ok(QueryData::Kitti(Box::new(d)))
+    }
+
+    /// Each posed frame and its ground-truth pose.
+    fn poses(&self) -> Vec<(u32, gsreloc::geom::CameraToWorld)> {
+        match self {
+            QueryData::Kitti(d) => d.frames.iter().map(|f| (f.index, f.cam_to_world)).collect(),
+            QueryData::Rgbd(d) => d.frames.iter().map(|f| (f.index, f.cam_to_world)).collect(),
+        }
+    }
+
+    fn image(&self, frame: u32) -> anyhow::Result<gsreloc::data::image::RgbImage> {
+        Ok(match self {
+            QueryData::Kitti(d) => d.load_image(frame)?,
+            QueryData::Rgbd(d) => d.load_color(frame)?,
+        })
+    }
+}
+
 #[cfg(not(feature = "opencv"))]
 fn ncc_profile(_: &ProfileArgs) -> anyhow::Result<()> {
     anyhow::bail!("eval ncc-profile builds the relocalizer, which uses OpenCV")
@@ -183,27 +228,16 @@ fn ncc_profile(_: &ProfileArgs) -> anyhow::Result<()> {
 
 #[cfg(feature = "opencv")]
 fn ncc_profile(a: &ProfileArgs) -> anyhow::Result<()> {
-    use gsreloc::data::kitti360::Kitti360;
-    use gsreloc::data::manifest::Manifest;
-    use gsreloc::data::rgbd::RgbdDataset;
     use gsreloc::geom::kitti360::perturb;
 
     let (set, gpu, _, mut reloc) = super::localize::open(&a.map, &a.reloc)?;
-    let (truth, query) = if a.rgbd {
-        let d = RgbdDataset::open(&a.dataset, Some(a.frame..=a.frame))?;
-        let f = d
-            .frames
-            .first()
-            .with_context(|| format!("no posed frame {}", a.frame))?;
-        (f.cam_to_world, d.load_color(a.frame)?)
-    } else {
-        let m = Manifest::read(&a.dataset)?;
-        let d = Kitti360::open(&a.dataset, &m.sequence, Some(a.frame..=a.frame))?;
-        let f = d
-            .frame(a.frame)
-            .with_context(|| format!("no posed frame {}", a.frame))?;
-        (f.cam_to_world, d.load_image(a.frame)?)
-    };
+    let data = QueryData::open(&a.dataset, a.rgbd, Some(&format!("{0}-{0}", a.frame)))?;
+    let truth = data
+        .poses()
+        .first()
+        .map(|p| p.1)
+        .with_context(|| format!("no posed frame {}", a.frame))?;
+    let query = data.image(a.frame)?;
     let offsets = |range: f64, step: f64| -> Vec<f64> {
         let n = (range / step).floor() as i64;
         (-n..=n).map(|k| k as f64 * step).collect()
@@ -298,49 +332,13 @@ fn single(_: &SingleArgs) -> anyhow::Result<()> {
 
 #[cfg(feature = "opencv")]
 fn single(a: &SingleArgs) -> anyhow::Result<()> {
-    use gsreloc::data::kitti360::Kitti360;
-    use gsreloc::data::manifest::{parse_range, Manifest};
-    use gsreloc::data::rgbd::RgbdDataset;
     use gsreloc::geom::kitti360::{perturb, wrap_angle, yaw};
     use gsreloc::loc::relocalize::Status;
     use rand::{Rng, SeedableRng};
 
     let (set, gpu, _, mut reloc) = super::localize::open(&a.map, &a.reloc)?;
-    // The queries: (frame, pose, image loader).
-    let mut queries: Vec<(u32, gsreloc::geom::CameraToWorld)> = Vec::new();
-    let kitti;
-    let rgbd;
-    if a.rgbd {
-        let range = a
-            .frames
-            .as_deref()
-            .map(parse_range)
-            .transpose()
-            .map_err(anyhow::Error::msg)?;
-        rgbd = Some(RgbdDataset::open(&a.dataset, range)?);
-        kitti = None;
-        for f in &rgbd.as_ref().unwrap().frames {
-            queries.push((f.index, f.cam_to_world));
-        }
-    } else {
-        let m = Manifest::read(&a.dataset)?;
-        let frames = a
-            .frames
-            .clone()
-            .or_else(|| m.drives.get("query").map(|d| d.frames.clone()))
-            .context("--frames is needed: the manifest names no query drive")?;
-        let d = Kitti360::open(
-            &a.dataset,
-            &m.sequence,
-            Some(parse_range(&frames).map_err(anyhow::Error::msg)?),
-        )?;
-        for f in &d.frames {
-            queries.push((f.index, f.cam_to_world));
-        }
-        kitti = Some(d);
-        rgbd = None;
-    }
-    let queries: Vec<_> = queries.into_iter().step_by(a.every.max(1)).collect();
+    let data = QueryData::open(&a.dataset, a.rgbd, a.frames.as_deref())?;
+    let queries: Vec<_> = data.poses().into_iter().step_by(a.every.max(1)).collect();
     anyhow::ensure!(!queries.is_empty(), "no query frames");
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("{}: cannot create", a.out.display()))?;
@@ -359,11 +357,7 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
             rng.random_range(-a.noise_yaw..=a.noise_yaw).to_radians(),
         );
         let prior = perturb(truth, nx, ny, nyaw);
-        let image = match (&kitti, &rgbd) {
-            (Some(d), _) => d.load_image(*frame)?,
-            (_, Some(d)) => d.load_color(*frame)?,
-            _ => unreachable!("one dataset is open"),
-        };
+        let image = data.image(*frame)?;
         let r = reloc.localize(&set, &image, &prior)?;
         let tc = truth.centre();
         let (ex, ey, eyaw) = match &r.pose {

@@ -107,17 +107,7 @@ mod imp {
         set: &TileSet,
         a: &RelocArgs,
     ) -> anyhow::Result<(PinholeCamera, Relocalizer)> {
-        let cam: PinholeCamera = set
-            .manifest
-            .source
-            .camera
-            .with_context(|| {
-                format!(
-                    "{}: the map records no camera (rebake it with this gsreloc-pack)",
-                    set.dir.display()
-                )
-            })?
-            .into();
+        let cam = set.camera()?;
         let kind: FeatureKind = a.features.parse()?;
         let f = extractor(kind, a.max_keypoints, Some(&a.model))?;
         let mut cfg = config(a);

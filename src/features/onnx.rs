@@ -132,19 +132,11 @@ impl OnnxModel {
         input: Vec<f32>,
         shape: &[usize],
     ) -> Result<Vec<Vec<i64>>, OnnxError> {
-        let name = self.path.display().to_string();
-        let run_err = |e: ort::Error| OnnxError::Run {
-            path: name.clone(),
-            message: e.to_string(),
-        };
-        let tensor = ort::value::Tensor::from_array((shape.to_vec(), input)).map_err(run_err)?;
-        let outputs = self.session.run(ort::inputs![tensor]).map_err(run_err)?;
-        let mut shapes = Vec::new();
-        for (_, value) in outputs.iter() {
-            let (s, _) = value.try_extract_tensor::<f32>().map_err(run_err)?;
-            shapes.push(s.iter().copied().collect());
-        }
-        Ok(shapes)
+        Ok(self
+            .run_f32(input, shape)?
+            .into_iter()
+            .map(|(_, s, _)| s)
+            .collect())
     }
 
     /// Runs a model with one f32 input; every output as (name, shape, values).

@@ -12,7 +12,6 @@ use opencv::calib3d;
 use opencv::core::{Mat, Point2d, Point3d, TermCriteria, TermCriteria_Type, Vector};
 use opencv::prelude::*;
 
-use crate::data::image::GrayImage;
 use crate::features::matching::Match;
 use crate::features::Features;
 use crate::geom::{CameraToWorld, PinholeCamera, Se3, WorldToCamera};
@@ -229,21 +228,6 @@ pub fn pnp_step(
 pub fn pose_delta(a: &CameraToWorld, b: &CameraToWorld) -> (f64, f64) {
     let d = a.0.inverse().compose(&b.0);
     (d.translation().norm(), d.angle().to_degrees())
-}
-
-/// A grayscale u8 image from rendered colour (clamped).
-pub fn rendered_gray(colour: &[[f32; 3]], width: u32, height: u32) -> GrayImage {
-    GrayImage {
-        width,
-        height,
-        data: colour
-            .iter()
-            .map(|c| {
-                let l = 0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2];
-                (l.clamp(0.0, 1.0) * 255.0 + 0.5) as u8
-            })
-            .collect(),
-    }
 }
 
 #[cfg(test)]

@@ -11,7 +11,7 @@ use rand::SeedableRng;
 use serde::Serialize;
 
 use super::ncc::GpuNcc;
-use super::refine::{pnp_step, pose_delta, rendered_gray, RefineConfig};
+use super::refine::{pnp_step, pose_delta, RefineConfig};
 use crate::data::image::{GrayImage, RgbImage};
 use crate::features::matching::GpuMatcher;
 use crate::features::{FeatureExtractor, Features};
@@ -310,15 +310,8 @@ impl Relocalizer {
         let small = reduce(&self.cam, self.cfg.search.downsample);
         self.splat.render(&small, &[pose.inverse()])?;
         let img = self.splat.read_view(0)?;
-        let bg = self.cfg.background;
-        let composited: Vec<[f32; 3]> = img
-            .colour
-            .iter()
-            .zip(&img.alpha)
-            .map(|(c, a)| [0, 1, 2].map(|k| c[k] + (1.0 - a) * bg[k]))
-            .collect();
         Ok((
-            rendered_gray(&composited, small.width, small.height),
+            img.gray_over(self.cfg.background),
             box_gray(query, self.cfg.search.downsample),
         ))
     }
@@ -336,15 +329,8 @@ impl Relocalizer {
             let views: Vec<_> = chunk.iter().map(|p| p.inverse()).collect();
             self.splat.render(&small, &views)?;
             batch.clear();
-            let bg = self.cfg.background;
             for v in 0..chunk.len() as u32 {
-                let img = self.splat.read_view(v)?;
-                batch.extend(img.colour.iter().zip(&img.alpha).map(|(c, a)| {
-                    let t = 1.0 - a;
-                    0.299 * (c[0] + t * bg[0])
-                        + 0.587 * (c[1] + t * bg[1])
-                        + 0.114 * (c[2] + t * bg[2])
-                }));
+                batch.extend(self.splat.read_view(v)?.luma_over(self.cfg.background));
             }
             let mut s = vec![0.0f32; chunk.len()];
             self.ncc.score(query, &batch, &mut s)?;
@@ -365,13 +351,7 @@ impl Relocalizer {
         for it in 1..=self.cfg.refine.max_iterations {
             self.splat.render(&cam, &[pose.inverse()])?;
             let img = self.splat.read_view(0)?;
-            let composited: Vec<[f32; 3]> = img
-                .colour
-                .iter()
-                .zip(&img.alpha)
-                .map(|(c, a)| [0, 1, 2].map(|k| c[k] + (1.0 - a) * self.cfg.background[k]))
-                .collect();
-            let gray = rendered_gray(&composited, cam.width, cam.height);
+            let gray = img.gray_over(self.cfg.background);
             debug_dump(&format!("refine_{it}.png"), &gray);
             let rf = self.features.extract(&gray)?;
             let m = self

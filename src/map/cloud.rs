@@ -20,6 +20,17 @@ pub struct ColouredPoint {
     pub colour: [f32; 3],
 }
 
+impl ColouredPoint {
+    /// The point `p` with the colour of pixel (x, y) of `image`.
+    fn at(p: &Vector3<f64>, image: &RgbImage, x: u32, y: u32) -> ColouredPoint {
+        let k = 3 * (y * image.width + x) as usize;
+        ColouredPoint {
+            position: [p.x as f32, p.y as f32, p.z as f32],
+            colour: [0, 1, 2].map(|c| image.data[k + c] as f32 / 255.0),
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct CloudConfig {
     /// Voxel edge of the downsampling, metres.
@@ -167,16 +178,7 @@ pub fn colourise(
                     break; // the point lies on something that moves (or is a sky artefact)
                 }
             }
-            let k = 3 * (y * s.image.width + x) as usize;
-            let c = &s.image.data[k..k + 3];
-            out.push(ColouredPoint {
-                position: [p.x as f32, p.y as f32, p.z as f32],
-                colour: [
-                    c[0] as f32 / 255.0,
-                    c[1] as f32 / 255.0,
-                    c[2] as f32 / 255.0,
-                ],
-            });
+            out.push(ColouredPoint::at(p, &s.image, x, y));
             break;
         }
     }
@@ -317,16 +319,7 @@ pub fn complete_facades(
                 if !taken.insert(voxel_key(&p, v)) {
                     continue;
                 }
-                let k = 3 * (y * s.image.width + x) as usize;
-                let c = &s.image.data[k..k + 3];
-                out.push(ColouredPoint {
-                    position: [p.x as f32, p.y as f32, p.z as f32],
-                    colour: [
-                        c[0] as f32 / 255.0,
-                        c[1] as f32 / 255.0,
-                        c[2] as f32 / 255.0,
-                    ],
-                });
+                out.push(ColouredPoint::at(&p, &s.image, x, y));
             }
         }
     }

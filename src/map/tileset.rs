@@ -89,48 +89,11 @@ pub struct Source {
     pub frames: String,
     /// The camera of the drive (query images must match it).
     #[serde(default)]
-    pub camera: Option<MapCamera>,
+    pub camera: Option<crate::geom::PinholeCamera>,
     /// The colour behind every Gaussian: the mean sky of the drive (renders are composited
     /// on it so that they compare with real images, sky included).
     #[serde(default)]
     pub background: Option<[f32; 3]>,
-}
-
-/// Pinhole intrinsics as the manifest stores them.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct MapCamera {
-    pub fx: f64,
-    pub fy: f64,
-    pub cx: f64,
-    pub cy: f64,
-    pub width: u32,
-    pub height: u32,
-}
-
-impl From<&crate::geom::PinholeCamera> for MapCamera {
-    fn from(c: &crate::geom::PinholeCamera) -> Self {
-        MapCamera {
-            fx: c.fx,
-            fy: c.fy,
-            cx: c.cx,
-            cy: c.cy,
-            width: c.width,
-            height: c.height,
-        }
-    }
-}
-
-impl From<MapCamera> for crate::geom::PinholeCamera {
-    fn from(c: MapCamera) -> Self {
-        crate::geom::PinholeCamera {
-            fx: c.fx,
-            fy: c.fy,
-            cx: c.cx,
-            cy: c.cy,
-            width: c.width,
-            height: c.height,
-        }
-    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -422,6 +385,16 @@ impl TileSet {
             voxels,
             gaussians,
             grid,
+        })
+    }
+
+    /// The camera of the drive the map was built from (query images must match it).
+    pub fn camera(&self) -> Result<crate::geom::PinholeCamera, TileSetError> {
+        self.manifest.source.camera.ok_or_else(|| {
+            format_err(
+                &self.dir.join("manifest.toml"),
+                "the map records no camera (rebake it with this gsreloc-pack)",
+            )
         })
     }
 

@@ -180,6 +180,34 @@ pub struct GpuImage {
     pub alpha: Vec<f32>,
 }
 
+impl GpuImage {
+    /// Luma (Rec. 601, as `RgbImage::to_gray_f32`) of the colour composited on `background`,
+    /// which shows through where the Gaussians leave transmittance `1 - alpha`.
+    pub fn luma_over(&self, background: [f32; 3]) -> Vec<f32> {
+        self.colour
+            .iter()
+            .zip(&self.alpha)
+            .map(|(c, a)| {
+                let [r, g, b] = [0, 1, 2].map(|k| c[k] + (1.0 - a) * background[k]);
+                0.299 * r + 0.587 * g + 0.114 * b
+            })
+            .collect()
+    }
+
+    /// The same as an 8-bit image (the input of the OpenCV features).
+    pub fn gray_over(&self, background: [f32; 3]) -> crate::data::image::GrayImage {
+        crate::data::image::GrayImage {
+            width: self.width,
+            height: self.height,
+            data: self
+                .luma_over(background)
+                .iter()
+                .map(|l| (l.clamp(0.0, 1.0) * 255.0 + 0.5) as u8)
+                .collect(),
+        }
+    }
+}
+
 /// An exclusive prefix sum bound to one buffer, with its preallocated per-level sums.
 struct Scan {
     levels: Vec<(BoundKernel, BoundKernel)>,

@@ -182,23 +182,20 @@ mod tests {
         (cam, render(&pose_t), render(&pose_next), pose_t, pose_next)
     }
 
+    fn image(data: &[f32]) -> FloatImage<'_> {
+        FloatImage {
+            width: 48,
+            height: 32,
+            data,
+        }
+    }
+
     #[test]
     fn true_depth_scores_near_zero_and_a_wrong_one_does_not() {
         let (cam, it, inext, pt, pn) = scene();
         let n = 48 * 32;
         let mask = vec![true; n];
-        let (a, b) = (
-            FloatImage {
-                width: 48,
-                height: 32,
-                data: &it,
-            },
-            FloatImage {
-                width: 48,
-                height: 32,
-                data: &inext,
-            },
-        );
+        let (a, b) = (image(&it), image(&inext));
         let alpha = vec![0.9f32; n];
         let score = |z: f32| {
             let depth = vec![z * 0.9; n];
@@ -219,18 +216,7 @@ mod tests {
         let (cam, it, inext, pt, pn) = scene();
         let n = 48 * 32;
         let mask = vec![true; n];
-        let (a, b) = (
-            FloatImage {
-                width: 48,
-                height: 32,
-                data: &it,
-            },
-            FloatImage {
-                width: 48,
-                height: 32,
-                data: &inext,
-            },
-        );
+        let (a, b) = (image(&it), image(&inext));
         let depth: Vec<f32> = (0..n).map(|k| 0.8 * (5.0 + (k % 7) as f32 * 0.1)).collect();
         let alpha: Vec<f32> = (0..n).map(|k| 0.8 + (k % 5) as f32 * 0.02).collect();
         let eval = |d: &[f32]| {

@@ -396,7 +396,7 @@ fn main() -> anyhow::Result<()> {
         Data::Rgbd(d) => d.camera,
     };
     let source = Source {
-        camera: Some((&cam_full).into()),
+        camera: Some(cam_full),
         background: sky_colour(&data, &used)?,
         ..source
     };

@@ -317,14 +317,12 @@ fn densify_on_gpu(
     let n = t.splat.gaussian_count();
     let mut g = t.splat.download_gaussians()?;
     let [mut m1, mut m2] = t.adam.download_moments(n)?;
-    let mut s = stats.clone();
-    s.grad_sum.truncate(n as usize);
-    s.seen.truncate(n as usize);
+    // The statistics are sized for the capacity; densify reads the first `n`.
     let r = densify(
         &mut g,
         &mut [&mut m1, &mut m2],
         owner,
-        &s,
+        stats,
         &cfg.densify,
         extent,
         capacity,
