@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Installs what gsreloc needs on a fresh Debian 12 machine, idempotently: the Vulkan loader,
 # lavapipe and the validation layers, shaderc/glslang (static archives), OpenCV, clang for
-# the opencv bindings, and the ONNX Runtime wheel. Prints the ORT_DYLIB_PATH to export.
+# the opencv bindings, and the ONNX Runtime wheel and evo. Prints the ORT_DYLIB_PATH to export.
 set -euo pipefail
 
 APT_PACKAGES=(
@@ -26,6 +26,11 @@ fi
 if ! python3 -c "import onnxruntime, sys; sys.exit(onnxruntime.__version__ != '$ORT_VERSION')" 2>/dev/null; then
   echo "setup: installing onnxruntime==$ORT_VERSION" >&2
   python3 -m pip install -q --disable-pip-version-check "onnxruntime==$ORT_VERSION" >&2
+fi
+# evo: the reference APE/RPE that tests/trajectory_evo.rs checks `gsreloc eval live` against.
+if ! command -v evo_ape >/dev/null 2>&1; then
+  echo "setup: installing evo" >&2
+  python3 -m pip install -q --disable-pip-version-check "evo==1.38.1" >&2
 fi
 python3 - <<'PY'
 import glob, os, onnxruntime

@@ -18,6 +18,8 @@ pub enum EvalCommand {
     /// NCC against offsets in x and in yaw around a frame's true pose, as a picture (the
     /// paper's Fig. 4).
     NccProfile(ProfileArgs),
+    /// A tracked trajectory against ground truth: APE and RPE (the paper's Table II), plots.
+    Live(super::eval_live::LiveArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -77,6 +79,7 @@ pub fn run(c: &EvalCommand) -> anyhow::Result<()> {
     match c {
         EvalCommand::Single(a) => single(a),
         EvalCommand::NccProfile(a) => ncc_profile(a),
+        EvalCommand::Live(a) => super::eval_live::live(a),
     }
 }
 

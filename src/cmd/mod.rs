@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod demo;
 pub mod eval;
+pub mod eval_live;
 pub mod info;
 pub mod localize;
 pub mod render;
