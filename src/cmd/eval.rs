@@ -179,50 +179,6 @@ fn paste(
     }
 }
 
-/// The frames an evaluation localizes: a KITTI-360 drive or 7-Scenes RGB-D frames.
-#[cfg(feature = "opencv")]
-enum QueryData {
-    Kitti(Box<gsreloc::data::kitti360::Kitti360>),
-    Rgbd(gsreloc::data::rgbd::RgbdDataset),
-}
-
-#[cfg(feature = "opencv")]
-impl QueryData {
-    /// `frames` (a-b) of the dataset at `root`; by default the manifest's query drive, or
-    /// every RGB-D frame.
-    fn open(root: &std::path::Path, rgbd: bool, frames: Option<&str>) -> anyhow::Result<Self> {
-        use gsreloc::data::manifest::{parse_range, Manifest};
-        let range = |f: &str| parse_range(f).map_err(anyhow::Error::msg);
-        if rgbd {
-            let r = frames.map(range).transpose()?;
-            return Ok(QueryData::Rgbd(gsreloc::data::rgbd::RgbdDataset::open(
-                root, r,
-            )?));
-        }
-        let m = Manifest::read(root)?;
-        let frames = frames
-            .map(str::to_string)
-            .or_else(|| m.drives.get("query").map(|d| d.frames.clone()))
-            .context("--frames is needed: the manifest names no query drive")?;
-        let d = gsreloc::data::kitti360::Kitti360::open(root, &m.sequence, Some(range(&frames)?))?;
-        Ok(QueryData::Kitti(Box::new(d)))
-    }
-
-    /// Each posed frame and its ground-truth pose.
-    fn poses(&self) -> Vec<(u32, gsreloc::geom::CameraToWorld)> {
-        match self {
-            QueryData::Kitti(d) => d.frames.iter().map(|f| (f.index, f.cam_to_world)).collect(),
-            QueryData::Rgbd(d) => d.frames.iter().map(|f| (f.index, f.cam_to_world)).collect(),
-        }
-    }
-
-    fn image(&self, frame: u32) -> anyhow::Result<gsreloc::data::image::RgbImage> {
-        Ok(match self {
-            QueryData::Kitti(d) => d.load_image(frame)?,
-            QueryData::Rgbd(d) => d.load_color(frame)?,
-        })
-    }
-}
 
 #[cfg(not(feature = "opencv"))]
 fn ncc_profile(_: &ProfileArgs) -> anyhow::Result<()> {
@@ -234,11 +190,11 @@ fn ncc_profile(a: &ProfileArgs) -> anyhow::Result<()> {
     use gsreloc::geom::kitti360::perturb;
 
     let (set, gpu, _, mut reloc) = super::localize::open(&a.map, &a.reloc)?;
-    let data = QueryData::open(&a.dataset, a.rgbd, Some(&format!("{0}-{0}", a.frame)))?;
+    let data = gsreloc::data::drive::Drive::open(&a.dataset, a.rgbd, Some(&format!("{0}-{0}", a.frame)))?;
     let truth = data
-        .poses()
+        .frames()
         .first()
-        .map(|p| p.1)
+        .map(|f| f.cam_to_world)
         .with_context(|| format!("no posed frame {}", a.frame))?;
     let query = data.image(a.frame)?;
     let offsets = |range: f64, step: f64| -> Vec<f64> {
@@ -340,8 +296,13 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
     use rand::{Rng, SeedableRng};
 
     let (set, gpu, _, mut reloc) = super::localize::open(&a.map, &a.reloc)?;
-    let data = QueryData::open(&a.dataset, a.rgbd, a.frames.as_deref())?;
-    let queries: Vec<_> = data.poses().into_iter().step_by(a.every.max(1)).collect();
+    let data = gsreloc::data::drive::Drive::open(&a.dataset, a.rgbd, a.frames.as_deref())?;
+    let queries: Vec<_> = data
+        .frames()
+        .into_iter()
+        .map(|f| (f.index, f.cam_to_world))
+        .step_by(a.every.max(1))
+        .collect();
     anyhow::ensure!(!queries.is_empty(), "no query frames");
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("{}: cannot create", a.out.display()))?;

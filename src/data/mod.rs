@@ -1,6 +1,7 @@
 //! Dataset readers: KITTI-360 as published (and the synthetic town in its layout), and the
 //! 7-Scenes RGB-D layout, where depth stands in for the LiDAR.
 
+pub mod drive;
 pub mod image;
 pub mod kitti360;
 pub mod manifest;

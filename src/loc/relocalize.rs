@@ -29,6 +29,9 @@ pub struct SearchConfig {
     pub range_xy: f64,
     pub step_xy: f64,
     pub step_yaw_deg: f64,
+    /// Yaw offsets within ±`yaw_range_deg` (180: the full turn, the paper's search; a
+    /// tracker recovering near its last pose searches less).
+    pub yaw_range_deg: f64,
     /// Renders for NCC at 1/`downsample` of the image size.
     pub downsample: u32,
     /// Candidates rendered per batch.
@@ -54,6 +57,7 @@ impl Default for SearchConfig {
             range_xy: 15.0,
             step_xy: 2.0,
             step_yaw_deg: 10.0,
+            yaw_range_deg: 180.0,
             downsample: 8,
             batch: 4,
             early_fraction: 0.2,
@@ -119,6 +123,46 @@ pub struct Report {
     pub gaussians: usize,
     /// Seconds per stage: submap, search, refine, total.
     pub seconds: StageTimes,
+}
+
+impl Report {
+    fn failed() -> Report {
+        Report {
+            status: Status::Failed,
+            reason: String::new(),
+            pose: None,
+            x: f64::NAN,
+            y: f64::NAN,
+            yaw_deg: f64::NAN,
+            candidates_scored: 0,
+            best_ncc: f32::NAN,
+            matches: 0,
+            inliers: 0,
+            iterations: 0,
+            gaussians: 0,
+            seconds: StageTimes::default(),
+        }
+    }
+}
+
+/// How much refinement a frame can afford: render size (1/`downsample`) and iterations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct RefineLevel {
+    pub downsample: u32,
+    pub iterations: u32,
+}
+
+/// One tracking refinement: the pose when it converged, and what it saw.
+#[derive(Debug, Clone)]
+pub struct TrackStep {
+    pub pose: Option<CameraToWorld>,
+    /// NCC of the last render against the query at the refinement size.
+    pub ncc: f32,
+    pub matches: usize,
+    pub inliers: usize,
+    pub iterations: u32,
+    /// Why it failed (empty when it converged).
+    pub reason: String,
 }
 
 #[derive(Debug, Clone, Copy, Default, Serialize)]
@@ -189,19 +233,35 @@ fn to_f32(g: &GrayImage) -> Vec<f32> {
     g.data.iter().map(|&v| v as f32 / 255.0).collect()
 }
 
-/// Candidate poses on the grid around `prior`: offsets in x, y and yaw.
+/// Candidate poses on the grid around `prior`: offsets in x, y and yaw (the full turn).
 pub fn grid(
     prior: &CameraToWorld,
     range: f64,
     step_xy: f64,
     step_yaw_deg: f64,
 ) -> Vec<CameraToWorld> {
+    grid_within(prior, range, step_xy, step_yaw_deg, 180.0)
+}
+
+/// The same with yaw offsets only within ±`yaw_range_deg`.
+pub fn grid_within(
+    prior: &CameraToWorld,
+    range: f64,
+    step_xy: f64,
+    step_yaw_deg: f64,
+    yaw_range_deg: f64,
+) -> Vec<CameraToWorld> {
     let n = (range / step_xy).floor() as i64;
-    let turns = (360.0 / step_yaw_deg).round().max(1.0) as i64;
+    let yaw_offsets: Vec<i64> = if yaw_range_deg >= 180.0 {
+        (0..(360.0 / step_yaw_deg).round().max(1.0) as i64).collect()
+    } else {
+        let m = (yaw_range_deg / step_yaw_deg).floor() as i64;
+        (-m..=m).collect()
+    };
     let mut out = Vec::new();
     for iy in -n..=n {
         for ix in -n..=n {
-            for k in 0..turns {
+            for &k in &yaw_offsets {
                 out.push(perturb(
                     prior,
                     ix as f64 * step_xy,
@@ -346,12 +406,33 @@ impl Relocalizer {
         start: CameraToWorld,
         report: &mut Report,
     ) -> Result<Option<CameraToWorld>, RelocError> {
-        let cam = reduce(&self.cam, self.cfg.refine_downsample);
+        let level = RefineLevel {
+            downsample: self.cfg.refine_downsample,
+            iterations: self.cfg.refine.max_iterations,
+        };
+        Ok(self.refine_at(query, start, report, level, None)?.0)
+    }
+
+    /// The refinement at `level`; with `query_luma` (the query at the refinement size), also
+    /// the NCC of the last render against it.
+    fn refine_at(
+        &mut self,
+        query: &Features,
+        start: CameraToWorld,
+        report: &mut Report,
+        level: RefineLevel,
+        query_luma: Option<&[f32]>,
+    ) -> Result<(Option<CameraToWorld>, f32), RelocError> {
+        let cam = reduce(&self.cam, level.downsample.max(1));
         let mut pose = start;
-        for it in 1..=self.cfg.refine.max_iterations {
+        let mut ncc = f32::NAN;
+        for it in 1..=level.iterations.max(1) {
             self.splat.render(&cam, &[pose.inverse()])?;
             let img = self.splat.read_view(0)?;
             let gray = img.gray_over(self.cfg.background);
+            if let Some(q) = query_luma {
+                ncc = super::ncc::ncc_one(q, &img.luma_over(self.cfg.background));
+            }
             debug_dump(&format!("refine_{it}.png"), &gray);
             let rf = self.features.extract(&gray)?;
             let m = self
@@ -377,7 +458,7 @@ impl Relocalizer {
                         report.reason = format!(
                             "refinement diverged: {st:.2} m and {sr:.1} degrees from its candidate"
                         );
-                        return Ok(None);
+                        return Ok((None, ncc));
                     }
                     tracing::debug!(
                         "refine {it}: {} matches, {} lifted, {} inliers, update {dt:.4} m {dr:.3} deg",
@@ -394,11 +475,68 @@ impl Relocalizer {
                 }
                 Err(e) => {
                     report.reason = e.to_string();
-                    return Ok(None);
+                    return Ok((None, ncc));
                 }
             }
         }
-        Ok(Some(pose))
+        Ok((Some(pose), ncc))
+    }
+
+    /// Tracking: refinement only, from a predicted pose, at a level the frame's budget
+    /// allows. The query must have the map camera's size.
+    pub fn track(
+        &mut self,
+        query: &RgbImage,
+        predicted: &CameraToWorld,
+        level: RefineLevel,
+    ) -> Result<TrackStep, RelocError> {
+        self.check_size(query)?;
+        let f = level.downsample.max(1);
+        let small = box_gray(query, f);
+        let luma = to_f32(&small);
+        let features = self.features.extract(&small)?;
+        let mut report = Report::failed();
+        let (pose, ncc) = self.refine_at(&features, *predicted, &mut report, level, Some(&luma))?;
+        Ok(TrackStep {
+            pose,
+            ncc,
+            matches: report.matches,
+            inliers: report.inliers,
+            iterations: report.iterations,
+            reason: report.reason,
+        })
+    }
+
+    pub fn camera(&self) -> PinholeCamera {
+        self.cam
+    }
+
+    pub fn config(&self) -> &RelocConfig {
+        &self.cfg
+    }
+
+    /// The search's settings, which a tracker narrows when it recovers near its last pose.
+    pub fn search_config_mut(&mut self) -> &mut SearchConfig {
+        &mut self.cfg.search
+    }
+
+    /// Replaces the scene with a submap selected elsewhere (off the tracking thread).
+    pub fn upload_submap(&mut self, gaussians: &[crate::splat::Gaussian]) -> Result<(), RelocError> {
+        self.splat.upload_gaussians(gaussians)?;
+        self.gaussians = gaussians.len();
+        Ok(())
+    }
+
+    fn check_size(&self, query: &RgbImage) -> Result<(), RelocError> {
+        if query.width != self.cam.width || query.height != self.cam.height {
+            return Err(RelocError::WrongSize {
+                got_w: query.width,
+                got_h: query.height,
+                want_w: self.cam.width,
+                want_h: self.cam.height,
+            });
+        }
+        Ok(())
     }
 
     /// Localizes `query` from `prior`. Bad input is an error; a search that finds nothing
@@ -410,30 +548,9 @@ impl Relocalizer {
         prior: &CameraToWorld,
     ) -> Result<Report, RelocError> {
         let t0 = Instant::now();
-        if query.width != self.cam.width || query.height != self.cam.height {
-            return Err(RelocError::WrongSize {
-                got_w: query.width,
-                got_h: query.height,
-                want_w: self.cam.width,
-                want_h: self.cam.height,
-            });
-        }
+        self.check_size(query)?;
         let c = prior.centre();
-        let mut report = Report {
-            status: Status::Failed,
-            reason: String::new(),
-            pose: None,
-            x: f64::NAN,
-            y: f64::NAN,
-            yaw_deg: f64::NAN,
-            candidates_scored: 0,
-            best_ncc: f32::NAN,
-            matches: 0,
-            inliers: 0,
-            iterations: 0,
-            gaussians: 0,
-            seconds: StageTimes::default(),
-        };
+        let mut report = Report::failed();
         report.gaussians = self.load_submap(set, c.x, c.y)?;
         report.seconds.submap = t0.elapsed().as_secs_f64();
         let gray = query.to_gray_f32();
@@ -478,11 +595,12 @@ impl Relocalizer {
         let s = self.cfg.search.clone();
         let mut scored: Vec<(CameraToWorld, f32)> = Vec::new();
         if s.coarse_to_fine {
-            let coarse = grid(
+            let coarse = grid_within(
                 prior,
                 s.range_xy,
                 s.step_xy * s.coarse_factor,
                 s.step_yaw_deg * s.coarse_factor,
+                s.yaw_range_deg,
             );
             let scores = self.score(small, &coarse)?;
             let mut order: Vec<usize> = (0..coarse.len()).collect();
@@ -505,7 +623,7 @@ impl Relocalizer {
                 scored.extend(fine.into_iter().zip(fs));
             }
         } else {
-            let mut all = grid(prior, s.range_xy, s.step_xy, s.step_yaw_deg);
+            let mut all = grid_within(prior, s.range_xy, s.step_xy, s.step_yaw_deg, s.yaw_range_deg);
             let mut rng = rand_pcg::Pcg64::seed_from_u64(s.seed);
             let early = ((all.len() as f64 * s.early_fraction).ceil() as usize).min(all.len());
             all.shuffle(&mut rng);
