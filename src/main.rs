@@ -29,6 +29,8 @@ enum Command {
     Eval(cmd::eval::EvalCommand),
     /// The camera pose of one image in a map, from a coarse prior.
     Localize(cmd::localize::LocalizeArgs),
+    /// The tracking daemon: frames from a source, poses to sinks, within deadlines.
+    Track(cmd::track::TrackArgs),
     /// Benchmarks: GPU kernels against their CPU reference, measured in one run.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
@@ -37,8 +39,9 @@ enum Command {
 fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("GSRELOC_LOG")
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+            tracing_subscriber::EnvFilter::try_from_env("GSRELOC_LOG").unwrap_or_else(|_| {
+                tracing_subscriber::EnvFilter::new("warn,gsreloc::daemon=info")
+            }),
         )
         .with_writer(std::io::stderr)
         .init();
@@ -49,6 +52,7 @@ fn main() -> std::process::ExitCode {
         Command::Demo(c) => cmd::demo::run(&c),
         Command::Bench(c) => cmd::bench::run(&c),
         Command::Localize(args) => cmd::localize::run(&args),
+        Command::Track(args) => cmd::track::run(&args),
         Command::Eval(c) => cmd::eval::run(&c),
     };
     match result {

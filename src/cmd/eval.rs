@@ -179,7 +179,6 @@ fn paste(
     }
 }
 
-
 #[cfg(not(feature = "opencv"))]
 fn ncc_profile(_: &ProfileArgs) -> anyhow::Result<()> {
     anyhow::bail!("eval ncc-profile builds the relocalizer, which uses OpenCV")
@@ -190,7 +189,8 @@ fn ncc_profile(a: &ProfileArgs) -> anyhow::Result<()> {
     use gsreloc::geom::kitti360::perturb;
 
     let (set, gpu, _, mut reloc) = super::localize::open(&a.map, &a.reloc)?;
-    let data = gsreloc::data::drive::Drive::open(&a.dataset, a.rgbd, Some(&format!("{0}-{0}", a.frame)))?;
+    let data =
+        gsreloc::data::drive::Drive::open(&a.dataset, a.rgbd, Some(&format!("{0}-{0}", a.frame)))?;
     let truth = data
         .frames()
         .first()

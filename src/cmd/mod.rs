@@ -7,6 +7,7 @@ pub mod eval_live;
 pub mod info;
 pub mod localize;
 pub mod render;
+pub mod track;
 
 use gsreloc::gpu::{Arena, ArenaCapacities, Gpu, GpuConfig};
 

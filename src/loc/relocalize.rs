@@ -521,7 +521,10 @@ impl Relocalizer {
     }
 
     /// Replaces the scene with a submap selected elsewhere (off the tracking thread).
-    pub fn upload_submap(&mut self, gaussians: &[crate::splat::Gaussian]) -> Result<(), RelocError> {
+    pub fn upload_submap(
+        &mut self,
+        gaussians: &[crate::splat::Gaussian],
+    ) -> Result<(), RelocError> {
         self.splat.upload_gaussians(gaussians)?;
         self.gaussians = gaussians.len();
         Ok(())
@@ -623,7 +626,13 @@ impl Relocalizer {
                 scored.extend(fine.into_iter().zip(fs));
             }
         } else {
-            let mut all = grid_within(prior, s.range_xy, s.step_xy, s.step_yaw_deg, s.yaw_range_deg);
+            let mut all = grid_within(
+                prior,
+                s.range_xy,
+                s.step_xy,
+                s.step_yaw_deg,
+                s.yaw_range_deg,
+            );
             let mut rng = rand_pcg::Pcg64::seed_from_u64(s.seed);
             let early = ((all.len() as f64 * s.early_fraction).ceil() as usize).min(all.len());
             all.shuffle(&mut rng);

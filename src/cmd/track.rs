@@ -1,0 +1,206 @@
+//! `gsreloc track`: the tracking daemon. Frames from a source, poses to the sinks, metrics
+//! at intervals and at exit; SIGINT or SIGTERM finishes the frame, flushes and exits 0.
+
+use std::path::PathBuf;
+
+use gsreloc::daemon::config::TrackConfig;
+use gsreloc::daemon::sink::SinkSpec;
+use gsreloc::daemon::source::SourceSpec;
+
+#[derive(clap::Args, Debug)]
+pub struct TrackArgs {
+    #[arg(long, required_unless_present = "print_config")]
+    pub map: Option<PathBuf>,
+    /// replay:<dataset root>, socket:<path> or stdin.
+    #[arg(long, required_unless_present = "print_config")]
+    pub source: Option<SourceSpec>,
+    /// tum:<path>, jsonl:- or jsonl:<socket path>; may be repeated.
+    #[arg(long)]
+    pub sink: Vec<SinkSpec>,
+    /// TOML with the thresholds and budgets (see --print-config).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Print the default configuration as TOML and exit.
+    #[arg(long)]
+    pub print_config: bool,
+    /// The first frame's prior, x,y,yaw[,z] (metres, degrees). A replay without it starts
+    /// from its first frame's ground truth moved by the configured noise.
+    #[arg(long, allow_hyphen_values = true)]
+    pub prior: Option<String>,
+    #[arg(long, default_value_t = 1.55)]
+    pub camera_height: f64,
+    /// Replay: wait for the tracker instead of dropping frames (evaluation).
+    #[arg(long)]
+    pub every_frame: bool,
+    /// Replay: frames a-b (default: the manifest's query drive).
+    #[arg(long)]
+    pub frames: Option<String>,
+    /// Replay: a 7-Scenes RGB-D dataset.
+    #[arg(long)]
+    pub rgbd: bool,
+    /// Replay: also write the replayed frames' ground truth here (TUM), for `eval live`.
+    #[arg(long)]
+    pub gt_out: Option<PathBuf>,
+}
+
+#[cfg(not(feature = "opencv"))]
+pub fn run(_: &TrackArgs) -> anyhow::Result<()> {
+    anyhow::bail!("track uses OpenCV (PnP): build with the `opencv` feature")
+}
+
+#[cfg(feature = "opencv")]
+pub fn run(a: &TrackArgs) -> anyhow::Result<()> {
+    imp::run(a)
+}
+
+pub fn config(a: &TrackArgs) -> anyhow::Result<TrackConfig> {
+    Ok(match &a.config {
+        Some(p) => TrackConfig::read(p)?,
+        None => TrackConfig::default(),
+    })
+}
+
+#[cfg(feature = "opencv")]
+mod imp {
+    use super::*;
+    use std::sync::Arc;
+    use std::time::Duration;
+
+    use anyhow::Context;
+    use gsreloc::daemon::sink::Sink;
+    use gsreloc::daemon::tracker::Tracker;
+    use gsreloc::daemon::{install_signal_handlers, run_loop, source, LoopConfig, Source};
+    use gsreloc::data::drive::Drive;
+    use gsreloc::data::tum::{self, Stamped};
+    use gsreloc::geom::kitti360::{level_camera, perturb};
+    use gsreloc::map::TileSet;
+    use rand::{Rng, SeedableRng};
+
+    use crate::cmd::localize::RelocArgs;
+
+    fn reloc_args(c: &TrackConfig) -> RelocArgs {
+        RelocArgs {
+            features: c.features.clone(),
+            model: c.model.clone(),
+            max_keypoints: c.max_keypoints,
+            range: c.init_search.range_m,
+            step_xy: c.init_search.step_m,
+            step_yaw: c.init_search.step_yaw_deg,
+            coarse_to_fine: false,
+            search_downsample: c.search_downsample,
+            refine_downsample: c.budget.levels[0].downsample,
+            radius: c.submap_radius,
+            seed: c.replay.seed,
+        }
+    }
+
+    fn parse_prior(
+        s: &str,
+        set: &TileSet,
+        height: f64,
+    ) -> anyhow::Result<gsreloc::geom::CameraToWorld> {
+        let v: Vec<f64> = s
+            .split(',')
+            .map(|x| x.trim().parse::<f64>())
+            .collect::<Result<_, _>>()
+            .with_context(|| format!("--prior {s:?}: expected x,y,yaw[,z] as numbers"))?;
+        let (x, y, yaw, z) = match v.as_slice() {
+            [x, y, yaw] => (
+                *x,
+                *y,
+                *yaw,
+                crate::cmd::localize::camera_z(set, *x, *y, height)?,
+            ),
+            [x, y, yaw, z] => (*x, *y, *yaw, *z),
+            _ => anyhow::bail!("--prior {s:?}: expected x,y,yaw[,z] (3 or 4 numbers)"),
+        };
+        Ok(level_camera(
+            nalgebra::Vector3::new(x, y, z),
+            yaw.to_radians(),
+        ))
+    }
+
+    pub fn run(a: &TrackArgs) -> anyhow::Result<()> {
+        let cfg = config(a)?;
+        if a.print_config {
+            print!("{}", cfg.to_toml());
+            return Ok(());
+        }
+        let (Some(map), Some(spec)) = (&a.map, &a.source) else {
+            anyhow::bail!("--map and --source are needed");
+        };
+        let set = Arc::new(TileSet::open(map)?);
+        let gpu = crate::cmd::open_device()?;
+        let (cam, mut reloc) = crate::cmd::localize::relocalizer(&gpu, &set, &reloc_args(&cfg))?;
+        reloc.search_config_mut().yaw_range_deg = cfg.init_search.yaw_range_deg;
+        let mut prior = match &a.prior {
+            Some(p) => Some(parse_prior(p, &set, a.camera_height)?),
+            None => None,
+        };
+        let source: Source = match spec.clone() {
+            SourceSpec::Replay(root) => {
+                let drive = Drive::open(&root, a.rgbd, a.frames.as_deref())?;
+                let frames = drive.frames();
+                let first = frames.first().context("the replay has no frames")?;
+                if prior.is_none() {
+                    let mut rng = rand_pcg::Pcg64::seed_from_u64(cfg.replay.seed);
+                    let (n, d) = (cfg.replay.prior_noise_m, cfg.replay.prior_noise_deg);
+                    prior = Some(perturb(
+                        &first.cam_to_world,
+                        rng.random_range(-n..=n),
+                        rng.random_range(-n..=n),
+                        rng.random_range(-d..=d).to_radians(),
+                    ));
+                }
+                if let Some(p) = &a.gt_out {
+                    let gt: Vec<Stamped> = frames
+                        .iter()
+                        .map(|f| Stamped {
+                            timestamp: f.timestamp,
+                            pose: f.cam_to_world,
+                        })
+                        .collect();
+                    tum::write(p, &gt)?;
+                }
+                let speed = cfg.replay.speed;
+                Box::new(move |ing| source::replay(&drive, &frames, speed, ing))
+            }
+            SourceSpec::Socket(path) => Box::new(move |ing| source::serve_socket(&path, ing)),
+            SourceSpec::Stdin => Box::new(source::read_stdin),
+        };
+        let prior = prior.context("--prior x,y,yaw is needed for a socket or stdin source")?;
+        let sinks = a
+            .sink
+            .iter()
+            .map(Sink::open)
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(anyhow::Error::msg)?;
+        let loop_cfg = LoopConfig {
+            deadline: Duration::from_secs_f64(cfg.deadline_ms / 1e3),
+            budget: cfg.budget.clone(),
+            publish_queue: cfg.publish_queue,
+            metrics_every: (cfg.metrics_every_s > 0.0)
+                .then(|| Duration::from_secs_f64(cfg.metrics_every_s)),
+            every_frame: a.every_frame,
+        };
+        tracing::info!(
+            "tracking {}x{} frames on {}",
+            cam.width,
+            cam.height,
+            gpu.info().name
+        );
+        let mut tracker = Tracker::new(reloc, Arc::clone(&set), cfg, prior);
+        install_signal_handlers();
+        let allocations = gpu.memory_allocations();
+        let summary =
+            run_loop(&mut tracker, source, sinks, &loop_cfg).map_err(anyhow::Error::msg)?;
+        eprintln!("{summary}");
+        eprintln!(
+            "device memory allocations during the loop: {}",
+            gpu.memory_allocations() - allocations
+        );
+        println!("{}", serde_json::to_string(&summary)?);
+        crate::cmd::save_pipeline_cache(&gpu);
+        Ok(())
+    }
+}

@@ -1,0 +1,106 @@
+//! The budget controller: before a frame would miss its deadline, refinement gets cheaper
+//! (fewer iterations, smaller renders); when there is slack again it gets its quality back.
+//! It steps along an ordered list of levels, best first, from the latency of the frames it
+//! has seen: one step down as soon as a frame uses more than `degrade_at` of its deadline,
+//! one step up after `restore_after` frames in a row under `restore_below`.
+
+use serde::{Deserialize, Serialize};
+
+use crate::loc::relocalize::RefineLevel;
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BudgetConfig {
+    /// Refinement levels, best first.
+    pub levels: Vec<RefineLevel>,
+    /// Fraction of the deadline above which the next frame degrades.
+    pub degrade_at: f64,
+    /// Fraction of the deadline below which frames count as slack.
+    pub restore_below: f64,
+    pub restore_after: u32,
+}
+
+impl Default for BudgetConfig {
+    fn default() -> Self {
+        let l = |downsample, iterations| RefineLevel {
+            downsample,
+            iterations,
+        };
+        BudgetConfig {
+            levels: vec![l(2, 5), l(2, 3), l(4, 3), l(4, 2), l(8, 2), l(8, 1)],
+            degrade_at: 0.8,
+            restore_below: 0.45,
+            restore_after: 10,
+        }
+    }
+}
+
+pub struct Budget {
+    cfg: BudgetConfig,
+    level: usize,
+    slack_frames: u32,
+}
+
+impl Budget {
+    /// An empty level list is refused by the configuration check, so `levels` has one.
+    pub fn new(cfg: BudgetConfig) -> Budget {
+        Budget {
+            cfg,
+            level: 0,
+            slack_frames: 0,
+        }
+    }
+
+    pub fn level(&self) -> RefineLevel {
+        self.cfg.levels[self.level.min(self.cfg.levels.len() - 1)]
+    }
+
+    pub fn index(&self) -> usize {
+        self.level
+    }
+
+    /// After a frame: `used` is its latency as a fraction of the deadline.
+    pub fn observe(&mut self, used: f64) {
+        let last = self.cfg.levels.len() - 1;
+        if used > self.cfg.degrade_at {
+            self.level = (self.level + 1).min(last);
+            self.slack_frames = 0;
+        } else if used < self.cfg.restore_below {
+            self.slack_frames += 1;
+            if self.slack_frames >= self.cfg.restore_after && self.level > 0 {
+                self.level -= 1;
+                self.slack_frames = 0;
+            }
+        } else {
+            self.slack_frames = 0;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn degrades_at_once_and_restores_after_sustained_slack() {
+        let mut b = Budget::new(BudgetConfig::default());
+        b.observe(0.9);
+        b.observe(1.2);
+        assert_eq!(b.index(), 2);
+        for _ in 0..9 {
+            b.observe(0.2);
+        }
+        assert_eq!(b.index(), 2, "nine slack frames are not enough");
+        b.observe(0.6);
+        b.observe(0.2);
+        assert_eq!(b.index(), 2, "a busy frame restarts the count");
+        for _ in 0..10 {
+            b.observe(0.2);
+        }
+        assert_eq!(b.index(), 1);
+        for _ in 0..100 {
+            b.observe(5.0);
+        }
+        assert_eq!(b.level(), *BudgetConfig::default().levels.last().unwrap());
+    }
+}

@@ -1,0 +1,175 @@
+//! What the frame loop counts: latency percentiles from a fixed log-spaced histogram (no
+//! allocation per frame, about 1% resolution), drops, misses and statuses.
+
+use serde::Serialize;
+
+use super::TrackStatus;
+
+/// Buckets from 10 µs to 1000 s, log-spaced.
+const BUCKETS: usize = 2048;
+const LO_S: f64 = 1e-5;
+const HI_S: f64 = 1e3;
+
+pub struct LatencyHistogram {
+    counts: Box<[u32; BUCKETS]>,
+    total: u64,
+    max_s: f64,
+}
+
+impl Default for LatencyHistogram {
+    fn default() -> Self {
+        LatencyHistogram {
+            counts: Box::new([0; BUCKETS]),
+            total: 0,
+            max_s: 0.0,
+        }
+    }
+}
+
+impl LatencyHistogram {
+    fn bucket(s: f64) -> usize {
+        let f = (s.max(LO_S) / LO_S).ln() / (HI_S / LO_S).ln();
+        ((f * BUCKETS as f64) as usize).min(BUCKETS - 1)
+    }
+
+    /// The upper edge of bucket `b`, seconds.
+    fn edge(b: usize) -> f64 {
+        LO_S * (HI_S / LO_S).powf((b + 1) as f64 / BUCKETS as f64)
+    }
+
+    pub fn record(&mut self, seconds: f64) {
+        self.counts[Self::bucket(seconds)] += 1;
+        self.total += 1;
+        self.max_s = self.max_s.max(seconds);
+    }
+
+    pub fn count(&self) -> u64 {
+        self.total
+    }
+
+    /// The `q`-quantile (0..1) in seconds: the upper edge of its bucket, at most the largest
+    /// latency seen. NaN when nothing was recorded.
+    pub fn quantile(&self, q: f64) -> f64 {
+        if self.total == 0 {
+            return f64::NAN;
+        }
+        let rank = ((q * self.total as f64).ceil() as u64).clamp(1, self.total);
+        let mut seen = 0u64;
+        for (b, &c) in self.counts.iter().enumerate() {
+            seen += c as u64;
+            if seen >= rank {
+                return Self::edge(b).min(self.max_s);
+            }
+        }
+        self.max_s
+    }
+}
+
+#[derive(Default)]
+pub struct Metrics {
+    pub latency: LatencyHistogram,
+    pub received: u64,
+    pub dropped: u64,
+    pub rejected: u64,
+    pub deadline_misses: u64,
+    pub tracking: u64,
+    pub relocalizing: u64,
+    pub lost: u64,
+    /// Outputs the publisher could not take in time (its queue was full).
+    pub unpublished: u64,
+    pub submap_swaps: u64,
+}
+
+/// A snapshot for logs and the exit summary.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    pub frames_received: u64,
+    pub frames_processed: u64,
+    pub dropped: u64,
+    pub rejected: u64,
+    pub deadline_misses: u64,
+    pub tracking: u64,
+    pub relocalizing: u64,
+    pub lost: u64,
+    pub unpublished: u64,
+    pub submap_swaps: u64,
+    pub latency_ms_p50: f64,
+    pub latency_ms_p95: f64,
+    pub latency_ms_p99: f64,
+    pub latency_ms_max: f64,
+}
+
+impl Metrics {
+    pub fn count_status(&mut self, s: TrackStatus) {
+        match s {
+            TrackStatus::Tracking => self.tracking += 1,
+            TrackStatus::Relocalizing => self.relocalizing += 1,
+            TrackStatus::Lost => self.lost += 1,
+            TrackStatus::Rejected => self.rejected += 1,
+        }
+    }
+
+    pub fn summary(&self) -> Summary {
+        let ms = |q: f64| self.latency.quantile(q) * 1e3;
+        Summary {
+            frames_received: self.received,
+            frames_processed: self.latency.count(),
+            dropped: self.dropped,
+            rejected: self.rejected,
+            deadline_misses: self.deadline_misses,
+            tracking: self.tracking,
+            relocalizing: self.relocalizing,
+            lost: self.lost,
+            unpublished: self.unpublished,
+            submap_swaps: self.submap_swaps,
+            latency_ms_p50: ms(0.5),
+            latency_ms_p95: ms(0.95),
+            latency_ms_p99: ms(0.99),
+            latency_ms_max: self.latency.max_s * 1e3,
+        }
+    }
+}
+
+impl std::fmt::Display for Summary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "frames {} received, {} processed, {} dropped, {} rejected; {} deadline misses; \
+             tracking {}, relocalizing {}, lost {}; latency p50 {:.1} ms, p95 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
+            self.frames_received,
+            self.frames_processed,
+            self.dropped,
+            self.rejected,
+            self.deadline_misses,
+            self.tracking,
+            self.relocalizing,
+            self.lost,
+            self.latency_ms_p50,
+            self.latency_ms_p95,
+            self.latency_ms_p99,
+            self.latency_ms_max
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentiles_of_a_uniform_spread_within_one_percent() {
+        let mut h = LatencyHistogram::default();
+        for i in 1..=1000 {
+            h.record(i as f64 * 1e-3);
+        }
+        for (q, want) in [(0.5, 0.5), (0.95, 0.95), (0.99, 0.99)] {
+            let got = h.quantile(q);
+            assert!(
+                (got - want).abs() / want < 0.01,
+                "q{q}: {got} against {want}"
+            );
+        }
+        assert_eq!(h.quantile(1.0), 1.0);
+        assert!(LatencyHistogram::default().quantile(0.5).is_nan());
+    }
+}

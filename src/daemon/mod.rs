@@ -1,0 +1,406 @@
+//! The tracking daemon's frame loop. Three threads joined by bounded lock-free queues
+//! (crossbeam): ingest (a source: replay, socket or stdin) → track (owns the GPU) → publish
+//! (the sinks and the metrics). The latest frame wins: ingest puts each frame into a
+//! one-frame slot, and a frame still waiting there is replaced and counted as dropped, so a
+//! slow tracker never blocks the source and never works on old frames. Frames travel in
+//! buffers from a fixed pool that go back to it after tracking, so memory stays flat.
+
+pub mod budget;
+pub mod config;
+pub mod metrics;
+pub mod protocol;
+pub mod sink;
+pub mod source;
+#[cfg(feature = "opencv")]
+pub mod tracker;
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use crossbeam::channel::{Receiver, Sender, TrySendError};
+use crossbeam::queue::ArrayQueue;
+use serde::Serialize;
+
+use crate::data::image::RgbImage;
+use crate::geom::CameraToWorld;
+use crate::loc::relocalize::RefineLevel;
+use budget::{Budget, BudgetConfig};
+use metrics::{Metrics, Summary};
+use sink::Sink;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TrackStatus {
+    /// Refined from the constant-velocity prediction.
+    Tracking,
+    /// Found by a search (the first frame, or after the track was lost).
+    Relocalizing,
+    /// No pose the tracker stands behind; the pose given, if any, is the prediction.
+    Lost,
+    /// The frame itself was bad (malformed, truncated, wrong size).
+    Rejected,
+}
+
+/// One frame in flight, in a buffer of the pool.
+pub struct Frame {
+    pub seq: u64,
+    pub timestamp: f64,
+    pub arrived: Instant,
+    pub image: RgbImage,
+}
+
+impl Frame {
+    fn empty() -> Frame {
+        Frame {
+            seq: 0,
+            timestamp: 0.0,
+            arrived: Instant::now(),
+            image: RgbImage {
+                width: 0,
+                height: 0,
+                data: Vec::new(),
+            },
+        }
+    }
+}
+
+/// What the tracker says about one frame.
+#[derive(Debug, Clone)]
+pub struct TrackOutput {
+    pub seq: u64,
+    pub timestamp: f64,
+    pub status: TrackStatus,
+    pub pose: Option<CameraToWorld>,
+    pub inliers: usize,
+    pub matches: usize,
+    pub ncc: f32,
+    pub iterations: u32,
+    /// The budget level the frame ran at (0 is the best).
+    pub level: usize,
+    pub latency_s: f64,
+    pub deadline_missed: bool,
+    pub reason: String,
+}
+
+impl TrackOutput {
+    pub fn rejected(seq: u64, timestamp: f64, reason: String) -> TrackOutput {
+        TrackOutput {
+            seq,
+            timestamp,
+            status: TrackStatus::Rejected,
+            pose: None,
+            inliers: 0,
+            matches: 0,
+            ncc: f32::NAN,
+            iterations: 0,
+            level: 0,
+            latency_s: 0.0,
+            deadline_missed: false,
+            reason,
+        }
+    }
+}
+
+/// The tracking stage: one frame in, one output out. It owns the GPU.
+pub trait FrameTracker {
+    /// The frame size it accepts.
+    fn frame_size(&self) -> (u32, u32);
+    fn track(&mut self, frame: &Frame, level: RefineLevel) -> TrackOutput;
+    /// Work between frames (a submap that the streamer made ready); true when it swapped.
+    fn between_frames(&mut self) -> bool {
+        false
+    }
+}
+
+/// Set by SIGINT and SIGTERM; every thread of the loop watches it.
+static STOP: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    STOP.store(true, Ordering::SeqCst);
+}
+
+/// SIGINT and SIGTERM finish the current frame, flush the sinks and end the loop.
+pub fn install_signal_handlers() {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+    }
+}
+
+pub fn stop_requested() -> bool {
+    STOP.load(Ordering::SeqCst)
+}
+
+/// What ingest shares with the loop.
+pub struct Ingest {
+    slot: ArrayQueue<Frame>,
+    pool: ArrayQueue<Frame>,
+    outputs: Sender<Message>,
+    received: AtomicU64,
+    dropped: AtomicU64,
+    accepted: AtomicU64,
+    finished: AtomicU64,
+    unpublished: AtomicU64,
+    swaps: AtomicU64,
+    source_done: AtomicBool,
+    stop: AtomicBool,
+    /// Asked for by the embedding process (`run_loop_until`).
+    external_stop: Arc<AtomicBool>,
+    every_frame: bool,
+    expected: (u32, u32),
+    tracker_thread: std::sync::OnceLock<std::thread::Thread>,
+}
+
+/// Frame buffers: one filling in ingest, one waiting in the slot, one being tracked.
+const POOL_FRAMES: usize = 3;
+
+impl Ingest {
+    /// A frame buffer to fill (from the pool; a new one only if all are in flight).
+    pub fn buffer(&self) -> Frame {
+        self.pool.pop().unwrap_or_else(Frame::empty)
+    }
+
+    pub fn recycle(&self, f: Frame) {
+        let _ = self.pool.push(f);
+    }
+
+    pub fn expected_size(&self) -> (u32, u32) {
+        self.expected
+    }
+
+    /// The next sequence number (every frame that arrives gets one, good or bad).
+    pub fn next_seq(&self) -> u64 {
+        self.received.fetch_add(1, Ordering::SeqCst)
+    }
+
+    /// Hands a filled frame to the tracker. The frame waiting there, if any, is dropped.
+    /// With `every_frame` (evaluation replays) it first waits until the tracker has finished
+    /// every earlier frame, so none is dropped.
+    pub fn push(&self, frame: Frame) {
+        if self.every_frame {
+            while self.finished.load(Ordering::SeqCst) < self.accepted.load(Ordering::SeqCst)
+                && !self.should_stop()
+            {
+                std::thread::sleep(Duration::from_micros(200));
+            }
+        }
+        self.accepted.fetch_add(1, Ordering::SeqCst);
+        if let Some(old) = self.slot.force_push(frame) {
+            self.dropped.fetch_add(1, Ordering::SeqCst);
+            self.recycle(old);
+        }
+        if let Some(t) = self.tracker_thread.get() {
+            t.unpark();
+        }
+    }
+
+    /// A bad frame: its status line goes straight to the publisher.
+    pub fn reject(&self, seq: u64, timestamp: f64, reason: String) {
+        tracing::warn!("frame {seq} rejected: {reason}");
+        let out = TrackOutput::rejected(seq, timestamp, reason);
+        if self.outputs.try_send(Message::Output(out)).is_err() {
+            self.unpublished.fetch_add(1, Ordering::SeqCst);
+        }
+    }
+
+    pub fn should_stop(&self) -> bool {
+        self.stop.load(Ordering::SeqCst)
+            || self.external_stop.load(Ordering::SeqCst)
+            || stop_requested()
+    }
+}
+
+/// What the publisher receives.
+pub enum Message {
+    Output(TrackOutput),
+    /// The loop is over: flush and report.
+    End,
+}
+
+pub struct LoopConfig {
+    pub deadline: Duration,
+    pub budget: BudgetConfig,
+    pub publish_queue: usize,
+    /// Seconds between metric log lines; none: only at exit.
+    pub metrics_every: Option<Duration>,
+    /// Wait for the tracker instead of dropping (evaluation replays).
+    pub every_frame: bool,
+}
+
+/// The ingest side of the loop: runs on its own thread until the source ends or a stop.
+pub type Source = Box<dyn FnOnce(&Ingest) -> Result<(), String> + Send>;
+
+/// Runs the loop until the source ends (and the last frame is tracked) or a signal asks
+/// for a stop; returns the metrics. The tracker runs on the calling thread.
+pub fn run_loop(
+    tracker: &mut dyn FrameTracker,
+    source: Source,
+    sinks: Vec<Sink>,
+    cfg: &LoopConfig,
+) -> Result<Summary, String> {
+    run_loop_until(
+        tracker,
+        source,
+        sinks,
+        cfg,
+        &Arc::new(AtomicBool::new(false)),
+    )
+}
+
+/// The same, and `stop` ends the source (a socket source serves until then); the frames
+/// it had delivered are still tracked.
+pub fn run_loop_until(
+    tracker: &mut dyn FrameTracker,
+    source: Source,
+    sinks: Vec<Sink>,
+    cfg: &LoopConfig,
+    stop: &Arc<AtomicBool>,
+) -> Result<Summary, String> {
+    let (tx, rx) = crossbeam::channel::bounded(cfg.publish_queue.max(1));
+    let pool = ArrayQueue::new(POOL_FRAMES);
+    for _ in 0..POOL_FRAMES {
+        let _ = pool.push(Frame::empty());
+    }
+    let ingest = Arc::new(Ingest {
+        slot: ArrayQueue::new(1),
+        pool,
+        outputs: tx.clone(),
+        received: AtomicU64::new(0),
+        dropped: AtomicU64::new(0),
+        accepted: AtomicU64::new(0),
+        finished: AtomicU64::new(0),
+        unpublished: AtomicU64::new(0),
+        swaps: AtomicU64::new(0),
+        source_done: AtomicBool::new(false),
+        stop: AtomicBool::new(false),
+        external_stop: Arc::clone(stop),
+        every_frame: cfg.every_frame,
+        expected: tracker.frame_size(),
+        tracker_thread: std::sync::OnceLock::new(),
+    });
+    let _ = ingest.tracker_thread.set(std::thread::current());
+    let source_thread = {
+        let ing = Arc::clone(&ingest);
+        std::thread::Builder::new()
+            .name("gsreloc-ingest".into())
+            .spawn(move || {
+                let r = source(&ing);
+                ing.source_done.store(true, Ordering::SeqCst);
+                if let Some(t) = ing.tracker_thread.get() {
+                    t.unpark();
+                }
+                r
+            })
+            .map_err(|e| format!("cannot start the ingest thread: {e}"))?
+    };
+    let publisher = {
+        let ing = Arc::clone(&ingest);
+        let every = cfg.metrics_every;
+        std::thread::Builder::new()
+            .name("gsreloc-publish".into())
+            .spawn(move || publish(rx, sinks, &ing, every))
+            .map_err(|e| format!("cannot start the publish thread: {e}"))?
+    };
+    track_frames(tracker, &ingest, &tx, cfg);
+    ingest.stop.store(true, Ordering::SeqCst);
+    let _ = tx.send(Message::End);
+    let summary = publisher
+        .join()
+        .map_err(|_| "the publish thread panicked".to_string())??;
+    // A source blocked in a read (stdin) is left to the process exit; one that ended is
+    // joined so that its error is reported.
+    if source_thread.is_finished() {
+        source_thread
+            .join()
+            .map_err(|_| "the ingest thread panicked".to_string())??;
+    }
+    Ok(summary)
+}
+
+fn track_frames(
+    tracker: &mut dyn FrameTracker,
+    ingest: &Ingest,
+    tx: &Sender<Message>,
+    cfg: &LoopConfig,
+) {
+    let mut budget = Budget::new(cfg.budget.clone());
+    let deadline = cfg.deadline.as_secs_f64();
+    while !stop_requested() {
+        let Some(frame) = ingest.slot.pop() else {
+            if ingest.source_done.load(Ordering::SeqCst) && ingest.slot.is_empty() {
+                break;
+            }
+            std::thread::park_timeout(Duration::from_millis(2));
+            continue;
+        };
+        let level = budget.index();
+        let mut out = tracker.track(&frame, budget.level());
+        let latency = frame.arrived.elapsed().as_secs_f64();
+        out.level = level;
+        out.latency_s = latency;
+        out.deadline_missed = latency > deadline;
+        budget.observe(latency / deadline);
+        ingest.recycle(frame);
+        ingest.finished.fetch_add(1, Ordering::SeqCst);
+        if let Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) =
+            tx.try_send(Message::Output(out))
+        {
+            ingest.unpublished.fetch_add(1, Ordering::SeqCst);
+        }
+        if tracker.between_frames() {
+            ingest.swaps.fetch_add(1, Ordering::SeqCst);
+        }
+    }
+}
+
+fn publish(
+    rx: Receiver<Message>,
+    mut sinks: Vec<Sink>,
+    ingest: &Ingest,
+    every: Option<Duration>,
+) -> Result<Summary, String> {
+    let mut m = Metrics::default();
+    let mut last_log = Instant::now();
+    let mut first_error: Option<String> = None;
+    let snapshot = |m: &mut Metrics| {
+        m.received = ingest.received.load(Ordering::SeqCst);
+        m.dropped = ingest.dropped.load(Ordering::SeqCst);
+        m.unpublished = ingest.unpublished.load(Ordering::SeqCst);
+        m.submap_swaps = ingest.swaps.load(Ordering::SeqCst);
+        m.summary()
+    };
+    while let Ok(Message::Output(o)) = rx.recv() {
+        m.count_status(o.status);
+        if o.status != TrackStatus::Rejected {
+            m.latency.record(o.latency_s);
+            m.deadline_misses += o.deadline_missed as u64;
+        }
+        for s in &mut sinks {
+            if let Err(e) = s.write(&o) {
+                first_error.get_or_insert(e);
+            }
+        }
+        if let Some(every) = every {
+            if last_log.elapsed() >= every {
+                for s in &mut sinks {
+                    if let Err(e) = s.flush() {
+                        first_error.get_or_insert(e);
+                    }
+                }
+                tracing::info!("{}", snapshot(&mut m));
+                last_log = Instant::now();
+            }
+        }
+    }
+    for s in &mut sinks {
+        if let Err(e) = s.close() {
+            first_error.get_or_insert(e);
+        }
+    }
+    match first_error {
+        Some(e) => Err(e),
+        None => Ok(snapshot(&mut m)),
+    }
+}

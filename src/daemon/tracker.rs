@@ -1,0 +1,314 @@
+//! The tracker: the first frame relocalizes from the prior; after it each frame is refined
+//! from a constant-velocity prediction on SE(3). A frame with too few inliers, too low an
+//! NCC or too big a jump from the prediction fails; after `lost_after` failures in a row the
+//! tracker searches around its prediction. Submaps around the moving pose are selected on
+//! a streamer thread and swapped in between frames.
+
+use std::sync::Arc;
+
+use crossbeam::channel::{Receiver, Sender};
+
+use super::config::{SearchBox, TrackConfig};
+use super::{Frame, FrameTracker, TrackOutput, TrackStatus};
+use crate::geom::{CameraToWorld, Se3};
+use crate::loc::refine::pose_delta;
+use crate::loc::relocalize::{RefineLevel, RelocError, Relocalizer, Status};
+use crate::map::{submap, TileSet};
+use crate::splat::Gaussian;
+
+enum State {
+    /// No pose yet (or the track was lost and not recovered): search around `around`.
+    Searching { around: CameraToWorld, first: bool },
+    /// `last` at `last_t`; `step` the motion of the last frame interval of `step_dt`
+    /// seconds, in the camera frame.
+    Tracking {
+        last: CameraToWorld,
+        last_t: f64,
+        step: Se3,
+        step_dt: f64,
+        failures: u32,
+    },
+}
+
+/// A submap selected off the tracking thread.
+struct ReadySubmap {
+    x: f64,
+    y: f64,
+    gaussians: Vec<Gaussian>,
+}
+
+pub struct Tracker {
+    reloc: Relocalizer,
+    set: Arc<TileSet>,
+    cfg: TrackConfig,
+    state: State,
+    submap_centre: Option<(f64, f64)>,
+    requests: Sender<(f64, f64)>,
+    ready: Receiver<ReadySubmap>,
+    in_flight: bool,
+}
+
+/// The motion `step` (over `step_dt`) carried on from `last` for `dt` seconds.
+pub fn predict(last: &CameraToWorld, step: &Se3, step_dt: f64, dt: f64) -> CameraToWorld {
+    let scale = if step_dt > 1e-6 { dt / step_dt } else { 1.0 };
+    CameraToWorld(last.0.compose(&Se3::exp(&(step.log() * scale))))
+}
+
+fn search_box(r: &mut Relocalizer, b: &SearchBox) {
+    let s = r.search_config_mut();
+    s.range_xy = b.range_m;
+    s.step_xy = b.step_m;
+    s.yaw_range_deg = b.yaw_range_deg;
+    s.step_yaw_deg = b.step_yaw_deg;
+}
+
+impl Tracker {
+    /// The streamer thread starts here; it selects submaps until the tracker is dropped.
+    pub fn new(
+        reloc: Relocalizer,
+        set: Arc<TileSet>,
+        cfg: TrackConfig,
+        prior: CameraToWorld,
+    ) -> Tracker {
+        let (req_tx, req_rx) = crossbeam::channel::bounded::<(f64, f64)>(1);
+        let (ready_tx, ready_rx) = crossbeam::channel::bounded::<ReadySubmap>(1);
+        let streamer_set = Arc::clone(&set);
+        let radius = cfg.submap_radius;
+        let capacity = reloc.config().max_gaussians;
+        std::thread::Builder::new()
+            .name("gsreloc-submaps".into())
+            .spawn(move || {
+                for (x, y) in req_rx {
+                    match submap::select(&streamer_set, x, y, radius, capacity) {
+                        Ok(s) if !s.gaussians.is_empty() => {
+                            if ready_tx
+                                .send(ReadySubmap {
+                                    x,
+                                    y,
+                                    gaussians: s.gaussians,
+                                })
+                                .is_err()
+                            {
+                                break;
+                            }
+                        }
+                        Ok(_) => tracing::warn!("no map within {radius} m of ({x:.1}, {y:.1})"),
+                        Err(e) => tracing::warn!("submap around ({x:.1}, {y:.1}): {e}"),
+                    }
+                }
+            })
+            .ok();
+        Tracker {
+            reloc,
+            set,
+            cfg,
+            state: State::Searching {
+                around: prior,
+                first: true,
+            },
+            submap_centre: None,
+            requests: req_tx,
+            ready: ready_rx,
+            in_flight: false,
+        }
+    }
+
+    fn output(
+        frame: &Frame,
+        status: TrackStatus,
+        pose: Option<CameraToWorld>,
+        reason: String,
+    ) -> TrackOutput {
+        TrackOutput {
+            seq: frame.seq,
+            timestamp: frame.timestamp,
+            status,
+            pose,
+            inliers: 0,
+            matches: 0,
+            ncc: f32::NAN,
+            iterations: 0,
+            level: 0,
+            latency_s: 0.0,
+            deadline_missed: false,
+            reason,
+        }
+    }
+
+    fn search(
+        &mut self,
+        frame: &Frame,
+        around: CameraToWorld,
+        first: bool,
+    ) -> Result<TrackOutput, RelocError> {
+        let b = if first {
+            self.cfg.init_search
+        } else {
+            self.cfg.recover_search
+        };
+        search_box(&mut self.reloc, &b);
+        let r = self.reloc.localize(&self.set, &frame.image, &around)?;
+        let c = around.centre();
+        self.submap_centre = Some((c.x, c.y));
+        let pose = r.pose.map(|m| {
+            CameraToWorld(Se3::from_matrix(&nalgebra::Matrix4::from_fn(|i, j| {
+                m[i][j]
+            })))
+        });
+        let mut out = match (r.status, pose) {
+            (Status::Success, Some(p)) => {
+                self.state = State::Tracking {
+                    last: p,
+                    last_t: frame.timestamp,
+                    step: Se3::identity(),
+                    step_dt: 0.0,
+                    failures: 0,
+                };
+                Self::output(frame, TrackStatus::Relocalizing, Some(p), String::new())
+            }
+            _ => Self::output(
+                frame,
+                TrackStatus::Lost,
+                None,
+                format!("relocalization failed: {}", r.reason),
+            ),
+        };
+        out.inliers = r.inliers;
+        out.matches = r.matches;
+        out.ncc = r.best_ncc;
+        out.iterations = r.iterations;
+        Ok(out)
+    }
+
+    fn refine(&mut self, frame: &Frame, level: RefineLevel) -> Result<TrackOutput, RelocError> {
+        let State::Tracking {
+            last,
+            last_t,
+            step,
+            step_dt,
+            failures,
+        } = &self.state
+        else {
+            unreachable!("refine is called while tracking")
+        };
+        let dt = frame.timestamp - last_t;
+        // A constant velocity needs two poses; the first interval predicts standing still.
+        let predicted = if *step_dt > 0.0 {
+            predict(last, step, *step_dt, dt)
+        } else {
+            *last
+        };
+        let s = self.reloc.track(&frame.image, &predicted, level)?;
+        let mut reason = s.reason.clone();
+        let good = match s.pose {
+            Some(p) => {
+                let (dt_m, dr_deg) = pose_delta(&predicted, &p);
+                if s.inliers < self.cfg.min_inliers {
+                    reason = format!("{} inliers, fewer than {}", s.inliers, self.cfg.min_inliers);
+                    None
+                } else if !(s.ncc as f64 >= self.cfg.min_ncc) {
+                    reason = format!("NCC {:.3} below {}", s.ncc, self.cfg.min_ncc);
+                    None
+                } else if dt_m > self.cfg.max_jump_m || dr_deg > self.cfg.max_jump_deg {
+                    reason = format!("{dt_m:.2} m and {dr_deg:.1} degrees from the prediction");
+                    None
+                } else {
+                    Some(p)
+                }
+            }
+            None => None,
+        };
+        let (status, pose) = match good {
+            Some(p) => {
+                self.state = State::Tracking {
+                    last: p,
+                    last_t: frame.timestamp,
+                    step: last.0.inverse().compose(&p.0),
+                    step_dt: dt,
+                    failures: 0,
+                };
+                reason.clear();
+                (TrackStatus::Tracking, p)
+            }
+            None => {
+                let failures = failures + 1;
+                self.state = if failures >= self.cfg.lost_after {
+                    State::Searching {
+                        around: predicted,
+                        first: false,
+                    }
+                } else {
+                    State::Tracking {
+                        last: predicted,
+                        last_t: frame.timestamp,
+                        step: *step,
+                        step_dt: *step_dt,
+                        failures,
+                    }
+                };
+                (TrackStatus::Lost, predicted)
+            }
+        };
+        let mut out = Self::output(frame, status, Some(pose), reason);
+        out.inliers = s.inliers;
+        out.matches = s.matches;
+        out.ncc = s.ncc;
+        out.iterations = s.iterations;
+        Ok(out)
+    }
+
+    /// Asks the streamer for the submap around `pose` when it has moved far enough.
+    fn maybe_request(&mut self, pose: &CameraToWorld) {
+        let c = pose.centre();
+        let far = match self.submap_centre {
+            Some((x, y)) => {
+                ((c.x - x).powi(2) + (c.y - y).powi(2)).sqrt() > self.cfg.reselect_distance
+            }
+            None => true,
+        };
+        if far && !self.in_flight && self.requests.try_send((c.x, c.y)).is_ok() {
+            self.in_flight = true;
+        }
+    }
+}
+
+impl FrameTracker for Tracker {
+    fn frame_size(&self) -> (u32, u32) {
+        let c = self.reloc.camera();
+        (c.width, c.height)
+    }
+
+    fn track(&mut self, frame: &Frame, level: RefineLevel) -> TrackOutput {
+        let result = match self.state {
+            State::Searching { around, first } => self.search(frame, around, first),
+            State::Tracking { .. } => self.refine(frame, level),
+        };
+        match result {
+            Ok(out) => {
+                if let (Some(p), TrackStatus::Tracking) = (out.pose, out.status) {
+                    self.maybe_request(&p);
+                }
+                out
+            }
+            // The frame fails; the loop goes on with the next one.
+            Err(e) => Self::output(frame, TrackStatus::Lost, None, e.to_string()),
+        }
+    }
+
+    fn between_frames(&mut self) -> bool {
+        let Ok(s) = self.ready.try_recv() else {
+            return false;
+        };
+        self.in_flight = false;
+        match self.reloc.upload_submap(&s.gaussians) {
+            Ok(()) => {
+                self.submap_centre = Some((s.x, s.y));
+                true
+            }
+            Err(e) => {
+                tracing::warn!("submap swap failed: {e}");
+                false
+            }
+        }
+    }
+}
