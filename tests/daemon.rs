@@ -33,23 +33,35 @@ use gsreloc::splat::Gaussian;
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 
+/// The tests measure time (overload, the CPU hog): they run one at a time.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 const SKY: [f32; 3] = [0.55, 0.65, 0.85];
 const SPEED: f64 = 5.0;
 const RATE_HZ: f64 = 10.0;
 
 fn camera() -> PinholeCamera {
+    camera_of(320, 192)
+}
+
+fn camera_of(width: u32, height: u32) -> PinholeCamera {
     PinholeCamera {
-        width: 320,
-        height: 192,
-        fx: 200.0,
-        fy: 200.0,
-        cx: 160.0,
-        cy: 96.0,
+        width,
+        height,
+        fx: width as f64 * 0.625,
+        fy: width as f64 * 0.625,
+        cx: width as f64 / 2.0,
+        cy: height as f64 / 2.0,
     }
 }
 
-/// Two textured walls 8 m apart and the road between them, along +x.
-fn street() -> Vec<Gaussian> {
+/// Two textured walls 8 m apart and the road between them, along +x from -10 m, in
+/// `columns` slices of 15 cm.
+fn street(columns: usize) -> Vec<Gaussian> {
     let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
     let mut out = Vec::new();
     let mut add = |p: [f32; 3], rng: &mut rand_pcg::Pcg64| {
@@ -61,7 +73,7 @@ fn street() -> Vec<Gaussian> {
             opacity_logit: 3.0,
         })
     };
-    for i in 0..600 {
+    for i in 0..columns {
         let x = -10.0 + i as f32 * 0.15;
         for k in 0..33 {
             let z = k as f32 * 0.15;
@@ -85,6 +97,7 @@ fn pose_at(t: f64) -> CameraToWorld {
 }
 
 struct Street {
+    cam: PinholeCamera,
     set: Arc<TileSet>,
     frames: Vec<(f64, CameraToWorld, RgbImage)>,
     gaussians: usize,
@@ -92,8 +105,17 @@ struct Street {
 
 /// The map on disk and `n` frames rendered from it at 10 Hz.
 fn street_map(t: &common::TestGpu, name: &str, n: usize) -> Street {
-    let gaussians = street();
-    let cam = camera();
+    street_map_of(t, name, n, 600, camera())
+}
+
+fn street_map_of(
+    t: &common::TestGpu,
+    name: &str,
+    n: usize,
+    columns: usize,
+    cam: PinholeCamera,
+) -> Street {
+    let gaussians = street(columns);
     let dir = std::env::temp_dir().join(format!("gsreloc-daemon-{name}-{}", std::process::id()));
     write_tileset(
         &dir,
@@ -134,6 +156,7 @@ fn street_map(t: &common::TestGpu, name: &str, n: usize) -> Street {
         })
         .collect();
     Street {
+        cam,
         set: Arc::new(TileSet::open(&dir).unwrap()),
         frames,
         gaussians: gaussians.len(),
@@ -186,7 +209,7 @@ fn tracker(t: &common::TestGpu, s: &Street, cfg: &TrackConfig) -> Tracker {
         ..RelocConfig::default()
     };
     let f = extractor(FeatureKind::Sift, 1000, None).unwrap();
-    let reloc = Relocalizer::new(&t.gpu, camera(), reloc_cfg, f).unwrap();
+    let reloc = Relocalizer::new(&t.gpu, s.cam, reloc_cfg, f).unwrap();
     Tracker::new(reloc, Arc::clone(&s.set), cfg.clone(), s.frames[0].1)
 }
 
@@ -225,6 +248,7 @@ fn rss_kib() -> u64 {
 
 #[test]
 fn a_rendered_drive_tracks_to_millimetres_without_device_allocations() {
+    let _serial = serial();
     let t = common::test_gpu(common::small_arena());
     let s = street_map(&t, "drive", 40);
     let cfg = track_config(60_000.0);
@@ -271,6 +295,7 @@ fn a_rendered_drive_tracks_to_millimetres_without_device_allocations() {
 
 #[test]
 fn bad_frames_are_rejected_with_a_status_line_and_the_loop_goes_on() {
+    let _serial = serial();
     let t = common::test_gpu(common::small_arena());
     let s = street_map(&t, "bad", 6);
     let cfg = track_config(60_000.0);
@@ -323,6 +348,7 @@ fn bad_frames_are_rejected_with_a_status_line_and_the_loop_goes_on() {
 
 #[test]
 fn a_sender_that_reconnects_is_tracked_again() {
+    let _serial = serial();
     let t = common::test_gpu(common::small_arena());
     let s = street_map(&t, "reconnect", 12);
     let cfg = track_config(60_000.0);
@@ -379,29 +405,45 @@ fn a_sender_that_reconnects_is_tracked_again() {
     t.finish();
 }
 
+fn levels(cfg: &mut TrackConfig, levels: &[(u32, u32)]) {
+    cfg.budget.levels = levels
+        .iter()
+        .map(|&(downsample, iterations)| RefineLevel {
+            downsample,
+            iterations,
+        })
+        .collect();
+}
+
+fn drive_bytes(s: &Street, n: usize) -> Vec<u8> {
+    s.frames
+        .iter()
+        .take(n)
+        .flat_map(|(ts, _, img)| wire(*ts, img))
+        .collect()
+}
+
+/// (a) Frames pushed at twice the rate the tracker manages, 2000 of them: the newest wins,
+/// drops are counted, memory stays flat, misses are reported, nothing crashes.
 #[test]
-fn overload_and_a_cpu_hog() {
+fn overload_keeps_the_newest_frame_and_memory_flat() {
+    let _serial = serial();
     let t = common::test_gpu(common::small_arena());
-    let s = street_map(&t, "stress", 2);
-    // The service time at the cheapest level, to push frames at twice the trackable rate.
-    let probe_cfg = track_config(60_000.0);
-    let mut tr = tracker(&t, &s, &probe_cfg);
+    let s = street_map_of(&t, "overload", 1, 200, camera_of(160, 96));
+    let mut cfg = track_config(60_000.0);
+    levels(&mut cfg, &[(1, 1)]);
     let (ts0, _, img) = &s.frames[0];
-    let probe: Vec<u8> = (0..12)
+    let probe: Vec<u8> = (0..10)
         .flat_map(|i| wire(ts0 + i as f64 * 0.1, img))
         .collect();
-    let (probe_summary, _) = run_stream(&mut tr, probe, &loop_config(&probe_cfg, true));
+    let mut tr = tracker(&t, &s, &cfg);
+    let (probe_summary, _) = run_stream(&mut tr, probe, &loop_config(&cfg, true));
     let service_s = probe_summary.latency_ms_p50 / 1e3;
     println!("probe: {probe_summary}");
-    drop(tr);
-
-    // (a) 2000 frames at twice the rate the tracker manages: the newest wins, drops are
-    // counted, memory stays flat, misses are reported.
-    let cfg = track_config(service_s * 1e3 * 0.9);
-    let mut tr = tracker(&t, &s, &cfg);
+    cfg.deadline_ms = service_s * 1e3 * 0.9;
     let frame = wire(*ts0, img);
     let interval = Duration::from_secs_f64(service_s / 2.0);
-    let path = std::env::temp_dir().join(format!("gsreloc-stress-{}.sock", std::process::id()));
+    let path = std::env::temp_dir().join(format!("gsreloc-overload-{}.sock", std::process::id()));
     let rss = Arc::new(std::sync::Mutex::new(Vec::new()));
     let done = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let sender = {
@@ -414,19 +456,18 @@ fn overload_and_a_cpu_hog() {
                 std::thread::sleep(Duration::from_millis(20));
             };
             let start = Instant::now();
+            let mut f = frame;
             for i in 0..2000u32 {
-                let mut f = frame.clone();
                 f[8..16].copy_from_slice(&(100.0 + i as f64 * 0.05).to_le_bytes());
                 c.write_all(&f).unwrap();
                 if i == 200 || i == 1999 {
                     rss.lock().unwrap().push(rss_kib());
                 }
-                let due = interval * (i + 1);
-                if let Some(w) = due.checked_sub(start.elapsed()) {
+                if let Some(w) = (interval * (i + 1)).checked_sub(start.elapsed()) {
                     std::thread::sleep(w);
                 }
             }
-            std::thread::sleep(Duration::from_secs(2));
+            std::thread::sleep(Duration::from_secs(1));
             done.store(true, std::sync::atomic::Ordering::SeqCst);
         })
     };
@@ -438,6 +479,10 @@ fn overload_and_a_cpu_hog() {
     sender.join().unwrap();
     println!("overload: {summary}");
     let rss = rss.lock().unwrap().clone();
+    println!(
+        "resident memory at frame 200: {} KiB, at frame 2000: {} KiB",
+        rss[0], rss[1]
+    );
     assert_eq!(summary.frames_received, 2000);
     assert_eq!(summary.frames_processed + summary.dropped, 2000);
     assert!(
@@ -456,5 +501,66 @@ fn overload_and_a_cpu_hog() {
         rss[1]
     );
     drop(tr);
+    t.finish();
+}
+
+/// Busy threads, one per core, until the flag drops.
+fn cpu_hog(stop: &Arc<std::sync::atomic::AtomicBool>) -> Vec<std::thread::JoinHandle<()>> {
+    let n = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(2);
+    (0..n)
+        .map(|_| {
+            let stop = Arc::clone(stop);
+            std::thread::spawn(move || {
+                let mut x = 1u64;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    for _ in 0..10_000 {
+                        x = x.wrapping_mul(6364136223846793005).wrapping_add(1);
+                    }
+                    std::hint::black_box(x);
+                }
+            })
+        })
+        .collect()
+}
+
+/// (b) A CPU hog beside the tracker: at its best level the frames miss a deadline that the
+/// cheapest level makes; the budget controller degrades and keeps misses under 5%.
+#[test]
+fn the_budget_controller_degrades_under_a_cpu_hog() {
+    let _serial = serial();
+    let t = common::test_gpu(common::small_arena());
+    let s = street_map_of(&t, "hog", 100, 600, camera());
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let hogs = cpu_hog(&stop);
+    let run = |lv: &[(u32, u32)], deadline_ms: f64, n: usize| {
+        let mut cfg = track_config(deadline_ms);
+        levels(&mut cfg, lv);
+        let mut tr = tracker(&t, &s, &cfg);
+        run_stream(&mut tr, drive_bytes(&s, n), &loop_config(&cfg, true))
+    };
+    let (best, _) = run(&[(1, 4)], 60_000.0, 20);
+    let (cheap, _) = run(&[(2, 1)], 60_000.0, 20);
+    println!("under the hog: best level {best}\ncheapest level {cheap}");
+    let deadline_ms = 1.25 * cheap.latency_ms_p95;
+    let (fixed, _) = run(&[(1, 4)], deadline_ms, 40);
+    let (controlled, outs) = run(&[(1, 4), (1, 2), (2, 2), (2, 1)], deadline_ms, 100);
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    hogs.into_iter().for_each(|h| h.join().unwrap());
+    println!("deadline {deadline_ms:.0} ms\nbest level only: {fixed}\ncontrolled: {controlled}");
+    let rate = |m: &Summary| m.deadline_misses as f64 / m.frames_processed as f64;
+    assert!(
+        rate(&fixed) > 0.25,
+        "the best level alone should miss this deadline (miss rate {:.2})",
+        rate(&fixed)
+    );
+    assert!(
+        rate(&controlled) < 0.05,
+        "the controller let {:.1}% of frames miss",
+        100.0 * rate(&controlled)
+    );
+    assert!(outs.iter().any(|o| o.level > 0), "it degraded");
+    assert_eq!(controlled.lost, 0);
     t.finish();
 }

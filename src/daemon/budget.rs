@@ -1,8 +1,9 @@
 //! The budget controller: before a frame would miss its deadline, refinement gets cheaper
 //! (fewer iterations, smaller renders); when there is slack again it gets its quality back.
 //! It steps along an ordered list of levels, best first, from the latency of the frames it
-//! has seen: one step down as soon as a frame uses more than `degrade_at` of its deadline,
-//! one step up after `restore_after` frames in a row under `restore_below`.
+//! has seen: one step down as soon as a frame uses more than `degrade_at` of its deadline
+//! (two when it missed it, so that a sudden load costs few misses), one step up after
+//! `restore_after` frames in a row under `restore_below`.
 
 use serde::{Deserialize, Serialize};
 
@@ -63,7 +64,8 @@ impl Budget {
     pub fn observe(&mut self, used: f64) {
         let last = self.cfg.levels.len() - 1;
         if used > self.cfg.degrade_at {
-            self.level = (self.level + 1).min(last);
+            let steps = if used > 1.0 { 2 } else { 1 };
+            self.level = (self.level + steps).min(last);
             self.slack_frames = 0;
         } else if used < self.cfg.restore_below {
             self.slack_frames += 1;
@@ -85,19 +87,20 @@ mod tests {
     fn degrades_at_once_and_restores_after_sustained_slack() {
         let mut b = Budget::new(BudgetConfig::default());
         b.observe(0.9);
+        assert_eq!(b.index(), 1);
         b.observe(1.2);
-        assert_eq!(b.index(), 2);
+        assert_eq!(b.index(), 3, "a miss steps down two levels");
         for _ in 0..9 {
             b.observe(0.2);
         }
-        assert_eq!(b.index(), 2, "nine slack frames are not enough");
+        assert_eq!(b.index(), 3, "nine slack frames are not enough");
         b.observe(0.6);
         b.observe(0.2);
-        assert_eq!(b.index(), 2, "a busy frame restarts the count");
+        assert_eq!(b.index(), 3, "a busy frame restarts the count");
         for _ in 0..10 {
             b.observe(0.2);
         }
-        assert_eq!(b.index(), 1);
+        assert_eq!(b.index(), 2);
         for _ in 0..100 {
             b.observe(5.0);
         }

@@ -139,7 +139,7 @@ impl TrackConfig {
 
     /// Values that parse but cannot work.
     pub fn check(&self) -> Result<(), String> {
-        if !(self.deadline_ms > 0.0) {
+        if !(self.deadline_ms.is_finite() && self.deadline_ms > 0.0) {
             return Err(format!(
                 "deadline_ms = {}: expected a positive number",
                 self.deadline_ms
@@ -172,7 +172,7 @@ impl TrackConfig {
                 ));
             }
         }
-        if self.publish_queue == 0 || !(self.replay.speed > 0.0) {
+        if self.publish_queue == 0 || !(self.replay.speed.is_finite() && self.replay.speed > 0.0) {
             return Err("publish_queue and replay.speed must be positive".into());
         }
         Ok(())

@@ -178,13 +178,16 @@ impl Ingest {
     /// Hands a filled frame to the tracker. The frame waiting there, if any, is dropped.
     /// With `every_frame` (evaluation replays) it first waits until the tracker has finished
     /// every earlier frame, so none is dropped.
-    pub fn push(&self, frame: Frame) {
+    pub fn push(&self, mut frame: Frame) {
         if self.every_frame {
             while self.finished.load(Ordering::SeqCst) < self.accepted.load(Ordering::SeqCst)
                 && !self.should_stop()
             {
                 std::thread::sleep(Duration::from_micros(200));
             }
+            // Held back for the tracker, the frame counts as arriving now: its latency is
+            // the tracker's, not the wait's.
+            frame.arrived = Instant::now();
         }
         self.accepted.fetch_add(1, Ordering::SeqCst);
         if let Some(old) = self.slot.force_push(frame) {

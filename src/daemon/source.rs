@@ -66,10 +66,11 @@ pub fn read_stream<R: Read>(reader: &mut FrameReader<R>, ing: &Ingest) {
 fn read_frames<R: Read>(reader: &mut FrameReader<R>, ing: &Ingest) -> Result<(), ProtocolError> {
     let mut payload = Vec::new();
     while !ing.should_stop() {
-        let arrived = Instant::now();
         match reader.next(&mut payload) {
             Ok(None) => return Ok(()),
             Ok(Some(h)) => {
+                // A frame has arrived when its last byte has.
+                let arrived = Instant::now();
                 let seq = ing.next_seq();
                 let (w, h_) = ing.expected_size();
                 if (h.width, h.height) != (w, h_) {

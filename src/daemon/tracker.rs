@@ -206,7 +206,7 @@ impl Tracker {
                 if s.inliers < self.cfg.min_inliers {
                     reason = format!("{} inliers, fewer than {}", s.inliers, self.cfg.min_inliers);
                     None
-                } else if !(s.ncc as f64 >= self.cfg.min_ncc) {
+                } else if s.ncc.is_nan() || (s.ncc as f64) < self.cfg.min_ncc {
                     reason = format!("NCC {:.3} below {}", s.ncc, self.cfg.min_ncc);
                     None
                 } else if dt_m > self.cfg.max_jump_m || dr_deg > self.cfg.max_jump_deg {
