@@ -22,16 +22,9 @@ use gsreloc::daemon::tracker::Tracker;
 use gsreloc::daemon::{run_loop, LoopConfig, Source, TrackOutput, TrackStatus};
 use gsreloc::data::image::RgbImage;
 use gsreloc::features::{extractor, FeatureKind};
-use gsreloc::geom::kitti360::level_camera;
-use gsreloc::geom::{CameraToWorld, PinholeCamera};
-use gsreloc::gpu::Arena;
+use gsreloc::geom::PinholeCamera;
 use gsreloc::loc::relocalize::{RefineLevel, RelocConfig, Relocalizer, SearchConfig};
-use gsreloc::map::tileset::{write_tileset, Source as MapSource};
 use gsreloc::map::TileSet;
-use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
-use gsreloc::splat::Gaussian;
-use nalgebra::Vector3;
-use rand::{Rng, SeedableRng};
 
 /// The tests measure time (overload, the CPU hog): they run one at a time.
 static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -40,66 +33,17 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
     ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-const SKY: [f32; 3] = [0.55, 0.65, 0.85];
-const SPEED: f64 = 5.0;
 const RATE_HZ: f64 = 10.0;
+use gsreloc::daemon::street::{self, camera as camera_of, SKY};
 
 fn camera() -> PinholeCamera {
     camera_of(320, 192)
 }
 
-fn camera_of(width: u32, height: u32) -> PinholeCamera {
-    PinholeCamera {
-        width,
-        height,
-        fx: width as f64 * 0.625,
-        fy: width as f64 * 0.625,
-        cx: width as f64 / 2.0,
-        cy: height as f64 / 2.0,
-    }
-}
-
-/// Two textured walls 8 m apart and the road between them, along +x from -10 m, in
-/// `columns` slices of 15 cm.
-fn street(columns: usize) -> Vec<Gaussian> {
-    let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
-    let mut out = Vec::new();
-    let mut add = |p: [f32; 3], rng: &mut rand_pcg::Pcg64| {
-        out.push(Gaussian {
-            mean: p,
-            log_scale: [0.09f32.ln(); 3],
-            rotation: [1.0, 0.0, 0.0, 0.0],
-            colour: [0; 3].map(|_| rng.random_range(0.05..0.95)),
-            opacity_logit: 3.0,
-        })
-    };
-    for i in 0..columns {
-        let x = -10.0 + i as f32 * 0.15;
-        for k in 0..33 {
-            let z = k as f32 * 0.15;
-            add([x, 4.0, z], &mut rng);
-            add([x, -4.0, z], &mut rng);
-        }
-        if i % 2 == 0 {
-            for j in 0..32 {
-                add([x, -4.0 + j as f32 * 0.25, 0.0], &mut rng);
-            }
-        }
-    }
-    out
-}
-
-fn pose_at(t: f64) -> CameraToWorld {
-    level_camera(
-        Vector3::new(SPEED * t, 0.3 * (0.5 * t).sin(), 1.5),
-        0.02 * t,
-    )
-}
-
 struct Street {
     cam: PinholeCamera,
     set: Arc<TileSet>,
-    frames: Vec<(f64, CameraToWorld, RgbImage)>,
+    frames: Vec<street::StreetFrame>,
     gaussians: usize,
 }
 
@@ -115,50 +59,12 @@ fn street_map_of(
     columns: usize,
     cam: PinholeCamera,
 ) -> Street {
-    let gaussians = street(columns);
     let dir = std::env::temp_dir().join(format!("gsreloc-daemon-{name}-{}", std::process::id()));
-    write_tileset(
-        &dir,
-        &gaussians,
-        1.0,
-        MapSource {
-            camera: Some(cam),
-            background: Some(SKY),
-            ..MapSource::default()
-        },
-    )
-    .unwrap();
-    let caps = SplatCapacities::single_view(gaussians.len(), cam.width, cam.height);
-    let arena = Arena::new(&t.gpu, caps.arena(0)).unwrap();
-    let mut splat = GpuSplatter::new(&t.gpu, &arena, caps).unwrap();
-    splat.upload_gaussians(&gaussians).unwrap();
-    let frames = (0..n)
-        .map(|i| {
-            let ts = 100.0 + i as f64 / RATE_HZ;
-            let pose = pose_at(i as f64 / RATE_HZ);
-            splat.render(&cam, &[pose.inverse()]).unwrap();
-            let img = splat.read_view(0).unwrap();
-            let data = img
-                .colour
-                .iter()
-                .zip(&img.alpha)
-                .flat_map(|(c, a)| {
-                    [0, 1, 2]
-                        .map(|k| ((c[k] + (1.0 - a) * SKY[k]).clamp(0.0, 1.0) * 255.0 + 0.5) as u8)
-                })
-                .collect();
-            let rgb = RgbImage {
-                width: cam.width,
-                height: cam.height,
-                data,
-            };
-            (ts, pose, rgb)
-        })
-        .collect();
+    let (set, gaussians) = street::write_map(&dir, columns, cam).unwrap();
     Street {
         cam,
-        set: Arc::new(TileSet::open(&dir).unwrap()),
-        frames,
+        set: Arc::new(set),
+        frames: street::render_drive(&t.gpu, &gaussians, cam, n, RATE_HZ).unwrap(),
         gaussians: gaussians.len(),
     }
 }
@@ -562,5 +468,72 @@ fn the_budget_controller_degrades_under_a_cpu_hog() {
     );
     assert!(outs.iter().any(|o| o.level > 0), "it degraded");
     assert_eq!(controlled.lost, 0);
+    t.finish();
+}
+
+/// `gsreloc track` on stdin: frames in, JSON lines and a TUM file out; SIGTERM finishes the
+/// frame, flushes the sinks and exits 0.
+#[test]
+fn the_track_command_exits_cleanly_on_sigterm() {
+    use std::io::BufRead;
+    use std::process::{Command, Stdio};
+    let _serial = serial();
+    let t = common::test_gpu(common::small_arena());
+    let s = street_map_of(&t, "cli", 8, 200, camera_of(160, 96));
+    let dir = std::env::temp_dir().join(format!("gsreloc-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg_path = dir.join("track.toml");
+    let mut cfg = track_config(60_000.0);
+    levels(&mut cfg, &[(1, 2)]);
+    std::fs::write(&cfg_path, cfg.to_toml()).unwrap();
+    let tum_path = dir.join("est.tum");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_gsreloc"))
+        .arg("track")
+        .arg("--map")
+        .arg(&s.set.dir)
+        .args([
+            "--source",
+            "stdin",
+            "--prior",
+            "0,0,0,1.5",
+            "--sink",
+            "jsonl:-",
+        ])
+        .arg("--sink")
+        .arg(format!("tum:{}", tum_path.display()))
+        .arg("--config")
+        .arg(&cfg_path)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // A live camera: each frame after the last one's status line (frames that arrive while
+    // the tracker is busy would be dropped), and stdin stays open.
+    let mut stdin = child.stdin.take().unwrap();
+    let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
+    let mut statuses = Vec::new();
+    for (ts, _, img) in &s.frames {
+        stdin.write_all(&wire(*ts, img)).unwrap();
+        stdin.flush().unwrap();
+        let line = lines.next().expect("a status line per frame").unwrap();
+        let v: serde_json::Value = serde_json::from_str(&line).unwrap();
+        statuses.push(v["status"].as_str().unwrap_or("?").to_string());
+    }
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "exit {:?}: {stderr}", out.status);
+    assert!(stderr.contains("8 processed"), "{stderr}");
+    assert_eq!(statuses[0], "relocalizing");
+    assert!(
+        statuses[1..].iter().all(|s| s == "tracking"),
+        "{statuses:?}"
+    );
+    let est = gsreloc::data::tum::read(&tum_path).unwrap();
+    assert_eq!(est.len(), 8, "the TUM sink was flushed");
+    drop(stdin);
+    std::fs::remove_dir_all(&dir).ok();
     t.finish();
 }

@@ -17,6 +17,8 @@ pub enum BenchCommand {
     /// The pose search: candidates rendered at reduced size and scored by NCC, per second,
     /// GPU kernels against the CPU reference.
     Search(SearchBenchArgs),
+    /// The tracking daemon's frame loop: latency percentiles, drops and deadline misses.
+    Track(super::bench_track::TrackBenchArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -272,6 +274,7 @@ pub fn run(cmd: &BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Render(args) => bench_render(args),
         BenchCommand::Map(args) => bench_map(args),
         BenchCommand::Search(args) => bench_search(args),
+        BenchCommand::Track(args) => super::bench_track::bench_track(args),
     }
 }
 

@@ -11,6 +11,7 @@ pub mod metrics;
 pub mod protocol;
 pub mod sink;
 pub mod source;
+pub mod street;
 #[cfg(feature = "opencv")]
 pub mod tracker;
 

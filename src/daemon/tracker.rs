@@ -17,8 +17,15 @@ use crate::map::{submap, TileSet};
 use crate::splat::Gaussian;
 
 enum State {
-    /// No pose yet (or the track was lost and not recovered): search around `around`.
-    Searching { around: CameraToWorld, first: bool },
+    /// No pose yet, or the track was lost: search around `around` (at `at` seconds) carried
+    /// on by the last known motion to the frame's time.
+    Searching {
+        around: CameraToWorld,
+        at: f64,
+        step: Se3,
+        step_dt: f64,
+        first: bool,
+    },
     /// `last` at `last_t`; `step` the motion of the last frame interval of `step_dt`
     /// seconds, in the camera frame.
     Tracking {
@@ -104,6 +111,9 @@ impl Tracker {
             cfg,
             state: State::Searching {
                 around: prior,
+                at: f64::NAN,
+                step: Se3::identity(),
+                step_dt: 0.0,
                 first: true,
             },
             submap_centre: None,
@@ -235,6 +245,9 @@ impl Tracker {
                 self.state = if failures >= self.cfg.lost_after {
                     State::Searching {
                         around: predicted,
+                        at: frame.timestamp,
+                        step: *step,
+                        step_dt: *step_dt,
                         first: false,
                     }
                 } else {
@@ -280,7 +293,21 @@ impl FrameTracker for Tracker {
 
     fn track(&mut self, frame: &Frame, level: RefineLevel) -> TrackOutput {
         let result = match self.state {
-            State::Searching { around, first } => self.search(frame, around, first),
+            State::Searching {
+                around,
+                at,
+                step,
+                step_dt,
+                first,
+            } => {
+                let dt = frame.timestamp - at;
+                let centre = if step_dt > 0.0 && dt.is_finite() {
+                    predict(&around, &step, step_dt, dt)
+                } else {
+                    around
+                };
+                self.search(frame, centre, first)
+            }
             State::Tracking { .. } => self.refine(frame, level),
         };
         match result {

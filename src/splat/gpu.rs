@@ -194,6 +194,25 @@ impl GpuImage {
             .collect()
     }
 
+    /// The colour composited on `background` as an 8-bit RGB image (what a camera would
+    /// have seen, for frames rendered from a map).
+    pub fn rgb_over(&self, background: [f32; 3]) -> crate::data::image::RgbImage {
+        crate::data::image::RgbImage {
+            width: self.width,
+            height: self.height,
+            data: self
+                .colour
+                .iter()
+                .zip(&self.alpha)
+                .flat_map(|(c, a)| {
+                    [0, 1, 2].map(|k| {
+                        ((c[k] + (1.0 - a) * background[k]).clamp(0.0, 1.0) * 255.0 + 0.5) as u8
+                    })
+                })
+                .collect(),
+        }
+    }
+
     /// The same as an 8-bit image (the input of the OpenCV features).
     pub fn gray_over(&self, background: [f32; 3]) -> crate::data::image::GrayImage {
         crate::data::image::GrayImage {

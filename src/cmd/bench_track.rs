@@ -1,0 +1,148 @@
+//! `gsreloc bench track`: latency percentiles of the whole frame loop (ingest, tracking on
+//! the GPU, publish) on the synthetic street, whose frames are rendered from its own map. It
+//! needs no dataset, so it runs as it is on a machine with a real GPU. Two runs: every frame
+//! tracked (the tracker's own latency), then paced at the camera rate as on the vehicle
+//! (drops and deadline misses count).
+
+use std::time::Duration;
+
+#[derive(clap::Args, Debug)]
+pub struct TrackBenchArgs {
+    #[arg(long, default_value_t = 60)]
+    pub frames: usize,
+    #[arg(long, default_value_t = 320)]
+    pub width: u32,
+    #[arg(long, default_value_t = 192)]
+    pub height: u32,
+    /// Street length in 15 cm slices (600: 90 m, about 50k Gaussians).
+    #[arg(long, default_value_t = 600)]
+    pub columns: usize,
+    /// sift or orb (xfeat needs the model and ONNX Runtime).
+    #[arg(long, default_value = "sift")]
+    pub features: String,
+    #[arg(long, default_value_t = 10.0)]
+    pub rate_hz: f64,
+    #[arg(long, default_value_t = 100.0)]
+    pub deadline_ms: f64,
+}
+
+#[cfg(not(feature = "opencv"))]
+pub fn bench_track(_: &TrackBenchArgs) -> anyhow::Result<()> {
+    anyhow::bail!(
+        "bench track runs the tracker, which uses OpenCV (PnP): build with the `opencv` feature"
+    )
+}
+
+#[cfg(feature = "opencv")]
+pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
+    use std::sync::Arc;
+
+    use gsreloc::daemon::config::{SearchBox, TrackConfig};
+    use gsreloc::daemon::protocol::{encode_frame, FrameReader, PixelFormat};
+    use gsreloc::daemon::source::read_stream;
+    use gsreloc::daemon::street;
+    use gsreloc::daemon::tracker::Tracker;
+    use gsreloc::daemon::{run_loop, LoopConfig, Source};
+    use gsreloc::features::{extractor, FeatureKind};
+    use gsreloc::loc::relocalize::{RelocConfig, Relocalizer, SearchConfig};
+
+    let gpu = super::open_device()?;
+    println!("device: {} ({})", gpu.info().name, gpu.info().kind);
+    let cam = street::camera(a.width, a.height);
+    let dir = std::env::temp_dir().join(format!("gsreloc-bench-street-{}", std::process::id()));
+    let (set, gaussians) = street::write_map(&dir, a.columns, cam)?;
+    let set = Arc::new(set);
+    let frames: Vec<Vec<u8>> = street::render_drive(&gpu, &gaussians, cam, a.frames, a.rate_hz)?
+        .iter()
+        .map(|(ts, _, img)| encode_frame(*ts, img.width, img.height, PixelFormat::Rgb8, &img.data))
+        .collect();
+    let still = SearchBox {
+        range_m: 0.0,
+        step_m: 1.0,
+        yaw_range_deg: 0.0,
+        step_yaw_deg: 5.0,
+    };
+    let level = |downsample, iterations| gsreloc::loc::relocalize::RefineLevel {
+        downsample,
+        iterations,
+    };
+    let cfg = TrackConfig {
+        deadline_ms: a.deadline_ms,
+        // Levels for frames a few hundred pixels wide: smaller renders than half size leave
+        // too few features.
+        budget: gsreloc::daemon::budget::BudgetConfig {
+            levels: vec![level(1, 4), level(1, 2), level(2, 2), level(2, 1)],
+            ..Default::default()
+        },
+        features: a.features.clone(),
+        init_search: still,
+        // A lost track searches ±1 m around its prediction.
+        recover_search: SearchBox {
+            range_m: 1.0,
+            step_m: 0.5,
+            ..still
+        },
+        submap_radius: 60.0,
+        reselect_distance: 8.0,
+        metrics_every_s: 0.0,
+        ..TrackConfig::default()
+    };
+    println!(
+        "street of {} Gaussians, {} frames of {}x{} at {} Hz, deadline {} ms, {} features",
+        gaussians.len(),
+        a.frames,
+        cam.width,
+        cam.height,
+        a.rate_hz,
+        a.deadline_ms,
+        a.features
+    );
+    for (name, every_frame) in [("every frame", true), ("paced at the camera rate", false)] {
+        let reloc_cfg = RelocConfig {
+            search: SearchConfig {
+                batch: 1,
+                early_ncc: -1.0,
+                ..SearchConfig::default()
+            },
+            submap_radius: cfg.submap_radius,
+            max_gaussians: gaussians.len(),
+            refine_downsample: cfg.budget.levels[0].downsample,
+            background: street::SKY,
+            ..RelocConfig::default()
+        };
+        let kind: FeatureKind = a.features.parse()?;
+        let reloc = Relocalizer::new(&gpu, cam, reloc_cfg, extractor(kind, 1000, None)?)?;
+        let mut tracker = Tracker::new(reloc, Arc::clone(&set), cfg.clone(), street::pose_at(0.0));
+        let bytes = frames.clone();
+        let period = Duration::from_secs_f64(1.0 / a.rate_hz);
+        let source: Source = Box::new(move |ing| {
+            let start = std::time::Instant::now();
+            for (i, f) in bytes.iter().enumerate() {
+                if !every_frame {
+                    if let Some(w) = (period * i as u32).checked_sub(start.elapsed()) {
+                        std::thread::sleep(w);
+                    }
+                }
+                read_stream(&mut FrameReader::new(&f[..]), ing);
+            }
+            Ok(())
+        });
+        let lc = LoopConfig {
+            deadline: Duration::from_secs_f64(a.deadline_ms / 1e3),
+            budget: cfg.budget.clone(),
+            publish_queue: cfg.publish_queue,
+            metrics_every: None,
+            every_frame,
+        };
+        let allocations = gpu.memory_allocations();
+        let summary =
+            run_loop(&mut tracker, source, Vec::new(), &lc).map_err(anyhow::Error::msg)?;
+        println!("{name}: {summary}");
+        println!(
+            "  device memory allocations during the loop: {}",
+            gpu.memory_allocations() - allocations
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
+    Ok(())
+}
