@@ -4,8 +4,6 @@
 //! tracked (the tracker's own latency), then paced at the camera rate as on the vehicle
 //! (drops and deadline misses count).
 
-use std::time::Duration;
-
 #[derive(clap::Args, Debug)]
 pub struct TrackBenchArgs {
     #[arg(long, default_value_t = 60)]
@@ -36,13 +34,17 @@ pub fn bench_track(_: &TrackBenchArgs) -> anyhow::Result<()> {
 #[cfg(feature = "opencv")]
 pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
     use std::sync::Arc;
+    use std::time::Duration;
 
     use gsreloc::daemon::config::{SearchBox, TrackConfig};
     use gsreloc::daemon::protocol::{encode_frame, FrameReader, PixelFormat};
+    use gsreloc::daemon::sink::Sink;
     use gsreloc::daemon::source::read_stream;
     use gsreloc::daemon::street;
     use gsreloc::daemon::tracker::Tracker;
-    use gsreloc::daemon::{run_loop, LoopConfig, Source};
+    use gsreloc::daemon::{run_loop, LoopConfig, Source, TrackStatus};
+    use gsreloc::data::tum::Stamped;
+    use gsreloc::eval::trajectory::live_table;
     use gsreloc::features::{extractor, FeatureKind};
     use gsreloc::loc::relocalize::{RelocConfig, Relocalizer, SearchConfig};
 
@@ -52,7 +54,15 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
     let dir = std::env::temp_dir().join(format!("gsreloc-bench-street-{}", std::process::id()));
     let (set, gaussians) = street::write_map(&dir, a.columns, cam)?;
     let set = Arc::new(set);
-    let frames: Vec<Vec<u8>> = street::render_drive(&gpu, &gaussians, cam, a.frames, a.rate_hz)?
+    let drive = street::render_drive(&gpu, &gaussians, cam, a.frames, a.rate_hz)?;
+    let truth: Vec<Stamped> = drive
+        .iter()
+        .map(|(ts, pose, _)| Stamped {
+            timestamp: *ts,
+            pose: *pose,
+        })
+        .collect();
+    let frames: Vec<Vec<u8>> = drive
         .iter()
         .map(|(ts, _, img)| encode_frame(*ts, img.width, img.height, PixelFormat::Rgb8, &img.data))
         .collect();
@@ -114,6 +124,7 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
         let reloc = Relocalizer::new(&gpu, cam, reloc_cfg, extractor(kind, 1000, None)?)?;
         let mut tracker = Tracker::new(reloc, Arc::clone(&set), cfg.clone(), street::pose_at(0.0));
         let bytes = frames.clone();
+        let (tx, rx) = crossbeam::channel::unbounded();
         let period = Duration::from_secs_f64(1.0 / a.rate_hz);
         let source: Source = Box::new(move |ing| {
             let start = std::time::Instant::now();
@@ -135,9 +146,23 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
             every_frame,
         };
         let allocations = gpu.memory_allocations();
-        let summary =
-            run_loop(&mut tracker, source, Vec::new(), &lc).map_err(anyhow::Error::msg)?;
+        let summary = run_loop(&mut tracker, source, vec![Sink::Channel(tx)], &lc)
+            .map_err(anyhow::Error::msg)?;
         println!("{name}: {summary}");
+        let est: Vec<Stamped> = rx
+            .try_iter()
+            .filter(|o| matches!(o.status, TrackStatus::Tracking | TrackStatus::Relocalizing))
+            .filter_map(|o| {
+                o.pose.map(|pose| Stamped {
+                    timestamp: o.timestamp,
+                    pose,
+                })
+            })
+            .collect();
+        match live_table(&truth, &est, 0.01) {
+            Ok(t) => print!("{t}"),
+            Err(e) => println!("  no trajectory to evaluate: {e}"),
+        }
         println!(
             "  device memory allocations during the loop: {}",
             gpu.memory_allocations() - allocations

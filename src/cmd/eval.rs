@@ -4,6 +4,7 @@
 //! and 5 degrees. Prints the paper's Table I layout, writes a CSV row per query and
 //! histograms of the initial and refined errors.
 
+#[cfg(feature = "opencv")]
 use std::io::Write;
 use std::path::PathBuf;
 

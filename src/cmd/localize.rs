@@ -2,6 +2,7 @@
 
 use std::path::PathBuf;
 
+#[cfg(feature = "opencv")]
 use anyhow::Context;
 
 /// Search and refinement settings shared by `localize` and `eval single`.

@@ -7,7 +7,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::loc::relocalize::RefineLevel;
+use crate::loc::RefineLevel;
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -25,7 +25,7 @@ use serde::Serialize;
 
 use crate::data::image::RgbImage;
 use crate::geom::CameraToWorld;
-use crate::loc::relocalize::RefineLevel;
+use crate::loc::RefineLevel;
 use budget::{Budget, BudgetConfig};
 use metrics::{Metrics, Summary};
 use sink::Sink;

@@ -72,11 +72,12 @@ fn search_box(r: &mut Relocalizer, b: &SearchBox) {
 impl Tracker {
     /// The streamer thread starts here; it selects submaps until the tracker is dropped.
     pub fn new(
-        reloc: Relocalizer,
+        mut reloc: Relocalizer,
         set: Arc<TileSet>,
         cfg: TrackConfig,
         prior: CameraToWorld,
     ) -> Tracker {
+        reloc.refine_config_mut().min_inliers = cfg.min_inliers;
         let (req_tx, req_rx) = crossbeam::channel::bounded::<(f64, f64)>(1);
         let (ready_tx, ready_rx) = crossbeam::channel::bounded::<ReadySubmap>(1);
         let streamer_set = Arc::clone(&set);
@@ -208,7 +209,11 @@ impl Tracker {
         } else {
             *last
         };
-        let s = self.reloc.track(&frame.image, &predicted, level)?;
+        // Without a velocity yet the prediction is only the last pose: no gating on it.
+        let has_velocity = *step_dt > 0.0;
+        let s = self
+            .reloc
+            .track(&frame.image, &predicted, level, has_velocity)?;
         let mut reason = s.reason.clone();
         let good = match s.pose {
             Some(p) => {
@@ -219,7 +224,9 @@ impl Tracker {
                 } else if s.ncc.is_nan() || (s.ncc as f64) < self.cfg.min_ncc {
                     reason = format!("NCC {:.3} below {}", s.ncc, self.cfg.min_ncc);
                     None
-                } else if dt_m > self.cfg.max_jump_m || dr_deg > self.cfg.max_jump_deg {
+                } else if has_velocity
+                    && (dt_m > self.cfg.max_jump_m || dr_deg > self.cfg.max_jump_deg)
+                {
                     reason = format!("{dt_m:.2} m and {dr_deg:.1} degrees from the prediction");
                     None
                 } else {

@@ -6,3 +6,11 @@ pub mod ncc;
 pub mod refine;
 #[cfg(feature = "opencv")]
 pub mod relocalize;
+
+/// How much refinement a frame can afford: render size (1/`downsample`) and iterations.
+/// (Outside the OpenCV-gated modules: the daemon's budget speaks of it in any build.)
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct RefineLevel {
+    pub downsample: u32,
+    pub iterations: u32,
+}

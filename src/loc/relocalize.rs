@@ -12,6 +12,7 @@ use serde::Serialize;
 
 use super::ncc::GpuNcc;
 use super::refine::{pnp_step, pose_delta, RefineConfig};
+pub use super::RefineLevel;
 use crate::data::image::{GrayImage, RgbImage};
 use crate::features::matching::GpuMatcher;
 use crate::features::{FeatureExtractor, Features};
@@ -145,12 +146,10 @@ impl Report {
     }
 }
 
-/// How much refinement a frame can afford: render size (1/`downsample`) and iterations.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
-pub struct RefineLevel {
-    pub downsample: u32,
-    pub iterations: u32,
-}
+/// Tracking starts close to the truth, so a true match barely moves between the query and
+/// the render: matches that move more than this fraction of the image width are dropped
+/// before PnP (guided matching; the search's refinement, from a coarse candidate, keeps all).
+pub const TRACK_MAX_SHIFT: f32 = 0.04;
 
 /// One tracking refinement: the pose when it converged, and what it saw.
 #[derive(Debug, Clone)]
@@ -410,7 +409,7 @@ impl Relocalizer {
             downsample: self.cfg.refine_downsample,
             iterations: self.cfg.refine.max_iterations,
         };
-        Ok(self.refine_at(query, start, report, level, None)?.0)
+        Ok(self.refine_at(query, start, report, level, None, None)?.0)
     }
 
     /// The refinement at `level`; with `query_luma` (the query at the refinement size), also
@@ -422,6 +421,7 @@ impl Relocalizer {
         report: &mut Report,
         level: RefineLevel,
         query_luma: Option<&[f32]>,
+        max_shift_px: Option<f32>,
     ) -> Result<(Option<CameraToWorld>, f32), RelocError> {
         let cam = reduce(&self.cam, level.downsample.max(1));
         let mut pose = start;
@@ -435,9 +435,15 @@ impl Relocalizer {
             }
             debug_dump(&format!("refine_{it}.png"), &gray);
             let rf = self.features.extract(&gray)?;
-            let m = self
+            let mut m = self
                 .matcher
                 .match_mutual(query, &rf, self.features.min_similarity())?;
+            if let Some(gate) = max_shift_px {
+                m.retain(|m| {
+                    let (q, r) = (query.keypoints[m.a as usize], rf.keypoints[m.b as usize]);
+                    (q.x - r.x).hypot(q.y - r.y) <= gate
+                });
+            }
             report.matches = m.len();
             report.iterations = it;
             match pnp_step(
@@ -483,12 +489,14 @@ impl Relocalizer {
     }
 
     /// Tracking: refinement only, from a predicted pose, at a level the frame's budget
-    /// allows. The query must have the map camera's size.
+    /// allows; `guided` drops matches that move more than [`TRACK_MAX_SHIFT`] (for a good
+    /// prediction). The query must have the map camera's size.
     pub fn track(
         &mut self,
         query: &RgbImage,
         predicted: &CameraToWorld,
         level: RefineLevel,
+        guided: bool,
     ) -> Result<TrackStep, RelocError> {
         self.check_size(query)?;
         let f = level.downsample.max(1);
@@ -496,7 +504,9 @@ impl Relocalizer {
         let luma = to_f32(&small);
         let features = self.features.extract(&small)?;
         let mut report = Report::failed();
-        let (pose, ncc) = self.refine_at(&features, *predicted, &mut report, level, Some(&luma))?;
+        let gate = guided.then_some(TRACK_MAX_SHIFT * small.width as f32);
+        let (pose, ncc) =
+            self.refine_at(&features, *predicted, &mut report, level, Some(&luma), gate)?;
         Ok(TrackStep {
             pose,
             ncc,
@@ -513,6 +523,11 @@ impl Relocalizer {
 
     pub fn config(&self) -> &RelocConfig {
         &self.cfg
+    }
+
+    /// The refinement's settings (a tracker sets its own inlier threshold).
+    pub fn refine_config_mut(&mut self) -> &mut RefineConfig {
+        &mut self.cfg.refine
     }
 
     /// The search's settings, which a tracker narrows when it recovers near its last pose.

@@ -137,6 +137,17 @@ pub struct Summary {
 
 /// Writes the whole dataset under `out`, with a progress bar when `progress` is set.
 pub fn write_dataset(town: &Town, out: &Path, progress: bool) -> anyhow::Result<Summary> {
+    write_dataset_frames(town, out, progress, None)
+}
+
+/// The same, rendering images, semantics and scans only for the frames in `only` (poses,
+/// times and ground truth are written for all): a stretch of one drive for a quick demo.
+pub fn write_dataset_frames(
+    town: &Town,
+    out: &Path,
+    progress: bool,
+    only: Option<std::ops::RangeInclusive<u32>>,
+) -> anyhow::Result<Summary> {
     let start = Instant::now();
     let seq = SEQUENCE;
     let paths = Paths {
@@ -175,6 +186,10 @@ pub fn write_dataset(town: &Town, out: &Path, progress: bool) -> anyhow::Result<
         .iter()
         .enumerate()
         .flat_map(|(d, drive)| (0..drive.frames.len()).map(move |f| (d, f)))
+        .filter(|&(d, f)| {
+            only.as_ref()
+                .is_none_or(|r| r.contains(&town.drives[d].frames[f].index))
+        })
         .collect();
     let bar = if progress {
         indicatif::ProgressBar::new(jobs.len() as u64)

@@ -1,7 +1,7 @@
 //! `gsreloc-synth --out <dir> [--preset default|small]`: writes the synthetic town.
 
 use clap::Parser;
-use gsreloc_synth::dataset::{write_dataset, SynthConfig, Town};
+use gsreloc_synth::dataset::{write_dataset_frames, SynthConfig, Town};
 
 #[derive(Parser)]
 #[command(
@@ -20,6 +20,10 @@ struct Args {
     /// Image scale against 1408x376.
     #[arg(long)]
     scale: Option<f64>,
+    /// Render only the frames a-b (say, a stretch of the query drive for a quick demo);
+    /// poses and ground truth are written for every frame.
+    #[arg(long)]
+    frames: Option<String>,
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -46,7 +50,22 @@ fn main() -> anyhow::Result<()> {
         config.threads = t.max(1);
     }
     let town = Town::new(config);
-    let s = write_dataset(&town, &args.out, true)?;
+    let only = match &args.frames {
+        Some(f) => {
+            let (a, b) = f
+                .split_once('-')
+                .and_then(|(a, b)| {
+                    Some((a.trim().parse::<u32>().ok()?, b.trim().parse::<u32>().ok()?))
+                })
+                .filter(|(a, b)| a <= b)
+                .ok_or_else(|| {
+                    anyhow::anyhow!("--frames {f:?}: expected a range a-b with a <= b")
+                })?;
+            Some(a..=b)
+        }
+        None => None,
+    };
+    let s = write_dataset_frames(&town, &args.out, true, only)?;
     let (w, h) = town.rig.calibration.image_size;
     println!(
         "wrote {} frames at {w}x{h} to {}",
