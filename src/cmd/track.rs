@@ -199,7 +199,7 @@ mod imp {
             "device memory allocations during the loop: {}",
             gpu.memory_allocations() - allocations
         );
-        println!("{}", serde_json::to_string(&summary)?);
+        eprintln!("{}", serde_json::to_string(&summary)?);
         crate::cmd::save_pipeline_cache(&gpu);
         Ok(())
     }
