@@ -21,7 +21,7 @@ void main() {
     uint slot = v * P.gaussian_count + g;
     Projected p;
     uint count = 0u;
-    if (project_gaussian(gaussians[g], views[v], P, p)) {
+    if (project_gaussian(gaussians[P.gaussian_base + g], views[v], P, p)) {
         count = (p.tiles.y - p.tiles.x) * (p.tiles.w - p.tiles.z);
     }
     projected[slot] = p;

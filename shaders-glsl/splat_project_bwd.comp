@@ -34,7 +34,7 @@ void main() {
     float pose[6] = float[6](0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     uint slot = v * P.gaussian_count + g;
     if (g < P.gaussian_count && projected[slot].conic_radius.w > 0.0) {
-        Gaussian gs = gaussians[g];
+        Gaussian gs = gaussians[P.gaussian_base + g];
         Projected pr = projected[slot];
         uint gb = slot * PROJ_GRAD;
         vec2 g_mean = vec2(proj_grad[gb], proj_grad[gb + 1u]);

@@ -42,7 +42,7 @@ struct RenderParams {
     float cx;
     float cy;
     float max_depth;       // Gaussians at or beyond this depth are dropped (overflow)
-    float pad0;
+    uint gaussian_base;    // the first Gaussian of the half rendered (double-buffered submaps)
     float pad1;
     float pad2;
 };

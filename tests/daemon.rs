@@ -112,6 +112,7 @@ fn tracker(t: &common::TestGpu, s: &Street, cfg: &TrackConfig) -> Tracker {
         max_gaussians: s.gaussians,
         refine_downsample: 1,
         background: SKY,
+        double_buffered: true,
         ..RelocConfig::default()
     };
     let f = extractor(FeatureKind::Sift, 1000, None).unwrap();

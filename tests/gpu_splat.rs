@@ -423,3 +423,48 @@ fn densification_statistics_and_adam_moments_come_back_from_the_gpu() {
     drop((adam, splat));
     t.finish();
 }
+
+/// A double-buffered renderer keeps rendering the current scene while the next is staged in
+/// the other half, renders the staged one after the swap (equal to the CPU reference of it),
+/// and a single-buffered one refuses to stage.
+#[test]
+fn a_staged_scene_renders_only_after_the_swap() {
+    let t = test_gpu(arena());
+    let cam = camera(64, 48);
+    let a = random_scene(30, (2.0, 8.0), 1.5, 21);
+    let b = random_scene(20, (2.0, 8.0), 1.5, 22);
+    let caps = SplatCapacities {
+        max_gaussians: 30,
+        max_views: 1,
+        width: cam.width,
+        height: cam.height,
+        max_intersections: 200_000,
+    };
+    let pose = poses(1);
+    let mut splat = GpuSplatter::double_buffered(&t.gpu, &t.arena, caps).unwrap();
+    let colour = |s: &mut GpuSplatter| {
+        s.render(&cam, &pose).unwrap();
+        s.read_view(0).unwrap().colour
+    };
+    splat.upload_gaussians(&a).unwrap();
+    let before = colour(&mut splat);
+    splat.stage_gaussians(&b).unwrap();
+    assert_eq!(colour(&mut splat), before, "staging changed the rendered scene");
+    assert_eq!(splat.gaussian_count(), 30);
+    splat.swap_halves().unwrap();
+    assert_eq!(splat.gaussian_count(), 20);
+    let after = colour(&mut splat);
+    let reference = cpu::render(&b, &cam, &pose[0]);
+    let worst = after
+        .iter()
+        .zip(&reference.colour)
+        .flat_map(|(g, c)| (0..3).map(move |k| (g[k] as f64 - c[k]).abs()))
+        .fold(0.0, f64::max);
+    assert!(worst < 2e-3, "the swapped-in scene differs from its CPU render by {worst}");
+    assert_eq!(splat.download_gaussians().unwrap(), b, "the active half reads back");
+    let mut single = GpuSplatter::new(&t.gpu, &t.arena, caps).unwrap();
+    assert!(single.stage_gaussians(&b).is_err());
+    drop(splat);
+    drop(single);
+    t.finish();
+}

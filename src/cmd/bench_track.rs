@@ -118,6 +118,7 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
             max_gaussians: gaussians.len(),
             refine_downsample: cfg.budget.levels[0].downsample,
             background: street::SKY,
+            double_buffered: true,
             ..RelocConfig::default()
         };
         let kind: FeatureKind = a.features.parse()?;

@@ -131,7 +131,8 @@ mod imp {
         };
         let set = Arc::new(TileSet::open(map)?);
         let gpu = crate::cmd::open_device()?;
-        let (cam, mut reloc) = crate::cmd::localize::relocalizer(&gpu, &set, &reloc_args(&cfg))?;
+        let (cam, mut reloc) =
+            crate::cmd::localize::relocalizer_for(&gpu, &set, &reloc_args(&cfg), true)?;
         reloc.search_config_mut().yaw_range_deg = cfg.init_search.yaw_range_deg;
         let mut prior = match &a.prior {
             Some(p) => Some(parse_prior(p, &set, a.camera_height)?),

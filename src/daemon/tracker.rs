@@ -71,6 +71,8 @@ fn search_box(r: &mut Relocalizer, b: &SearchBox) {
 
 impl Tracker {
     /// The streamer thread starts here; it selects submaps until the tracker is dropped.
+    /// `reloc` should be double-buffered (`RelocConfig::double_buffered`): without a second
+    /// GPU half the tracker keeps its first submap.
     pub fn new(
         mut reloc: Relocalizer,
         set: Arc<TileSet>,
@@ -334,9 +336,17 @@ impl FrameTracker for Tracker {
             return false;
         };
         self.in_flight = false;
-        match self.reloc.upload_submap(&s.gaussians) {
+        let t = std::time::Instant::now();
+        match self.reloc.swap_in_submap(&s.gaussians) {
             Ok(()) => {
                 self.submap_centre = Some((s.x, s.y));
+                tracing::info!(
+                    "submap around ({:.1}, {:.1}) swapped in: {} Gaussians, {:.1} ms",
+                    s.x,
+                    s.y,
+                    s.gaussians.len(),
+                    t.elapsed().as_secs_f64() * 1e3
+                );
                 true
             }
             Err(e) => {

@@ -83,6 +83,8 @@ pub struct RelocConfig {
     pub refine_downsample: u32,
     /// The map's background (its sky): renders are composited on it.
     pub background: [f32; 3],
+    /// A second GPU half for the Gaussians, where a tracker stages the next submap.
+    pub double_buffered: bool,
 }
 
 impl Default for RelocConfig {
@@ -94,6 +96,7 @@ impl Default for RelocConfig {
             max_gaussians: 1_500_000,
             refine_downsample: 2,
             background: [0.0; 3],
+            double_buffered: false,
         }
     }
 }
@@ -298,7 +301,12 @@ impl Relocalizer {
         let small = reduce(&cam, cfg.search.downsample);
         let ncc_bytes = (small.width * small.height) as u64 * 4 * (cfg.search.batch as u64 + 1);
         let (md, mh) = GpuMatcher::bytes(4096, 256);
-        let base = caps.arena(ncc_bytes + md);
+        let spare_half = if cfg.double_buffered {
+            caps.max_gaussians as u64 * 56
+        } else {
+            0
+        };
+        let base = caps.arena(ncc_bytes + md + spare_half);
         let arena = Arena::new(
             gpu,
             ArenaCapacities {
@@ -306,7 +314,11 @@ impl Relocalizer {
                 host_visible: base.host_visible + 2 * ncc_bytes + mh,
             },
         )?;
-        let splat = GpuSplatter::new(gpu, &arena, caps)?;
+        let splat = if cfg.double_buffered {
+            GpuSplatter::double_buffered(gpu, &arena, caps)?
+        } else {
+            GpuSplatter::new(gpu, &arena, caps)?
+        };
         let ncc = GpuNcc::new(
             gpu,
             &arena,
@@ -535,12 +547,15 @@ impl Relocalizer {
         &mut self.cfg.search
     }
 
-    /// Replaces the scene with a submap selected elsewhere (off the tracking thread).
-    pub fn upload_submap(
+    /// Stages a submap selected elsewhere (off the tracking thread) in the GPU half not
+    /// rendered, then renders from it; a failed upload leaves the current submap in place.
+    /// Needs `double_buffered`.
+    pub fn swap_in_submap(
         &mut self,
         gaussians: &[crate::splat::Gaussian],
     ) -> Result<(), RelocError> {
-        self.splat.upload_gaussians(gaussians)?;
+        self.splat.stage_gaussians(gaussians)?;
+        self.splat.swap_halves()?;
         self.gaussians = gaussians.len();
         Ok(())
     }

@@ -53,7 +53,9 @@ pub struct RenderParams {
     pub cx: f32,
     pub cy: f32,
     pub max_depth: f32,
-    pub pad: [f32; 3],
+    /// The first Gaussian of the half being rendered (double-buffered submaps; else 0).
+    pub gaussian_base: u32,
+    pub pad: [f32; 2],
 }
 
 /// Mirrors `RadixParams` in `shaders-glsl/radix_types.glsl`.
@@ -402,6 +404,11 @@ pub struct GpuSplatter {
     k: Kernels,
     stream: Stream,
     gaussian_count: u32,
+    /// Halves of the Gaussian buffer (2: a submap is staged in one while the other renders),
+    /// the half rendered, and the count each half holds.
+    halves: u32,
+    active: u32,
+    half_counts: [u32; 2],
     /// The batch last rendered: camera and view count.
     last: Option<(PinholeCamera, u32)>,
 }
@@ -412,6 +419,30 @@ fn kernel(gpu: &Gpu, name: &'static str, buffers: u32) -> GpuResult<Arc<Kernel>>
 
 impl GpuSplatter {
     pub fn new(gpu: &Gpu, arena: &Arena, caps: SplatCapacities) -> GpuResult<GpuSplatter> {
+        Self::with_halves(gpu, arena, caps, 1)
+    }
+
+    /// A renderer whose Gaussian buffer has two halves: [`stage_gaussians`] fills the one not
+    /// rendered, [`swap_halves`] makes it the rendered one, so a submap is never rendered
+    /// half uploaded and a failed upload leaves the current one in place. The arena needs
+    /// `max_gaussians * 56` more device-local bytes than [`SplatCapacities::device_bytes`].
+    ///
+    /// [`stage_gaussians`]: GpuSplatter::stage_gaussians
+    /// [`swap_halves`]: GpuSplatter::swap_halves
+    pub fn double_buffered(
+        gpu: &Gpu,
+        arena: &Arena,
+        caps: SplatCapacities,
+    ) -> GpuResult<GpuSplatter> {
+        Self::with_halves(gpu, arena, caps, 2)
+    }
+
+    fn with_halves(
+        gpu: &Gpu,
+        arena: &Arena,
+        caps: SplatCapacities,
+        halves: u32,
+    ) -> GpuResult<GpuSplatter> {
         if caps.max_gaussians == 0
             || caps.max_views == 0
             || caps.width == 0
@@ -429,7 +460,7 @@ impl GpuSplatter {
         let t = caps.tiles_per_view() as u64 * caps.max_views as u64;
         let px = caps.width as u64 * caps.height as u64 * caps.max_views as u64;
         let b = Buffers {
-            gaussians: dl(caps.max_gaussians as u64 * 56)?,
+            gaussians: dl(caps.max_gaussians as u64 * 56 * halves as u64)?,
             views: dl(caps.max_views as u64 * 48)?,
             projected: dl(nv * 64)?,
             counts: dl(nv * 4)?,
@@ -535,6 +566,9 @@ impl GpuSplatter {
             k,
             stream,
             gaussian_count: 0,
+            halves,
+            active: 0,
+            half_counts: [0; 2],
             last: None,
         })
     }
@@ -543,8 +577,40 @@ impl GpuSplatter {
         self.caps
     }
 
-    /// Uploads the scene (at set-up or on a submap swap, not per frame).
+    /// Uploads the scene into the half being rendered (at set-up, not per frame).
     pub fn upload_gaussians(&mut self, gaussians: &[Gaussian]) -> GpuResult<()> {
+        self.upload_into(self.active, gaussians)?;
+        self.gaussian_count = gaussians.len() as u32;
+        Ok(())
+    }
+
+    /// Uploads a scene into the half not being rendered; renders go on from the other half
+    /// until [`GpuSplatter::swap_halves`].
+    pub fn stage_gaussians(&mut self, gaussians: &[Gaussian]) -> GpuResult<()> {
+        if self.halves < 2 {
+            return Err(GpuError::InvalidUse {
+                what: "GpuSplatter::stage_gaussians",
+                detail: "this renderer has one Gaussian buffer (use GpuSplatter::double_buffered)"
+                    .into(),
+            });
+        }
+        self.upload_into(1 - self.active, gaussians)
+    }
+
+    /// Renders from the staged half from now on.
+    pub fn swap_halves(&mut self) -> GpuResult<()> {
+        if self.halves < 2 {
+            return Err(GpuError::InvalidUse {
+                what: "GpuSplatter::swap_halves",
+                detail: "this renderer has one Gaussian buffer".into(),
+            });
+        }
+        self.active = 1 - self.active;
+        self.gaussian_count = self.half_counts[self.active as usize];
+        Ok(())
+    }
+
+    fn upload_into(&mut self, half: u32, gaussians: &[Gaussian]) -> GpuResult<()> {
         if gaussians.len() > self.caps.max_gaussians as usize {
             return Err(GpuError::CapacityExceeded {
                 arena: "splat Gaussian",
@@ -553,15 +619,17 @@ impl GpuSplatter {
                 requested: gaussians.len() as u64,
             });
         }
-        self.gaussian_count = gaussians.len() as u32;
+        self.half_counts[half as usize] = gaussians.len() as u32;
         if gaussians.is_empty() {
             return Ok(());
         }
         self.b.upload.write(gaussians)?;
         self.stream.begin()?;
-        self.stream.copy(
+        self.stream.copy_region(
             &self.b.upload,
+            0,
             &self.b.gaussians,
+            half as u64 * self.caps.max_gaussians as u64 * 56,
             (gaussians.len() * 56) as u64,
         )?;
         self.stream.submit_and_wait()?;
@@ -583,7 +651,8 @@ impl GpuSplatter {
             cx: cam.cx as f32,
             cy: cam.cy as f32,
             max_depth,
-            pad: [0.0; 3],
+            gaussian_base: self.active * self.caps.max_gaussians,
+            pad: [0.0; 2],
         }
     }
 
@@ -938,8 +1007,13 @@ impl GpuSplatter {
             return Ok(Vec::new());
         }
         self.stream.begin()?;
-        self.stream
-            .copy(&self.b.gaussians, &self.b.readback, n as u64 * 56)?;
+        self.stream.copy_region(
+            &self.b.gaussians,
+            self.active as u64 * self.caps.max_gaussians as u64 * 56,
+            &self.b.readback,
+            0,
+            n as u64 * 56,
+        )?;
         self.stream.submit_and_wait()?;
         let mut out = vec![Gaussian::from_params(&[0.0; PARAMS]); n];
         self.b.readback.read(&mut out)?;
