@@ -41,6 +41,7 @@ fn camera() -> PinholeCamera {
 }
 
 struct Street {
+    dir: std::path::PathBuf,
     cam: PinholeCamera,
     set: Arc<TileSet>,
     frames: Vec<street::StreetFrame>,
@@ -62,10 +63,17 @@ fn street_map_of(
     let dir = std::env::temp_dir().join(format!("gsreloc-daemon-{name}-{}", std::process::id()));
     let (set, gaussians) = street::write_map(&dir, columns, cam).unwrap();
     Street {
+        dir,
         cam,
         set: Arc::new(set),
         frames: street::render_drive(&t.gpu, &gaussians, cam, n, RATE_HZ).unwrap(),
         gaussians: gaussians.len(),
+    }
+}
+
+impl Drop for Street {
+    fn drop(&mut self) {
+        std::fs::remove_dir_all(&self.dir).ok();
     }
 }
 

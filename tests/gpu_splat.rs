@@ -449,7 +449,11 @@ fn a_staged_scene_renders_only_after_the_swap() {
     splat.upload_gaussians(&a).unwrap();
     let before = colour(&mut splat);
     splat.stage_gaussians(&b).unwrap();
-    assert_eq!(colour(&mut splat), before, "staging changed the rendered scene");
+    assert_eq!(
+        colour(&mut splat),
+        before,
+        "staging changed the rendered scene"
+    );
     assert_eq!(splat.gaussian_count(), 30);
     splat.swap_halves().unwrap();
     assert_eq!(splat.gaussian_count(), 20);
@@ -460,8 +464,15 @@ fn a_staged_scene_renders_only_after_the_swap() {
         .zip(&reference.colour)
         .flat_map(|(g, c)| (0..3).map(move |k| (g[k] as f64 - c[k]).abs()))
         .fold(0.0, f64::max);
-    assert!(worst < 2e-3, "the swapped-in scene differs from its CPU render by {worst}");
-    assert_eq!(splat.download_gaussians().unwrap(), b, "the active half reads back");
+    assert!(
+        worst < 2e-3,
+        "the swapped-in scene differs from its CPU render by {worst}"
+    );
+    assert_eq!(
+        splat.download_gaussians().unwrap(),
+        b,
+        "the active half reads back"
+    );
     let mut single = GpuSplatter::new(&t.gpu, &t.arena, caps).unwrap();
     assert!(single.stage_gaussians(&b).is_err());
     drop(splat);
