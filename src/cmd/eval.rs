@@ -325,7 +325,16 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
         let image = data.image(*frame)?;
         let r = reloc.localize(&set, &image, &prior)?;
         let tc = truth.centre();
+        // 7-Scenes' world z is not up, so a heading about it is ill-conditioned: there the
+        // rotation column is the whole rotation error.
         let (ex, ey, eyaw) = match &r.pose {
+            Some(m) if a.rgbd => {
+                let pose = gsreloc::geom::CameraToWorld(gsreloc::geom::Se3::from_matrix(
+                    &nalgebra::Matrix4::from_fn(|i, j| m[i][j]),
+                ));
+                let (_, rot) = gsreloc::loc::refine::pose_delta(truth, &pose);
+                ((r.x - tc.x).abs(), (r.y - tc.y).abs(), rot)
+            }
             Some(_) => (
                 (r.x - tc.x).abs(),
                 (r.y - tc.y).abs(),
@@ -363,7 +372,8 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
         queries.len(),
         100.0 * successes as f64 / queries.len() as f64
     );
-    println!("| | X (m) | Y (m) | Yaw (deg) |");
+    let rot = if a.rgbd { "Rotation" } else { "Yaw" };
+    println!("| | X (m) | Y (m) | {rot} (deg) |");
     println!("| --- | --- | --- | --- |");
     for (name, v) in [("Init", &init), ("Refine", &refined)] {
         let cells: Vec<String> = (0..3)
