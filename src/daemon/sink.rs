@@ -154,7 +154,9 @@ impl Sink {
     /// The last flush; a socket sink also removes its socket file.
     pub fn close(&mut self) -> Result<(), String> {
         self.flush()?;
-        if let Sink::JsonlSocket { path, .. } = self {
+        if let Sink::JsonlSocket { path, clients, .. } = self {
+            // Clients see the end of the stream.
+            clients.clear();
             let _ = std::fs::remove_file(&*path);
         }
         Ok(())
@@ -186,4 +188,67 @@ fn json_line(o: &TrackOutput) -> String {
         deadline_missed: o.deadline_missed,
     };
     serde_json::to_string(&line).unwrap_or_else(|e| format!("{{\"error\":\"{e}\"}}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::BufRead;
+
+    fn output(seq: u64, status: TrackStatus) -> TrackOutput {
+        let mut o = TrackOutput::rejected(seq, 100.0 + seq as f64, String::new());
+        o.status = status;
+        o.pose = Some(crate::geom::CameraToWorld(crate::geom::Se3::identity()));
+        o
+    }
+
+    #[test]
+    fn tum_keeps_good_poses_and_the_socket_streams_every_line() {
+        let dir = std::env::temp_dir().join(format!("gsreloc-sinks-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (tum_path, sock) = (dir.join("est.tum"), dir.join("poses.sock"));
+        let mut tum = Sink::open(&SinkSpec::Tum(tum_path.clone())).unwrap();
+        let mut socket = Sink::open(&SinkSpec::JsonlSocket(sock.clone())).unwrap();
+        let client = UnixStream::connect(&sock).unwrap();
+        let statuses = [
+            TrackStatus::Relocalizing,
+            TrackStatus::Tracking,
+            TrackStatus::Lost,
+            TrackStatus::Rejected,
+        ];
+        for (i, s) in statuses.into_iter().enumerate() {
+            let o = output(i as u64, s);
+            tum.write(&o).unwrap();
+            socket.write(&o).unwrap();
+        }
+        tum.close().unwrap();
+        socket.close().unwrap();
+        assert!(!sock.exists(), "closing removes the socket file");
+        let poses = crate::data::tum::read(&tum_path).unwrap();
+        assert_eq!(
+            poses.len(),
+            2,
+            "lost and rejected frames are not in the trajectory"
+        );
+        let lines: Vec<serde_json::Value> = std::io::BufReader::new(client)
+            .lines()
+            .map(|l| serde_json::from_str(&l.unwrap()).unwrap())
+            .collect();
+        assert_eq!(lines.len(), 4);
+        assert_eq!(lines[2]["status"], "lost");
+        assert_eq!(lines[3]["seq"], 3);
+        assert_eq!(lines[0]["q"][3], 1.0);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn sink_specs_parse_or_say_what_is_expected() {
+        assert_eq!("jsonl:-".parse::<SinkSpec>(), Ok(SinkSpec::JsonlStdout));
+        assert_eq!(
+            "tum:a.tum".parse::<SinkSpec>(),
+            Ok(SinkSpec::Tum("a.tum".into()))
+        );
+        let e = "csv:x".parse::<SinkSpec>().unwrap_err();
+        assert!(e.contains("expected tum:<path>"), "{e}");
+    }
 }
