@@ -26,6 +26,9 @@ pub struct TrackConfig {
     pub max_jump_deg: f64,
     /// Consecutive failed frames before the tracker relocalizes around its prediction.
     pub lost_after: u32,
+    /// While lost, the last motion is carried on for at most this long (seconds): a
+    /// prediction coasting further would leave the map.
+    pub max_coast_s: f64,
     /// The first frame's search around the prior.
     pub init_search: SearchBox,
     /// The search that recovers a lost track, around the prediction.
@@ -89,6 +92,7 @@ impl Default for TrackConfig {
             max_jump_m: 1.0,
             max_jump_deg: 5.0,
             lost_after: 2,
+            max_coast_s: 1.0,
             init_search: SearchBox {
                 range_m: 2.0,
                 step_m: 1.0,

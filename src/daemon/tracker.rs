@@ -309,7 +309,7 @@ impl FrameTracker for Tracker {
                 step_dt,
                 first,
             } => {
-                let dt = frame.timestamp - at;
+                let dt = (frame.timestamp - at).min(self.cfg.max_coast_s);
                 let centre = if step_dt > 0.0 && dt.is_finite() {
                     predict(&around, &step, step_dt, dt)
                 } else {
