@@ -202,8 +202,11 @@ fn a_rendered_drive_tracks_to_millimetres_without_device_allocations() {
         worst = worst.max(err);
     }
     assert!(worst < 0.02, "worst position error {worst:.4} m");
-    assert!(summary.submap_swaps >= 1, "the submap followed the drive");
-    assert_eq!(summary.tracking + summary.relocalizing, 40);
+    assert!(
+        summary.counts.submap_swaps >= 1,
+        "the submap followed the drive"
+    );
+    assert_eq!(summary.counts.tracking + summary.counts.relocalizing, 40);
     drop(tr);
     t.finish();
 }
@@ -256,7 +259,7 @@ fn bad_frames_are_rejected_with_a_status_line_and_the_loop_goes_on() {
     assert!(tracked
         .iter()
         .all(|o| matches!(o.status, TrackStatus::Tracking | TrackStatus::Relocalizing)));
-    assert_eq!(summary.rejected, 4);
+    assert_eq!(summary.counts.rejected, 4);
     drop(tr);
     t.finish();
 }
@@ -398,15 +401,15 @@ fn overload_keeps_the_newest_frame_and_memory_flat() {
         "resident memory at frame 200: {} KiB, at frame 2000: {} KiB",
         rss[0], rss[1]
     );
-    assert_eq!(summary.frames_received, 2000);
-    assert_eq!(summary.frames_processed + summary.dropped, 2000);
+    assert_eq!(summary.counts.frames_received, 2000);
+    assert_eq!(summary.frames_processed + summary.counts.dropped, 2000);
     assert!(
-        summary.dropped > 600,
+        summary.counts.dropped > 600,
         "{} dropped of 2000 at twice the rate",
-        summary.dropped
+        summary.counts.dropped
     );
     assert!(
-        summary.deadline_misses > 0,
+        summary.counts.deadline_misses > 0,
         "a deadline under the service time is missed"
     );
     assert!(
@@ -464,7 +467,7 @@ fn the_budget_controller_degrades_under_a_cpu_hog() {
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     hogs.into_iter().for_each(|h| h.join().unwrap());
     println!("deadline {deadline_ms:.0} ms\nbest level only: {fixed}\ncontrolled: {controlled}");
-    let rate = |m: &Summary| m.deadline_misses as f64 / m.frames_processed as f64;
+    let rate = |m: &Summary| m.counts.deadline_misses as f64 / m.frames_processed as f64;
     assert!(
         rate(&fixed) > 0.25,
         "the best level alone should miss this deadline (miss rate {:.2})",
@@ -476,7 +479,7 @@ fn the_budget_controller_degrades_under_a_cpu_hog() {
         100.0 * rate(&controlled)
     );
     assert!(outs.iter().any(|o| o.level > 0), "it degraded");
-    assert_eq!(controlled.lost, 0);
+    assert_eq!(controlled.counts.lost, 0);
     t.finish();
 }
 

@@ -103,10 +103,7 @@ fn refinement_brings_a_perturbed_prior_to_the_truth() {
     let report = reloc.localize(&set, &query, &prior).unwrap();
     println!("{}", serde_json::to_string(&report).unwrap());
     assert_eq!(report.status, Status::Success, "{}", report.reason);
-    let m = report.pose.unwrap();
-    let pose = gsreloc::geom::CameraToWorld(gsreloc::geom::Se3::from_matrix(
-        &nalgebra::Matrix4::from_fn(|i, j| m[i][j]),
-    ));
+    let pose = report.camera_to_world().unwrap();
     let (dt0, dr0) = pose_delta(&prior, &truth);
     let (dt, dr) = pose_delta(&pose, &truth);
     println!("prior {dt0:.3} m {dr0:.2} deg -> refined {dt:.3} m {dr:.2} deg");

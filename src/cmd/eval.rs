@@ -327,11 +327,8 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
         let tc = truth.centre();
         // 7-Scenes' world z is not up, so a heading about it is ill-conditioned: there the
         // rotation column is the whole rotation error.
-        let (ex, ey, eyaw) = match &r.pose {
-            Some(m) if a.rgbd => {
-                let pose = gsreloc::geom::CameraToWorld(gsreloc::geom::Se3::from_matrix(
-                    &nalgebra::Matrix4::from_fn(|i, j| m[i][j]),
-                ));
+        let (ex, ey, eyaw) = match r.camera_to_world() {
+            Some(pose) if a.rgbd => {
                 let (_, rot) = gsreloc::loc::refine::pose_delta(truth, &pose);
                 ((r.x - tc.x).abs(), (r.y - tc.y).abs(), rot)
             }

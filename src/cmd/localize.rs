@@ -128,6 +128,21 @@ mod imp {
         Ok((cam, Relocalizer::new(gpu, cam, cfg, f)?))
     }
 
+    /// `x,y,yaw[,z]` (metres, degrees) as a level camera; without z, `height` above the
+    /// road under (x, y).
+    pub fn prior_pose(
+        s: &str,
+        set: &TileSet,
+        height: f64,
+    ) -> anyhow::Result<gsreloc::geom::CameraToWorld> {
+        let (x, y, yaw, z) = parse_prior(s)?;
+        let z = match z {
+            Some(z) => z,
+            None => camera_z(set, x, y, height)?,
+        };
+        Ok(level_camera(Vector3::new(x, y, z), yaw))
+    }
+
     fn parse_prior(s: &str) -> anyhow::Result<(f64, f64, f64, Option<f64>)> {
         let v: Vec<f64> = s
             .split(',')
@@ -145,7 +160,7 @@ mod imp {
     }
 
     /// The height of the lowest map points within 5 m of (x, y) (the road), plus `above`.
-    pub fn camera_z(set: &TileSet, x: f64, y: f64, above: f64) -> anyhow::Result<f64> {
+    fn camera_z(set: &TileSet, x: f64, y: f64, above: f64) -> anyhow::Result<f64> {
         let mut z: Vec<f32> = Vec::new();
         for (i, _) in set.within(x, y, 5.0) {
             z.extend(set.gaussians_of(i)?.iter().map(|g| g.mean[2]));
@@ -160,14 +175,9 @@ mod imp {
     }
 
     pub fn run(a: &LocalizeArgs) -> anyhow::Result<()> {
-        let (x, y, yaw, z) = parse_prior(&a.prior)?;
         let (set, gpu, cam, mut reloc) = open(&a.map, &a.reloc)?;
-        let z = match z {
-            Some(z) => z,
-            None => camera_z(&set, x, y, a.camera_height)?,
-        };
+        let prior = prior_pose(&a.prior, &set, a.camera_height)?;
         let image = read_rgb(&a.image, Some((cam.width, cam.height)))?;
-        let prior = level_camera(Vector3::new(x, y, z), yaw);
         let report = reloc.localize(&set, &image, &prior)?;
         println!(
             "{}: {:?} x {:.3} y {:.3} yaw {:.2} deg",

@@ -72,7 +72,7 @@ mod imp {
     use gsreloc::daemon::{install_signal_handlers, run_loop, source, LoopConfig, Source};
     use gsreloc::data::drive::Drive;
     use gsreloc::data::tum::{self, Stamped};
-    use gsreloc::geom::kitti360::{level_camera, perturb};
+    use gsreloc::geom::kitti360::perturb;
     use gsreloc::map::TileSet;
     use rand::{Rng, SeedableRng};
 
@@ -94,32 +94,6 @@ mod imp {
         }
     }
 
-    fn parse_prior(
-        s: &str,
-        set: &TileSet,
-        height: f64,
-    ) -> anyhow::Result<gsreloc::geom::CameraToWorld> {
-        let v: Vec<f64> = s
-            .split(',')
-            .map(|x| x.trim().parse::<f64>())
-            .collect::<Result<_, _>>()
-            .with_context(|| format!("--prior {s:?}: expected x,y,yaw[,z] as numbers"))?;
-        let (x, y, yaw, z) = match v.as_slice() {
-            [x, y, yaw] => (
-                *x,
-                *y,
-                *yaw,
-                crate::cmd::localize::camera_z(set, *x, *y, height)?,
-            ),
-            [x, y, yaw, z] => (*x, *y, *yaw, *z),
-            _ => anyhow::bail!("--prior {s:?}: expected x,y,yaw[,z] (3 or 4 numbers)"),
-        };
-        Ok(level_camera(
-            nalgebra::Vector3::new(x, y, z),
-            yaw.to_radians(),
-        ))
-    }
-
     pub fn run(a: &TrackArgs) -> anyhow::Result<()> {
         let cfg = config(a)?;
         if a.print_config {
@@ -135,7 +109,7 @@ mod imp {
             crate::cmd::localize::relocalizer_for(&gpu, &set, &reloc_args(&cfg), true)?;
         reloc.search_config_mut().yaw_range_deg = cfg.init_search.yaw_range_deg;
         let mut prior = match &a.prior {
-            Some(p) => Some(parse_prior(p, &set, a.camera_height)?),
+            Some(p) => Some(crate::cmd::localize::prior_pose(p, &set, a.camera_height)?),
             None => None,
         };
         let source: Source = match spec.clone() {

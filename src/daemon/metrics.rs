@@ -65,10 +65,10 @@ impl LatencyHistogram {
     }
 }
 
-#[derive(Default)]
-pub struct Metrics {
-    pub latency: LatencyHistogram,
-    pub received: u64,
+/// What the loop counts, in the metrics and in their summary alike.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Counts {
+    pub frames_received: u64,
     pub dropped: u64,
     pub rejected: u64,
     pub deadline_misses: u64,
@@ -80,19 +80,18 @@ pub struct Metrics {
     pub submap_swaps: u64,
 }
 
+#[derive(Default)]
+pub struct Metrics {
+    pub latency: LatencyHistogram,
+    pub counts: Counts,
+}
+
 /// A snapshot for logs and the exit summary.
 #[derive(Debug, Clone, Serialize)]
 pub struct Summary {
-    pub frames_received: u64,
+    #[serde(flatten)]
+    pub counts: Counts,
     pub frames_processed: u64,
-    pub dropped: u64,
-    pub rejected: u64,
-    pub deadline_misses: u64,
-    pub tracking: u64,
-    pub relocalizing: u64,
-    pub lost: u64,
-    pub unpublished: u64,
-    pub submap_swaps: u64,
     pub latency_ms_p50: f64,
     pub latency_ms_p95: f64,
     pub latency_ms_p99: f64,
@@ -101,27 +100,20 @@ pub struct Summary {
 
 impl Metrics {
     pub fn count_status(&mut self, s: TrackStatus) {
+        let c = &mut self.counts;
         match s {
-            TrackStatus::Tracking => self.tracking += 1,
-            TrackStatus::Relocalizing => self.relocalizing += 1,
-            TrackStatus::Lost => self.lost += 1,
-            TrackStatus::Rejected => self.rejected += 1,
+            TrackStatus::Tracking => c.tracking += 1,
+            TrackStatus::Relocalizing => c.relocalizing += 1,
+            TrackStatus::Lost => c.lost += 1,
+            TrackStatus::Rejected => c.rejected += 1,
         }
     }
 
     pub fn summary(&self) -> Summary {
         let ms = |q: f64| self.latency.quantile(q) * 1e3;
         Summary {
-            frames_received: self.received,
+            counts: self.counts,
             frames_processed: self.latency.count(),
-            dropped: self.dropped,
-            rejected: self.rejected,
-            deadline_misses: self.deadline_misses,
-            tracking: self.tracking,
-            relocalizing: self.relocalizing,
-            lost: self.lost,
-            unpublished: self.unpublished,
-            submap_swaps: self.submap_swaps,
             latency_ms_p50: ms(0.5),
             latency_ms_p95: ms(0.95),
             latency_ms_p99: ms(0.99),
@@ -136,14 +128,14 @@ impl std::fmt::Display for Summary {
             f,
             "frames {} received, {} processed, {} dropped, {} rejected; {} deadline misses; \
              tracking {}, relocalizing {}, lost {}; latency p50 {:.1} ms, p95 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
-            self.frames_received,
+            self.counts.frames_received,
             self.frames_processed,
-            self.dropped,
-            self.rejected,
-            self.deadline_misses,
-            self.tracking,
-            self.relocalizing,
-            self.lost,
+            self.counts.dropped,
+            self.counts.rejected,
+            self.counts.deadline_misses,
+            self.counts.tracking,
+            self.counts.relocalizing,
+            self.counts.lost,
             self.latency_ms_p50,
             self.latency_ms_p95,
             self.latency_ms_p99,

@@ -85,12 +85,19 @@ pub struct TrackOutput {
 }
 
 impl TrackOutput {
-    pub fn rejected(seq: u64, timestamp: f64, reason: String) -> TrackOutput {
+    /// An output with no quality figures yet (the tracker and the loop fill them in).
+    pub fn new(
+        seq: u64,
+        timestamp: f64,
+        status: TrackStatus,
+        pose: Option<CameraToWorld>,
+        reason: String,
+    ) -> TrackOutput {
         TrackOutput {
             seq,
             timestamp,
-            status: TrackStatus::Rejected,
-            pose: None,
+            status,
+            pose,
             inliers: 0,
             matches: 0,
             ncc: f32::NAN,
@@ -100,6 +107,10 @@ impl TrackOutput {
             deadline_missed: false,
             reason,
         }
+    }
+
+    pub fn rejected(seq: u64, timestamp: f64, reason: String) -> TrackOutput {
+        TrackOutput::new(seq, timestamp, TrackStatus::Rejected, None, reason)
     }
 }
 
@@ -167,8 +178,16 @@ impl Ingest {
         let _ = self.pool.push(f);
     }
 
-    pub fn expected_size(&self) -> (u32, u32) {
-        self.expected
+    /// Whether a `width` x `height` frame fits the map's camera; one that does not is
+    /// rejected, naming both sizes.
+    pub fn size_fits(&self, seq: u64, timestamp: f64, what: &str, width: u32, height: u32) -> bool {
+        let (w, h) = self.expected;
+        if (width, height) != (w, h) {
+            let reason = format!("{what} is {width}x{height}; the map's camera expects {w}x{h}");
+            self.reject(seq, timestamp, reason);
+            return false;
+        }
+        true
     }
 
     /// The next sequence number (every frame that arrives gets one, good or bad).
@@ -369,17 +388,17 @@ fn publish(
     let mut last_log = Instant::now();
     let mut first_error: Option<String> = None;
     let snapshot = |m: &mut Metrics| {
-        m.received = ingest.received.load(Ordering::SeqCst);
-        m.dropped = ingest.dropped.load(Ordering::SeqCst);
-        m.unpublished = ingest.unpublished.load(Ordering::SeqCst);
-        m.submap_swaps = ingest.swaps.load(Ordering::SeqCst);
+        m.counts.frames_received = ingest.received.load(Ordering::SeqCst);
+        m.counts.dropped = ingest.dropped.load(Ordering::SeqCst);
+        m.counts.unpublished = ingest.unpublished.load(Ordering::SeqCst);
+        m.counts.submap_swaps = ingest.swaps.load(Ordering::SeqCst);
         m.summary()
     };
     while let Ok(Message::Output(o)) = rx.recv() {
         m.count_status(o.status);
         if o.status != TrackStatus::Rejected {
             m.latency.record(o.latency_s);
-            m.deadline_misses += o.deadline_missed as u64;
+            m.counts.deadline_misses += o.deadline_missed as u64;
         }
         for s in &mut sinks {
             if let Err(e) = s.write(&o) {

@@ -72,16 +72,7 @@ fn read_frames<R: Read>(reader: &mut FrameReader<R>, ing: &Ingest) -> Result<(),
                 // A frame has arrived when its last byte has.
                 let arrived = Instant::now();
                 let seq = ing.next_seq();
-                let (w, h_) = ing.expected_size();
-                if (h.width, h.height) != (w, h_) {
-                    ing.reject(
-                        seq,
-                        h.timestamp,
-                        format!(
-                            "the frame is {}x{}; the map's camera expects {w}x{h_}",
-                            h.width, h.height
-                        ),
-                    );
+                if !ing.size_fits(seq, h.timestamp, "the frame", h.width, h.height) {
                     continue;
                 }
                 let mut f = ing.buffer();
@@ -189,26 +180,16 @@ pub fn replay(
         let seq = ing.next_seq();
         match drive.image(f.index) {
             Ok(img) => {
-                let (w, h) = ing.expected_size();
-                if (img.width, img.height) != (w, h) {
-                    ing.reject(
-                        seq,
-                        f.timestamp,
-                        format!(
-                            "frame {}: {}x{}; the map's camera expects {w}x{h}",
-                            f.index, img.width, img.height
-                        ),
-                    );
+                let what = format!("frame {}", f.index);
+                if !ing.size_fits(seq, f.timestamp, &what, img.width, img.height) {
                     continue;
                 }
+                // The decoder made a new image anyway: it takes the buffer's place.
                 let mut buf = ing.buffer();
                 buf.seq = seq;
                 buf.timestamp = f.timestamp;
                 buf.arrived = arrived;
-                buf.image.data.clear();
-                buf.image.data.extend_from_slice(&img.data);
-                buf.image.width = img.width;
-                buf.image.height = img.height;
+                buf.image = img;
                 ing.push(buf);
             }
             Err(e) => ing.reject(seq, f.timestamp, e.to_string()),

@@ -88,22 +88,18 @@ impl Tracker {
         std::thread::Builder::new()
             .name("gsreloc-submaps".into())
             .spawn(move || {
+                // Every request is answered (empty when nothing was found), so the tracker
+                // can ask again.
                 for (x, y) in req_rx {
-                    match submap::select(&streamer_set, x, y, radius, capacity) {
-                        Ok(s) if !s.gaussians.is_empty() => {
-                            if ready_tx
-                                .send(ReadySubmap {
-                                    x,
-                                    y,
-                                    gaussians: s.gaussians,
-                                })
-                                .is_err()
-                            {
-                                break;
-                            }
+                    let gaussians = match submap::select(&streamer_set, x, y, radius, capacity) {
+                        Ok(s) => s.gaussians,
+                        Err(e) => {
+                            tracing::warn!("submap around ({x:.1}, {y:.1}): {e}");
+                            Vec::new()
                         }
-                        Ok(_) => tracing::warn!("no map within {radius} m of ({x:.1}, {y:.1})"),
-                        Err(e) => tracing::warn!("submap around ({x:.1}, {y:.1}): {e}"),
+                    };
+                    if ready_tx.send(ReadySubmap { x, y, gaussians }).is_err() {
+                        break;
                     }
                 }
             })
@@ -132,20 +128,7 @@ impl Tracker {
         pose: Option<CameraToWorld>,
         reason: String,
     ) -> TrackOutput {
-        TrackOutput {
-            seq: frame.seq,
-            timestamp: frame.timestamp,
-            status,
-            pose,
-            inliers: 0,
-            matches: 0,
-            ncc: f32::NAN,
-            iterations: 0,
-            level: 0,
-            latency_s: 0.0,
-            deadline_missed: false,
-            reason,
-        }
+        TrackOutput::new(frame.seq, frame.timestamp, status, pose, reason)
     }
 
     fn search(
@@ -163,12 +146,7 @@ impl Tracker {
         let r = self.reloc.localize(&self.set, &frame.image, &around)?;
         let c = around.centre();
         self.submap_centre = Some((c.x, c.y));
-        let pose = r.pose.map(|m| {
-            CameraToWorld(Se3::from_matrix(&nalgebra::Matrix4::from_fn(|i, j| {
-                m[i][j]
-            })))
-        });
-        let mut out = match (r.status, pose) {
+        let mut out = match (r.status, r.camera_to_world()) {
             (Status::Success, Some(p)) => {
                 self.state = State::Tracking {
                     last: p,
@@ -336,6 +314,15 @@ impl FrameTracker for Tracker {
             return false;
         };
         self.in_flight = false;
+        if s.gaussians.is_empty() {
+            tracing::warn!(
+                "no map within {} m of ({:.1}, {:.1})",
+                self.cfg.submap_radius,
+                s.x,
+                s.y
+            );
+            return false;
+        }
         let t = std::time::Instant::now();
         match self.reloc.swap_in_submap(&s.gaussians) {
             Ok(()) => {

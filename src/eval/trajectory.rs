@@ -59,17 +59,34 @@ impl ErrorStats {
 pub fn associate(gt: &[Stamped], est: &[Stamped], max_dt: f64) -> Vec<(Stamped, Stamped)> {
     let est_longer = est.len() > gt.len();
     let (short, long) = if est_longer { (gt, est) } else { (est, gt) };
+    let sorted = long.windows(2).all(|w| w[0].timestamp <= w[1].timestamp);
     let mut out = Vec::with_capacity(short.len());
     for s in short {
-        let nearest = long
-            .iter()
-            .map(|l| (l, (l.timestamp - s.timestamp).abs()))
-            .reduce(|a, b| if b.1 < a.1 { b } else { a });
+        let nearest = if sorted {
+            nearest_sorted(long, s.timestamp)
+        } else {
+            long.iter()
+                .map(|l| (l, (l.timestamp - s.timestamp).abs()))
+                .reduce(|a, b| if b.1 < a.1 { b } else { a })
+        };
         if let Some((l, _)) = nearest.filter(|n| n.1 <= max_dt) {
             out.push(if est_longer { (*s, *l) } else { (*l, *s) });
         }
     }
     out
+}
+
+/// The pose of time-sorted `poses` closest to `t` (the earlier on a tie), by bisection.
+fn nearest_sorted(poses: &[Stamped], t: f64) -> Option<(&Stamped, f64)> {
+    let i = poses.partition_point(|p| p.timestamp <= t);
+    let before = i.checked_sub(1).map(|k| &poses[k]);
+    let after = poses.get(i);
+    let gap = |p: &Stamped| (p.timestamp - t).abs();
+    match (before, after) {
+        (Some(b), Some(a)) if gap(a) < gap(b) => Some((a, gap(a))),
+        (Some(b), _) => Some((b, gap(b))),
+        (None, a) => a.map(|a| (a, gap(a))),
+    }
 }
 
 /// Per-pose absolute translation errors, metres.

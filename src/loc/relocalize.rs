@@ -130,6 +130,15 @@ pub struct Report {
 }
 
 impl Report {
+    /// The pose found, as a camera-to-world transform.
+    pub fn camera_to_world(&self) -> Option<CameraToWorld> {
+        self.pose.map(|m| {
+            CameraToWorld(crate::geom::Se3::from_matrix(&nalgebra::Matrix4::from_fn(
+                |i, j| m[i][j],
+            )))
+        })
+    }
+
     fn failed() -> Report {
         Report {
             status: Status::Failed,
