@@ -17,7 +17,7 @@ use gsreloc::gpu::ArenaCapacities;
 use gsreloc::loc::refine::pose_delta;
 use gsreloc::loc::relocalize::{RelocConfig, RelocError, Relocalizer, SearchConfig, Status};
 use gsreloc::map::cloud::{rgbd_cloud, CloudConfig};
-use gsreloc::map::init::gaussians_from_points;
+use gsreloc::map::init::{gaussians_from_points, InitConfig};
 use gsreloc::map::tileset::{write_tileset, Source};
 use gsreloc::map::TileSet;
 
@@ -39,7 +39,11 @@ fn chess_map(name: &str) -> (RgbdDataset, TileSet) {
         ..CloudConfig::default()
     };
     let cloud = rgbd_cloud(&d, &frames, &frames, &cfg, &|_, _, _| {}).unwrap();
-    let gaussians = gaussians_from_points(&cloud, 0.9);
+    let init = InitConfig {
+        opacity: 0.9,
+        ..InitConfig::default()
+    };
+    let gaussians = gaussians_from_points(&cloud, &init);
     let dir = std::env::temp_dir().join(format!("gsreloc-reloc-map-{name}-{}", std::process::id()));
     write_tileset(
         &dir,

@@ -45,7 +45,7 @@ pub struct CloudConfig {
     /// A point is occluded in an image when it lies this much (relative) behind the depth
     /// the frame's own scan saw at that pixel.
     pub occlusion_tolerance: f64,
-    /// Complete building facades above what the range sensor saw (see `complete_facades`);
+    /// Complete facades, trees and poles above what the range sensor saw (see `complete_facades`);
     /// the voxel edge of those points, metres (0 turns it off).
     pub facade_voxel: f64,
     /// Complete facades from every n-th colour frame.
@@ -250,13 +250,19 @@ fn voxel_key(p: &Vector3<f64>, voxel: f64) -> (i64, i64, i64) {
     )
 }
 
-/// Points for the parts of building facades the range sensor never sees. A car's LiDAR
-/// looks at most a few degrees up, so above the first floor or two a facade has no return,
-/// while the camera sees it whole. Walls are vertical: in an image column, the facade pixels
-/// above the highest one the sensor saw lie at the same horizontal distance from the camera
-/// (world z is up). Each such pixel labelled building becomes a point coloured by the image;
-/// a point whose voxel (`facade_voxel`) already holds a sensed point is left out. Frames
-/// without semantic labels contribute nothing.
+/// Classes whose upper parts the range sensor misses and that stand upright, so that
+/// `complete_facades` can carry them up: facades, trees, poles.
+const UPRIGHT: [u8; 3] = [labels::BUILDING, labels::VEGETATION, labels::POLE];
+
+/// Points for the parts of facades, trees and poles the range sensor never sees. A car's
+/// LiDAR looks at most a few degrees up, so above the first floor or two a facade (and a
+/// tree's crown, a pole's top) has no return, while the camera sees it whole. They stand
+/// upright: in an image column, the pixels of the same class above the highest one the
+/// sensor saw lie at about the same horizontal distance from the camera (world z is up;
+/// exact for walls and poles, a crown's radius off for a tree, which training corrects).
+/// Each such pixel becomes a point coloured by the image; a point whose voxel
+/// (`facade_voxel`) already holds a sensed point is left out. Frames without semantic
+/// labels contribute nothing.
 pub fn complete_facades(
     cam: &PinholeCamera,
     sources: &[ColourSource],
@@ -281,17 +287,19 @@ pub fn complete_facades(
         let Some(lab) = &s.labels else { continue };
         let centre = s.pose.centre();
         let pixel = |cx: u32, cy: u32| (cx * ZBUF + ZBUF / 2, cy * ZBUF + ZBUF / 2);
-        let is_building = |cx: u32, cy: u32| {
+        let class = |cx: u32, cy: u32| {
             let (x, y) = pixel(cx, cy);
-            x < cam.width && y < cam.height && lab.get(x, y) == labels::BUILDING
+            (x < cam.width && y < cam.height).then(|| lab.get(x, y))
         };
         for cx in 0..zw {
-            // The highest cell of this column where the sensor saw the building.
-            let Some(support) = (0..zh)
-                .find(|&cy| s.zbuf[(cy * zw + cx) as usize].is_finite() && is_building(cx, cy))
-            else {
+            // The highest cell of this column where the sensor saw an upright class.
+            let Some(support) = (0..zh).find(|&cy| {
+                s.zbuf[(cy * zw + cx) as usize].is_finite()
+                    && class(cx, cy).is_some_and(|c| UPRIGHT.contains(&c))
+            }) else {
                 continue;
             };
+            let kind = class(cx, support);
             let (sx, sy) = pixel(cx, support);
             let z = s.zbuf[(support * zw + cx) as usize] as f64;
             let ps = s
@@ -301,9 +309,9 @@ pub fn complete_facades(
             if horizontal > cfg.max_range {
                 continue;
             }
-            // Upwards from the support while the pixels stay on the building.
+            // Upwards from the support while the pixels stay on its class.
             for cy in (0..support).rev() {
-                if !is_building(cx, cy) {
+                if class(cx, cy) != kind {
                     break;
                 }
                 let (x, y) = pixel(cx, cy);
@@ -391,4 +399,70 @@ pub fn rgbd_cloud(
         &points_of,
         &image_of,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geom::Se3;
+    use nalgebra::Matrix3;
+
+    /// A 64x64 camera at 1.5 m looking along world +x (camera y is world -z): a tree crown
+    /// (vegetation) fills the columns 0..32 from row 0 to 40, sky the rest of the upper half;
+    /// the range sensor saw only the cells of rows 36..40 (centre row 38), 10 m away.
+    #[test]
+    fn a_tree_crown_is_carried_up_at_the_distance_the_sensor_saw() {
+        let cam = PinholeCamera {
+            fx: 32.0,
+            fy: 32.0,
+            cx: 32.0,
+            cy: 32.0,
+            width: 64,
+            height: 64,
+        };
+        let r = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
+        let pose = CameraToWorld(Se3::from_rt(r, Vector3::new(0.0, 0.0, 1.5)));
+        let mut labels_img = GrayImage::new(64, 64);
+        for y in 0..64u32 {
+            for x in 0..64u32 {
+                labels_img.data[(y * 64 + x) as usize] = if y <= 40 && x < 32 {
+                    labels::VEGETATION
+                } else if y <= 40 {
+                    labels::SKY
+                } else {
+                    labels::ROAD
+                };
+            }
+        }
+        let (zw, zh) = (64 / ZBUF, 64 / ZBUF);
+        let mut zbuf = vec![f32::INFINITY; (zw * zh) as usize];
+        for cx in 0..zw {
+            zbuf[((36 / ZBUF) * zw + cx) as usize] = 10.0;
+        }
+        let source = ColourSource {
+            pose,
+            image: RgbImage::new(64, 64),
+            labels: Some(labels_img),
+            zbuf,
+        };
+        let cfg = CloudConfig {
+            facade_voxel: 0.05,
+            facade_stride: 1,
+            ..CloudConfig::default()
+        };
+        let points = complete_facades(&cam, &[source], &[], &cfg);
+        // Columns 0..32 of the crown, the 9 cells above the support each; none on the sky.
+        assert_eq!(points.len(), (32 / ZBUF * 9) as usize, "{}", points.len());
+        // A column's rays lie in one vertical plane, so its points stay on the vertical
+        // through the support point: 10 m ahead.
+        for p in &points {
+            assert!((p.position[0] - 10.0).abs() < 1e-3, "{p:?}");
+            assert!(
+                p.position[1] > 0.0,
+                "a crown point right of the axis: {p:?}"
+            );
+            // Above the support point (row 38.5: 1.5 - 6.5 / 32 * 10 m).
+            assert!(p.position[2] > 1.5 - 6.5 / 32.0 * 10.0 + 0.1, "{p:?}");
+        }
+    }
 }

@@ -912,15 +912,15 @@ impl GpuSplatter {
     }
 
     /// The backward pass, leaving the Gaussians' gradients on the device (for Adam).
+    /// Returns the timed dispatches.
     pub fn backward_on_device(
         &mut self,
         d_colour: &[f32],
         d_depth: &[f32],
         d_alpha: &[f32],
-    ) -> GpuResult<()> {
+    ) -> GpuResult<&[DispatchTiming]> {
         self.record_backward(d_colour, d_depth, d_alpha)?;
-        self.stream.submit_and_wait()?;
-        Ok(())
+        self.stream.submit_and_wait()
     }
 
     /// The backward pass, with the gradients read back.

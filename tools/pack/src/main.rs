@@ -20,7 +20,7 @@ use gsreloc::eval::photometric::{median_depth_error, psnr};
 use gsreloc::geom::{CameraToWorld, PinholeCamera};
 use gsreloc::gpu::{Arena, Gpu, GpuConfig};
 use gsreloc::map::cloud::{kitti360_cloud, rgbd_cloud, CloudConfig};
-use gsreloc::map::init::gaussians_from_points;
+use gsreloc::map::init::{gaussians_from_points, InitConfig};
 use gsreloc::map::tileset::{write_tileset, Source};
 use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
 use gsreloc::splat::{ply, Gaussian};
@@ -69,6 +69,10 @@ struct Args {
     /// Initial opacity of every Gaussian.
     #[arg(long, default_value_t = 0.1)]
     init_opacity: f64,
+    /// A Gaussian on a planar neighbourhood starts as a disc this much thinner along the
+    /// normal than in the plane (1: isotropic, as the 3DGS paper).
+    #[arg(long, default_value_t = 0.1)]
+    init_flatness: f64,
     /// Every n-th frame is held out (used neither for geometry nor colour) and evaluated.
     #[arg(long, default_value_t = 10)]
     holdout: usize,
@@ -279,7 +283,28 @@ fn load_training_frames(
 
 struct Eval {
     psnr: Vec<f64>,
+    /// PSNR at the training size, against the real image box-filtered to it.
+    psnr_train_size: Vec<f64>,
     depth: Vec<f64>,
+}
+
+impl Eval {
+    /// Renders at the training size and scores it against `real` filtered to that size.
+    fn add_train_size(
+        &mut self,
+        r: &mut Renderer,
+        cam: &PinholeCamera,
+        pose: &CameraToWorld,
+        real: &RgbImage,
+        keep: &dyn Fn(usize) -> bool,
+        f: u32,
+    ) -> anyhow::Result<()> {
+        let img = r.render(cam, pose)?;
+        let (small, mask) = downsample(real, keep, f);
+        self.psnr_train_size
+            .extend(psnr(&img.colour, &small, |k| mask[k]));
+        Ok(())
+    }
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -388,7 +413,11 @@ fn main() -> anyhow::Result<()> {
     anyhow::ensure!(!cloud.is_empty(), "no point of the drive could be coloured");
 
     let t1 = Instant::now();
-    let gaussians = gaussians_from_points(&cloud, a.init_opacity);
+    let init = InitConfig {
+        opacity: a.init_opacity,
+        flatness: a.init_flatness,
+    };
+    let gaussians = gaussians_from_points(&cloud, &init);
     let t_init = t1.elapsed().as_secs_f64();
 
     let cam_full = match &data {
@@ -403,14 +432,15 @@ fn main() -> anyhow::Result<()> {
     let gpu = Gpu::new(&GpuConfig::default())?;
     let t_train_start = Instant::now();
     let mut submaps = Vec::new();
+    let f = a.train_downsample.max(1);
+    // Box filtering drops the last rows and columns that do not fill a block.
+    let cam_train = PinholeCamera {
+        width: cam_full.width / f,
+        height: cam_full.height / f,
+        ..cam_full.scaled(1.0 / f as f64)
+    };
     let gaussians = if a.iterations > 0 {
-        let f = a.train_downsample.max(1);
-        // Box filtering drops the last rows and columns that do not fill a block.
-        let cam = PinholeCamera {
-            width: cam_full.width / f,
-            height: cam_full.height / f,
-            ..cam_full.scaled(1.0 / f as f64)
-        };
+        let cam = cam_train;
         let frames = load_training_frames(&data, &used, &cam, f)?;
         let cfg = train::TrainConfig {
             iterations: a.iterations,
@@ -456,6 +486,7 @@ fn main() -> anyhow::Result<()> {
     let t3 = Instant::now();
     let mut eval = Eval {
         psnr: Vec::new(),
+        psnr_train_size: Vec::new(),
         depth: Vec::new(),
     };
     let bar_eval = bar("held-out frames");
@@ -474,11 +505,19 @@ fn main() -> anyhow::Result<()> {
                 }
                 let sky = d.load_semantic(f)?;
                 // The map leaves out what moves, so the score does too.
-                let p = psnr(&img.colour, &real, |k| {
+                let keep = |k: usize| {
                     sky.as_ref()
                         .is_none_or(|s| s.data[k] != labels::SKY && !labels::is_movable(s.data[k]))
-                });
-                eval.psnr.extend(p);
+                };
+                eval.psnr.extend(psnr(&img.colour, &real, keep));
+                eval.add_train_size(
+                    &mut r,
+                    &cam_train,
+                    &frame.cam_to_world,
+                    &real,
+                    &keep,
+                    a.train_downsample.max(1),
+                )?;
                 let measured: Vec<(usize, f32)> = d
                     .load_scan(f)?
                     .iter()
@@ -526,6 +565,14 @@ fn main() -> anyhow::Result<()> {
                     write_comparison(&dir.join(format!("{f:06}.png")), &real, &img.colour)?;
                 }
                 eval.psnr.extend(psnr(&img.colour, &real, |_| true));
+                eval.add_train_size(
+                    &mut r,
+                    &cam_train,
+                    &frame.cam_to_world,
+                    &real,
+                    &|_| true,
+                    a.train_downsample.max(1),
+                )?;
                 let depth = d.load_depth(f)?;
                 let measured: Vec<(usize, f32)> = depth
                     .data
@@ -565,6 +612,12 @@ fn main() -> anyhow::Result<()> {
                 "    seconds in render {:.1}, losses {:.1}, backward {:.1}, statistics {:.1}, Adam {:.1}, densify {:.1}",
                 st[0], st[1], st[2], st[3], st[4], st[5]
             );
+            let kernels: Vec<String> = s
+                .kernel_seconds
+                .iter()
+                .map(|(l, t)| format!("{l} {t:.1}"))
+                .collect();
+            println!("    device seconds per kernel: {}", kernels.join(", "));
         }
     } else {
         println!(
@@ -599,6 +652,11 @@ fn main() -> anyhow::Result<()> {
             " over static non-sky pixels"
         },
         100.0 * median(&mut eval.depth)
+    );
+    println!(
+        "  held-out frames at the training size (1/{f}, the real image box-filtered): PSNR median {:.2} dB (min {:.2})",
+        median(&mut eval.psnr_train_size.clone()),
+        eval.psnr_train_size.iter().cloned().fold(f64::INFINITY, f64::min),
     );
     Ok(())
 }

@@ -62,6 +62,21 @@ pub struct SubmapReport {
     pub seconds: f64,
     /// Seconds spent in: render, losses, backward, densification statistics, Adam, densify.
     pub stage_seconds: [f64; 6],
+    /// Device seconds per kernel of the render and the backward pass (timestamp queries),
+    /// in the order they first ran.
+    pub kernel_seconds: Vec<(&'static str, f64)>,
+}
+
+impl SubmapReport {
+    fn add_kernel_times(&mut self, timings: &[gsreloc::gpu::DispatchTiming]) {
+        for t in timings {
+            let s = t.nanoseconds * 1e-9;
+            match self.kernel_seconds.iter_mut().find(|(l, _)| *l == t.label) {
+                Some((_, acc)) => *acc += s,
+                None => self.kernel_seconds.push((t.label, s)),
+            }
+        }
+    }
 }
 
 /// Arc length along the drive of each frame's camera centre.
@@ -214,7 +229,8 @@ fn train_one(
             report.stage_seconds[k] += clock.elapsed().as_secs_f64();
             clock = std::time::Instant::now();
         };
-        t.splat.render(cam, &[tf.pose.inverse()])?;
+        let rendered = t.splat.render(cam, &[tf.pose.inverse()])?;
+        report.add_kernel_times(&rendered.timings);
         let img = t.splat.read_view(0)?;
         lap(0, &mut report);
         let photo = photometric_loss(&img.colour, &tf.target, &tf.mask, cfg.lambda, &mut d_colour);
@@ -250,7 +266,8 @@ fn train_one(
             }
         }
         lap(1, &mut report);
-        t.splat.backward_on_device(&d_colour, &d_depth, &d_alpha)?;
+        let timings = t.splat.backward_on_device(&d_colour, &d_depth, &d_alpha)?;
+        report.add_kernel_times(timings);
         lap(2, &mut report);
         if it < cfg.densify.stop {
             t.splat.read_mean_gradients(&mut grads, &mut visible)?;
