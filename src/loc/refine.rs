@@ -74,6 +74,12 @@ pub enum RefineError {
     },
     #[error("PnP found {inliers} inliers, fewer than the {needed} required")]
     TooFewInliers { inliers: usize, needed: usize },
+    #[error("PnP's final pose agrees with {agree} of the {inliers} RANSAC inliers, fewer than the {needed} required")]
+    Inconsistent {
+        agree: usize,
+        inliers: usize,
+        needed: usize,
+    },
     #[error("OpenCV: {0}")]
     OpenCv(String),
 }
@@ -161,8 +167,7 @@ pub fn pnp_step(
     .map_err(cv)?;
     let dist = Mat::default();
     // The render's camera is the starting guess: the motion to the query is small.
-    let mut rvec = Mat::from_slice_2d(&[[0.0f64], [0.0], [0.0]]).map_err(cv)?;
-    let mut tvec = Mat::from_slice_2d(&[[0.0f64], [0.0], [0.0]]).map_err(cv)?;
+    let (mut rvec, mut tvec) = (zero_vec()?, zero_vec()?);
     let mut inliers = Vector::<i32>::new();
     let found = calib3d::solve_pnp_ransac(
         &object,
@@ -190,6 +195,52 @@ pub fn pnp_step(
         obj_in.push(object.get(i as usize).map_err(cv)?);
         img_in.push(image.get(i as usize).map_err(cv)?);
     }
+    // RANSAC's inliers are those of its best minimal model; the iterative solve and LM on
+    // them can still slide into another minimum (a flipped pose tens of metres away). The
+    // render's own camera is a second start: the motion to the query is small. LM runs from
+    // both, and the final pose that itself explains the most inliers is kept.
+    let from_ransac = polish(&obj_in, &img_in, &kmat, rvec, tvec)?;
+    let from_render = polish(&obj_in, &img_in, &kmat, zero_vec()?, zero_vec()?)?;
+    let agree_of = |(r, t): &(Matrix3<f64>, Vector3<f64>)| {
+        agreeing(&obj_in, &img_in, &k, r, t, cfg.ransac_px as f64)
+    };
+    let (a1, a2) = (agree_of(&from_ransac), agree_of(&from_render));
+    let ((r, t), agree) = if a2 > a1 {
+        (from_render, a2)
+    } else {
+        (from_ransac, a1)
+    };
+    if agree < needed {
+        return Err(RefineError::Inconsistent {
+            agree,
+            inliers: inliers.len(),
+            needed,
+        });
+    }
+    // query <- render camera, then render camera <- world.
+    let query_from_render = Se3::from_rt(r, t);
+    let w2c = WorldToCamera(query_from_render.compose(&render_pose.inverse().0));
+    Ok(PnpStep {
+        pose: w2c.inverse(),
+        matches: matches.len(),
+        lifted: object.len(),
+        inliers: agree,
+    })
+}
+
+fn zero_vec() -> Result<Mat, RefineError> {
+    Mat::from_slice_2d(&[[0.0f64], [0.0], [0.0]]).map_err(cv)
+}
+
+/// Levenberg-Marquardt on the inliers from (`rvec`, `tvec`): the motion from the render's
+/// camera to the query's as a rotation matrix and a translation.
+fn polish(
+    object: &Vector<Point3d>,
+    image: &Vector<Point2d>,
+    kmat: &Mat,
+    mut rvec: Mat,
+    mut tvec: Mat,
+) -> Result<(Matrix3<f64>, Vector3<f64>), RefineError> {
     let criteria = TermCriteria::new(
         TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32,
         20,
@@ -197,7 +248,13 @@ pub fn pnp_step(
     )
     .map_err(cv)?;
     calib3d::solve_pnp_refine_lm(
-        &obj_in, &img_in, &kmat, &dist, &mut rvec, &mut tvec, criteria,
+        object,
+        image,
+        kmat,
+        &Mat::default(),
+        &mut rvec,
+        &mut tvec,
+        criteria,
     )
     .map_err(cv)?;
     let mut rmat = Mat::default();
@@ -213,15 +270,31 @@ pub fn pnp_step(
         *tvec.at::<f64>(1).map_err(cv)?,
         *tvec.at::<f64>(2).map_err(cv)?,
     );
-    // query <- render camera, then render camera <- world.
-    let query_from_render = Se3::from_rt(r, t);
-    let w2c = WorldToCamera(query_from_render.compose(&render_pose.inverse().0));
-    Ok(PnpStep {
-        pose: w2c.inverse(),
-        matches: matches.len(),
-        lifted: object.len(),
-        inliers: inliers.len(),
-    })
+    Ok((r, t))
+}
+
+/// How many of the correspondences the motion (`r`, `t`) reprojects within `px` pixels
+/// (OpenCV's pixel convention, as `k`).
+fn agreeing(
+    object: &Vector<Point3d>,
+    image: &Vector<Point2d>,
+    k: &Matrix3<f64>,
+    r: &Matrix3<f64>,
+    t: &Vector3<f64>,
+    px: f64,
+) -> usize {
+    object
+        .iter()
+        .zip(image.iter())
+        .filter(|(o, i)| {
+            let pc = r * Vector3::new(o.x, o.y, o.z) + t;
+            pc.z > 0.0 && {
+                let u = k[(0, 0)] * pc.x / pc.z + k[(0, 2)];
+                let v = k[(1, 1)] * pc.y / pc.z + k[(1, 2)];
+                (u - i.x).hypot(v - i.y) <= px
+            }
+        })
+        .count()
 }
 
 /// Translation (metres) and rotation (degrees) between two poses.
@@ -236,6 +309,30 @@ mod tests {
     use crate::features::Keypoint;
     use nalgebra::{Vector2, Vector6};
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn agreement_counts_reprojections_in_front_within_the_threshold() {
+        let k = Matrix3::new(100.0, 0.0, 50.0, 0.0, 100.0, 50.0, 0.0, 0.0, 1.0);
+        let object: Vector<Point3d> = [
+            Point3d::new(0.0, 0.0, 2.0),
+            Point3d::new(0.2, 0.0, 2.0),
+            Point3d::new(0.0, 0.0, -2.0),
+        ]
+        .into_iter()
+        .collect();
+        // The first reprojects exactly, the second 4 px off; the third is behind the camera
+        // although its projection through the origin would land on the first.
+        let image: Vector<Point2d> = [
+            Point2d::new(50.0, 50.0),
+            Point2d::new(64.0, 50.0),
+            Point2d::new(50.0, 50.0),
+        ]
+        .into_iter()
+        .collect();
+        let (r, t) = (Matrix3::identity(), Vector3::zeros());
+        assert_eq!(agreeing(&object, &image, &k, &r, &t, 3.0), 1);
+        assert_eq!(agreeing(&object, &image, &k, &r, &t, 5.0), 2);
+    }
 
     #[test]
     fn pnp_recovers_a_known_motion_from_exact_correspondences() {
