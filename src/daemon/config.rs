@@ -29,6 +29,12 @@ pub struct TrackConfig {
     /// While lost, the last motion is carried on for at most this long (seconds): a
     /// prediction coasting further would leave the map.
     pub max_coast_s: f64,
+    /// A tracked pose is the prediction moved this fraction of the way to the measured one,
+    /// for position and for orientation (an alpha-beta filter on SE(3); 1 takes the
+    /// measurement as it is). A car's path is smooth and its orientation shakes: position
+    /// follows the motion model more, orientation the measurement.
+    pub gain_translation: f64,
+    pub gain_rotation: f64,
     /// The first frame's search around the prior.
     pub init_search: SearchBox,
     /// The search that recovers a lost track, around the prediction.
@@ -93,6 +99,8 @@ impl Default for TrackConfig {
             max_jump_deg: 5.0,
             lost_after: 2,
             max_coast_s: 1.0,
+            gain_translation: 0.5,
+            gain_rotation: 1.0,
             init_search: SearchBox {
                 range_m: 2.0,
                 step_m: 1.0,
@@ -148,6 +156,14 @@ impl TrackConfig {
                 "deadline_ms = {}: expected a positive number",
                 self.deadline_ms
             ));
+        }
+        for (name, g) in [
+            ("gain_translation", self.gain_translation),
+            ("gain_rotation", self.gain_rotation),
+        ] {
+            if !(g > 0.0 && g <= 1.0) {
+                return Err(format!("{name} = {g}: expected a fraction in (0, 1]"));
+            }
         }
         if self.budget.levels.is_empty() {
             return Err("budget.levels is empty: expected at least one level".into());

@@ -55,6 +55,25 @@ pub struct Tracker {
     in_flight: bool,
 }
 
+/// The pose `gain_t` of the way from `predicted` to `measured` in translation and `gain_r`
+/// in rotation (the twist between them scaled part by part).
+pub fn blend(
+    predicted: &CameraToWorld,
+    measured: &CameraToWorld,
+    gain_t: f64,
+    gain_r: f64,
+) -> CameraToWorld {
+    if gain_t >= 1.0 && gain_r >= 1.0 {
+        return *measured;
+    }
+    let mut xi = predicted.0.inverse().compose(&measured.0).log();
+    for k in 0..3 {
+        xi[k] *= gain_t;
+        xi[k + 3] *= gain_r;
+    }
+    CameraToWorld(predicted.0.compose(&Se3::exp(&xi)))
+}
+
 /// The motion `step` (over `step_dt`) carried on from `last` for `dt` seconds.
 pub fn predict(last: &CameraToWorld, step: &Se3, step_dt: f64, dt: f64) -> CameraToWorld {
     let scale = if step_dt > 1e-6 { dt / step_dt } else { 1.0 };
@@ -215,6 +234,19 @@ impl Tracker {
             }
             None => None,
         };
+        // With a velocity the prediction carries information of its own: fuse the two.
+        let good = good.map(|p| {
+            if has_velocity {
+                blend(
+                    &predicted,
+                    &p,
+                    self.cfg.gain_translation,
+                    self.cfg.gain_rotation,
+                )
+            } else {
+                p
+            }
+        });
         let (status, pose) = match good {
             Some(p) => {
                 self.state = State::Tracking {
@@ -341,5 +373,29 @@ impl FrameTracker for Tracker {
                 false
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Vector3, Vector6};
+
+    #[test]
+    fn blend_moves_the_prediction_part_way_to_the_measurement() {
+        let predicted = CameraToWorld(Se3::exp(&Vector6::new(1.0, 2.0, 0.5, 0.1, -0.2, 0.3)));
+        let shift = Se3::exp(&Vector6::new(0.4, 0.0, 0.0, 0.0, 0.0, 0.0));
+        let turn = Se3::exp(&Vector6::new(0.0, 0.0, 0.0, 0.0, 0.02, 0.0));
+        let measured = CameraToWorld(predicted.0.compose(&shift).compose(&turn));
+        // Gains of 1 take the measurement as it is.
+        let same = blend(&predicted, &measured, 1.0, 1.0);
+        assert_eq!(same.0.to_matrix(), measured.0.to_matrix());
+        // Half the translation, all of the rotation.
+        let b = blend(&predicted, &measured, 0.5, 1.0);
+        let (dt, dr) = pose_delta(&predicted, &b);
+        assert!((dt - 0.2).abs() < 1e-3, "{dt}");
+        assert!((dr - 0.02f64.to_degrees()).abs() < 1e-6, "{dr}");
+        let moved = predicted.0.inverse().compose(&b.0).translation();
+        assert!((moved - Vector3::new(0.2, 0.0, 0.0)).norm() < 5e-3, "{moved}");
     }
 }
