@@ -458,12 +458,16 @@ fn the_budget_controller_degrades_under_a_cpu_hog() {
         let mut tr = tracker(&t, &s, &cfg);
         run_stream(&mut tr, drive_bytes(&s, n), &loop_config(&cfg, true))
     };
-    let (best, _) = run(&[(1, 4)], 60_000.0, 20);
+    let (best, _) = run(&[(1, 8)], 60_000.0, 20);
     let (cheap, _) = run(&[(2, 1)], 60_000.0, 20);
     println!("under the hog: best level {best}\ncheapest level {cheap}");
-    let deadline_ms = 1.25 * cheap.latency_ms_p95;
-    let (fixed, _) = run(&[(1, 4)], deadline_ms, 40);
-    let (controlled, outs) = run(&[(1, 4), (1, 2), (2, 2), (2, 1)], deadline_ms, 100);
+    // Between the cheapest level's tail and the best level's median (each from 20 frames,
+    // under the hog): the best level alone misses about half, the cheapest rarely. A
+    // deadline at 1.25 times the cheapest p95 left its own tail on two shared cores missing
+    // 2-5% with no help from the controller: the figure measured the machine.
+    let deadline_ms = 0.5 * (cheap.latency_ms_p95 + best.latency_ms_p50);
+    let (fixed, _) = run(&[(1, 8)], deadline_ms, 40);
+    let (controlled, outs) = run(&[(1, 8), (1, 4), (2, 2), (2, 1)], deadline_ms, 100);
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     hogs.into_iter().for_each(|h| h.join().unwrap());
     println!("deadline {deadline_ms:.0} ms\nbest level only: {fixed}\ncontrolled: {controlled}");

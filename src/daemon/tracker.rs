@@ -396,6 +396,9 @@ mod tests {
         assert!((dt - 0.2).abs() < 1e-3, "{dt}");
         assert!((dr - 0.02f64.to_degrees()).abs() < 1e-6, "{dr}");
         let moved = predicted.0.inverse().compose(&b.0).translation();
-        assert!((moved - Vector3::new(0.2, 0.0, 0.0)).norm() < 5e-3, "{moved}");
+        assert!(
+            (moved - Vector3::new(0.2, 0.0, 0.0)).norm() < 5e-3,
+            "{moved}"
+        );
     }
 }
