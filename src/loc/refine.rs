@@ -202,7 +202,7 @@ pub fn pnp_step(
     let from_ransac = polish(&obj_in, &img_in, &kmat, rvec, tvec)?;
     let from_render = polish(&obj_in, &img_in, &kmat, zero_vec()?, zero_vec()?)?;
     let agree_of = |(r, t): &(Matrix3<f64>, Vector3<f64>)| {
-        agreeing(&obj_in, &img_in, &k, r, t, cfg.ransac_px as f64)
+        agreeing(&obj_in, &img_in, cam, r, t, cfg.ransac_px as f64)
     };
     let (a1, a2) = (agree_of(&from_ransac), agree_of(&from_render));
     let ((r, t), agree) = if a2 > a1 {
@@ -274,11 +274,11 @@ fn polish(
 }
 
 /// How many of the correspondences the motion (`r`, `t`) reprojects within `px` pixels
-/// (OpenCV's pixel convention, as `k`).
+/// through `cam` (the image points in OpenCV's convention, pixel centres at integers).
 fn agreeing(
     object: &Vector<Point3d>,
     image: &Vector<Point2d>,
-    k: &Matrix3<f64>,
+    cam: &PinholeCamera,
     r: &Matrix3<f64>,
     t: &Vector3<f64>,
     px: f64,
@@ -287,12 +287,8 @@ fn agreeing(
         .iter()
         .zip(image.iter())
         .filter(|(o, i)| {
-            let pc = r * Vector3::new(o.x, o.y, o.z) + t;
-            pc.z > 0.0 && {
-                let u = k[(0, 0)] * pc.x / pc.z + k[(0, 2)];
-                let v = k[(1, 1)] * pc.y / pc.z + k[(1, 2)];
-                (u - i.x).hypot(v - i.y) <= px
-            }
+            cam.project(&(r * Vector3::new(o.x, o.y, o.z) + t))
+                .is_some_and(|uv| (uv.x - 0.5 - i.x).hypot(uv.y - 0.5 - i.y) <= px)
         })
         .count()
 }
@@ -312,7 +308,15 @@ mod tests {
 
     #[test]
     fn agreement_counts_reprojections_in_front_within_the_threshold() {
-        let k = Matrix3::new(100.0, 0.0, 50.0, 0.0, 100.0, 50.0, 0.0, 0.0, 1.0);
+        // OpenCV's principal point (50, 50) is this crate's (50.5, 50.5).
+        let cam = PinholeCamera {
+            fx: 100.0,
+            fy: 100.0,
+            cx: 50.5,
+            cy: 50.5,
+            width: 100,
+            height: 100,
+        };
         let object: Vector<Point3d> = [
             Point3d::new(0.0, 0.0, 2.0),
             Point3d::new(0.2, 0.0, 2.0),
@@ -330,8 +334,8 @@ mod tests {
         .into_iter()
         .collect();
         let (r, t) = (Matrix3::identity(), Vector3::zeros());
-        assert_eq!(agreeing(&object, &image, &k, &r, &t, 3.0), 1);
-        assert_eq!(agreeing(&object, &image, &k, &r, &t, 5.0), 2);
+        assert_eq!(agreeing(&object, &image, &cam, &r, &t, 3.0), 1);
+        assert_eq!(agreeing(&object, &image, &cam, &r, &t, 5.0), 2);
     }
 
     #[test]

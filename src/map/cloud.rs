@@ -45,7 +45,7 @@ pub struct CloudConfig {
     /// A point is occluded in an image when it lies this much (relative) behind the depth
     /// the frame's own scan saw at that pixel.
     pub occlusion_tolerance: f64,
-    /// Complete facades, trees and poles above what the range sensor saw (see `complete_facades`);
+    /// Complete facades, trees and poles above what the range sensor saw (see `complete_upright`);
     /// the voxel edge of those points, metres (0 turns it off).
     pub facade_voxel: f64,
     /// Complete facades from every n-th colour frame.
@@ -236,7 +236,7 @@ fn build_cloud(
     let mut cloud = colourise(&points, cam, &sources, cfg);
     if cfg.facade_voxel > 0.0 {
         progress("completing facades", 0, sources.len() as u64);
-        let extra = complete_facades(cam, &sources, &cloud, cfg);
+        let extra = complete_upright(cam, &sources, &cloud, cfg);
         cloud.extend(extra);
     }
     Ok(cloud)
@@ -251,7 +251,7 @@ fn voxel_key(p: &Vector3<f64>, voxel: f64) -> (i64, i64, i64) {
 }
 
 /// Classes whose upper parts the range sensor misses and that stand upright, so that
-/// `complete_facades` can carry them up: facades, trees, poles.
+/// `complete_upright` can carry them up: facades, trees, poles.
 const UPRIGHT: [u8; 3] = [labels::BUILDING, labels::VEGETATION, labels::POLE];
 
 /// Points for the parts of facades, trees and poles the range sensor never sees. A car's
@@ -263,7 +263,7 @@ const UPRIGHT: [u8; 3] = [labels::BUILDING, labels::VEGETATION, labels::POLE];
 /// Each such pixel becomes a point coloured by the image; a point whose voxel
 /// (`facade_voxel`) already holds a sensed point is left out. Frames without semantic
 /// labels contribute nothing.
-pub fn complete_facades(
+pub fn complete_upright(
     cam: &PinholeCamera,
     sources: &[ColourSource],
     sensed: &[ColouredPoint],
@@ -450,7 +450,7 @@ mod tests {
             facade_stride: 1,
             ..CloudConfig::default()
         };
-        let points = complete_facades(&cam, &[source], &[], &cfg);
+        let points = complete_upright(&cam, &[source], &[], &cfg);
         // Columns 0..32 of the crown, the 9 cells above the support each; none on the sky.
         assert_eq!(points.len(), (32 / ZBUF * 9) as usize, "{}", points.len());
         // A column's rays lie in one vertical plane, so its points stay on the vertical

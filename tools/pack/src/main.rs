@@ -432,16 +432,16 @@ fn main() -> anyhow::Result<()> {
     let gpu = Gpu::new(&GpuConfig::default())?;
     let t_train_start = Instant::now();
     let mut submaps = Vec::new();
-    let f = a.train_downsample.max(1);
+    let train_factor = a.train_downsample.max(1);
     // Box filtering drops the last rows and columns that do not fill a block.
     let cam_train = PinholeCamera {
-        width: cam_full.width / f,
-        height: cam_full.height / f,
-        ..cam_full.scaled(1.0 / f as f64)
+        width: cam_full.width / train_factor,
+        height: cam_full.height / train_factor,
+        ..cam_full.scaled(1.0 / train_factor as f64)
     };
     let gaussians = if a.iterations > 0 {
         let cam = cam_train;
-        let frames = load_training_frames(&data, &used, &cam, f)?;
+        let frames = load_training_frames(&data, &used, &cam, train_factor)?;
         let cfg = train::TrainConfig {
             iterations: a.iterations,
             lambda: a.lambda,
@@ -516,7 +516,7 @@ fn main() -> anyhow::Result<()> {
                     &frame.cam_to_world,
                     &real,
                     &keep,
-                    a.train_downsample.max(1),
+                    train_factor,
                 )?;
                 let measured: Vec<(usize, f32)> = d
                     .load_scan(f)?
@@ -571,7 +571,7 @@ fn main() -> anyhow::Result<()> {
                     &frame.cam_to_world,
                     &real,
                     &|_| true,
-                    a.train_downsample.max(1),
+                    train_factor,
                 )?;
                 let depth = d.load_depth(f)?;
                 let measured: Vec<(usize, f32)> = depth
@@ -654,7 +654,7 @@ fn main() -> anyhow::Result<()> {
         100.0 * median(&mut eval.depth)
     );
     println!(
-        "  held-out frames at the training size (1/{f}, the real image box-filtered): PSNR median {:.2} dB (min {:.2})",
+        "  held-out frames at the training size (1/{train_factor}, the real image box-filtered): PSNR median {:.2} dB (min {:.2})",
         median(&mut eval.psnr_train_size.clone()),
         eval.psnr_train_size.iter().cloned().fold(f64::INFINITY, f64::min),
     );
