@@ -6,6 +6,11 @@
 //! The 3D points are expressed in the frame of the current render's camera, so PnP solves
 //! for the small motion from the render to the query and world coordinates of hundreds of
 //! metres never enter the solver.
+//!
+//! Each step's pose is noisy: a render blurred by the map moves its keypoints and its depth,
+//! and one step's inliers pin the camera along its axis to a decimetre or so. The inliers of
+//! every step are kept as [`Evidence`] (world points against query pixels), and the final pose
+//! is one solve over all of them ([`pnp_joint`]), which averages the renders' errors.
 
 use nalgebra::{Matrix3, Vector3};
 use opencv::calib3d;
@@ -51,6 +56,29 @@ impl Default for RefineConfig {
             max_shift: 3.0,
             max_turn_deg: 15.0,
         }
+    }
+}
+
+/// Query pixels (OpenCV's convention, pixel centres at integers) against the world points
+/// that the renders put behind them: the inliers of every step of one refinement.
+#[derive(Debug, Default, Clone)]
+pub struct Evidence {
+    world: Vec<Vector3<f64>>,
+    image: Vec<Point2d>,
+}
+
+impl Evidence {
+    pub fn clear(&mut self) {
+        self.world.clear();
+        self.image.clear();
+    }
+
+    pub fn len(&self) -> usize {
+        self.world.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.world.is_empty()
     }
 }
 
@@ -125,7 +153,8 @@ pub fn depth_at(
 }
 
 /// One PnP step: `matches` pair query keypoints (`a`) with render keypoints (`b`); the render
-/// is of `render_pose` through `cam` with its depth and alpha.
+/// is of `render_pose` through `cam` with its depth and alpha. The step's inliers are added
+/// to `evidence`.
 #[allow(clippy::too_many_arguments)]
 pub fn pnp_step(
     cam: &PinholeCamera,
@@ -136,6 +165,7 @@ pub fn pnp_step(
     render: &Features,
     matches: &[Match],
     cfg: &RefineConfig,
+    evidence: &mut Evidence,
 ) -> Result<PnpStep, RefineError> {
     let mut object = Vector::<Point3d>::new();
     let mut image = Vector::<Point2d>::new();
@@ -158,22 +188,47 @@ pub fn pnp_step(
             needed,
         });
     }
-    let k = cam.to_opencv_k();
-    let kmat = Mat::from_slice_2d(&[
-        [k[(0, 0)], k[(0, 1)], k[(0, 2)]],
-        [k[(1, 0)], k[(1, 1)], k[(1, 2)]],
-        [k[(2, 0)], k[(2, 1)], k[(2, 2)]],
-    ])
-    .map_err(cv)?;
-    let dist = Mat::default();
-    // The render's camera is the starting guess: the motion to the query is small.
+    let solved = solve(cam, &object, &image, cfg)?;
+    for (o, i) in solved.object.iter().zip(solved.image.iter()) {
+        evidence
+            .world
+            .push(render_pose.camera_to_world_point(&Vector3::new(o.x, o.y, o.z)));
+        evidence.image.push(i);
+    }
+    Ok(PnpStep {
+        pose: render_motion(render_pose, solved.r, solved.t),
+        matches: matches.len(),
+        lifted: object.len(),
+        inliers: solved.object.len(),
+    })
+}
+
+/// A motion from the camera the points are expressed in to the query's, and the
+/// correspondences that agree with it.
+struct Solved {
+    r: Matrix3<f64>,
+    t: Vector3<f64>,
+    object: Vector<Point3d>,
+    image: Vector<Point2d>,
+}
+
+/// PnP with RANSAC from the identity (the motion to the query is small), then LM on the
+/// inliers; too few inliers, or too few that the final motion reprojects, is a failure.
+fn solve(
+    cam: &PinholeCamera,
+    object: &Vector<Point3d>,
+    image: &Vector<Point2d>,
+    cfg: &RefineConfig,
+) -> Result<Solved, RefineError> {
+    let needed = cfg.min_inliers.max(6);
+    let kmat = opencv_k(cam)?;
     let (mut rvec, mut tvec) = (zero_vec()?, zero_vec()?);
     let mut inliers = Vector::<i32>::new();
     let found = calib3d::solve_pnp_ransac(
-        &object,
-        &image,
+        object,
+        image,
         &kmat,
-        &dist,
+        &Mat::default(),
         &mut rvec,
         &mut tvec,
         true,
@@ -197,16 +252,16 @@ pub fn pnp_step(
     }
     // RANSAC's inliers are those of its best minimal model; the iterative solve and LM on
     // them can still slide into another minimum (a flipped pose tens of metres away). The
-    // render's own camera is a second start: the motion to the query is small. LM runs from
-    // both, and the final pose that itself explains the most inliers is kept.
+    // identity is a second start. LM runs from both, and the final motion that itself
+    // explains the most inliers is kept.
     let from_ransac = polish(&obj_in, &img_in, &kmat, rvec, tvec)?;
-    let from_render = polish(&obj_in, &img_in, &kmat, zero_vec()?, zero_vec()?)?;
+    let from_identity = polish(&obj_in, &img_in, &kmat, zero_vec()?, zero_vec()?)?;
     let agree_of = |(r, t): &(Matrix3<f64>, Vector3<f64>)| {
         agreeing(&obj_in, &img_in, cam, r, t, cfg.ransac_px as f64)
     };
-    let (a1, a2) = (agree_of(&from_ransac), agree_of(&from_render));
+    let (a1, a2) = (agree_of(&from_ransac), agree_of(&from_identity));
     let ((r, t), agree) = if a2 > a1 {
-        (from_render, a2)
+        (from_identity, a2)
     } else {
         (from_ransac, a1)
     };
@@ -217,15 +272,95 @@ pub fn pnp_step(
             needed,
         });
     }
+    let (mut object, mut image) = (Vector::<Point3d>::new(), Vector::<Point2d>::new());
+    for (o, i) in obj_in.iter().zip(img_in.iter()) {
+        if reprojects(cam, &r, &t, &o, &i, cfg.ransac_px as f64) {
+            object.push(o);
+            image.push(i);
+        }
+    }
+    Ok(Solved {
+        r,
+        t,
+        object,
+        image,
+    })
+}
+
+/// The query camera from the motion (`r`, `t`) that takes points in the frame of the camera
+/// at `from` into the query's.
+fn render_motion(from: &CameraToWorld, r: Matrix3<f64>, t: Vector3<f64>) -> CameraToWorld {
     // query <- render camera, then render camera <- world.
     let query_from_render = Se3::from_rt(r, t);
-    let w2c = WorldToCamera(query_from_render.compose(&render_pose.inverse().0));
-    Ok(PnpStep {
-        pose: w2c.inverse(),
-        matches: matches.len(),
-        lifted: object.len(),
-        inliers: agree,
-    })
+    WorldToCamera(query_from_render.compose(&from.inverse().0)).inverse()
+}
+
+/// One pose from all of `evidence`, in the frame of the camera at `pose` (the last step's
+/// estimate): LM on every correspondence, then LM again on those within twice the RANSAC
+/// threshold of that. Each step has already dropped its own outliers; what is left are the
+/// renders' disagreements, which the solve over all of them averages. Returns the pose and
+/// how many correspondences it reprojects within the RANSAC threshold.
+pub fn pnp_joint(
+    cam: &PinholeCamera,
+    pose: &CameraToWorld,
+    evidence: &Evidence,
+    cfg: &RefineConfig,
+) -> Result<(CameraToWorld, usize), RefineError> {
+    let w2c = pose.inverse();
+    let mut object: Vector<Point3d> = evidence
+        .world
+        .iter()
+        .map(|p| {
+            let c = w2c.world_to_camera_point(p);
+            Point3d::new(c.x, c.y, c.z)
+        })
+        .collect();
+    let mut image: Vector<Point2d> = evidence.image.iter().copied().collect();
+    let needed = cfg.min_inliers.max(6);
+    let kmat = opencv_k(cam)?;
+    let px = cfg.ransac_px as f64;
+    let mut solved = (Matrix3::identity(), Vector3::zeros());
+    for round in 0..2 {
+        if object.len() < needed {
+            return Err(RefineError::Inconsistent {
+                agree: object.len(),
+                inliers: evidence.len(),
+                needed,
+            });
+        }
+        solved = polish(&object, &image, &kmat, zero_vec()?, zero_vec()?)?;
+        if round == 0 {
+            let (r, t) = &solved;
+            let (mut o2, mut i2) = (Vector::<Point3d>::new(), Vector::<Point2d>::new());
+            for (o, i) in object.iter().zip(image.iter()) {
+                if reprojects(cam, r, t, &o, &i, 2.0 * px) {
+                    o2.push(o);
+                    i2.push(i);
+                }
+            }
+            (object, image) = (o2, i2);
+        }
+    }
+    let (r, t) = solved;
+    let agree = agreeing(&object, &image, cam, &r, &t, px);
+    if agree < needed {
+        return Err(RefineError::Inconsistent {
+            agree,
+            inliers: evidence.len(),
+            needed,
+        });
+    }
+    Ok((render_motion(pose, r, t), agree))
+}
+
+fn opencv_k(cam: &PinholeCamera) -> Result<Mat, RefineError> {
+    let k = cam.to_opencv_k();
+    Mat::from_slice_2d(&[
+        [k[(0, 0)], k[(0, 1)], k[(0, 2)]],
+        [k[(1, 0)], k[(1, 1)], k[(1, 2)]],
+        [k[(2, 0)], k[(2, 1)], k[(2, 2)]],
+    ])
+    .map_err(cv)
 }
 
 fn zero_vec() -> Result<Mat, RefineError> {
@@ -286,11 +421,21 @@ fn agreeing(
     object
         .iter()
         .zip(image.iter())
-        .filter(|(o, i)| {
-            cam.project(&(r * Vector3::new(o.x, o.y, o.z) + t))
-                .is_some_and(|uv| (uv.x - 0.5 - i.x).hypot(uv.y - 0.5 - i.y) <= px)
-        })
+        .filter(|(o, i)| reprojects(cam, r, t, o, i, px))
         .count()
+}
+
+/// Whether the motion (`r`, `t`) puts `o` in front of `cam` within `px` pixels of `i`.
+fn reprojects(
+    cam: &PinholeCamera,
+    r: &Matrix3<f64>,
+    t: &Vector3<f64>,
+    o: &Point3d,
+    i: &Point2d,
+    px: f64,
+) -> bool {
+    cam.project(&(r * Vector3::new(o.x, o.y, o.z) + t))
+        .is_some_and(|uv| (uv.x - 0.5 - i.x).hypot(uv.y - 0.5 - i.y) <= px)
 }
 
 /// Translation (metres) and rotation (degrees) between two poses.
@@ -338,16 +483,20 @@ mod tests {
         assert_eq!(agreeing(&object, &image, &cam, &r, &t, 5.0), 2);
     }
 
-    #[test]
-    fn pnp_recovers_a_known_motion_from_exact_correspondences() {
-        let cam = PinholeCamera {
+    fn vga() -> PinholeCamera {
+        PinholeCamera {
             fx: 500.0,
             fy: 500.0,
             cx: 320.0,
             cy: 240.0,
             width: 640,
             height: 480,
-        };
+        }
+    }
+
+    #[test]
+    fn pnp_recovers_a_known_motion_from_exact_correspondences() {
+        let cam = vga();
         let render_pose = CameraToWorld(Se3::exp(&Vector6::new(120.0, -40.0, 1.6, 0.3, -1.2, 0.4)));
         let motion = Se3::exp(&Vector6::new(0.12, -0.05, 0.2, 0.01, -0.03, 0.02));
         // The query camera: moved by `motion` in the render camera's frame.
@@ -398,10 +547,76 @@ mod tests {
             &render,
             &matches,
             &cfg,
+            &mut Evidence::default(),
         )
         .unwrap();
         let (dt, dr) = pose_delta(&step.pose, &query_pose);
         assert!(step.inliers > 150, "{step:?}");
         assert!(dt < 2e-3 && dr < 0.02, "off by {dt} m, {dr} deg");
+    }
+    /// Evidence of `points` seen by the camera at `truth`, each point moved by `shift`.
+    fn evidence_of(
+        cam: &PinholeCamera,
+        truth: &CameraToWorld,
+        points: &[Vector3<f64>],
+        shift: Vector3<f64>,
+    ) -> Evidence {
+        let mut e = Evidence::default();
+        for p in points {
+            let uv = cam
+                .project(&truth.inverse().world_to_camera_point(p))
+                .unwrap();
+            e.world.push(p + shift);
+            e.image.push(Point2d::new(uv.x - 0.5, uv.y - 0.5));
+        }
+        e
+    }
+
+    #[test]
+    fn the_joint_solve_averages_renders_that_disagree_and_drops_outliers() {
+        let cam = vga();
+        let truth = CameraToWorld(Se3::exp(&Vector6::new(300.0, 80.0, 1.6, 0.2, -0.4, 1.1)));
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
+        let points: Vec<Vector3<f64>> = (0..150)
+            .map(|_| {
+                let uv = Vector2::new(rng.random_range(20.0..620.0), rng.random_range(20.0..460.0));
+                truth.camera_to_world_point(&cam.unproject(&uv, rng.random_range(4.0..30.0)))
+            })
+            .collect();
+        // Two renders whose points sit 3 cm to either side of the truth along world x.
+        let shift = Vector3::new(0.03, 0.0, 0.0);
+        let left = evidence_of(&cam, &truth, &points, shift);
+        let mut both = left.clone();
+        let right = evidence_of(&cam, &truth, &points, -shift);
+        both.world.extend(right.world);
+        both.image.extend(right.image);
+        // And 20 whose query pixel is 8 px off, which the second round drops.
+        for p in &points[..20] {
+            let uv = cam
+                .project(&truth.inverse().world_to_camera_point(p))
+                .unwrap();
+            both.world.push(*p);
+            both.image.push(Point2d::new(uv.x - 0.5 + 8.0, uv.y - 0.5));
+        }
+        let start = CameraToWorld(truth.0.compose(&Se3::exp(&Vector6::new(
+            0.2, -0.1, 0.3, 0.005, 0.01, -0.005,
+        ))));
+        let cfg = RefineConfig::default();
+        let (alone, _) = pnp_joint(&cam, &start, &left, &cfg).unwrap();
+        let (joint, agree) = pnp_joint(&cam, &start, &both, &cfg).unwrap();
+        let (dt_alone, _) = pose_delta(&alone, &truth);
+        let (dt, dr) = pose_delta(&joint, &truth);
+        assert!(
+            dt_alone > 0.025,
+            "one render alone is off by its shift: {dt_alone} m"
+        );
+        assert!(dt < 0.01 && dr < 0.05, "joint off by {dt} m, {dr} deg");
+        // All but the 8 px ones agree.
+        assert!((290..=300).contains(&agree), "{agree} agree of 320");
+        let few = evidence_of(&cam, &truth, &points[..10], shift);
+        assert!(matches!(
+            pnp_joint(&cam, &start, &few, &cfg),
+            Err(RefineError::Inconsistent { .. })
+        ));
     }
 }

@@ -11,7 +11,7 @@ use rand::SeedableRng;
 use serde::Serialize;
 
 use super::ncc::GpuNcc;
-use super::refine::{pnp_step, pose_delta, RefineConfig};
+use super::refine::{pnp_joint, pnp_step, pose_delta, Evidence, RefineConfig};
 pub use super::RefineLevel;
 use crate::data::image::{GrayImage, RgbImage};
 use crate::features::matching::GpuMatcher;
@@ -292,6 +292,8 @@ pub struct Relocalizer {
     ncc: GpuNcc,
     matcher: GpuMatcher,
     features: Box<dyn FeatureExtractor>,
+    /// The inliers of every step of the refinement under way.
+    evidence: Evidence,
     gaussians: usize,
     _arena: Arena,
 }
@@ -343,6 +345,7 @@ impl Relocalizer {
             ncc,
             matcher,
             features,
+            evidence: Evidence::default(),
             gaussians: 0,
             _arena: arena,
         })
@@ -447,6 +450,7 @@ impl Relocalizer {
         let cam = reduce(&self.cam, level.downsample.max(1));
         let mut pose = start;
         let mut ncc = f32::NAN;
+        self.evidence.clear();
         for it in 1..=level.iterations.max(1) {
             self.splat.render(&cam, &[pose.inverse()])?;
             let img = self.splat.read_view(0)?;
@@ -476,6 +480,7 @@ impl Relocalizer {
                 &rf,
                 &m,
                 &self.cfg.refine,
+                &mut self.evidence,
             ) {
                 Ok(step) => {
                     report.inliers = step.inliers;
@@ -499,6 +504,22 @@ impl Relocalizer {
                     {
                         break;
                     }
+                }
+                Err(e) => {
+                    report.reason = e.to_string();
+                    return Ok((None, ncc));
+                }
+            }
+        }
+        if report.iterations > 1 {
+            match pnp_joint(&cam, &pose, &self.evidence, &self.cfg.refine) {
+                Ok((joint, agree)) => {
+                    let (dt, dr) = pose_delta(&pose, &joint);
+                    tracing::debug!(
+                        "joint: {agree} of {} agree, {dt:.4} m {dr:.3} deg from the last step",
+                        self.evidence.len()
+                    );
+                    pose = joint;
                 }
                 Err(e) => {
                     report.reason = e.to_string();
