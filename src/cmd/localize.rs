@@ -32,6 +32,16 @@ pub struct RelocArgs {
     /// Refinement renders at 1/n size.
     #[arg(long, default_value_t = 2)]
     pub refine_downsample: u32,
+    /// Refinement steps at most, each a render, matching and PnP [default: 6].
+    #[arg(long)]
+    pub refine_iterations: Option<u32>,
+    /// Render keypoints where the render's alpha is below this are not lifted [default: 0.6].
+    #[arg(long)]
+    pub min_alpha: Option<f32>,
+    /// Nor those whose 3x3 neighbourhood spans more than this relative depth, an edge
+    /// [default: 0.15].
+    #[arg(long)]
+    pub max_depth_jump: Option<f32>,
     /// Submap radius, metres.
     #[arg(long, default_value_t = 150.0)]
     pub radius: f64,
@@ -70,11 +80,13 @@ mod imp {
     use gsreloc::features::{extractor, FeatureKind};
     use gsreloc::geom::kitti360::level_camera;
     use gsreloc::geom::PinholeCamera;
+    use gsreloc::loc::refine::RefineConfig;
     use gsreloc::loc::relocalize::{RelocConfig, Relocalizer, SearchConfig};
     use gsreloc::map::TileSet;
     use nalgebra::Vector3;
 
     pub fn config(a: &RelocArgs) -> RelocConfig {
+        let d = RefineConfig::default();
         RelocConfig {
             search: SearchConfig {
                 range_xy: a.range,
@@ -84,6 +96,12 @@ mod imp {
                 downsample: a.search_downsample.max(1),
                 seed: a.seed,
                 ..SearchConfig::default()
+            },
+            refine: RefineConfig {
+                max_iterations: a.refine_iterations.unwrap_or(d.max_iterations).max(1),
+                min_alpha: a.min_alpha.unwrap_or(d.min_alpha),
+                max_depth_jump: a.max_depth_jump.unwrap_or(d.max_depth_jump),
+                ..d
             },
             submap_radius: a.radius,
             refine_downsample: a.refine_downsample.max(1),

@@ -89,6 +89,10 @@ mod imp {
             coarse_to_fine: false,
             search_downsample: c.search_downsample,
             refine_downsample: c.budget.levels[0].downsample,
+            // The budget's level sets the iterations frame by frame.
+            refine_iterations: None,
+            min_alpha: None,
+            max_depth_jump: None,
             radius: c.submap_radius,
             seed: c.replay.seed,
         }

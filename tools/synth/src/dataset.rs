@@ -29,14 +29,19 @@ pub struct SynthConfig {
     /// Length of the street centre line, metres.
     pub route_length: f64,
     pub map_frames: u32,
+    /// Frames of the revisit drive at its cruising speed; it takes more, as it slows for the
+    /// turn (`revisit_accel`).
     pub query_frames: u32,
+    /// The most lateral, braking and accelerating the revisit car does, m/s^2 (infinite:
+    /// constant speed through the turn).
+    pub revisit_accel: f64,
     pub opposite_frames: u32,
     pub lidar_azimuth_step_deg: f64,
     pub threads: usize,
 }
 
 impl SynthConfig {
-    /// About 350 map and 220 query frames over about 330 m of streets at 1408x376.
+    /// 350 map frames and about 240 revisit frames over about 330 m of streets at 1408x376.
     pub fn default_preset() -> Self {
         SynthConfig {
             seed: 7,
@@ -44,6 +49,9 @@ impl SynthConfig {
             route_length: 330.0,
             map_frames: 350,
             query_frames: 190,
+            // A car takes a 7 m radius corner at about 4.6 m/s; at the cruising speed of
+            // 17 m/s it would pull 4 g.
+            revisit_accel: 3.0,
             opposite_frames: 30,
             lidar_azimuth_step_deg: 0.09,
             threads: threads(),
@@ -58,6 +66,8 @@ impl SynthConfig {
             route_length: 70.0,
             map_frames: 40,
             query_frames: 24,
+            // The test town's drives keep their frame counts.
+            revisit_accel: f64::INFINITY,
             opposite_frames: 8,
             lidar_azimuth_step_deg: 0.72,
             threads: threads(),
@@ -90,6 +100,7 @@ impl Town {
             config.map_frames,
             config.query_frames,
             config.opposite_frames,
+            config.revisit_accel,
             config.seed,
         );
         Town {

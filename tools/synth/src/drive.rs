@@ -193,6 +193,53 @@ fn imu_pose(route: &Route, rig: &Rig, s: f64, o: f64, backwards: bool, rng: &mut
     Se3::from_rt(m, Vector3::new(p.x, p.y, rig.imu_height))
 }
 
+/// Centre-line arc lengths from `a` to `b` every `dt` seconds for a car in the lane at
+/// offset `o` that cruises at `cruise` (m/s along the centre line) and slows for the quarter
+/// turn so that neither its lateral acceleration there nor its braking and accelerating
+/// before and after exceed `accel` (m/s^2). An infinite `accel` is constant speed along the
+/// centre line, from `a` to `b` exactly.
+pub fn paced(route: &Route, a: f64, b: f64, o: f64, cruise: f64, dt: f64, accel: f64) -> Vec<f64> {
+    if accel.is_infinite() {
+        let n = ((b - a) / (cruise * dt)).round() as usize + 1;
+        return (0..n)
+            .map(|i| a + (b - a) * i as f64 / (n.max(2) - 1) as f64)
+            .collect();
+    }
+    let r = route.turn_radius;
+    let arc = (route.avenue, route.avenue + std::f64::consts::FRAC_PI_2 * r);
+    // In the turn the car drives on radius r + o, covering (r + o) / r of the centre line's
+    // length: the limits are on its own speed, the frames on the centre line.
+    let corner = (accel * (r + o)).sqrt();
+    let centre_speed = |s: f64| {
+        let d = (arc.0 - s).max(s - arc.1).max(0.0);
+        let own = cruise.min((corner * corner + 2.0 * accel * d).sqrt());
+        if d > 0.0 {
+            own
+        } else {
+            own * r / (r + o)
+        }
+    };
+    let step = 0.005f64;
+    let mut out = vec![a];
+    let (mut s, mut t, mut next) = (a, 0.0, dt);
+    while s < b {
+        let ds = step.min(b - s);
+        // The midpoint rule: the time to cover ds at the speed halfway along it.
+        let dt_step = ds / centre_speed(s + 0.5 * ds);
+        while t + dt_step >= next {
+            out.push(s + ds * (next - t) / dt_step);
+            next += dt;
+        }
+        s += ds;
+        t += dt_step;
+    }
+    // A frame due at the very end that rounding kept out.
+    if next - t < 1e-6 * dt {
+        out.push(b);
+    }
+    out
+}
+
 /// The three drives: the map drive in the outer lane; the revisit one lane over in the same
 /// direction (the default query set); a short stretch the opposite way (the hard query set).
 pub fn drives(
@@ -201,6 +248,7 @@ pub fn drives(
     map_frames: u32,
     query_frames: u32,
     opposite_frames: u32,
+    revisit_accel: f64,
     seed: u64,
 ) -> Vec<Drive> {
     let mut rng = rand_pcg::Pcg64::seed_from_u64(seed ^ 0xd71e);
@@ -220,14 +268,18 @@ pub fn drives(
         })
         .collect();
     let q0 = 1000u32.max(map_frames.div_ceil(1000) * 1000);
-    let query: Vec<DriveFrame> = along(query_frames, 5.0, length - 8.0)
-        .enumerate()
-        .map(|(i, s)| DriveFrame {
-            index: q0 + i as u32,
-            time: (q0 + i as u32) as f64 * dt,
-            imu_to_world: imu_pose(route, rig, s, lane_query, false, &mut rng),
-        })
-        .collect();
+    let (q_start, q_end) = (5.0, length - 8.0);
+    let cruise = (q_end - q_start) / ((query_frames.max(2) - 1) as f64 * dt);
+    let query: Vec<DriveFrame> =
+        paced(route, q_start, q_end, lane_query, cruise, dt, revisit_accel)
+            .into_iter()
+            .enumerate()
+            .map(|(i, s)| DriveFrame {
+                index: q0 + i as u32,
+                time: (q0 + i as u32) as f64 * dt,
+                imu_to_world: imu_pose(route, rig, s, lane_query, false, &mut rng),
+            })
+            .collect();
     let o0 = q0 + 1000u32.max(query_frames.div_ceil(1000) * 1000);
     let stretch_end = route.avenue * 0.7;
     let stretch_start = stretch_end - (opposite_frames as f64 * 1.5).min(route.avenue * 0.5);
@@ -323,4 +375,40 @@ pub fn to_glam(t: &Se3) -> (DMat3, DVec3) {
 
 pub fn xy(p: DVec3) -> DVec2 {
     DVec2::new(p.x, p.y)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_infinite_limit_is_constant_speed() {
+        let route = Route::for_length(70.0);
+        let s = paced(&route, 5.0, 62.0, 1.75, 57.0 / 2.3, 0.1, f64::INFINITY);
+        assert_eq!(s.len(), 24);
+        for (i, si) in s.iter().enumerate() {
+            assert!(
+                (si - (5.0 + 57.0 * i as f64 / 23.0)).abs() < 1e-6,
+                "{i}: {si}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_car_slows_for_the_turn_within_its_acceleration() {
+        let route = Route::for_length(330.0);
+        let (o, dt, accel) = (1.75, 0.1, 3.0);
+        let s = paced(&route, 5.0, route.length() - 8.0, o, 17.0, dt, accel);
+        let p: Vec<DVec2> = s.iter().map(|&si| route.at(si, o).0).collect();
+        let v: Vec<DVec2> = p.windows(2).map(|w| (w[1] - w[0]) / dt).collect();
+        let a: Vec<DVec2> = v.windows(2).map(|w| (w[1] - w[0]) / dt).collect();
+        let most = a.iter().map(|a| a.length()).fold(0.0, f64::max);
+        // Finite differences over 0.1 s blur the corner's onset a little.
+        assert!(most < 1.25 * accel, "{most} m/s^2");
+        assert!(v[0].length() > 16.9 && v[v.len() - 1].length() > 16.0);
+        let slowest = v.iter().map(|v| v.length()).fold(f64::MAX, f64::min);
+        assert!(slowest < 5.0, "{slowest} m/s in the turn");
+        let short = route.length() - 8.0 - s[s.len() - 1];
+        assert!((0.0..1.7).contains(&short), "ends {short} m short");
+    }
 }
