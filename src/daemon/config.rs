@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::budget::BudgetConfig;
+use super::motion::MotionConfig;
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -29,12 +30,8 @@ pub struct TrackConfig {
     /// While lost, the last motion is carried on for at most this long (seconds): a
     /// prediction coasting further would leave the map.
     pub max_coast_s: f64,
-    /// A tracked pose is the prediction moved this fraction of the way to the measured one,
-    /// for position and for orientation (an alpha-beta filter on SE(3); 1 takes the
-    /// measurement as it is). A car's path is smooth and its orientation shakes: position
-    /// follows the motion model more, orientation the measurement.
-    pub gain_translation: f64,
-    pub gain_rotation: f64,
+    /// The motion model that fuses each measured pose with the prediction.
+    pub motion: MotionConfig,
     /// The first frame's search around the prior.
     pub init_search: SearchBox,
     /// The search that recovers a lost track, around the prediction.
@@ -99,8 +96,7 @@ impl Default for TrackConfig {
             max_jump_deg: 5.0,
             lost_after: 2,
             max_coast_s: 1.0,
-            gain_translation: 0.5,
-            gain_rotation: 1.0,
+            motion: MotionConfig::default(),
             init_search: SearchBox {
                 range_m: 2.0,
                 step_m: 1.0,
@@ -157,14 +153,7 @@ impl TrackConfig {
                 self.deadline_ms
             ));
         }
-        for (name, g) in [
-            ("gain_translation", self.gain_translation),
-            ("gain_rotation", self.gain_rotation),
-        ] {
-            if !(g > 0.0 && g <= 1.0) {
-                return Err(format!("{name} = {g}: expected a fraction in (0, 1]"));
-            }
-        }
+        self.motion.check()?;
         if self.budget.levels.is_empty() {
             return Err("budget.levels is empty: expected at least one level".into());
         }
@@ -224,6 +213,9 @@ mod tests {
         std::fs::write(&p, "deadline = 50\n").unwrap();
         let e = TrackConfig::read(&p).unwrap_err().to_string();
         assert!(e.contains("unknown field") && e.contains("deadline"), "{e}");
+        std::fs::write(&p, "[motion]\ngain_rotation = 0\n").unwrap();
+        let e = TrackConfig::read(&p).unwrap_err().to_string();
+        assert!(e.contains("motion.gain_rotation = 0"), "{e}");
         std::fs::write(&p, "deadline_ms = 50\n").unwrap();
         assert_eq!(TrackConfig::read(&p).unwrap().deadline_ms, 50.0);
         std::fs::remove_dir_all(&dir).ok();

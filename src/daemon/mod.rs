@@ -8,6 +8,7 @@
 pub mod budget;
 pub mod config;
 pub mod metrics;
+pub mod motion;
 pub mod protocol;
 pub mod sink;
 pub mod source;

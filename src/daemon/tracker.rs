@@ -1,5 +1,6 @@
 //! The tracker: the first frame relocalizes from the prior; after it each frame is refined
-//! from a constant-velocity prediction on SE(3). A frame with too few inliers, too low an
+//! from a constant-velocity prediction on SE(3), and the measured pose is fused with the
+//! prediction by the motion model ([`super::motion`]). A frame with too few inliers, too low an
 //! NCC or too big a jump from the prediction fails; after `lost_after` failures in a row the
 //! tracker searches around its prediction. Submaps around the moving pose are selected on
 //! a streamer thread and swapped in between frames.
@@ -8,9 +9,12 @@ use std::sync::Arc;
 
 use crossbeam::channel::{Receiver, Sender};
 
+use nalgebra::Vector6;
+
 use super::config::{SearchBox, TrackConfig};
+use super::motion::MotionConfig;
 use super::{Frame, FrameTracker, TrackOutput, TrackStatus};
-use crate::geom::{CameraToWorld, Se3};
+use crate::geom::CameraToWorld;
 use crate::loc::refine::pose_delta;
 use crate::loc::relocalize::{RefineLevel, RelocError, Relocalizer, Status};
 use crate::map::{submap, TileSet};
@@ -22,17 +26,15 @@ enum State {
     Searching {
         around: CameraToWorld,
         at: f64,
-        step: Se3,
-        step_dt: f64,
+        velocity: Option<Vector6<f64>>,
         first: bool,
     },
-    /// `last` at `last_t`; `step` the motion of the last frame interval of `step_dt`
-    /// seconds, in the camera frame.
+    /// `last` at `last_t`, moving at `velocity` (a twist per second in the camera frame;
+    /// none until a second pose).
     Tracking {
         last: CameraToWorld,
         last_t: f64,
-        step: Se3,
-        step_dt: f64,
+        velocity: Option<Vector6<f64>>,
         failures: u32,
     },
 }
@@ -53,31 +55,6 @@ pub struct Tracker {
     requests: Sender<(f64, f64)>,
     ready: Receiver<ReadySubmap>,
     in_flight: bool,
-}
-
-/// The pose `gain_t` of the way from `predicted` to `measured` in translation and `gain_r`
-/// in rotation (the twist between them scaled part by part).
-pub fn blend(
-    predicted: &CameraToWorld,
-    measured: &CameraToWorld,
-    gain_t: f64,
-    gain_r: f64,
-) -> CameraToWorld {
-    if gain_t >= 1.0 && gain_r >= 1.0 {
-        return *measured;
-    }
-    let mut xi = predicted.0.inverse().compose(&measured.0).log();
-    for k in 0..3 {
-        xi[k] *= gain_t;
-        xi[k + 3] *= gain_r;
-    }
-    CameraToWorld(predicted.0.compose(&Se3::exp(&xi)))
-}
-
-/// The motion `step` (over `step_dt`) carried on from `last` for `dt` seconds.
-pub fn predict(last: &CameraToWorld, step: &Se3, step_dt: f64, dt: f64) -> CameraToWorld {
-    let scale = if step_dt > 1e-6 { dt / step_dt } else { 1.0 };
-    CameraToWorld(last.0.compose(&Se3::exp(&(step.log() * scale))))
 }
 
 fn search_box(r: &mut Relocalizer, b: &SearchBox) {
@@ -130,8 +107,7 @@ impl Tracker {
             state: State::Searching {
                 around: prior,
                 at: f64::NAN,
-                step: Se3::identity(),
-                step_dt: 0.0,
+                velocity: None,
                 first: true,
             },
             submap_centre: None,
@@ -170,8 +146,7 @@ impl Tracker {
                 self.state = State::Tracking {
                     last: p,
                     last_t: frame.timestamp,
-                    step: Se3::identity(),
-                    step_dt: 0.0,
+                    velocity: None,
                     failures: 0,
                 };
                 Self::output(frame, TrackStatus::Relocalizing, Some(p), String::new())
@@ -194,22 +169,23 @@ impl Tracker {
         let State::Tracking {
             last,
             last_t,
-            step,
-            step_dt,
+            velocity,
             failures,
-        } = &self.state
+        } = self.state
         else {
             unreachable!("refine is called while tracking")
         };
         let dt = frame.timestamp - last_t;
-        // A constant velocity needs two poses; the first interval predicts standing still.
-        let predicted = if *step_dt > 0.0 {
-            predict(last, step, *step_dt, dt)
-        } else {
-            *last
+        // A clock that stands still, runs back or jumps further than coasting may go says
+        // nothing about the motion: the velocity is learned again.
+        let velocity = velocity.filter(|_| dt > 0.0 && dt <= self.cfg.max_coast_s);
+        // A constant velocity needs two poses; the first interval predicts standing still,
+        // with no gating on it.
+        let predicted = match &velocity {
+            Some(v) => MotionConfig::predict(&last, v, dt),
+            None => last,
         };
-        // Without a velocity yet the prediction is only the last pose: no gating on it.
-        let has_velocity = *step_dt > 0.0;
+        let has_velocity = velocity.is_some();
         let s = self
             .reloc
             .track(&frame.image, &predicted, level, has_velocity)?;
@@ -235,25 +211,24 @@ impl Tracker {
             None => None,
         };
         // With a velocity the prediction carries information of its own: fuse the two.
-        let good = good.map(|p| {
-            if has_velocity {
-                blend(
-                    &predicted,
-                    &p,
-                    self.cfg.gain_translation,
-                    self.cfg.gain_rotation,
-                )
-            } else {
-                p
+        // Without one, the measurement is the pose and the first interval the velocity.
+        let good = good.map(|p| match &velocity {
+            Some(v) => {
+                let (p, v) = self.cfg.motion.update(&predicted, v, &p, dt);
+                (p, Some(v))
+            }
+            None => {
+                let first = (dt > 0.0 && dt <= self.cfg.max_coast_s)
+                    .then(|| last.0.inverse().compose(&p.0).log() / dt);
+                (p, first)
             }
         });
         let (status, pose) = match good {
-            Some(p) => {
+            Some((p, v)) => {
                 self.state = State::Tracking {
                     last: p,
                     last_t: frame.timestamp,
-                    step: last.0.inverse().compose(&p.0),
-                    step_dt: dt,
+                    velocity: v,
                     failures: 0,
                 };
                 reason.clear();
@@ -265,16 +240,14 @@ impl Tracker {
                     State::Searching {
                         around: predicted,
                         at: frame.timestamp,
-                        step: *step,
-                        step_dt: *step_dt,
+                        velocity,
                         first: false,
                     }
                 } else {
                     State::Tracking {
                         last: predicted,
                         last_t: frame.timestamp,
-                        step: *step,
-                        step_dt: *step_dt,
+                        velocity,
                         failures,
                     }
                 };
@@ -315,15 +288,13 @@ impl FrameTracker for Tracker {
             State::Searching {
                 around,
                 at,
-                step,
-                step_dt,
+                velocity,
                 first,
             } => {
-                let dt = (frame.timestamp - at).min(self.cfg.max_coast_s);
-                let centre = if step_dt > 0.0 && dt.is_finite() {
-                    predict(&around, &step, step_dt, dt)
-                } else {
-                    around
+                let dt = (frame.timestamp - at).clamp(0.0, self.cfg.max_coast_s);
+                let centre = match &velocity {
+                    Some(v) if dt.is_finite() => MotionConfig::predict(&around, v, dt),
+                    _ => around,
                 };
                 self.search(frame, centre, first)
             }
@@ -373,32 +344,5 @@ impl FrameTracker for Tracker {
                 false
             }
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use nalgebra::{Vector3, Vector6};
-
-    #[test]
-    fn blend_moves_the_prediction_part_way_to_the_measurement() {
-        let predicted = CameraToWorld(Se3::exp(&Vector6::new(1.0, 2.0, 0.5, 0.1, -0.2, 0.3)));
-        let shift = Se3::exp(&Vector6::new(0.4, 0.0, 0.0, 0.0, 0.0, 0.0));
-        let turn = Se3::exp(&Vector6::new(0.0, 0.0, 0.0, 0.0, 0.02, 0.0));
-        let measured = CameraToWorld(predicted.0.compose(&shift).compose(&turn));
-        // Gains of 1 take the measurement as it is.
-        let same = blend(&predicted, &measured, 1.0, 1.0);
-        assert_eq!(same.0.to_matrix(), measured.0.to_matrix());
-        // Half the translation, all of the rotation.
-        let b = blend(&predicted, &measured, 0.5, 1.0);
-        let (dt, dr) = pose_delta(&predicted, &b);
-        assert!((dt - 0.2).abs() < 1e-3, "{dt}");
-        assert!((dr - 0.02f64.to_degrees()).abs() < 1e-6, "{dr}");
-        let moved = predicted.0.inverse().compose(&b.0).translation();
-        assert!(
-            (moved - Vector3::new(0.2, 0.0, 0.0)).norm() < 5e-3,
-            "{moved}"
-        );
     }
 }

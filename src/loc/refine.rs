@@ -296,8 +296,9 @@ fn render_motion(from: &CameraToWorld, r: Matrix3<f64>, t: Vector3<f64>) -> Came
 }
 
 /// One pose from all of `evidence`, in the frame of the camera at `pose` (the last step's
-/// estimate): LM on every correspondence, then LM again on those within twice the RANSAC
-/// threshold of that. Each step has already dropped its own outliers; what is left are the
+/// estimate): LM on every correspondence, then LM again on those within the RANSAC
+/// threshold of that (twice the threshold tracked the demo map's revisit worse: APE 0.14
+/// against 0.11 m over frames 1000-1059). Each step has already dropped its own outliers; what is left are the
 /// renders' disagreements, which the solve over all of them averages. Returns the pose and
 /// how many correspondences it reprojects within the RANSAC threshold.
 pub fn pnp_joint(
@@ -333,7 +334,7 @@ pub fn pnp_joint(
             let (r, t) = &solved;
             let (mut o2, mut i2) = (Vector::<Point3d>::new(), Vector::<Point2d>::new());
             for (o, i) in object.iter().zip(image.iter()) {
-                if reprojects(cam, r, t, &o, &i, 2.0 * px) {
+                if reprojects(cam, r, t, &o, &i, px) {
                     o2.push(o);
                     i2.push(i);
                 }

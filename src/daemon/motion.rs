@@ -1,0 +1,199 @@
+//! The tracker's motion model: a constant-velocity alpha-beta filter on SE(3), its velocity
+//! a twist in the camera frame.
+//!
+//! One frame's refined pose is noisy (centimetres to a decimetre on the demo map, most of it
+//! sideways, where a shift trades against a turn), while a car's path is smooth: it cannot
+//! accelerate much, and hardly at all up and down. The translation gains come from that
+//! balance, per camera axis, as the steady state of a Kalman filter for a constant-velocity
+//! target (Kalata's tracking index: the acceleration's spread over one frame against the
+//! measurement's); the orientation, which a camera measures well, takes a gain of its own.
+
+use nalgebra::Vector6;
+use serde::{Deserialize, Serialize};
+
+use crate::geom::{CameraToWorld, Se3};
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MotionConfig {
+    /// The spread (1 sigma, metres) of one frame's refined position; 0 takes each
+    /// measurement as it is.
+    pub position_noise_m: f64,
+    /// The spread (1 sigma, m/s^2) of the car's acceleration along the road and across it...
+    pub accel_horizontal: f64,
+    /// ...and up and down (the camera's y axis).
+    pub accel_vertical: f64,
+    /// The fraction of the way from the predicted orientation to the measured one (1: the
+    /// measurement).
+    pub gain_rotation: f64,
+}
+
+impl Default for MotionConfig {
+    fn default() -> Self {
+        MotionConfig {
+            position_noise_m: 0.05,
+            accel_horizontal: 3.0,
+            accel_vertical: 0.5,
+            gain_rotation: 1.0,
+        }
+    }
+}
+
+impl MotionConfig {
+    /// Values that parse but cannot work.
+    pub fn check(&self) -> Result<(), String> {
+        if !(self.position_noise_m >= 0.0 && self.position_noise_m.is_finite()) {
+            return Err(format!(
+                "motion.position_noise_m = {}: expected a number of metres, 0 or more",
+                self.position_noise_m
+            ));
+        }
+        for (name, a) in [
+            ("accel_horizontal", self.accel_horizontal),
+            ("accel_vertical", self.accel_vertical),
+        ] {
+            if !(a > 0.0 && a.is_finite()) {
+                return Err(format!("motion.{name} = {a}: expected a positive m/s^2"));
+            }
+        }
+        if !(self.gain_rotation > 0.0 && self.gain_rotation <= 1.0) {
+            return Err(format!(
+                "motion.gain_rotation = {}: expected a fraction in (0, 1]",
+                self.gain_rotation
+            ));
+        }
+        Ok(())
+    }
+
+    /// The gains (alpha on the pose, beta on the velocity) per twist component, translation
+    /// first, for a frame interval of `dt` seconds.
+    pub fn gains(&self, dt: f64) -> ([f64; 6], [f64; 6]) {
+        let mut alpha = [1.0; 6];
+        let mut beta = [1.0; 6];
+        if self.position_noise_m > 0.0 {
+            // Camera axes: x across the road, y down, z along it.
+            let accel = [
+                self.accel_horizontal,
+                self.accel_vertical,
+                self.accel_horizontal,
+            ];
+            for k in 0..3 {
+                (alpha[k], beta[k]) = alpha_beta(accel[k] * dt * dt / self.position_noise_m);
+            }
+        }
+        let a = self.gain_rotation;
+        // Benedict-Bordner: the velocity gain that goes with alpha (1 with 1).
+        for k in 3..6 {
+            alpha[k] = a;
+            beta[k] = a * a / (2.0 - a);
+        }
+        (alpha, beta)
+    }
+
+    /// The pose `dt` seconds on from `last` at `velocity` (a twist per second).
+    pub fn predict(last: &CameraToWorld, velocity: &Vector6<f64>, dt: f64) -> CameraToWorld {
+        CameraToWorld(last.0.compose(&Se3::exp(&(velocity * dt))))
+    }
+
+    /// The filtered pose and velocity from the prediction over `dt` seconds and a measured
+    /// pose.
+    pub fn update(
+        &self,
+        predicted: &CameraToWorld,
+        velocity: &Vector6<f64>,
+        measured: &CameraToWorld,
+        dt: f64,
+    ) -> (CameraToWorld, Vector6<f64>) {
+        let innovation = predicted.0.inverse().compose(&measured.0).log();
+        let (alpha, beta) = self.gains(dt);
+        let mut step = innovation;
+        let mut v = *velocity;
+        for k in 0..6 {
+            step[k] *= alpha[k];
+            v[k] += beta[k] * innovation[k] / dt.max(1e-6);
+        }
+        (CameraToWorld(predicted.0.compose(&Se3::exp(&step))), v)
+    }
+}
+
+/// Kalata's steady-state alpha-beta gains for tracking index `lambda`.
+pub fn alpha_beta(lambda: f64) -> (f64, f64) {
+    let r = (4.0 + lambda - (8.0 * lambda + lambda * lambda).sqrt()) / 4.0;
+    let alpha = 1.0 - r * r;
+    let beta = 2.0 * (2.0 - alpha) - 4.0 * (1.0 - alpha).sqrt();
+    (alpha, beta)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::loc::refine::pose_delta;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn gains_follow_the_tracking_index() {
+        // A quiet target against a noisy measurement: small gains; the reverse: near 1.
+        let (a, b) = alpha_beta(0.01);
+        assert!(a < 0.2 && b < 0.02 && b > 0.0, "{a} {b}");
+        let (a, b) = alpha_beta(100.0);
+        assert!(a > 0.99 && b > 1.8, "{a} {b}");
+        // The Kalman steady state satisfies beta^2 / (1 - alpha) = lambda^2.
+        for lambda in [0.1, 0.4, 2.0] {
+            let (a, b) = alpha_beta(lambda);
+            assert!((b * b / (1.0 - a) - lambda * lambda).abs() < 1e-9);
+        }
+        let off = MotionConfig {
+            position_noise_m: 0.0,
+            ..MotionConfig::default()
+        };
+        assert_eq!(off.gains(0.1), ([1.0; 6], [1.0; 6]));
+        // Up and down the car hardly accelerates: the filter trusts its model more there.
+        let (alpha, _) = MotionConfig::default().gains(0.1);
+        assert!(alpha[1] < alpha[0] && alpha[0] == alpha[2]);
+    }
+
+    #[test]
+    fn the_filter_follows_a_turning_car_without_lag_and_cuts_the_noise() {
+        // A car at 10 m/s turning at 0.3 rad/s: a constant twist in the camera frame
+        // (z forward, y down).
+        let truth_v = Vector6::new(0.0, 0.0, 10.0, 0.0, -0.3, 0.0);
+        let dt = 0.1;
+        let cfg = MotionConfig::default();
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+        let mut truth = CameraToWorld(Se3::identity());
+        let mut pose = truth;
+        // It starts from a wrong velocity, which it has to learn.
+        let mut velocity = Vector6::new(0.0, 0.0, 8.0, 0.0, -0.2, 0.0);
+        let (mut raw, mut filtered) = (0.0, 0.0);
+        let mut bias = nalgebra::Vector3::zeros();
+        let n = 200;
+        for i in 0..n + 50 {
+            truth = MotionConfig::predict(&truth, &truth_v, dt);
+            let noise = Vector6::from_fn(|k, _| {
+                if k < 3 {
+                    rng.random_range(-0.1..0.1)
+                } else {
+                    0.0
+                }
+            });
+            let measured = CameraToWorld(truth.0.compose(&Se3::exp(&noise)));
+            let predicted = MotionConfig::predict(&pose, &velocity, dt);
+            (pose, velocity) = cfg.update(&predicted, &velocity, &measured, dt);
+            if i < 50 {
+                continue;
+            }
+            raw += pose_delta(&truth, &measured).0.powi(2);
+            filtered += pose_delta(&truth, &pose).0.powi(2);
+            bias += truth.0.inverse().compose(&pose.0).translation();
+        }
+        // A constant turn is what the model predicts: no lag.
+        let bias = bias / n as f64;
+        assert!(bias.norm() < 0.02, "{bias}");
+        let (raw, filtered) = ((raw / n as f64).sqrt(), (filtered / n as f64).sqrt());
+        assert!(
+            filtered < 0.75 * raw,
+            "filtered {filtered} m against {raw} m"
+        );
+        assert!((velocity - truth_v).norm() < 0.5, "{velocity}");
+    }
+}
