@@ -178,7 +178,8 @@ impl Tracker {
         let dt = frame.timestamp - last_t;
         // A clock that stands still, runs back or jumps further than coasting may go says
         // nothing about the motion: the velocity is learned again.
-        let velocity = velocity.filter(|_| dt > 0.0 && dt <= self.cfg.max_coast_s);
+        let clock_ok = dt > 0.0 && dt <= self.cfg.max_coast_s;
+        let velocity = velocity.filter(|_| clock_ok);
         // A constant velocity needs two poses; the first interval predicts standing still,
         // with no gating on it.
         let predicted = match &velocity {
@@ -218,8 +219,7 @@ impl Tracker {
                 (p, Some(v))
             }
             None => {
-                let first = (dt > 0.0 && dt <= self.cfg.max_coast_s)
-                    .then(|| last.0.inverse().compose(&p.0).log() / dt);
+                let first = clock_ok.then(|| last.0.inverse().compose(&p.0).log() / dt);
                 (p, first)
             }
         });

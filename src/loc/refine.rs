@@ -272,13 +272,7 @@ fn solve(
             needed,
         });
     }
-    let (mut object, mut image) = (Vector::<Point3d>::new(), Vector::<Point2d>::new());
-    for (o, i) in obj_in.iter().zip(img_in.iter()) {
-        if reprojects(cam, &r, &t, &o, &i, cfg.ransac_px as f64) {
-            object.push(o);
-            image.push(i);
-        }
-    }
+    let (object, image) = reprojecting(&obj_in, &img_in, cam, &r, &t, cfg.ransac_px as f64);
     Ok(Solved {
         r,
         t,
@@ -297,10 +291,11 @@ fn render_motion(from: &CameraToWorld, r: Matrix3<f64>, t: Vector3<f64>) -> Came
 
 /// One pose from all of `evidence`, in the frame of the camera at `pose` (the last step's
 /// estimate): LM on every correspondence, then LM again on those within the RANSAC
-/// threshold of that (twice the threshold tracked the demo map's revisit worse: APE 0.14
-/// against 0.11 m over frames 1000-1059). Each step has already dropped its own outliers; what is left are the
-/// renders' disagreements, which the solve over all of them averages. Returns the pose and
-/// how many correspondences it reprojects within the RANSAC threshold.
+/// threshold of that. Each step has already dropped its own outliers; what is left are the
+/// renders' disagreements, which the solve over all of them averages. (Trimming at twice
+/// the threshold tracked the demo map's revisit worse: APE 0.14 against 0.11 m over frames
+/// 1000-1059.) Returns the pose and how many correspondences it reprojects within the
+/// threshold.
 pub fn pnp_joint(
     cam: &PinholeCamera,
     pose: &CameraToWorld,
@@ -308,7 +303,7 @@ pub fn pnp_joint(
     cfg: &RefineConfig,
 ) -> Result<(CameraToWorld, usize), RefineError> {
     let w2c = pose.inverse();
-    let mut object: Vector<Point3d> = evidence
+    let object: Vector<Point3d> = evidence
         .world
         .iter()
         .map(|p| {
@@ -316,40 +311,27 @@ pub fn pnp_joint(
             Point3d::new(c.x, c.y, c.z)
         })
         .collect();
-    let mut image: Vector<Point2d> = evidence.image.iter().copied().collect();
+    let image: Vector<Point2d> = evidence.image.iter().copied().collect();
     let needed = cfg.min_inliers.max(6);
+    let inconsistent = |agree: usize| RefineError::Inconsistent {
+        agree,
+        inliers: evidence.len(),
+        needed,
+    };
+    if object.len() < needed {
+        return Err(inconsistent(object.len()));
+    }
     let kmat = opencv_k(cam)?;
     let px = cfg.ransac_px as f64;
-    let mut solved = (Matrix3::identity(), Vector3::zeros());
-    for round in 0..2 {
-        if object.len() < needed {
-            return Err(RefineError::Inconsistent {
-                agree: object.len(),
-                inliers: evidence.len(),
-                needed,
-            });
-        }
-        solved = polish(&object, &image, &kmat, zero_vec()?, zero_vec()?)?;
-        if round == 0 {
-            let (r, t) = &solved;
-            let (mut o2, mut i2) = (Vector::<Point3d>::new(), Vector::<Point2d>::new());
-            for (o, i) in object.iter().zip(image.iter()) {
-                if reprojects(cam, r, t, &o, &i, px) {
-                    o2.push(o);
-                    i2.push(i);
-                }
-            }
-            (object, image) = (o2, i2);
-        }
+    let (r, t) = polish(&object, &image, &kmat, zero_vec()?, zero_vec()?)?;
+    let (object, image) = reprojecting(&object, &image, cam, &r, &t, px);
+    if object.len() < needed {
+        return Err(inconsistent(object.len()));
     }
-    let (r, t) = solved;
+    let (r, t) = polish(&object, &image, &kmat, zero_vec()?, zero_vec()?)?;
     let agree = agreeing(&object, &image, cam, &r, &t, px);
     if agree < needed {
-        return Err(RefineError::Inconsistent {
-            agree,
-            inliers: evidence.len(),
-            needed,
-        });
+        return Err(inconsistent(agree));
     }
     Ok((render_motion(pose, r, t), agree))
 }
@@ -424,6 +406,25 @@ fn agreeing(
         .zip(image.iter())
         .filter(|(o, i)| reprojects(cam, r, t, o, i, px))
         .count()
+}
+
+/// The correspondences that the motion (`r`, `t`) reprojects within `px` pixels.
+fn reprojecting(
+    object: &Vector<Point3d>,
+    image: &Vector<Point2d>,
+    cam: &PinholeCamera,
+    r: &Matrix3<f64>,
+    t: &Vector3<f64>,
+    px: f64,
+) -> (Vector<Point3d>, Vector<Point2d>) {
+    let (mut o_kept, mut i_kept) = (Vector::<Point3d>::new(), Vector::<Point2d>::new());
+    for (o, i) in object.iter().zip(image.iter()) {
+        if reprojects(cam, r, t, &o, &i, px) {
+            o_kept.push(o);
+            i_kept.push(i);
+        }
+    }
+    (o_kept, i_kept)
 }
 
 /// Whether the motion (`r`, `t`) puts `o` in front of `cam` within `px` pixels of `i`.

@@ -193,6 +193,11 @@ fn imu_pose(route: &Route, rig: &Rig, s: f64, o: f64, backwards: bool, rng: &mut
     Se3::from_rt(m, Vector3::new(p.x, p.y, rig.imu_height))
 }
 
+/// `n` arc lengths evenly from `a` to `b`.
+fn along(n: u32, a: f64, b: f64) -> impl Iterator<Item = f64> {
+    (0..n).map(move |i| a + (b - a) * i as f64 / (n.max(2) - 1) as f64)
+}
+
 /// Centre-line arc lengths from `a` to `b` every `dt` seconds for a car in the lane at
 /// offset `o` that cruises at `cruise` (m/s along the centre line) and slows for the quarter
 /// turn so that neither its lateral acceleration there nor its braking and accelerating
@@ -200,10 +205,8 @@ fn imu_pose(route: &Route, rig: &Rig, s: f64, o: f64, backwards: bool, rng: &mut
 /// centre line, from `a` to `b` exactly.
 pub fn paced(route: &Route, a: f64, b: f64, o: f64, cruise: f64, dt: f64, accel: f64) -> Vec<f64> {
     if accel.is_infinite() {
-        let n = ((b - a) / (cruise * dt)).round() as usize + 1;
-        return (0..n)
-            .map(|i| a + (b - a) * i as f64 / (n.max(2) - 1) as f64)
-            .collect();
+        let n = ((b - a) / (cruise * dt)).round() as u32 + 1;
+        return along(n, a, b).collect();
     }
     let r = route.turn_radius;
     let arc = (route.avenue, route.avenue + std::f64::consts::FRAC_PI_2 * r);
@@ -256,9 +259,6 @@ pub fn drives(
     let dt = 0.1;
     let lane_map = 1.5 * LANE;
     let lane_query = 0.5 * LANE;
-    let along = |n: u32, a: f64, b: f64| {
-        (0..n).map(move |i| a + (b - a) * i as f64 / (n.max(2) - 1) as f64)
-    };
     let map: Vec<DriveFrame> = along(map_frames, 3.0, length - 6.0)
         .enumerate()
         .map(|(i, s)| DriveFrame {
