@@ -80,13 +80,17 @@ bool project_gaussian(Gaussian gs, View view, RenderParams P, out Projected p) {
     float lambda = mid + sqrt(max(mid * mid - det, 0.1));
     float sigmas = sqrt(2.0 * log(255.0 * opacity));
     float radius = ceil(sigmas * sqrt(lambda));
+    // The tiles are those of the ellipse's bounding box, not of the circle of its long axis: a
+    // disc of road seen at a grazing angle is wide and flat, and the circle put it in tiles
+    // far above and below where it draws.
+    vec2 extent = ceil(sigmas * sqrt(vec2(a, c)));
     vec2 mean2d = vec2(P.fx * pc.x / z + P.cx, P.fy * pc.y / z + P.cy);
     float t = float(TILE);
     uvec4 tiles = uvec4(
-        uint(clamp(floor((mean2d.x - radius) / t), 0.0, float(P.tiles_x))),
-        uint(clamp(ceil((mean2d.x + radius) / t), 0.0, float(P.tiles_x))),
-        uint(clamp(floor((mean2d.y - radius) / t), 0.0, float(P.tiles_y))),
-        uint(clamp(ceil((mean2d.y + radius) / t), 0.0, float(P.tiles_y))));
+        uint(clamp(floor((mean2d.x - extent.x) / t), 0.0, float(P.tiles_x))),
+        uint(clamp(ceil((mean2d.x + extent.x) / t), 0.0, float(P.tiles_x))),
+        uint(clamp(floor((mean2d.y - extent.y) / t), 0.0, float(P.tiles_y))),
+        uint(clamp(ceil((mean2d.y + extent.y) / t), 0.0, float(P.tiles_y))));
     if (tiles.x >= tiles.y || tiles.z >= tiles.w) {
         return false;
     }

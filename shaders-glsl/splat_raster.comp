@@ -1,12 +1,13 @@
 #version 450
-// Front-to-back compositing of colour, depth (sum of z alpha T) and alpha for one 16x16 tile
-// of one view per workgroup, over the tile's depth-sorted segment, fetched 256 at a time.
-// It stops a pixel where T would fall below 1e-4; it keeps the final T and how far it got
-// for the backward pass.
+// Front-to-back compositing of colour, depth (sum of z alpha T) and alpha for one tile
+// of one view per workgroup, over the tile's depth-sorted segment, fetched a tile's worth at a time.
+// It stops a pixel where T would fall below 1e-4, and the tile once every pixel has stopped
+// (trained maps are opaque long before the end of a tile's list); it keeps the final T and
+// how far it got for the backward pass.
 #extension GL_GOOGLE_include_directive : require
 #include "splat_types.glsl"
 
-layout(local_size_x = 16, local_size_y = 16) in;
+layout(local_size_x = TILE_SIDE, local_size_y = TILE_SIDE) in;
 layout(push_constant) uniform Push { RenderParams P; };
 layout(std430, binding = 0) readonly buffer Proj { Projected projected[]; };
 layout(std430, binding = 1) readonly buffer TileStart { uint tile_start[]; };
@@ -18,9 +19,10 @@ layout(std430, binding = 6) writeonly buffer OutAlpha { float out_alpha[]; };
 layout(std430, binding = 7) writeonly buffer OutT { float out_t[]; };
 layout(std430, binding = 8) writeonly buffer OutLast { uint out_last[]; };
 
-shared vec2 s_mean[256];
-shared vec4 s_conic_opacity[256];
-shared vec4 s_colour_depth[256];
+shared vec2 s_mean[TILE_PIXELS];
+shared vec4 s_conic_opacity[TILE_PIXELS];
+shared vec4 s_colour_depth[TILE_PIXELS];
+shared uint s_live;
 
 void main() {
     uint v = gl_WorkGroupID.z;
@@ -38,8 +40,18 @@ void main() {
     float depth = 0.0;
     bool done = !inside;
     uint last = 0u;
-    for (uint batch = 0u; batch < n; batch += 256u) {
+    for (uint batch = 0u; batch < n; batch += TILE_PIXELS) {
+        if (t_local == 0u) {
+            s_live = 0u;
+        }
         barrier();
+        if (!done) {
+            atomicOr(s_live, 1u);
+        }
+        barrier();
+        if (s_live == 0u) {
+            break;
+        }
         uint k = batch + t_local;
         if (k < n) {
             Projected p = projected[sorted_slot[start + k]];
@@ -48,7 +60,7 @@ void main() {
             s_colour_depth[t_local] = vec4(p.colour.rgb, p.depth);
         }
         barrier();
-        uint count = min(256u, n - batch);
+        uint count = min(TILE_PIXELS, n - batch);
         for (uint j = 0u; j < count && !done; j++) {
             vec2 d = px - s_mean[j];
             vec4 co = s_conic_opacity[j];

@@ -6,7 +6,7 @@
 #extension GL_EXT_shader_atomic_float : require
 #include "splat_types.glsl"
 
-layout(local_size_x = 16, local_size_y = 16) in;
+layout(local_size_x = TILE_SIDE, local_size_y = TILE_SIDE) in;
 layout(push_constant) uniform Push { RenderParams P; };
 layout(std430, binding = 0) readonly buffer Proj { Projected projected[]; };
 layout(std430, binding = 1) readonly buffer TileStart { uint tile_start[]; };
@@ -19,10 +19,10 @@ layout(std430, binding = 7) readonly buffer GradDepth { float grad_depth[]; };
 layout(std430, binding = 8) readonly buffer GradAlpha { float grad_alpha[]; };
 layout(std430, binding = 9) buffer ProjGrad { float proj_grad[]; };
 
-shared uint s_slot[256];
-shared vec2 s_mean[256];
-shared vec4 s_conic_opacity[256];
-shared vec4 s_colour_depth[256];
+shared uint s_slot[TILE_PIXELS];
+shared vec2 s_mean[TILE_PIXELS];
+shared vec4 s_conic_opacity[TILE_PIXELS];
+shared vec4 s_colour_depth[TILE_PIXELS];
 shared uint s_max_last;
 
 void add(uint slot, uint k, float value) {
@@ -59,10 +59,10 @@ void main() {
     vec3 behind_c = vec3(0.0);
     float behind_d = 0.0;
     float behind_a = 0.0;
-    uint batches = (n + 255u) / 256u;
+    uint batches = (n + (TILE_PIXELS - 1u)) / TILE_PIXELS;
     for (uint b = 0u; b < batches; b++) {
-        // Batches from the back: entries [lo, lo + 256).
-        uint lo = (batches - 1u - b) * 256u;
+        // Batches from the back: entries [lo, lo + TILE_PIXELS).
+        uint lo = (batches - 1u - b) * TILE_PIXELS;
         barrier();
         uint k = lo + t_local;
         if (k < n) {
@@ -74,7 +74,7 @@ void main() {
             s_colour_depth[t_local] = vec4(p.colour.rgb, p.depth);
         }
         barrier();
-        uint count = min(256u, n - lo);
+        uint count = min(TILE_PIXELS, n - lo);
         for (int jj = int(count) - 1; jj >= 0; jj--) {
             uint j = uint(jj);
             if (lo + j >= last) {

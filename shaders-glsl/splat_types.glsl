@@ -47,7 +47,12 @@ struct RenderParams {
     float pad2;
 };
 
-#define TILE 16u
+// Tiles of 8x8 pixels (mirrors TILE in src/splat/cpu.rs): most Gaussians of a street map are
+// a few pixels across, and in a 16x16 tile three quarters of the pixels evaluated each one
+// for nothing. A raster workgroup is one tile, and fetches its list a tile's worth at a time.
+#define TILE_SIDE 8
+#define TILE 8u
+#define TILE_PIXELS 64u
 #define NEAR 0.2
 // A tile blends at most this many of its nearest intersections (mirrors MAX_TILE_ENTRIES in
 // src/splat/cpu.rs). A fixed budget per tile, and within llvmpipe's limit: it stops every

@@ -13,7 +13,7 @@ use nalgebra::{Matrix2, Matrix2x3, Matrix3, Vector3};
 use super::gaussian::{sigmoid, Gaussian, PARAMS};
 use crate::geom::{PinholeCamera, WorldToCamera};
 
-pub const TILE: u32 = 16;
+pub const TILE: u32 = 8;
 /// Gaussians nearer than this to the camera plane are culled (metres).
 pub const NEAR: f64 = 0.2;
 pub const ALPHA_MIN: f64 = 1.0 / 255.0;
@@ -162,14 +162,16 @@ fn project_full(
     // Beyond this many sigmas o·exp(-d²/2) < 1/255: outside it nothing is drawn.
     let sigmas = (2.0 * (255.0 * opacity).ln()).sqrt();
     let radius = (sigmas * lambda.sqrt()).ceil();
+    // Tiles of the ellipse's bounding box (grazing discs are wide and flat), within the circle.
+    let (extent_x, extent_y) = ((sigmas * a.sqrt()).ceil(), (sigmas * c.sqrt()).ceil());
     let mean2d = [cam.fx * x / z + cam.cx, cam.fy * y / z + cam.cy];
     let t = TILE as f64;
     let clamp = |v: f64, hi: u32| (v.max(0.0) as u32).min(hi);
     let tiles = [
-        clamp(((mean2d[0] - radius) / t).floor(), tiles_x(cam)),
-        clamp(((mean2d[0] + radius) / t).ceil(), tiles_x(cam)),
-        clamp(((mean2d[1] - radius) / t).floor(), tiles_y(cam)),
-        clamp(((mean2d[1] + radius) / t).ceil(), tiles_y(cam)),
+        clamp(((mean2d[0] - extent_x) / t).floor(), tiles_x(cam)),
+        clamp(((mean2d[0] + extent_x) / t).ceil(), tiles_x(cam)),
+        clamp(((mean2d[1] - extent_y) / t).floor(), tiles_y(cam)),
+        clamp(((mean2d[1] + extent_y) / t).ceil(), tiles_y(cam)),
     ];
     if tiles[0] >= tiles[1] || tiles[2] >= tiles[3] {
         return None;

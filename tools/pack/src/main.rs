@@ -115,6 +115,16 @@ struct Args {
     /// wander far.
     #[arg(long, default_value_t = 1.6e-4 * 20.0)]
     lr_mean: f32,
+    /// Adam's learning rates of the log-scales, the rotation quaternion, the colour and the
+    /// opacity logit (3DGS's values by default).
+    #[arg(long, default_value_t = AdamConfig::default().lr_scale)]
+    lr_scale: f32,
+    #[arg(long, default_value_t = AdamConfig::default().lr_rotation)]
+    lr_rotation: f32,
+    #[arg(long, default_value_t = AdamConfig::default().lr_colour)]
+    lr_colour: f32,
+    #[arg(long, default_value_t = AdamConfig::default().lr_opacity)]
+    lr_opacity: f32,
     /// Densification may grow a submap's Gaussians to this many times their number.
     #[arg(long, default_value_t = 1.5)]
     growth: f64,
@@ -457,6 +467,10 @@ fn main() -> anyhow::Result<()> {
             },
             adam: AdamConfig {
                 lr_mean: a.lr_mean,
+                lr_scale: a.lr_scale,
+                lr_rotation: a.lr_rotation,
+                lr_colour: a.lr_colour,
+                lr_opacity: a.lr_opacity,
                 ..AdamConfig::default()
             },
             mean_lr_final: 0.01,
