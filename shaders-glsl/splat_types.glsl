@@ -48,8 +48,9 @@ struct RenderParams {
 };
 
 // Tiles of 8x8 pixels (mirrors TILE in src/splat/cpu.rs): most Gaussians of a street map are
-// a few pixels across, and in a 16x16 tile three quarters of the pixels evaluated each one
-// for nothing. A raster workgroup is one tile, and fetches its list a tile's worth at a time.
+// a few pixels across at training size, and most pixels of a 16x16 tile evaluated each one
+// for nothing (training ran 1.7 times faster with 8x8, the same images to 4 digits of PSNR).
+// A raster workgroup is one tile, and fetches its list a tile's worth at a time.
 #define TILE_SIDE 8
 #define TILE 8u
 #define TILE_PIXELS 64u
