@@ -52,8 +52,8 @@ struct RenderParams {
 // for nothing (training ran 1.7 times faster with 8x8, the same images to 4 digits of PSNR).
 // A raster workgroup is one tile, and fetches its list a tile's worth at a time.
 #define TILE_SIDE 8
-#define TILE 8u
-#define TILE_PIXELS 64u
+#define TILE uint(TILE_SIDE)
+#define TILE_PIXELS (TILE * TILE)
 #define NEAR 0.2
 // A tile blends at most this many of its nearest intersections (mirrors MAX_TILE_ENTRIES in
 // src/splat/cpu.rs). A fixed budget per tile, and within llvmpipe's limit: it stops every

@@ -391,8 +391,23 @@ fn polish(
     Ok((r, t))
 }
 
-/// How many of the correspondences the motion (`r`, `t`) reprojects within `px` pixels
-/// through `cam` (the image points in OpenCV's convention, pixel centres at integers).
+/// The correspondences that the motion (`r`, `t`) reprojects within `px` pixels through
+/// `cam` (the image points in OpenCV's convention, pixel centres at integers).
+fn agreeing_pairs<'a>(
+    object: &'a Vector<Point3d>,
+    image: &'a Vector<Point2d>,
+    cam: &'a PinholeCamera,
+    r: &'a Matrix3<f64>,
+    t: &'a Vector3<f64>,
+    px: f64,
+) -> impl Iterator<Item = (Point3d, Point2d)> + 'a {
+    object
+        .iter()
+        .zip(image.iter())
+        .filter(move |(o, i)| reprojects(cam, r, t, o, i, px))
+}
+
+/// How many of the correspondences the motion (`r`, `t`) reprojects within `px` pixels.
 fn agreeing(
     object: &Vector<Point3d>,
     image: &Vector<Point2d>,
@@ -401,11 +416,7 @@ fn agreeing(
     t: &Vector3<f64>,
     px: f64,
 ) -> usize {
-    object
-        .iter()
-        .zip(image.iter())
-        .filter(|(o, i)| reprojects(cam, r, t, o, i, px))
-        .count()
+    agreeing_pairs(object, image, cam, r, t, px).count()
 }
 
 /// The correspondences that the motion (`r`, `t`) reprojects within `px` pixels.
@@ -417,14 +428,7 @@ fn reprojecting(
     t: &Vector3<f64>,
     px: f64,
 ) -> (Vector<Point3d>, Vector<Point2d>) {
-    let (mut o_kept, mut i_kept) = (Vector::<Point3d>::new(), Vector::<Point2d>::new());
-    for (o, i) in object.iter().zip(image.iter()) {
-        if reprojects(cam, r, t, &o, &i, px) {
-            o_kept.push(o);
-            i_kept.push(i);
-        }
-    }
-    (o_kept, i_kept)
+    agreeing_pairs(object, image, cam, r, t, px).unzip()
 }
 
 /// Whether the motion (`r`, `t`) puts `o` in front of `cam` within `px` pixels of `i`.

@@ -116,8 +116,9 @@ struct Args {
     #[arg(long, default_value_t = 1.6e-4 * 20.0)]
     lr_mean: f32,
     /// Adam's learning rate of the log-scales: three times 3DGS's, because a submap trains
-    /// for a few hundred iterations of one view each, not 30,000 (held-out PSNR on 60-frame stretches at 200 iterations: +2.2 and +1.1 dB over 3DGS's
-    /// rate, depth error 2.5 -> 3.2%; six times grew needles and 4.4-4.8% depth error).
+    /// for a few hundred iterations of one view each, not 30,000 (held-out PSNR on 60-frame
+    /// stretches at 200 iterations: +2.2 and +1.1 dB over 3DGS's rate, depth error 2.5 ->
+    /// 3.2%; six times grew needles and 4.4-4.8% depth error).
     #[arg(long, default_value_t = 3.0 * AdamConfig::default().lr_scale)]
     lr_scale: f32,
     /// The rotation quaternion's, the colour's and the opacity logit's (3DGS's by default).
