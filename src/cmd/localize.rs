@@ -42,6 +42,10 @@ pub struct RelocArgs {
     /// [default: 0.15].
     #[arg(long)]
     pub max_depth_jump: Option<f32>,
+    /// Photometric alignments after PnP, each against a fresh render (0: PnP's pose is
+    /// the answer) [default: 0].
+    #[arg(long)]
+    pub align_renders: Option<u32>,
     /// Submap radius, metres.
     #[arg(long, default_value_t = 150.0)]
     pub radius: f64,
@@ -80,6 +84,7 @@ mod imp {
     use gsreloc::features::{extractor, FeatureKind};
     use gsreloc::geom::kitti360::level_camera;
     use gsreloc::geom::PinholeCamera;
+    use gsreloc::loc::align::AlignConfig;
     use gsreloc::loc::refine::RefineConfig;
     use gsreloc::loc::relocalize::{RelocConfig, Relocalizer, SearchConfig};
     use gsreloc::map::TileSet;
@@ -102,6 +107,10 @@ mod imp {
                 min_alpha: a.min_alpha.unwrap_or(d.min_alpha),
                 max_depth_jump: a.max_depth_jump.unwrap_or(d.max_depth_jump),
                 ..d
+            },
+            align: AlignConfig {
+                renders: a.align_renders.unwrap_or(AlignConfig::default().renders),
+                ..AlignConfig::default()
             },
             submap_radius: a.radius,
             refine_downsample: a.refine_downsample.max(1),

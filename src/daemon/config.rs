@@ -25,6 +25,9 @@ pub struct TrackConfig {
     /// ...and its pose within this of the constant-velocity prediction (metres, degrees).
     pub max_jump_m: f64,
     pub max_jump_deg: f64,
+    /// Photometric alignments after PnP, each against a fresh render at the refined pose
+    /// (0: PnP's pose is the measurement).
+    pub align_renders: u32,
     /// Consecutive failed frames before the tracker relocalizes around its prediction.
     pub lost_after: u32,
     /// While lost, the last motion is carried on for at most this long (seconds): a
@@ -94,6 +97,7 @@ impl Default for TrackConfig {
             min_ncc: 0.2,
             max_jump_m: 1.0,
             max_jump_deg: 5.0,
+            align_renders: 0,
             lost_after: 2,
             max_coast_s: 1.0,
             motion: MotionConfig::default(),

@@ -26,6 +26,11 @@ pub struct MotionConfig {
     /// The fraction of the way from the predicted orientation to the measured one (1: the
     /// measurement).
     pub gain_rotation: f64,
+    /// A measured position farther from the prediction than this many `position_noise_m`
+    /// counts as only this far (in the same direction): one bad refinement moves the track
+    /// a bounded step, while a real change of course, seen frame after frame, still wins.
+    /// 0 turns the bound off.
+    pub innovation_gate: f64,
 }
 
 impl Default for MotionConfig {
@@ -35,6 +40,7 @@ impl Default for MotionConfig {
             accel_horizontal: 3.0,
             accel_vertical: 0.5,
             gain_rotation: 1.0,
+            innovation_gate: 3.0,
         }
     }
 }
@@ -55,6 +61,12 @@ impl MotionConfig {
             if !(a > 0.0 && a.is_finite()) {
                 return Err(format!("motion.{name} = {a}: expected a positive m/s^2"));
             }
+        }
+        if !(self.innovation_gate >= 0.0 && self.innovation_gate.is_finite()) {
+            return Err(format!(
+                "motion.innovation_gate = {}: expected a number of sigmas, 0 or more",
+                self.innovation_gate
+            ));
         }
         if !(self.gain_rotation > 0.0 && self.gain_rotation <= 1.0) {
             return Err(format!(
@@ -104,7 +116,12 @@ impl MotionConfig {
         measured: &CameraToWorld,
         dt: f64,
     ) -> (CameraToWorld, Vector6<f64>) {
-        let innovation = predicted.0.inverse().compose(&measured.0).log();
+        let mut innovation = predicted.0.inverse().compose(&measured.0).log();
+        let limit = self.innovation_gate * self.position_noise_m;
+        let moved = innovation.fixed_rows::<3>(0).norm();
+        if limit > 0.0 && moved > limit {
+            innovation.fixed_rows_mut::<3>(0).scale_mut(limit / moved);
+        }
         let (alpha, beta) = self.gains(dt);
         let mut step = innovation;
         let mut v = *velocity;
@@ -150,6 +167,32 @@ mod tests {
         // Up and down the car hardly accelerates: the filter trusts its model more there.
         let (alpha, _) = MotionConfig::default().gains(0.1);
         assert!(alpha[1] < alpha[0] && alpha[0] == alpha[2]);
+    }
+
+    #[test]
+    fn one_bad_measurement_moves_the_track_a_bounded_step() {
+        let dt = 0.1;
+        let velocity = Vector6::new(0.0, 0.0, 10.0, 0.0, 0.0, 0.0);
+        let predicted = CameraToWorld(Se3::identity());
+        // A refinement that slid 1.5 m sideways.
+        let bad = CameraToWorld(Se3::exp(&Vector6::new(1.5, 0.0, 0.0, 0.0, 0.0, 0.0)));
+        let gated = MotionConfig::default();
+        let open = MotionConfig {
+            innovation_gate: 0.0,
+            ..gated
+        };
+        let (p_gated, _) = gated.update(&predicted, &velocity, &bad, dt);
+        let (p_open, _) = open.update(&predicted, &velocity, &bad, dt);
+        let (alpha, _) = gated.gains(dt);
+        let step = |p: &CameraToWorld| p.0.translation().x;
+        let bound = alpha[0] * gated.innovation_gate * gated.position_noise_m;
+        assert!((step(&p_gated) - bound).abs() < 1e-9, "{}", step(&p_gated));
+        assert!((step(&p_open) - alpha[0] * 1.5).abs() < 1e-9);
+        // A measurement inside the gate is taken as it is.
+        let near = CameraToWorld(Se3::exp(&Vector6::new(0.05, 0.0, 0.0, 0.0, 0.0, 0.0)));
+        let (a, _) = gated.update(&predicted, &velocity, &near, dt);
+        let (b, _) = open.update(&predicted, &velocity, &near, dt);
+        assert!((step(&a) - step(&b)).abs() < 1e-12);
     }
 
     #[test]

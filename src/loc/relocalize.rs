@@ -10,14 +10,15 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use serde::Serialize;
 
+use super::align::{align, AlignConfig, Keyframe};
 use super::ncc::GpuNcc;
-use super::refine::{pnp_joint, pnp_step, pose_delta, Evidence, RefineConfig};
+use super::refine::{depth_at, pnp_joint, pnp_step, pose_delta, Evidence, RefineConfig};
 pub use super::RefineLevel;
 use crate::data::image::{GrayImage, RgbImage};
 use crate::features::matching::GpuMatcher;
 use crate::features::{FeatureExtractor, Features};
 use crate::geom::kitti360::{perturb, yaw};
-use crate::geom::{CameraToWorld, PinholeCamera};
+use crate::geom::{CameraToWorld, PinholeCamera, WorldToCamera};
 use crate::gpu::{Arena, ArenaCapacities, Gpu};
 use crate::map::submap;
 use crate::map::TileSet;
@@ -76,6 +77,8 @@ impl Default for SearchConfig {
 pub struct RelocConfig {
     pub search: SearchConfig,
     pub refine: RefineConfig,
+    /// The photometric alignment after PnP.
+    pub align: AlignConfig,
     /// Submap radius around the prior, metres.
     pub submap_radius: f64,
     pub max_gaussians: usize,
@@ -92,6 +95,7 @@ impl Default for RelocConfig {
         RelocConfig {
             search: SearchConfig::default(),
             refine: RefineConfig::default(),
+            align: AlignConfig::default(),
             submap_radius: 150.0,
             max_gaussians: 1_500_000,
             refine_downsample: 2,
@@ -124,8 +128,11 @@ pub struct Report {
     pub matches: usize,
     pub inliers: usize,
     pub iterations: u32,
+    /// Pixels the photometric alignment used (0: it did not run or was not trusted).
+    pub align_pixels: usize,
     pub gaussians: usize,
-    /// Seconds per stage: submap, search, refine, total.
+    /// Seconds per stage: submap, search, refine (the photometric alignment's share of it
+    /// also on its own), total.
     pub seconds: StageTimes,
 }
 
@@ -152,6 +159,7 @@ impl Report {
             matches: 0,
             inliers: 0,
             iterations: 0,
+            align_pixels: 0,
             gaussians: 0,
             seconds: StageTimes::default(),
         }
@@ -181,6 +189,7 @@ pub struct StageTimes {
     pub submap: f64,
     pub search: f64,
     pub refine: f64,
+    pub align: f64,
     pub total: f64,
 }
 
@@ -201,6 +210,12 @@ pub enum RelocError {
     Map(#[from] crate::map::TileSetError),
     #[error(transparent)]
     Features(#[from] crate::features::FeatureError),
+}
+
+/// The query at the refinement's size: its features and its luma.
+struct QueryAtLevel {
+    features: Features,
+    luma: Vec<f32>,
 }
 
 /// An image at 1/`f` size by box filtering, and the camera that sees it.
@@ -422,10 +437,11 @@ impl Relocalizer {
         Ok(scores)
     }
 
-    /// Feature matching and PnP from `start` until the pose stops moving.
+    /// Feature matching and PnP from `start` until the pose stops moving, then the
+    /// photometric alignment.
     fn refine(
         &mut self,
-        query: &Features,
+        query: &QueryAtLevel,
         start: CameraToWorld,
         report: &mut Report,
     ) -> Result<Option<CameraToWorld>, RelocError> {
@@ -433,20 +449,20 @@ impl Relocalizer {
             downsample: self.cfg.refine_downsample,
             iterations: self.cfg.refine.max_iterations,
         };
-        Ok(self.refine_at(query, start, report, level, None, None)?.0)
+        Ok(self.refine_at(query, start, report, level, None)?.0)
     }
 
-    /// The refinement at `level`; with `query_luma` (the query at the refinement size), also
-    /// the NCC of the last render against it.
+    /// The refinement at `level` (the query's features and luma at that size); also the NCC
+    /// of the last PnP step's render against the query.
     fn refine_at(
         &mut self,
-        query: &Features,
+        query_at: &QueryAtLevel,
         start: CameraToWorld,
         report: &mut Report,
         level: RefineLevel,
-        query_luma: Option<&[f32]>,
         max_shift_px: Option<f32>,
     ) -> Result<(Option<CameraToWorld>, f32), RelocError> {
+        let query = &query_at.features;
         let cam = reduce(&self.cam, level.downsample.max(1));
         let mut pose = start;
         let mut ncc = f32::NAN;
@@ -455,9 +471,7 @@ impl Relocalizer {
             self.splat.render(&cam, &[pose.inverse()])?;
             let img = self.splat.read_view(0)?;
             let gray = img.gray_over(self.cfg.background);
-            if let Some(q) = query_luma {
-                ncc = super::ncc::ncc_one(q, &img.luma_over(self.cfg.background));
-            }
+            ncc = super::ncc::ncc_one(&query_at.luma, &img.luma_over(self.cfg.background));
             debug_dump(&format!("refine_{it}.png"), &gray);
             let rf = self.features.extract(&gray)?;
             let mut m = self
@@ -527,7 +541,66 @@ impl Relocalizer {
                 }
             }
         }
+        for _ in 0..self.cfg.align.renders {
+            match self.align_at(&cam, &pose, &query_at.luma, report)? {
+                Some(aligned) => pose = aligned,
+                None => break,
+            }
+        }
         Ok((Some(pose), ncc))
+    }
+
+    /// The photometric alignment of the query (`luma`, at `cam`'s size) to the render at
+    /// `pose`: the aligned pose, or `None` (with the reason logged) where it cannot be
+    /// trusted and the PnP pose stands.
+    fn align_at(
+        &mut self,
+        cam: &PinholeCamera,
+        pose: &CameraToWorld,
+        luma: &[f32],
+        report: &mut Report,
+    ) -> Result<Option<CameraToWorld>, RelocError> {
+        let t = Instant::now();
+        self.splat.render(cam, &[pose.inverse()])?;
+        let img = self.splat.read_view(0)?;
+        let refine = &self.cfg.refine;
+        let (w, h) = (cam.width, cam.height);
+        let depth: Vec<f32> = (0..w * h)
+            .map(|k| {
+                let (x, y) = ((k % w) as f32 + 0.5, (k / w) as f32 + 0.5);
+                depth_at(&img.depth, &img.alpha, w, h, x, y, refine).unwrap_or(0.0)
+            })
+            .collect();
+        let key = Keyframe {
+            cam: *cam,
+            luma: &img.luma_over(self.cfg.background),
+            depth: &depth,
+        };
+        let found = match align(&key, luma, refine.max_depth_jump, &self.cfg.align) {
+            Ok(a) => a,
+            Err(e) => {
+                tracing::debug!("photometric alignment skipped: {e}");
+                return Ok(None);
+            }
+        };
+        // Points in the render's camera into the query's: world -> render -> query.
+        let aligned = WorldToCamera(found.motion.compose(&pose.inverse().0)).inverse();
+        let (dt, dr) = pose_delta(pose, &aligned);
+        report.seconds.align += t.elapsed().as_secs_f64();
+        tracing::debug!(
+            "align: {} px, cost {:.5} -> {:.5}, gain {:.3} offset {:.3}, moved {dt:.4} m {dr:.3} deg",
+            found.pixels,
+            found.cost_before,
+            found.cost_after,
+            found.gain,
+            found.offset
+        );
+        if dt > self.cfg.align.max_shift || dr > self.cfg.align.max_turn_deg {
+            tracing::debug!("photometric alignment moved too far; the PnP pose stands");
+            return Ok(None);
+        }
+        report.align_pixels = found.pixels;
+        Ok(Some(aligned))
     }
 
     /// Tracking: refinement only, from a predicted pose, at a level the frame's budget
@@ -543,12 +616,13 @@ impl Relocalizer {
         self.check_size(query)?;
         let f = level.downsample.max(1);
         let small = box_gray(query, f);
-        let luma = to_f32(&small);
-        let features = self.features.extract(&small)?;
+        let at = QueryAtLevel {
+            luma: to_f32(&small),
+            features: self.features.extract(&small)?,
+        };
         let mut report = Report::failed();
         let gate = guided.then_some(TRACK_MAX_SHIFT * small.width as f32);
-        let (pose, ncc) =
-            self.refine_at(&features, *predicted, &mut report, level, Some(&luma), gate)?;
+        let (pose, ncc) = self.refine_at(&at, *predicted, &mut report, level, gate)?;
         Ok(TrackStep {
             pose,
             ncc,
@@ -628,8 +702,11 @@ impl Relocalizer {
         let small = to_f32(&box_gray(query, self.cfg.search.downsample));
         let query_refine = box_gray(query, self.cfg.refine_downsample);
         debug_dump("query.png", &query_refine);
-        let query_features = self.features.extract(&query_refine)?;
-        let ranked = self.search(&small, prior, &query_features, &mut report)?;
+        let query_at = QueryAtLevel {
+            luma: to_f32(&query_refine),
+            features: self.features.extract(&query_refine)?,
+        };
+        let ranked = self.search(&small, prior, &query_at, &mut report)?;
         report.seconds.search = t1.elapsed().as_secs_f64() - report.seconds.refine;
         if let Some(pose) = ranked {
             report.status = Status::Success;
@@ -652,7 +729,7 @@ impl Relocalizer {
         &mut self,
         small: &[f32],
         prior: &CameraToWorld,
-        query_features: &Features,
+        query_features: &QueryAtLevel,
         report: &mut Report,
     ) -> Result<Option<CameraToWorld>, RelocError> {
         let s = self.cfg.search.clone();

@@ -82,6 +82,16 @@ struct Args {
     /// Training renders at 1/n of the image size.
     #[arg(long, default_value_t = 2)]
     train_downsample: u32,
+    /// A second pass of this many iterations per submap at 1/--fine-downsample size, from
+    /// the first pass's Gaussians, without densification and with the means' final rate
+    /// (0: none). Small images train fast but blur what a full-size render shows.
+    #[arg(long, default_value_t = 0)]
+    fine_iterations: u32,
+    #[arg(long, default_value_t = 2)]
+    fine_downsample: u32,
+    /// The log-scales' rate in the second pass (default: --lr-scale).
+    #[arg(long)]
+    fine_lr_scale: Option<f32>,
     /// Weight of D-SSIM in the photometric loss.
     #[arg(long, default_value_t = 0.2)]
     lambda: f64,
@@ -445,16 +455,18 @@ fn main() -> anyhow::Result<()> {
     let gpu = Gpu::new(&GpuConfig::default())?;
     let t_train_start = Instant::now();
     let mut submaps = Vec::new();
-    let train_factor = a.train_downsample.max(1);
-    // Box filtering drops the last rows and columns that do not fill a block.
-    let cam_train = PinholeCamera {
-        width: cam_full.width / train_factor,
-        height: cam_full.height / train_factor,
-        ..cam_full.scaled(1.0 / train_factor as f64)
+    let coarse_factor = a.train_downsample.max(1);
+    let fine_factor = a.fine_downsample.max(1);
+    // The held-out frames are also scored at the size of the last training pass.
+    let train_factor = if a.fine_iterations > 0 {
+        fine_factor
+    } else {
+        coarse_factor
     };
+    let cam_train = train_camera(&cam_full, train_factor);
+    let mut fine_submaps = Vec::new();
+    let mut t_coarse = 0.0;
     let gaussians = if a.iterations > 0 {
-        let cam = cam_train;
-        let frames = load_training_frames(&data, &used, &cam, train_factor)?;
         let cfg = train::TrainConfig {
             iterations: a.iterations,
             lambda: a.lambda,
@@ -482,10 +494,39 @@ fn main() -> anyhow::Result<()> {
             growth: a.growth,
             seed: a.seed,
         };
+        let cam = train_camera(&cam_full, coarse_factor);
+        let frames = load_training_frames(&data, &used, &cam, coarse_factor)?;
         let b = bar("training");
-        let (trained, reports) = train::train_submaps(&gpu, gaussians, &frames, &cam, &cfg, &b)?;
+        let (mut trained, reports) =
+            train::train_submaps(&gpu, gaussians, &frames, &cam, &cfg, &b)?;
         b.finish_and_clear();
+        drop(frames);
         submaps = reports;
+        t_coarse = t_train_start.elapsed().as_secs_f64();
+        if a.fine_iterations > 0 {
+            let fine_cfg = train::TrainConfig {
+                iterations: a.fine_iterations,
+                densify: DensifyConfig {
+                    start: u32::MAX,
+                    reset_every: 0,
+                    ..cfg.densify.clone()
+                },
+                adam: AdamConfig {
+                    lr_mean: cfg.adam.lr_mean * cfg.mean_lr_final,
+                    lr_scale: a.fine_lr_scale.unwrap_or(cfg.adam.lr_scale),
+                    ..cfg.adam
+                },
+                mean_lr_final: 1.0,
+                ..cfg.clone()
+            };
+            let frames = load_training_frames(&data, &used, &cam_train, fine_factor)?;
+            let b = bar("training at the fine size");
+            let (t, reports) =
+                train::train_submaps(&gpu, trained, &frames, &cam_train, &fine_cfg, &b)?;
+            b.finish_and_clear();
+            trained = t;
+            fine_submaps = reports;
+        }
         trained
     } else {
         gaussians
@@ -619,22 +660,13 @@ fn main() -> anyhow::Result<()> {
             a.w_photo,
             a.w_reproj
         );
-        for (k, s) in submaps.iter().enumerate() {
+        print_submaps(&submaps);
+        if a.fine_iterations > 0 {
             println!(
-                "  submap {k}: {} frames, {} Gaussians in, {} owned out; cloned {}, split {}, pruned {}, refused {}; loss {:.4}; {:.0} s",
-                s.frames, s.gaussians_in, s.gaussians_out, s.densify.cloned, s.densify.split, s.densify.pruned, s.densify.refused, s.final_loss, s.seconds
+                "  then {} iterations each at 1/{} size, without densification:",
+                a.fine_iterations, fine_factor
             );
-            let st = s.stage_seconds;
-            println!(
-                "    seconds in render {:.1}, losses {:.1}, backward {:.1}, statistics {:.1}, Adam {:.1}, densify {:.1}",
-                st[0], st[1], st[2], st[3], st[4], st[5]
-            );
-            let kernels: Vec<String> = s
-                .kernel_seconds
-                .iter()
-                .map(|(l, t)| format!("{l} {t:.1}"))
-                .collect();
-            println!("    device seconds per kernel: {}", kernels.join(", "));
+            print_submaps(&fine_submaps);
         }
     } else {
         println!(
@@ -656,8 +688,17 @@ fn main() -> anyhow::Result<()> {
         a.holdout
     );
     println!(
-        "  time: point cloud {t_cloud:.1} s, initialisation {t_init:.1} s, training {t_train:.1} s ({:.2} iterations/s), writing {t_write:.1} s, evaluation {t_eval:.1} s",
-        (a.iterations as usize * submaps.len()) as f64 / t_train.max(1e-9)
+        "  time: point cloud {t_cloud:.1} s, initialisation {t_init:.1} s, training {t_train:.1} s ({:.2} iterations/s at 1/{coarse_factor}{}), writing {t_write:.1} s, evaluation {t_eval:.1} s",
+        (a.iterations as usize * submaps.len()) as f64 / t_coarse.max(1e-9),
+        if a.fine_iterations > 0 {
+            format!(
+                ", {:.2} at 1/{fine_factor}",
+                (a.fine_iterations as usize * fine_submaps.len()) as f64
+                    / (t_train - t_coarse).max(1e-9)
+            )
+        } else {
+            String::new()
+        }
     );
     println!(
         "  held-out frames: PSNR median {:.2} dB (min {:.2}){}; depth median relative error {:.2}%",
@@ -676,6 +717,37 @@ fn main() -> anyhow::Result<()> {
         eval.psnr_train_size.iter().cloned().fold(f64::INFINITY, f64::min),
     );
     Ok(())
+}
+
+/// Each submap's training report.
+fn print_submaps(reports: &[train::SubmapReport]) {
+    for (k, s) in reports.iter().enumerate() {
+        println!(
+            "  submap {k}: {} frames, {} Gaussians in, {} owned out; cloned {}, split {}, pruned {}, refused {}; loss {:.4}; {:.0} s",
+            s.frames, s.gaussians_in, s.gaussians_out, s.densify.cloned, s.densify.split, s.densify.pruned, s.densify.refused, s.final_loss, s.seconds
+        );
+        let st = s.stage_seconds;
+        println!(
+            "    seconds in render {:.1}, losses {:.1}, backward {:.1}, statistics {:.1}, Adam {:.1}, densify {:.1}",
+            st[0], st[1], st[2], st[3], st[4], st[5]
+        );
+        let kernels: Vec<String> = s
+            .kernel_seconds
+            .iter()
+            .map(|(l, t)| format!("{l} {t:.1}"))
+            .collect();
+        println!("    device seconds per kernel: {}", kernels.join(", "));
+    }
+}
+
+/// The camera of images box-filtered by `f` (which drops the last rows and columns that do
+/// not fill a block).
+fn train_camera(cam_full: &PinholeCamera, f: u32) -> PinholeCamera {
+    PinholeCamera {
+        width: cam_full.width / f,
+        height: cam_full.height / f,
+        ..cam_full.scaled(1.0 / f as f64)
+    }
 }
 
 /// The GPU renderer sized for the map.
