@@ -73,18 +73,13 @@ fn search_candidates(
 }
 
 fn bench_search(a: &SearchBenchArgs) -> anyhow::Result<()> {
-    use gsreloc::geom::PinholeCamera;
     use gsreloc::map::{submap, TileSet};
     use gsreloc::splat::cpu;
     use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
     let set = TileSet::open(&a.map)?;
     let cam = set.camera()?;
     let f = a.downsample.max(1);
-    let small = PinholeCamera {
-        width: cam.width / f,
-        height: cam.height / f,
-        ..cam.scaled(1.0 / f as f64)
-    };
+    let small = cam.box_filtered(f);
     let candidates = search_candidates(&set, a.candidates.max(1))?;
     let c = candidates[0].centre();
     let sub = submap::select(&set, c.x, c.y, a.radius, set.manifest.gaussians as usize)?;

@@ -62,6 +62,18 @@ impl PinholeCamera {
         }
     }
 
+    /// The camera of the image box-filtered by an integer factor `f` (each output pixel the
+    /// mean of an f x f block): the last rows and columns that do not fill a block are
+    /// dropped, so the size rounds down where `scaled` rounds.
+    pub fn box_filtered(&self, f: u32) -> Self {
+        let f = f.max(1);
+        Self {
+            width: self.width / f,
+            height: self.height / f,
+            ..self.scaled(1.0 / f as f64)
+        }
+    }
+
     /// Pixel coordinates of a camera-frame point, or `None` behind the camera.
     pub fn project(&self, p: &Vector3<f64>) -> Option<Vector2<f64>> {
         if p.z <= 0.0 {
@@ -104,6 +116,25 @@ mod tests {
             552.554261, 0.0, 682.049453, 0.0, 552.554261, 238.769549, 0.0, 0.0, 1.0,
         );
         PinholeCamera::from_opencv(&k, 1408, 376)
+    }
+
+    #[test]
+    fn box_filtered_drops_partial_blocks_and_keeps_pixel_edges() {
+        let cam = PinholeCamera {
+            fx: 552.0,
+            fy: 552.0,
+            cx: 682.5,
+            cy: 239.5,
+            width: 1409,
+            height: 376,
+        };
+        let small = cam.box_filtered(4);
+        assert_eq!((small.width, small.height), (352, 94));
+        // Pixel-edge coordinates scale: the point at full-size x lands at x / 4.
+        let p = nalgebra::Vector3::new(1.3, -0.4, 7.0);
+        let (a, b) = (cam.project(&p).unwrap(), small.project(&p).unwrap());
+        assert_relative_eq!(b, a / 4.0, epsilon = 1e-12);
+        assert_eq!(cam.box_filtered(0), cam);
     }
 
     #[test]

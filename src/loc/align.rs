@@ -264,14 +264,6 @@ fn half_depth(depth: &Image, max_jump: f32) -> Image {
     }
 }
 
-fn half_camera(cam: &PinholeCamera) -> PinholeCamera {
-    PinholeCamera {
-        width: cam.width / 2,
-        height: cam.height / 2,
-        ..cam.scaled(0.5)
-    }
-}
-
 /// The residual of one render pixel (point `x` in the render's camera, render luma `r`)
 /// under the motion `t` and brightness `(a, b)`, and its Jacobian in the step
 /// `[v; w; da; db]` with the motion's update `exp([v; w]) * t`. `None` when the point
@@ -416,7 +408,7 @@ pub fn align(
             render.half(),
             half_depth(&depth, max_jump),
             q.half(),
-            half_camera(&cam),
+            cam.box_filtered(2),
         );
         levels.push(build_level(cam, &render, &depth, q.clone(), cfg));
     }

@@ -218,15 +218,8 @@ struct QueryAtLevel {
     luma: Vec<f32>,
 }
 
-/// An image at 1/`f` size by box filtering, and the camera that sees it.
-fn reduce(cam: &PinholeCamera, f: u32) -> PinholeCamera {
-    PinholeCamera {
-        width: cam.width / f,
-        height: cam.height / f,
-        ..cam.scaled(1.0 / f as f64)
-    }
-}
-
+/// The luma of `img` at 1/`f` size by box filtering, as 8 bits (its camera:
+/// [`PinholeCamera::box_filtered`]).
 fn box_gray(img: &RgbImage, f: u32) -> GrayImage {
     let (w, h) = (img.width / f, img.height / f);
     let full = img.to_gray_f32();
@@ -324,7 +317,7 @@ impl Relocalizer {
             max_views: cfg.search.batch.max(1),
             ..SplatCapacities::single_view(cfg.max_gaussians, cam.width, cam.height)
         };
-        let small = reduce(&cam, cfg.search.downsample);
+        let small = cam.box_filtered(cfg.search.downsample);
         let ncc_bytes = (small.width * small.height) as u64 * 4 * (cfg.search.batch as u64 + 1);
         let (md, mh) = GpuMatcher::bytes(4096, 256);
         let spare_half = if cfg.double_buffered {
@@ -405,7 +398,7 @@ impl Relocalizer {
         pose: &CameraToWorld,
         query: &RgbImage,
     ) -> Result<(GrayImage, GrayImage), RelocError> {
-        let small = reduce(&self.cam, self.cfg.search.downsample);
+        let small = self.cam.box_filtered(self.cfg.search.downsample);
         self.splat.render(&small, &[pose.inverse()])?;
         let img = self.splat.read_view(0)?;
         Ok((
@@ -420,7 +413,7 @@ impl Relocalizer {
         query: &[f32],
         candidates: &[CameraToWorld],
     ) -> Result<Vec<f32>, RelocError> {
-        let small = reduce(&self.cam, self.cfg.search.downsample);
+        let small = self.cam.box_filtered(self.cfg.search.downsample);
         let mut scores = Vec::with_capacity(candidates.len());
         let mut batch = Vec::new();
         for chunk in candidates.chunks(self.cfg.search.batch.max(1) as usize) {
@@ -463,7 +456,7 @@ impl Relocalizer {
         max_shift_px: Option<f32>,
     ) -> Result<(Option<CameraToWorld>, f32), RelocError> {
         let query = &query_at.features;
-        let cam = reduce(&self.cam, level.downsample.max(1));
+        let cam = self.cam.box_filtered(level.downsample.max(1));
         let mut pose = start;
         let mut ncc = f32::NAN;
         self.evidence.clear();
@@ -576,7 +569,9 @@ impl Relocalizer {
             luma: &img.luma_over(self.cfg.background),
             depth: &depth,
         };
-        let found = match align(&key, luma, refine.max_depth_jump, &self.cfg.align) {
+        let found = align(&key, luma, refine.max_depth_jump, &self.cfg.align);
+        report.seconds.align += t.elapsed().as_secs_f64();
+        let found = match found {
             Ok(a) => a,
             Err(e) => {
                 tracing::debug!("photometric alignment skipped: {e}");
@@ -586,7 +581,6 @@ impl Relocalizer {
         // Points in the render's camera into the query's: world -> render -> query.
         let aligned = WorldToCamera(found.motion.compose(&pose.inverse().0)).inverse();
         let (dt, dr) = pose_delta(pose, &aligned);
-        report.seconds.align += t.elapsed().as_secs_f64();
         tracing::debug!(
             "align: {} px, cost {:.5} -> {:.5}, gain {:.3} offset {:.3}, moved {dt:.4} m {dr:.3} deg",
             found.pixels,
@@ -729,7 +723,7 @@ impl Relocalizer {
         &mut self,
         small: &[f32],
         prior: &CameraToWorld,
-        query_features: &QueryAtLevel,
+        query: &QueryAtLevel,
         report: &mut Report,
     ) -> Result<Option<CameraToWorld>, RelocError> {
         let s = self.cfg.search.clone();
@@ -780,7 +774,7 @@ impl Relocalizer {
                 report.candidates_scored = scored.len();
                 report.best_ncc = ncc;
                 let t = Instant::now();
-                let refined = self.refine(query_features, pose, report)?;
+                let refined = self.refine(query, pose, report)?;
                 report.seconds.refine += t.elapsed().as_secs_f64();
                 if refined.is_some() {
                     return Ok(refined);
@@ -794,7 +788,7 @@ impl Relocalizer {
         report.best_ncc = scored.first().map(|s| s.1).unwrap_or(f32::NAN);
         for &(pose, _) in scored.iter().take(s.refine_tries.max(1)) {
             let t = Instant::now();
-            let refined = self.refine(query_features, pose, report)?;
+            let refined = self.refine(query, pose, report)?;
             report.seconds.refine += t.elapsed().as_secs_f64();
             if refined.is_some() {
                 return Ok(refined);

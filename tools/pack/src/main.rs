@@ -463,7 +463,7 @@ fn main() -> anyhow::Result<()> {
     } else {
         coarse_factor
     };
-    let cam_train = train_camera(&cam_full, train_factor);
+    let cam_train = cam_full.box_filtered(train_factor);
     let mut fine_submaps = Vec::new();
     let mut t_coarse = 0.0;
     let gaussians = if a.iterations > 0 {
@@ -494,7 +494,7 @@ fn main() -> anyhow::Result<()> {
             growth: a.growth,
             seed: a.seed,
         };
-        let cam = train_camera(&cam_full, coarse_factor);
+        let cam = cam_full.box_filtered(coarse_factor);
         let frames = load_training_frames(&data, &used, &cam, coarse_factor)?;
         let b = bar("training");
         let (mut trained, reports) =
@@ -737,16 +737,6 @@ fn print_submaps(reports: &[train::SubmapReport]) {
             .map(|(l, t)| format!("{l} {t:.1}"))
             .collect();
         println!("    device seconds per kernel: {}", kernels.join(", "));
-    }
-}
-
-/// The camera of images box-filtered by `f` (which drops the last rows and columns that do
-/// not fill a block).
-fn train_camera(cam_full: &PinholeCamera, f: u32) -> PinholeCamera {
-    PinholeCamera {
-        width: cam_full.width / f,
-        height: cam_full.height / f,
-        ..cam_full.scaled(1.0 / f as f64)
     }
 }
 
