@@ -351,7 +351,10 @@ fn overload_keeps_the_newest_frame_and_memory_flat() {
     let mut cfg = track_config(60_000.0);
     levels(&mut cfg, &[(1, 1)]);
     let (ts0, _, img) = &s.frames[0];
-    let probe: Vec<u8> = (0..10)
+    // Enough frames that the median is the warm tracker's: with 10, the first (slower)
+    // frames set it, the stream then ran at 1.5 times the real rate, not twice, and too few
+    // frames were dropped (521 of 2000 in one CI run).
+    let probe: Vec<u8> = (0..40)
         .flat_map(|i| wire(ts0 + i as f64 * 0.1, img))
         .collect();
     let mut tr = tracker(&t, &s, &cfg);
