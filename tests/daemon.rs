@@ -351,16 +351,20 @@ fn overload_keeps_the_newest_frame_and_memory_flat() {
     let mut cfg = track_config(60_000.0);
     levels(&mut cfg, &[(1, 1)]);
     let (ts0, _, img) = &s.frames[0];
-    // Enough frames that the median is the warm tracker's: with 10, the first (slower)
-    // frames set it, the stream then ran at 1.5 times the real rate, not twice, and too few
-    // frames were dropped (521 of 2000 in one CI run).
-    let probe: Vec<u8> = (0..40)
+    // The tracker's service time is the probe's wall time per frame. Its latency is not:
+    // a frame of a stream pushed whole waits in the slot behind the one being tracked, so
+    // the median latency ran at 1.5 times the service time, the stream came at 1.3-1.5
+    // times the real rate, not twice, and too few frames were dropped (409 and 521 of 2000
+    // in two CI runs).
+    let n_probe = 40;
+    let probe: Vec<u8> = (0..n_probe)
         .flat_map(|i| wire(ts0 + i as f64 * 0.1, img))
         .collect();
     let mut tr = tracker(&t, &s, &cfg);
+    let started = std::time::Instant::now();
     let (probe_summary, _) = run_stream(&mut tr, probe, &loop_config(&cfg, true));
-    let service_s = probe_summary.latency_ms_p50 / 1e3;
-    println!("probe: {probe_summary}");
+    let service_s = started.elapsed().as_secs_f64() / n_probe as f64;
+    println!("probe: {probe_summary}; {:.1} ms a frame", service_s * 1e3);
     cfg.deadline_ms = service_s * 1e3 * 0.9;
     let frame = wire(*ts0, img);
     let interval = Duration::from_secs_f64(service_s / 2.0);
