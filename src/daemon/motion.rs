@@ -19,8 +19,13 @@ pub struct MotionConfig {
     /// The spread (1 sigma, metres) of one frame's refined position; 0 takes each
     /// measurement as it is.
     pub position_noise_m: f64,
-    /// The spread (1 sigma, m/s^2) of the car's acceleration along the road and across it...
-    pub accel_horizontal: f64,
+    /// The spread (1 sigma, m/s^2) of the car's acceleration along the road (the camera's
+    /// z axis: braking, speeding up)...
+    pub accel_along: f64,
+    /// ...across it (x: a car does not slide sideways, and the turn itself is in the
+    /// velocity's rotation, so what is left is the lever arm from the rear axle to the
+    /// camera times the yaw rate's change)...
+    pub accel_across: f64,
     /// ...and up and down (the camera's y axis).
     pub accel_vertical: f64,
     /// The fraction of the way from the predicted orientation to the measured one (1: the
@@ -37,7 +42,8 @@ impl Default for MotionConfig {
     fn default() -> Self {
         MotionConfig {
             position_noise_m: 0.05,
-            accel_horizontal: 3.0,
+            accel_along: 3.0,
+            accel_across: 1.0,
             accel_vertical: 0.5,
             gain_rotation: 1.0,
             innovation_gate: 3.0,
@@ -55,7 +61,8 @@ impl MotionConfig {
             ));
         }
         for (name, a) in [
-            ("accel_horizontal", self.accel_horizontal),
+            ("accel_along", self.accel_along),
+            ("accel_across", self.accel_across),
             ("accel_vertical", self.accel_vertical),
         ] {
             if !(a > 0.0 && a.is_finite()) {
@@ -84,11 +91,7 @@ impl MotionConfig {
         let mut beta = [1.0; 6];
         if self.position_noise_m > 0.0 {
             // Camera axes: x across the road, y down, z along it.
-            let accel = [
-                self.accel_horizontal,
-                self.accel_vertical,
-                self.accel_horizontal,
-            ];
+            let accel = [self.accel_across, self.accel_vertical, self.accel_along];
             for k in 0..3 {
                 (alpha[k], beta[k]) = alpha_beta(accel[k] * dt * dt / self.position_noise_m);
             }
@@ -164,9 +167,10 @@ mod tests {
             ..MotionConfig::default()
         };
         assert_eq!(off.gains(0.1), ([1.0; 6], [1.0; 6]));
-        // Up and down the car hardly accelerates: the filter trusts its model more there.
+        // Up and down and sideways the car hardly accelerates: the filter trusts its model
+        // more there than along the road.
         let (alpha, _) = MotionConfig::default().gains(0.1);
-        assert!(alpha[1] < alpha[0] && alpha[0] == alpha[2]);
+        assert!(alpha[1] < alpha[0] && alpha[0] < alpha[2], "{alpha:?}");
     }
 
     #[test]
