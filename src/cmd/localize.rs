@@ -42,6 +42,10 @@ pub struct RelocArgs {
     /// [default: 0.15].
     #[arg(long)]
     pub max_depth_jump: Option<f32>,
+    /// The joint solve over every step's inliers keeps those within this many pixels
+    /// [default: 1.5].
+    #[arg(long)]
+    pub joint_px: Option<f32>,
     /// Photometric alignments after PnP, each against a fresh render (0: PnP's pose is
     /// the answer) [default: 0].
     #[arg(long)]
@@ -106,6 +110,7 @@ mod imp {
                 max_iterations: a.refine_iterations.unwrap_or(d.max_iterations).max(1),
                 min_alpha: a.min_alpha.unwrap_or(d.min_alpha),
                 max_depth_jump: a.max_depth_jump.unwrap_or(d.max_depth_jump),
+                joint_px: a.joint_px.unwrap_or(d.joint_px),
                 ..d
             },
             align: AlignConfig {

@@ -93,6 +93,7 @@ mod imp {
             refine_iterations: None,
             min_alpha: None,
             max_depth_jump: None,
+            joint_px: None,
             align_renders: Some(c.align_renders),
             radius: c.submap_radius,
             seed: c.replay.seed,

@@ -33,6 +33,11 @@ pub struct RefineConfig {
     pub max_depth_jump: f32,
     /// RANSAC inlier threshold in pixels of the render.
     pub ransac_px: f32,
+    /// The joint solve over every step's inliers keeps those within this (pixels). Tighter
+    /// than RANSAC's: a step's inliers are judged from a start up to a prior's error away,
+    /// where the render's depth errors move them, while the joint solve starts at the
+    /// converged pose, where a correspondence 2-3 pixels off is a wrong one.
+    pub joint_px: f32,
     pub ransac_iterations: i32,
     /// Fewer inliers than this is a failure.
     pub min_inliers: usize,
@@ -51,6 +56,7 @@ impl Default for RefineConfig {
             min_alpha: 0.6,
             max_depth_jump: 0.15,
             ransac_px: 3.0,
+            joint_px: 1.5,
             ransac_iterations: 500,
             min_inliers: 30,
             max_shift: 3.0,
@@ -290,12 +296,12 @@ fn render_motion(from: &CameraToWorld, r: Matrix3<f64>, t: Vector3<f64>) -> Came
 }
 
 /// One pose from all of `evidence`, in the frame of the camera at `pose` (the last step's
-/// estimate): LM on every correspondence, then LM again on those within the RANSAC
-/// threshold of that. Each step has already dropped its own outliers; what is left are the
-/// renders' disagreements, which the solve over all of them averages. (Trimming at twice
-/// the threshold tracked the demo map's revisit worse: APE 0.14 against 0.11 m over frames
-/// 1000-1059.) Returns the pose and how many correspondences it reprojects within the
-/// threshold.
+/// estimate): LM on every correspondence, then LM again on those within `joint_px` of
+/// that. Each step has already dropped its own outliers; what is left are the renders'
+/// disagreements, which the solve over all of them averages. (Trimming at twice RANSAC's
+/// threshold tracked the demo map's revisit worse: APE 0.14 against 0.11 m over frames
+/// 1000-1059; at half of it, 1.5 pixels, refinement ends closer: see the README.) Returns
+/// the pose and how many correspondences it reprojects within `joint_px`.
 pub fn pnp_joint(
     cam: &PinholeCamera,
     pose: &CameraToWorld,
@@ -322,7 +328,7 @@ pub fn pnp_joint(
         return Err(inconsistent(object.len()));
     }
     let kmat = opencv_k(cam)?;
-    let px = cfg.ransac_px as f64;
+    let px = cfg.joint_px as f64;
     let (r, t) = polish(&object, &image, &kmat, zero_vec()?, zero_vec()?)?;
     let (object, image) = reprojecting(&object, &image, cam, &r, &t, px);
     if object.len() < needed {
@@ -607,7 +613,11 @@ mod tests {
         let start = CameraToWorld(truth.0.compose(&Se3::exp(&Vector6::new(
             0.2, -0.1, 0.3, 0.005, 0.01, -0.005,
         ))));
-        let cfg = RefineConfig::default();
+        // Trimmed at RANSAC's 3 px: renders 3 cm apart all agree within it.
+        let cfg = RefineConfig {
+            joint_px: 3.0,
+            ..RefineConfig::default()
+        };
         let (alone, _) = pnp_joint(&cam, &start, &left, &cfg).unwrap();
         let (joint, agree) = pnp_joint(&cam, &start, &both, &cfg).unwrap();
         let (dt_alone, _) = pose_delta(&alone, &truth);
@@ -624,5 +634,48 @@ mod tests {
             pnp_joint(&cam, &start, &few, &cfg),
             Err(RefineError::Inconsistent { .. })
         ));
+    }
+
+    #[test]
+    fn the_joint_solve_drops_what_ransac_let_through_at_its_wider_threshold() {
+        let cam = vga();
+        let truth = CameraToWorld(Se3::exp(&Vector6::new(-50.0, 20.0, 1.6, 0.1, 0.7, -0.2)));
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
+        let points: Vec<Vector3<f64>> = (0..200)
+            .map(|_| {
+                let uv = Vector2::new(rng.random_range(20.0..620.0), rng.random_range(20.0..460.0));
+                truth.camera_to_world_point(&cam.unproject(&uv, rng.random_range(4.0..30.0)))
+            })
+            .collect();
+        let mut e = evidence_of(&cam, &truth, &points, Vector3::zeros());
+        // A third of the query pixels 2.5 px to the right: inside RANSAC's 3 px, so a step
+        // keeps them, and all on one side, so they pull the pose.
+        for i in (0..e.image.len()).step_by(3) {
+            e.image[i].x += 2.5;
+        }
+        let start = CameraToWorld(truth.0.compose(&Se3::exp(&Vector6::new(
+            0.05, 0.02, -0.05, 0.002, -0.003, 0.001,
+        ))));
+        let wide = RefineConfig {
+            joint_px: 3.0,
+            ..RefineConfig::default()
+        };
+        let tight = RefineConfig::default();
+        assert_eq!(tight.joint_px, 1.5);
+        let (p_wide, agree_wide) = pnp_joint(&cam, &start, &e, &wide).unwrap();
+        let (p_tight, agree_tight) = pnp_joint(&cam, &start, &e, &tight).unwrap();
+        let (t_wide, r_wide) = pose_delta(&p_wide, &truth);
+        let (dt, dr) = pose_delta(&p_tight, &truth);
+        assert_eq!(agree_wide, 200, "all within 3 px of the pulled pose");
+        assert!(
+            r_wide > 0.05,
+            "the wide trim is pulled: {t_wide} m, {r_wide} deg"
+        );
+        assert!(
+            dr < r_wide / 3.0 && dt < 0.01,
+            "tight trim off by {dt} m, {dr} deg"
+        );
+        // The 133 true ones (measured: exactly those; pose 0.007 degrees against 0.079).
+        assert!(agree_tight < 180, "{agree_tight} agree");
     }
 }
