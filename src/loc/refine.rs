@@ -584,17 +584,27 @@ mod tests {
         e
     }
 
-    #[test]
-    fn the_joint_solve_averages_renders_that_disagree_and_drops_outliers() {
-        let cam = vga();
-        let truth = CameraToWorld(Se3::exp(&Vector6::new(300.0, 80.0, 1.6, 0.2, -0.4, 1.1)));
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
-        let points: Vec<Vector3<f64>> = (0..150)
+    /// `n` world points in view of the camera at `truth`, 4-30 m away.
+    fn scene_points(
+        cam: &PinholeCamera,
+        truth: &CameraToWorld,
+        n: usize,
+        seed: u64,
+    ) -> Vec<Vector3<f64>> {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+        (0..n)
             .map(|_| {
                 let uv = Vector2::new(rng.random_range(20.0..620.0), rng.random_range(20.0..460.0));
                 truth.camera_to_world_point(&cam.unproject(&uv, rng.random_range(4.0..30.0)))
             })
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn the_joint_solve_averages_renders_that_disagree_and_drops_outliers() {
+        let cam = vga();
+        let truth = CameraToWorld(Se3::exp(&Vector6::new(300.0, 80.0, 1.6, 0.2, -0.4, 1.1)));
+        let points = scene_points(&cam, &truth, 150, 7);
         // Two renders whose points sit 3 cm to either side of the truth along world x.
         let shift = Vector3::new(0.03, 0.0, 0.0);
         let left = evidence_of(&cam, &truth, &points, shift);
@@ -640,13 +650,7 @@ mod tests {
     fn the_joint_solve_drops_what_ransac_let_through_at_its_wider_threshold() {
         let cam = vga();
         let truth = CameraToWorld(Se3::exp(&Vector6::new(-50.0, 20.0, 1.6, 0.1, 0.7, -0.2)));
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
-        let points: Vec<Vector3<f64>> = (0..200)
-            .map(|_| {
-                let uv = Vector2::new(rng.random_range(20.0..620.0), rng.random_range(20.0..460.0));
-                truth.camera_to_world_point(&cam.unproject(&uv, rng.random_range(4.0..30.0)))
-            })
-            .collect();
+        let points = scene_points(&cam, &truth, 200, 11);
         let mut e = evidence_of(&cam, &truth, &points, Vector3::zeros());
         // A third of the query pixels 2.5 px to the right: inside RANSAC's 3 px, so a step
         // keeps them, and all on one side, so they pull the pose.
