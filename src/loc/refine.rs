@@ -679,7 +679,7 @@ mod tests {
             dr < r_wide / 3.0 && dt < 0.01,
             "tight trim off by {dt} m, {dr} deg"
         );
-        // The 133 true ones (measured: exactly those; pose 0.007 degrees against 0.079).
-        assert!(agree_tight < 180, "{agree_tight} agree");
+        // Exactly the 133 true ones (the pose measured 0.007 degrees off against 0.079).
+        assert_eq!(agree_tight, 133);
     }
 }
