@@ -3,7 +3,7 @@
 mod common;
 
 use common::{small_arena, test_gpu};
-use gsreloc::loc::ncc::{ncc_cpu, structured_images, GpuNcc};
+use gsreloc::loc::ncc::{ncc_cpu, ncc_shifted, structured_images, GpuNcc, ShiftedNcc};
 
 fn compare(width: u32, height: u32, k: u32, seed: u64) {
     let t = test_gpu(small_arena());
@@ -126,6 +126,50 @@ fn wrong_sizes_are_errors_not_panics() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("whole number"), "{err}");
+    drop(ncc);
+    t.finish();
+}
+
+/// A candidate that is the query moved sideways scores 1 at exactly that shift, and the
+/// GPU's crops score as the reference does for every candidate.
+#[test]
+fn the_shifted_score_finds_the_shift_and_equals_the_reference() {
+    let (w, h, max_shift) = (60u32, 20u32, 4u32);
+    let margin = 3usize;
+    let wide_w = w as usize + 2 * margin;
+    let wide = structured_images(31, wide_w as u32, h, 1);
+    // The candidate whose shift is `s` shows the wide image from column `margin + s`.
+    let view = |s: i32| -> Vec<f32> {
+        let start = (margin as i32 + s) as usize;
+        wide.chunks_exact(wide_w)
+            .flat_map(|row| row[start..start + w as usize].iter().copied())
+            .collect()
+    };
+    let query = view(0);
+    let shifts = [-3, -1, 0, 2, 3];
+    let mut batch: Vec<f32> = shifts.iter().flat_map(|&s| view(s)).collect();
+    batch.extend(structured_images(32, w, h, 3));
+    let t = test_gpu(small_arena());
+    let mut ncc = ShiftedNcc::new(&t.gpu, &t.arena, w, h, max_shift, 8).unwrap();
+    let mut gpu = Vec::new();
+    ncc.score(&query, &batch, &mut gpu).unwrap();
+    assert_eq!(gpu.len(), 8);
+    let n = (w * h) as usize;
+    for (i, (g, image)) in gpu.iter().zip(batch.chunks_exact(n)).enumerate() {
+        let cpu = ncc_shifted(&query, image, w as usize, max_shift as usize);
+        assert!(
+            (g.0 - cpu.0).abs() <= 1e-4,
+            "candidate {i}: GPU {g:?} vs CPU {cpu:?}"
+        );
+        if let Some(&s) = shifts.get(i) {
+            assert_eq!(cpu.1, s, "candidate {i} was moved {s} pixels");
+            assert_eq!(g.1, s, "candidate {i} on the GPU");
+            assert!(cpu.0 > 0.9999, "candidate {i}: {}", cpu.0);
+        } else {
+            assert!(cpu.0 < 0.9, "an unrelated image scored {}", cpu.0);
+        }
+    }
+    assert!(ShiftedNcc::new(&t.gpu, &t.arena, 8, h, 4, 1).is_err());
     drop(ncc);
     t.finish();
 }

@@ -2,7 +2,9 @@
 
 use std::time::Instant;
 
-use gsreloc::loc::ncc::{ncc_cpu, structured_images, GpuNcc};
+use gsreloc::loc::ncc::{
+    locally_normalised, ncc_cpu, ncc_shifted, structured_images, GpuNcc, ShiftedNcc,
+};
 
 use super::{open_gpu, ArenaArgs};
 
@@ -93,7 +95,16 @@ fn bench_search(a: &SearchBenchArgs) -> anyhow::Result<()> {
         ..SplatCapacities::single_view(sub.gaussians.len(), small.width, small.height)
     };
     let px = (small.width * small.height) as usize;
-    let ncc_bytes = px as u64 * 4 * (batch as u64 + 1);
+    // Scored as the search scores: local contrast out, at the shifts of half a yaw step.
+    let search = gsreloc::loc::relocalize::SearchConfig::default();
+    let max_shift = gsreloc::loc::relocalize::yaw_shift_px(&search, &small);
+    let (w, h, r) = (
+        small.width as usize,
+        small.height as usize,
+        search.local_radius as usize,
+    );
+    let normalised = |image: &[f32]| locally_normalised(image, w, h, r);
+    let ncc_bytes = ShiftedNcc::bytes(small.width, small.height, max_shift, batch);
     let base = caps.arena(ncc_bytes);
     let (gpu, arena) = super::open_gpu_with(gsreloc::gpu::ArenaCapacities {
         device_local: base.device_local,
@@ -101,45 +112,46 @@ fn bench_search(a: &SearchBenchArgs) -> anyhow::Result<()> {
     })?;
     println!("device: {} ({})", gpu.info().name, gpu.info().kind);
     println!(
-        "workload: {} Gaussians within {} m, candidates at {}x{}, batches of {batch}",
+        "workload: {} Gaussians within {} m, candidates at {}x{}, batches of {batch}, each \
+         scored at {} shifts",
         sub.gaussians.len(),
         a.radius,
         small.width,
-        small.height
+        small.height,
+        2 * max_shift + 1
     );
     let mut splat = GpuSplatter::new(&gpu, &arena, caps)?;
     splat.upload_gaussians(&sub.gaussians)?;
-    let mut ncc = GpuNcc::new(&gpu, &arena, small.width, small.height, batch)?;
+    let mut ncc = ShiftedNcc::new(&gpu, &arena, small.width, small.height, max_shift, batch)?;
     // The query: the first candidate's own render, so the scores are meaningful.
     splat.render(&small, &[candidates[0].inverse()])?;
-    let query = splat.read_view(0)?.luma_over([0.0; 3]);
+    let query = normalised(&splat.read_view(0)?.luma_over([0.0; 3]));
     let start = Instant::now();
     let mut gpu_scores = Vec::new();
+    let mut best = Vec::new();
     for chunk in candidates.chunks(batch as usize) {
         let views: Vec<_> = chunk.iter().map(|p| p.inverse()).collect();
         splat.render(&small, &views)?;
         let mut all = Vec::with_capacity(px * chunk.len());
         for v in 0..chunk.len() as u32 {
-            all.extend(splat.read_view(v)?.luma_over([0.0; 3]));
+            all.extend(normalised(&splat.read_view(v)?.luma_over([0.0; 3])));
         }
-        let mut s = vec![0.0f32; chunk.len()];
-        ncc.score(&query, &all, &mut s)?;
-        gpu_scores.extend(s);
+        ncc.score(&query, &all, &mut best)?;
+        gpu_scores.extend(best.iter().map(|b| b.0));
     }
     let gpu_rate = candidates.len() as f64 / start.elapsed().as_secs_f64();
     let n_cpu = (a.cpu_candidates.max(1) as usize).min(candidates.len());
     let start = Instant::now();
-    let mut cpu_scores = vec![0.0f32; n_cpu];
-    let mut all = Vec::with_capacity(px * n_cpu);
+    let mut cpu_scores = Vec::with_capacity(n_cpu);
     for p in &candidates[..n_cpu] {
         let r = cpu::render(&sub.gaussians, &small, &p.inverse());
-        all.extend(
-            r.colour
-                .iter()
-                .map(|c| (0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2]) as f32),
-        );
+        let luma: Vec<f32> = r
+            .colour
+            .iter()
+            .map(|c| (0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2]) as f32)
+            .collect();
+        cpu_scores.push(ncc_shifted(&query, &normalised(&luma), w, max_shift as usize).0);
     }
-    ncc_cpu(&query, &all, &mut cpu_scores);
     let cpu_rate = n_cpu as f64 / start.elapsed().as_secs_f64();
     let diff = cpu_scores
         .iter()

@@ -310,11 +310,12 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
     let csv_path = a.out.join("queries.csv");
     let mut csv = std::fs::File::create(&csv_path)
         .with_context(|| format!("{}: cannot create", csv_path.display()))?;
-    writeln!(csv, "frame,status,reason,init_dx,init_dy,init_dyaw_deg,err_dx,err_dy,err_dyaw_deg,candidates,best_ncc,matches,inliers,iterations,seconds")?;
+    writeln!(csv, "frame,status,reason,init_dx,init_dy,init_dyaw_deg,err_dx,err_dy,err_dyaw_deg,candidates,refined,renders,best_ncc,matches,inliers,iterations,seconds")?;
     let mut rng = rand_pcg::Pcg64::seed_from_u64(a.reloc.seed);
     let bar = indicatif::ProgressBar::new(queries.len() as u64);
     let (mut init, mut refined) = (Vec::new(), Vec::new());
     let mut successes = 0;
+    let (mut renders, mut seconds) = (0usize, 0.0f64);
     for (frame, truth) in &queries {
         let (nx, ny, nyaw) = (
             rng.random_range(-a.noise_xy..=a.noise_xy),
@@ -347,13 +348,17 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
             refined.push([ex, ey, eyaw]);
         }
         init.push([nx.abs(), ny.abs(), nyaw.abs().to_degrees()]);
+        renders += r.renders;
+        seconds += r.seconds.total;
         writeln!(
             csv,
-            "{frame},{:?},\"{}\",{nx:.4},{ny:.4},{:.4},{ex:.4},{ey:.4},{eyaw:.4},{},{:.4},{},{},{},{:.3}",
+            "{frame},{:?},\"{}\",{nx:.4},{ny:.4},{:.4},{ex:.4},{ey:.4},{eyaw:.4},{},{},{},{:.4},{},{},{},{:.3}",
             r.status,
             r.reason.replace('"', "'"),
             nyaw.to_degrees(),
             r.candidates_scored,
+            r.candidates_refined,
+            r.renders,
             r.best_ncc,
             r.matches,
             r.inliers,
@@ -368,6 +373,12 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
         "Success: {successes}/{} ({:.1}%)",
         queries.len(),
         100.0 * successes as f64 / queries.len() as f64
+    );
+    let n = queries.len() as f64;
+    println!(
+        "Cost: {:.0} renders and {:.1} s a query (mean)",
+        renders as f64 / n,
+        seconds / n
     );
     let rot = if a.rgbd { "Rotation" } else { "Yaw" };
     println!("| | X (m) | Y (m) | {rot} (deg) |");

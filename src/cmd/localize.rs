@@ -26,6 +26,17 @@ pub struct RelocArgs {
     /// Coarse grid first, then the fine grid around its best.
     #[arg(long)]
     pub coarse_to_fine: bool,
+    /// Score each candidate at its own yaw only, not at the sideways shifts of a turn of up
+    /// to half a yaw step (the search before those shifts, for comparison).
+    #[arg(long)]
+    pub no_yaw_shifts: bool,
+    /// Score NCC on the search's images with their local brightness and contrast taken out,
+    /// in windows of this radius (pixels of the reduced size; 0: on the luma itself).
+    #[arg(long, default_value_t = 3)]
+    pub search_local_radius: u32,
+    /// The best distinct candidates refined in turn until one succeeds.
+    #[arg(long, default_value_t = 5)]
+    pub refine_tries: usize,
     /// NCC renders at 1/n size.
     #[arg(long, default_value_t = 8)]
     pub search_downsample: u32,
@@ -102,6 +113,9 @@ mod imp {
                 step_xy: a.step_xy,
                 step_yaw_deg: a.step_yaw,
                 coarse_to_fine: a.coarse_to_fine,
+                yaw_shifts: !a.no_yaw_shifts,
+                local_radius: a.search_local_radius,
+                refine_tries: a.refine_tries.max(1),
                 downsample: a.search_downsample.max(1),
                 seed: a.seed,
                 ..SearchConfig::default()

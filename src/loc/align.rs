@@ -161,41 +161,17 @@ impl Image {
     }
 
     /// Each pixel less the mean of the window of `radius` around it, over the window's
-    /// spread (clipped to the image; a floor on the spread keeps flat windows flat).
+    /// spread (`ncc::locally_normalised`).
     fn locally_normalised(&self, radius: u32) -> Image {
-        let (w, h) = (self.width as usize, self.height as usize);
-        // Integral images of the values and their squares, one row and column of zeros first.
-        let mut s1 = vec![0.0f64; (w + 1) * (h + 1)];
-        let mut s2 = vec![0.0f64; (w + 1) * (h + 1)];
-        for y in 0..h {
-            for x in 0..w {
-                let v = self.data[y * w + x] as f64;
-                let k = (y + 1) * (w + 1) + x + 1;
-                s1[k] = v + s1[k - 1] + s1[k - w - 1] - s1[k - w - 2];
-                s2[k] = v * v + s2[k - 1] + s2[k - w - 1] - s2[k - w - 2];
-            }
-        }
-        let r = radius as usize;
-        let mut data = Vec::with_capacity(w * h);
-        for y in 0..h {
-            let (y0, y1) = (y.saturating_sub(r), (y + r + 1).min(h));
-            for x in 0..w {
-                let (x0, x1) = (x.saturating_sub(r), (x + r + 1).min(w));
-                let sum = |s: &[f64]| {
-                    s[y1 * (w + 1) + x1] - s[y0 * (w + 1) + x1] - s[y1 * (w + 1) + x0]
-                        + s[y0 * (w + 1) + x0]
-                };
-                let n = ((y1 - y0) * (x1 - x0)) as f64;
-                let mean = sum(&s1) / n;
-                let var = (sum(&s2) / n - mean * mean).max(0.0);
-                let v = (self.data[y * w + x] as f64 - mean) / (var.sqrt() + 0.02);
-                data.push(v as f32);
-            }
-        }
         Image {
             width: self.width,
             height: self.height,
-            data,
+            data: super::ncc::locally_normalised(
+                &self.data,
+                self.width as usize,
+                self.height as usize,
+                radius as usize,
+            ),
         }
     }
 

@@ -59,6 +59,79 @@ pub fn ncc_cpu(query: &[f32], batch: &[f32], scores: &mut [f32]) {
     }
 }
 
+/// Appends to `out` the columns `[max_shift - shift, width - max_shift - shift)` of the
+/// row-major `image`: the candidate's content moved `shift` pixels to the right, cut to the
+/// `width - 2 max_shift` columns every shift in `±max_shift` shares.
+pub fn push_shifted_crop(
+    image: &[f32],
+    width: usize,
+    max_shift: usize,
+    shift: i32,
+    out: &mut Vec<f32>,
+) {
+    let start = (max_shift as i32 - shift) as usize;
+    let cols = width - 2 * max_shift;
+    for row in image.chunks_exact(width) {
+        out.extend_from_slice(&row[start..start + cols]);
+    }
+}
+
+/// NCC tolerant to a horizontal shift, the reference: the best over `s` in `±max_shift` of
+/// the query's centre columns against the candidate moved `s` pixels to the right, with that
+/// `s` (the first of equal scores). A camera turned about its vertical axis sees the same
+/// view moved sideways, so a candidate scored this way stands for every yaw within
+/// `max_shift / f` of its own, and the shift says which.
+pub fn ncc_shifted(query: &[f32], candidate: &[f32], width: usize, max_shift: usize) -> (f32, i32) {
+    let mut centre = Vec::new();
+    push_shifted_crop(query, width, max_shift, 0, &mut centre);
+    let mut best = (f32::NEG_INFINITY, 0);
+    let mut moved = Vec::with_capacity(centre.len());
+    for s in -(max_shift as i32)..=max_shift as i32 {
+        moved.clear();
+        push_shifted_crop(candidate, width, max_shift, s, &mut moved);
+        let score = ncc_one(&centre, &moved);
+        if score > best.0 {
+            best = (score, s);
+        }
+    }
+    best
+}
+
+/// Each pixel of the row-major `data` less the mean of the window of `radius` around it,
+/// over the window's spread (clipped to the image; a floor on the spread keeps flat windows
+/// flat): the image with its local brightness and contrast taken out, so that a surface lit
+/// by another sun, brighter or darker as a whole, looks as it did.
+pub fn locally_normalised(data: &[f32], w: usize, h: usize, radius: usize) -> Vec<f32> {
+    // Integral images of the values and their squares, one row and column of zeros first.
+    let mut s1 = vec![0.0f64; (w + 1) * (h + 1)];
+    let mut s2 = vec![0.0f64; (w + 1) * (h + 1)];
+    for y in 0..h {
+        for x in 0..w {
+            let v = data[y * w + x] as f64;
+            let k = (y + 1) * (w + 1) + x + 1;
+            s1[k] = v + s1[k - 1] + s1[k - w - 1] - s1[k - w - 2];
+            s2[k] = v * v + s2[k - 1] + s2[k - w - 1] - s2[k - w - 2];
+        }
+    }
+    let r = radius;
+    let mut out = Vec::with_capacity(w * h);
+    for y in 0..h {
+        let (y0, y1) = (y.saturating_sub(r), (y + r + 1).min(h));
+        for x in 0..w {
+            let (x0, x1) = (x.saturating_sub(r), (x + r + 1).min(w));
+            let sum = |s: &[f64]| {
+                s[y1 * (w + 1) + x1] - s[y0 * (w + 1) + x1] - s[y1 * (w + 1) + x0]
+                    + s[y0 * (w + 1) + x0]
+            };
+            let n = ((y1 - y0) * (x1 - x0)) as f64;
+            let mean = sum(&s1) / n;
+            let var = (sum(&s2) / n - mean * mean).max(0.0);
+            out.push(((data[y * w + x] as f64 - mean) / (var.sqrt() + 0.02)) as f32);
+        }
+    }
+    out
+}
+
 /// `count` seeded grayscale images in [0, 1] with structure at several scales plus noise, so
 /// that NCC scores spread over (-1, 1): test and benchmark data.
 pub fn structured_images(seed: u64, width: u32, height: u32, count: u32) -> Vec<f32> {
@@ -255,5 +328,125 @@ impl GpuNcc {
         self.stream
             .dispatch(&self.bound, bytemuck::bytes_of(&params), [k, 1, 1], "ncc")?;
         self.stream.copy(&self.scores, &self.readback, k as u64 * 4)
+    }
+}
+
+/// `ncc_shifted` on the GPU for a batch of candidates: the NCC kernel scores the query's
+/// centre columns against every candidate's `2 max_shift + 1` shifted crops in one dispatch.
+pub struct ShiftedNcc {
+    ncc: GpuNcc,
+    width: usize,
+    height: usize,
+    max_shift: usize,
+    centre: Vec<f32>,
+    crops: Vec<f32>,
+    scores: Vec<f32>,
+}
+
+impl ShiftedNcc {
+    /// The kernel's image size and capacity for `max_candidates` images of
+    /// `width x height` shifted by up to `max_shift`.
+    fn kernel_shape(
+        width: u32,
+        height: u32,
+        max_shift: u32,
+        max_candidates: u32,
+    ) -> GpuResult<(u32, u32, u32)> {
+        if width <= 2 * max_shift {
+            return Err(GpuError::InvalidUse {
+                what: "ShiftedNcc::new",
+                detail: format!(
+                    "images {width} pixels wide cannot be shifted by ±{max_shift}: the crops \
+                     would be empty"
+                ),
+            });
+        }
+        Ok((
+            width - 2 * max_shift,
+            height,
+            max_candidates * (2 * max_shift + 1),
+        ))
+    }
+
+    /// Device-local bytes the kernel's buffers take (its host-visible staging takes as much).
+    pub fn bytes(width: u32, height: u32, max_shift: u32, max_candidates: u32) -> u64 {
+        let (w, h, k) = Self::kernel_shape(width, height, max_shift, max_candidates).unwrap_or((
+            width,
+            height,
+            max_candidates,
+        ));
+        (w as u64 * h as u64 * (k as u64 + 1) + k as u64) * 4
+    }
+
+    pub fn new(
+        gpu: &Gpu,
+        arena: &Arena,
+        width: u32,
+        height: u32,
+        max_shift: u32,
+        max_candidates: u32,
+    ) -> GpuResult<ShiftedNcc> {
+        let (w, h, k) = Self::kernel_shape(width, height, max_shift, max_candidates)?;
+        Ok(ShiftedNcc {
+            ncc: GpuNcc::new(gpu, arena, w, h, k)?,
+            width: width as usize,
+            height: height as usize,
+            max_shift: max_shift as usize,
+            centre: Vec::with_capacity((w * h) as usize),
+            crops: Vec::with_capacity((w * h * k) as usize),
+            scores: Vec::with_capacity(k as usize),
+        })
+    }
+
+    pub fn max_shift(&self) -> usize {
+        self.max_shift
+    }
+
+    /// The best score and its shift for each image of `candidates` against `query`, as
+    /// `ncc_shifted` gives them.
+    pub fn score(
+        &mut self,
+        query: &[f32],
+        candidates: &[f32],
+        out: &mut Vec<(f32, i32)>,
+    ) -> GpuResult<()> {
+        let n = self.width * self.height;
+        if query.len() != n || candidates.len() % n != 0 {
+            return Err(GpuError::InvalidUse {
+                what: "ShiftedNcc::score",
+                detail: format!(
+                    "a query of {} and candidates of {} values for {}x{} images",
+                    query.len(),
+                    candidates.len(),
+                    self.width,
+                    self.height
+                ),
+            });
+        }
+        let s = self.max_shift as i32;
+        self.centre.clear();
+        push_shifted_crop(query, self.width, self.max_shift, 0, &mut self.centre);
+        self.crops.clear();
+        for image in candidates.chunks_exact(n) {
+            for shift in -s..=s {
+                push_shifted_crop(image, self.width, self.max_shift, shift, &mut self.crops);
+            }
+        }
+        self.scores.clear();
+        self.scores
+            .resize(self.crops.len() / self.centre.len(), 0.0);
+        self.ncc
+            .score(&self.centre, &self.crops, &mut self.scores)?;
+        out.clear();
+        for per_image in self.scores.chunks_exact(2 * self.max_shift + 1) {
+            let mut best = (f32::NEG_INFINITY, 0);
+            for (i, &score) in per_image.iter().enumerate() {
+                if score > best.0 {
+                    best = (score, i as i32 - s);
+                }
+            }
+            out.push(best);
+        }
+        Ok(())
     }
 }

@@ -42,9 +42,15 @@ pub struct RefineConfig {
     /// Fewer inliers than this is a failure.
     pub min_inliers: usize,
     /// A refinement that ends farther than this from where it started (metres, degrees) has
-    /// locked onto something else: a failure, not a pose.
+    /// locked onto something else: a failure, not a pose. Along a street NCC hardly changes
+    /// over a few metres, so the search's best candidate at the right yaw can be 4 m from
+    /// the truth (3 m, as before, failed such refinements); the flipped poses RANSAC's refit
+    /// slid to lay tens of metres away.
     pub max_shift: f64,
     pub max_turn_deg: f64,
+    /// A relocalization's refinement that ends farther than this (metres) from its
+    /// candidate runs once more from where it ended, with fresh evidence.
+    pub repeat_beyond: f64,
 }
 
 impl Default for RefineConfig {
@@ -59,8 +65,9 @@ impl Default for RefineConfig {
             joint_px: 1.5,
             ransac_iterations: 500,
             min_inliers: 30,
-            max_shift: 3.0,
+            max_shift: 6.0,
             max_turn_deg: 15.0,
+            repeat_beyond: 0.5,
         }
     }
 }

@@ -11,7 +11,7 @@ use rand::SeedableRng;
 use serde::Serialize;
 
 use super::align::{align, AlignConfig, Keyframe};
-use super::ncc::GpuNcc;
+use super::ncc::ShiftedNcc;
 use super::refine::{depth_at, pnp_joint, pnp_step, pose_delta, Evidence, RefineConfig};
 pub use super::RefineLevel;
 use crate::data::image::{GrayImage, RgbImage};
@@ -48,8 +48,18 @@ pub struct SearchConfig {
     pub coarse_to_fine: bool,
     pub coarse_factor: f64,
     pub coarse_keep: usize,
-    /// Refine the best this many candidates in turn until one succeeds.
+    /// Refine the best this many distinct candidates in turn until one succeeds.
     pub refine_tries: usize,
+    /// Score each candidate at every sideways shift of its render that a turn of up to half
+    /// a yaw step (10 degrees at most) makes, and turn it to the best: the NCC peak in yaw
+    /// is a few degrees wide, narrower than the grid's step, so a grid scored at its own
+    /// yaws alone can straddle the truth.
+    pub yaw_shifts: bool,
+    /// NCC on the images with their local brightness and contrast taken out, in windows of
+    /// this radius (pixels of the reduced size; 0: on the luma itself). On the luma the
+    /// revisit's other sun, which lights the other side of the street, made the street seen
+    /// from its other end score above the truth.
+    pub local_radius: u32,
     pub seed: u64,
 }
 
@@ -66,8 +76,10 @@ impl Default for SearchConfig {
             early_ncc: 0.5,
             coarse_to_fine: false,
             coarse_factor: 2.5,
-            coarse_keep: 3,
-            refine_tries: 3,
+            coarse_keep: 5,
+            refine_tries: 5,
+            yaw_shifts: true,
+            local_radius: 3,
             seed: 1,
         }
     }
@@ -124,6 +136,10 @@ pub struct Report {
     pub y: f64,
     pub yaw_deg: f64,
     pub candidates_scored: usize,
+    /// Candidates refined (the search's best distinct ones, in turn until one succeeds).
+    pub candidates_refined: usize,
+    /// Renders in all: one per candidate scored, one per refinement step and alignment.
+    pub renders: usize,
     pub best_ncc: f32,
     pub matches: usize,
     pub inliers: usize,
@@ -155,6 +171,8 @@ impl Report {
             y: f64::NAN,
             yaw_deg: f64::NAN,
             candidates_scored: 0,
+            candidates_refined: 0,
+            renders: 0,
             best_ncc: f32::NAN,
             matches: 0,
             inliers: 0,
@@ -293,16 +311,73 @@ pub fn grid_within(
     out
 }
 
+/// The sideways shift, in pixels of `small`, that a turn of half the search's yaw step
+/// makes (10 degrees at most); 0 without `yaw_shifts` or with a single yaw.
+pub fn yaw_shift_px(search: &SearchConfig, small: &PinholeCamera) -> u32 {
+    if !search.yaw_shifts || search.step_yaw_deg >= 360.0 {
+        return 0;
+    }
+    let half = (search.step_yaw_deg / 2.0).min(10.0).to_radians();
+    ((small.fx * half.tan()).round() as u32).min(small.width / 4)
+}
+
+/// `pose` turned about the world's up axis by the yaw a sideways shift of `shift` pixels
+/// (at focal length `fx`) stands for: a turn of `a` to the left moves the view `fx tan a`
+/// to the right. A camera far from level (its image y more than 25 degrees off the world's
+/// down) is left as it is: a turn about the world's up axis does not move its view
+/// sideways.
+fn turned_by_shift(pose: &CameraToWorld, shift: i32, fx: f64) -> CameraToWorld {
+    let up_in_camera = pose.0.rotation().transpose() * nalgebra::Vector3::z();
+    if shift == 0 || -up_in_camera.y < 0.9 {
+        return *pose;
+    }
+    perturb(
+        pose,
+        0.0,
+        0.0,
+        (shift as f64 / (fx * -up_in_camera.y)).atan(),
+    )
+}
+
+/// The best `k` of `ranked` (sorted best first) that are distinct hypotheses: a candidate
+/// within 1.5 steps in both position and yaw of one already taken is the same place seen
+/// again, and refining it would end where that one did. Keeping only the top few of a
+/// ranking let one look-alike (a street seen from its other end scores as well as the
+/// truth at 1/8 size) take every slot.
+fn distinct_best(
+    ranked: &[(CameraToWorld, f32)],
+    k: usize,
+    step_xy: f64,
+    step_yaw_deg: f64,
+) -> Vec<(CameraToWorld, f32)> {
+    let mut taken: Vec<(CameraToWorld, f32)> = Vec::with_capacity(k);
+    for &(pose, score) in ranked {
+        if taken.len() == k {
+            break;
+        }
+        let same = taken.iter().any(|(t, _)| {
+            let (dt, dr) = pose_delta(t, &pose);
+            dt <= 1.5 * step_xy && dr <= 1.5 * step_yaw_deg
+        });
+        if !same {
+            taken.push((pose, score));
+        }
+    }
+    taken
+}
+
 pub struct Relocalizer {
     cam: PinholeCamera,
     cfg: RelocConfig,
     splat: GpuSplatter,
-    ncc: GpuNcc,
+    ncc: ShiftedNcc,
     matcher: GpuMatcher,
     features: Box<dyn FeatureExtractor>,
     /// The inliers of every step of the refinement under way.
     evidence: Evidence,
     gaussians: usize,
+    /// Views rendered since this relocalizer was made: a report's cost in renders.
+    renders: usize,
     _arena: Arena,
 }
 
@@ -318,7 +393,9 @@ impl Relocalizer {
             ..SplatCapacities::single_view(cfg.max_gaussians, cam.width, cam.height)
         };
         let small = cam.box_filtered(cfg.search.downsample);
-        let ncc_bytes = (small.width * small.height) as u64 * 4 * (cfg.search.batch as u64 + 1);
+        let max_shift = yaw_shift_px(&cfg.search, &small);
+        let batch = cfg.search.batch.max(1);
+        let ncc_bytes = ShiftedNcc::bytes(small.width, small.height, max_shift, batch);
         let (md, mh) = GpuMatcher::bytes(4096, 256);
         let spare_half = if cfg.double_buffered {
             caps.max_gaussians as u64 * 56
@@ -338,13 +415,7 @@ impl Relocalizer {
         } else {
             GpuSplatter::new(gpu, &arena, caps)?
         };
-        let ncc = GpuNcc::new(
-            gpu,
-            &arena,
-            small.width,
-            small.height,
-            cfg.search.batch.max(1),
-        )?;
+        let ncc = ShiftedNcc::new(gpu, &arena, small.width, small.height, max_shift, batch)?;
         let matcher = GpuMatcher::new(gpu, &arena, 4096, 256)?;
         Ok(Relocalizer {
             cam,
@@ -355,6 +426,7 @@ impl Relocalizer {
             features,
             evidence: Evidence::default(),
             gaussians: 0,
+            renders: 0,
             _arena: arena,
         })
     }
@@ -388,7 +460,11 @@ impl Relocalizer {
         let c = first.centre();
         self.load_submap(set, c.x, c.y)?;
         let small = to_f32(&box_gray(query, self.cfg.search.downsample));
-        self.score(&small, poses)
+        Ok(self
+            .score(&small, poses)?
+            .into_iter()
+            .map(|c| c.1)
+            .collect())
     }
 
     /// The render at `pose` as the search sees it (reduced size, on the map's sky), and the
@@ -407,31 +483,49 @@ impl Relocalizer {
         ))
     }
 
-    /// NCC of each candidate against the small query, in batches.
+    /// NCC of each candidate against the small query, in batches: each candidate turned to
+    /// the yaw of its best shift, with that score.
     fn score(
         &mut self,
         query: &[f32],
         candidates: &[CameraToWorld],
-    ) -> Result<Vec<f32>, RelocError> {
+    ) -> Result<Vec<(CameraToWorld, f32)>, RelocError> {
         let small = self.cam.box_filtered(self.cfg.search.downsample);
-        let mut scores = Vec::with_capacity(candidates.len());
+        let (w, h, radius) = (
+            small.width as usize,
+            small.height as usize,
+            self.cfg.search.local_radius as usize,
+        );
+        let normalised = |image: Vec<f32>| match radius {
+            0 => image,
+            r => super::ncc::locally_normalised(&image, w, h, r),
+        };
+        let query = normalised(query.to_vec());
+        let mut scored = Vec::with_capacity(candidates.len());
         let mut batch = Vec::new();
+        let mut best = Vec::new();
         for chunk in candidates.chunks(self.cfg.search.batch.max(1) as usize) {
             let views: Vec<_> = chunk.iter().map(|p| p.inverse()).collect();
+            self.renders += chunk.len();
             self.splat.render(&small, &views)?;
             batch.clear();
             for v in 0..chunk.len() as u32 {
-                batch.extend(self.splat.read_view(v)?.luma_over(self.cfg.background));
+                batch.extend(normalised(
+                    self.splat.read_view(v)?.luma_over(self.cfg.background),
+                ));
             }
-            let mut s = vec![0.0f32; chunk.len()];
-            self.ncc.score(query, &batch, &mut s)?;
-            scores.extend(s);
+            self.ncc.score(&query, &batch, &mut best)?;
+            for (pose, &(score, shift)) in chunk.iter().zip(&best) {
+                scored.push((turned_by_shift(pose, shift, small.fx), score));
+            }
         }
-        Ok(scores)
+        Ok(scored)
     }
 
     /// Feature matching and PnP from `start` until the pose stops moving, then the
-    /// photometric alignment.
+    /// photometric alignment. A refinement that ended more than `repeat_beyond` from its
+    /// start runs once more from where it ended: the joint solve weighs every step alike,
+    /// and the first steps from a candidate metres away matched renders of another place.
     fn refine(
         &mut self,
         query: &QueryAtLevel,
@@ -442,7 +536,21 @@ impl Relocalizer {
             downsample: self.cfg.refine_downsample,
             iterations: self.cfg.refine.max_iterations,
         };
-        Ok(self.refine_at(query, start, report, level, None)?.0)
+        let Some(first) = self.refine_at(query, start, report, level, None)?.0 else {
+            return Ok(None);
+        };
+        if pose_delta(&start, &first).0 <= self.cfg.refine.repeat_beyond {
+            return Ok(Some(first));
+        }
+        tracing::debug!("refining again from where the first refinement ended");
+        let kept = report.clone();
+        match self.refine_at(query, first, report, level, None)?.0 {
+            Some(again) => Ok(Some(again)),
+            None => {
+                *report = kept;
+                Ok(Some(first))
+            }
+        }
     }
 
     /// The refinement at `level` (the query's features and luma at that size); also the NCC
@@ -462,6 +570,7 @@ impl Relocalizer {
         self.evidence.clear();
         for it in 1..=level.iterations.max(1) {
             self.splat.render(&cam, &[pose.inverse()])?;
+            self.renders += 1;
             let img = self.splat.read_view(0)?;
             let gray = img.gray_over(self.cfg.background);
             ncc = super::ncc::ncc_one(&query_at.luma, &img.luma_over(self.cfg.background));
@@ -555,6 +664,7 @@ impl Relocalizer {
     ) -> Result<Option<CameraToWorld>, RelocError> {
         let t = Instant::now();
         self.splat.render(cam, &[pose.inverse()])?;
+        self.renders += 1;
         let img = self.splat.read_view(0)?;
         let refine = &self.cfg.refine;
         let (w, h) = (cam.width, cam.height);
@@ -700,7 +810,9 @@ impl Relocalizer {
             luma: to_f32(&query_refine),
             features: self.features.extract(&query_refine)?,
         };
+        let renders_before = self.renders;
         let ranked = self.search(&small, prior, &query_at, &mut report)?;
+        report.renders = self.renders - renders_before;
         report.seconds.search = t1.elapsed().as_secs_f64() - report.seconds.refine;
         if let Some(pose) = ranked {
             report.status = Status::Success;
@@ -736,25 +848,29 @@ impl Relocalizer {
                 s.step_yaw_deg * s.coarse_factor,
                 s.yaw_range_deg,
             );
-            let scores = self.score(small, &coarse)?;
-            let mut order: Vec<usize> = (0..coarse.len()).collect();
-            order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
-            scored.extend(coarse.iter().copied().zip(scores.iter().copied()));
-            for &i in order.iter().take(s.coarse_keep) {
+            let mut ranked = self.score(small, &coarse)?;
+            ranked.sort_by(|a, b| b.1.total_cmp(&a.1));
+            let keep = distinct_best(
+                &ranked,
+                s.coarse_keep,
+                s.step_xy * s.coarse_factor,
+                s.step_yaw_deg * s.coarse_factor,
+            );
+            scored.extend(ranked.iter().copied());
+            for (centre, _) in keep {
                 let fine = grid(
-                    &coarse[i],
+                    &centre,
                     s.step_xy * s.coarse_factor / 2.0,
                     s.step_xy,
                     s.step_yaw_deg,
                 )
                 .into_iter()
                 .filter(|p| {
-                    let (_, dr) = pose_delta(p, &coarse[i]);
+                    let (_, dr) = pose_delta(p, &centre);
                     dr <= s.step_yaw_deg * s.coarse_factor / 2.0 + 1e-6
                 })
                 .collect::<Vec<_>>();
-                let fs = self.score(small, &fine)?;
-                scored.extend(fine.into_iter().zip(fs));
+                scored.extend(self.score(small, &fine)?);
             }
         } else {
             let mut all = grid_within(
@@ -767,27 +883,35 @@ impl Relocalizer {
             let mut rng = rand_pcg::Pcg64::seed_from_u64(s.seed);
             let early = ((all.len() as f64 * s.early_fraction).ceil() as usize).min(all.len());
             all.shuffle(&mut rng);
-            let first = self.score(small, &all[..early])?;
-            scored.extend(all[..early].iter().copied().zip(first));
+            scored.extend(self.score(small, &all[..early])?);
             let best = scored.iter().copied().max_by(|a, b| a.1.total_cmp(&b.1));
             if let Some((pose, ncc)) = best.filter(|b| b.1 >= s.early_ncc) {
                 report.candidates_scored = scored.len();
                 report.best_ncc = ncc;
                 let t = Instant::now();
+                report.candidates_refined += 1;
                 let refined = self.refine(query, pose, report)?;
                 report.seconds.refine += t.elapsed().as_secs_f64();
                 if refined.is_some() {
                     return Ok(refined);
                 }
             }
-            let rest = self.score(small, &all[early..])?;
-            scored.extend(all[early..].iter().copied().zip(rest));
+            scored.extend(self.score(small, &all[early..])?);
         }
         scored.sort_by(|a, b| b.1.total_cmp(&a.1));
         report.candidates_scored = scored.len();
         report.best_ncc = scored.first().map(|s| s.1).unwrap_or(f32::NAN);
-        for &(pose, _) in scored.iter().take(s.refine_tries.max(1)) {
+        let tries = distinct_best(&scored, s.refine_tries.max(1), s.step_xy, s.step_yaw_deg);
+        for (pose, ncc) in tries {
+            let c = pose.centre();
+            tracing::debug!(
+                "refining the candidate at x {:.2} y {:.2} yaw {:.1} (NCC {ncc:.3})",
+                c.x,
+                c.y,
+                yaw(&pose).to_degrees()
+            );
             let t = Instant::now();
+            report.candidates_refined += 1;
             let refined = self.refine(query, pose, report)?;
             report.seconds.refine += t.elapsed().as_secs_f64();
             if refined.is_some() {
@@ -795,5 +919,86 @@ impl Relocalizer {
             }
         }
         Ok(None)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geom::kitti360::level_camera;
+    use nalgebra::Vector3;
+
+    fn street_camera() -> PinholeCamera {
+        PinholeCamera {
+            fx: 69.0,
+            fy: 69.0,
+            cx: 88.0,
+            cy: 23.5,
+            width: 176,
+            height: 47,
+        }
+    }
+
+    #[test]
+    fn a_turn_by_the_shift_moves_the_view_that_many_pixels_to_the_right() {
+        let cam = street_camera();
+        let candidate = level_camera(Vector3::new(3.0, -1.5, 1.6), 0.3);
+        // A point straight ahead of the candidate, at the image centre.
+        let ahead = candidate.0.transform_point(&Vector3::new(0.0, 0.0, 20.0));
+        for shift in [-6, -2, 3, 5] {
+            let turned = turned_by_shift(&candidate, shift, cam.fx);
+            let seen = turned.inverse().0.transform_point(&ahead);
+            let u = cam.project(&seen).unwrap().x;
+            assert!(
+                (u - (cam.cx + shift as f64)).abs() < 1e-9,
+                "shift {shift}: the centre's point lands at {u}"
+            );
+            let (dt, _) = pose_delta(&candidate, &turned);
+            assert!(dt < 1e-12, "a turn in place");
+        }
+        // A camera looking straight down: a turn about the world's up axis is no shift.
+        let down = CameraToWorld(crate::geom::Se3::from_rt(
+            nalgebra::Matrix3::new(1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0),
+            Vector3::new(0.0, 0.0, 10.0),
+        ));
+        assert_eq!(turned_by_shift(&down, 4, cam.fx), down);
+    }
+
+    #[test]
+    fn the_shift_covers_half_a_yaw_step_and_nothing_with_one_yaw() {
+        let cam = street_camera();
+        let search = SearchConfig::default();
+        // 5 degrees at fx 69: 6.04 pixels.
+        assert_eq!(yaw_shift_px(&search, &cam), 6);
+        let one_yaw = SearchConfig {
+            step_yaw_deg: 360.0,
+            ..search.clone()
+        };
+        assert_eq!(yaw_shift_px(&one_yaw, &cam), 0);
+        let off = SearchConfig {
+            yaw_shifts: false,
+            ..search
+        };
+        assert_eq!(yaw_shift_px(&off, &cam), 0);
+    }
+
+    #[test]
+    fn distinct_best_skips_the_neighbours_of_what_it_took() {
+        let at =
+            |x: f64, yaw_deg: f64| level_camera(Vector3::new(x, 0.0, 1.6), yaw_deg.to_radians());
+        // The three best are one place (neighbours on a 2 m, 10 degree grid); then a place
+        // 6 m on, then the first place seen from behind.
+        let ranked = [
+            (at(0.0, 180.0), 0.62),
+            (at(2.0, 180.0), 0.61),
+            (at(0.0, 170.0), 0.60),
+            (at(6.0, 180.0), 0.55),
+            (at(0.0, 0.0), 0.50),
+            (at(2.0, 0.0), 0.49),
+        ];
+        let taken = distinct_best(&ranked, 3, 2.0, 10.0);
+        let scores: Vec<f32> = taken.iter().map(|t| t.1).collect();
+        assert_eq!(scores, [0.62, 0.55, 0.50]);
+        assert_eq!(distinct_best(&ranked, 10, 2.0, 10.0).len(), 3);
     }
 }
