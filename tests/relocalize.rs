@@ -206,3 +206,75 @@ fn localize_rejects_bad_input_with_clear_errors() {
     let e = run(&real, "1,2");
     assert!(e.contains("x,y,yaw"), "{e}");
 }
+
+/// The search on the synthetic street (frames rendered from the map itself): a candidate
+/// turned a few degrees off scores as the truth does once its sideways shifts are scored,
+/// and not without them; from a prior metres and degrees off, the search and refinement end
+/// at the truth.
+#[test]
+fn the_search_turns_its_candidates_and_finds_the_pose_from_metres_away() {
+    use gsreloc::daemon::street;
+    let cam = street::camera(320, 192);
+    let dir = std::env::temp_dir().join(format!("gsreloc-reloc-street-{}", std::process::id()));
+    let (set, gaussians) = street::write_map(&dir, 400, cam).unwrap();
+    let t = test_gpu(ArenaCapacities {
+        device_local: 1 << 20,
+        host_visible: 1 << 20,
+    });
+    let frames = street::render_drive(&t.gpu, &gaussians, cam, 21, 10.0).unwrap();
+    let (_, truth, query) = &frames[20];
+    let search = SearchConfig {
+        range_xy: 2.0,
+        step_xy: 1.0,
+        step_yaw_deg: 10.0,
+        yaw_range_deg: 20.0,
+        downsample: 4,
+        early_fraction: 1.0,
+        ..SearchConfig::default()
+    };
+    let cfg = |yaw_shifts: bool| RelocConfig {
+        search: SearchConfig {
+            yaw_shifts,
+            ..search.clone()
+        },
+        submap_radius: 60.0,
+        max_gaussians: gaussians.len(),
+        refine_downsample: 1,
+        background: street::SKY,
+        ..RelocConfig::default()
+    };
+    let sift = || extractor(FeatureKind::Sift, 1000, None).unwrap();
+    let turned = perturb(truth, 0.0, 0.0, 4f64.to_radians());
+    let poses = [*truth, turned];
+    let mut plain = Relocalizer::new(&t.gpu, cam, cfg(false), sift()).unwrap();
+    let without = plain.ncc_profile(&set, query, &poses).unwrap();
+    drop(plain);
+    let mut reloc = Relocalizer::new(&t.gpu, cam, cfg(true), sift()).unwrap();
+    let with = reloc.ncc_profile(&set, query, &poses).unwrap();
+    println!("NCC at the truth and 4 degrees off: with shifts {with:?}, without {without:?}");
+    // The query is the full-size frame box-filtered, the candidates are rendered small.
+    assert!(with[0] > 0.7, "the truth scores {}", with[0]);
+    // A shift is a turn only near the image centre (this camera sees 77 degrees across),
+    // so 4 degrees off keeps most, not all, of the truth's score.
+    assert!(
+        with[1] > 0.75 * with[0],
+        "4 degrees off, with shifts: {with:?}"
+    );
+    assert!(
+        without[1] < 0.25 * without[0],
+        "4 degrees off, without: {without:?}"
+    );
+
+    let prior = perturb(truth, 1.3, -0.7, 13f64.to_radians());
+    let r = reloc.localize(&set, query, &prior).unwrap();
+    println!("{}", serde_json::to_string(&r).unwrap());
+    assert_eq!(r.status, Status::Success, "{}", r.reason);
+    let (dt, dr) = pose_delta(&r.camera_to_world().unwrap(), truth);
+    println!("from 1.48 m and 13 degrees off: {dt:.4} m, {dr:.3} degrees");
+    assert!(dt < 0.05 && dr < 0.5, "{dt:.4} m, {dr:.3} degrees");
+    assert_eq!(r.candidates_scored, 125);
+    assert!(r.renders > r.candidates_scored);
+    drop(reloc);
+    t.finish();
+    std::fs::remove_dir_all(&dir).ok();
+}

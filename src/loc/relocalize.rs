@@ -40,7 +40,8 @@ pub struct SearchConfig {
     pub batch: u32,
     /// The paper's early stop: the first `early_fraction` of the candidates are visited in a
     /// random order; if the best of them scores at least `early_ncc` and its refinement
-    /// succeeds, the search ends there.
+    /// succeeds, the search ends there. On locally normalised images unrelated views score
+    /// under 0.1 and the truth 0.12-0.47 on the demo map (0.5 was set for the luma's scores).
     pub early_fraction: f64,
     pub early_ncc: f32,
     /// Coarse-to-fine: the grid at `coarse_factor` times the steps, then the fine grid only
@@ -73,7 +74,7 @@ impl Default for SearchConfig {
             downsample: 8,
             batch: 4,
             early_fraction: 0.2,
-            early_ncc: 0.5,
+            early_ncc: 0.2,
             coarse_to_fine: false,
             coarse_factor: 2.5,
             coarse_keep: 5,
