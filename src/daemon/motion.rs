@@ -36,6 +36,12 @@ pub struct MotionConfig {
     /// a bounded step, while a real change of course, seen frame after frame, still wins.
     /// 0 turns the bound off.
     pub innovation_gate: f64,
+    /// The first velocity, from the first two poses, moves only along the view: a car
+    /// neither slides sideways nor leaves its road, while two poses 0.1 s apart, each
+    /// some centimetres off, make a sideways rate of a metre a second that the filter, which
+    /// trusts little sideways change, takes many frames to unlearn. Off for a camera that
+    /// moves every way alike (handheld).
+    pub first_velocity_along_only: bool,
 }
 
 impl Default for MotionConfig {
@@ -47,6 +53,7 @@ impl Default for MotionConfig {
             accel_vertical: 0.5,
             gain_rotation: 1.0,
             innovation_gate: 3.0,
+            first_velocity_along_only: true,
         }
     }
 }
@@ -103,6 +110,23 @@ impl MotionConfig {
             beta[k] = a * a / (2.0 - a);
         }
         (alpha, beta)
+    }
+
+    /// The velocity (a twist per second in the camera frame) of the first interval, from
+    /// `last` to `measured` over `dt` seconds.
+    pub fn first_velocity(
+        &self,
+        last: &CameraToWorld,
+        measured: &CameraToWorld,
+        dt: f64,
+    ) -> Vector6<f64> {
+        let mut v = last.0.inverse().compose(&measured.0).log() / dt;
+        if self.first_velocity_along_only {
+            // Camera axes: x across the road, y down.
+            v[0] = 0.0;
+            v[1] = 0.0;
+        }
+        v
     }
 
     /// The pose `dt` seconds on from `last` at `velocity` (a twist per second).
@@ -171,6 +195,32 @@ mod tests {
         // more there than along the road.
         let (alpha, _) = MotionConfig::default().gains(0.1);
         assert!(alpha[1] < alpha[0] && alpha[0] < alpha[2], "{alpha:?}");
+    }
+
+    #[test]
+    fn the_first_velocity_of_a_car_moves_along_its_view() {
+        use crate::geom::kitti360::level_camera;
+        use nalgebra::Vector3;
+        // 1.5 m along a road heading 30 degrees, turning 1 degree, the second pose 8 cm
+        // off to one side and 3 cm up in its noise.
+        let heading = 30f64.to_radians();
+        let last = level_camera(Vector3::new(0.0, 0.0, 1.6), heading);
+        let ahead = Vector3::new(heading.cos(), heading.sin(), 0.0) * 1.5;
+        let side = Vector3::new(-heading.sin(), heading.cos(), 0.0) * 0.08;
+        let measured = level_camera(
+            Vector3::new(0.0, 0.0, 1.63) + ahead + side,
+            heading + 1f64.to_radians(),
+        );
+        let car = MotionConfig::default().first_velocity(&last, &measured, 0.1);
+        assert_eq!((car[0], car[1]), (0.0, 0.0), "{car}");
+        assert!((car[2] - 15.0).abs() < 0.1, "{car}");
+        assert!((car[4].abs() - 1f64.to_radians() / 0.1).abs() < 1e-3, "{car}");
+        let handheld = MotionConfig {
+            first_velocity_along_only: false,
+            ..MotionConfig::default()
+        }
+        .first_velocity(&last, &measured, 0.1);
+        assert!(handheld[0].abs() > 0.5 && handheld[1].abs() > 0.2, "{handheld}");
     }
 
     #[test]

@@ -219,7 +219,7 @@ impl Tracker {
                 (p, Some(v))
             }
             None => {
-                let first = clock_ok.then(|| last.0.inverse().compose(&p.0).log() / dt);
+                let first = clock_ok.then(|| self.cfg.motion.first_velocity(&last, &p, dt));
                 (p, first)
             }
         });

@@ -52,9 +52,9 @@ pub struct SearchConfig {
     /// Refine the best this many distinct candidates in turn until one succeeds.
     pub refine_tries: usize,
     /// Score each candidate at every sideways shift of its render that a turn of up to half
-    /// a yaw step (10 degrees at most) makes, and turn it to the best: the NCC peak in yaw
-    /// is a few degrees wide, narrower than the grid's step, so a grid scored at its own
-    /// yaws alone can straddle the truth.
+    /// a yaw step (of the coarse grid's, when coarse-to-fine) makes, and turn it to the
+    /// best: the NCC peak in yaw is a few degrees wide, narrower than the grid's step, so a
+    /// grid scored at its own yaws alone can straddle the truth.
     pub yaw_shifts: bool,
     /// NCC on the images with their local brightness and contrast taken out, in windows of
     /// this radius (pixels of the reduced size; 0: on the luma itself). On the luma the
@@ -313,12 +313,19 @@ pub fn grid_within(
 }
 
 /// The sideways shift, in pixels of `small`, that a turn of half the search's yaw step
-/// makes (10 degrees at most); 0 without `yaw_shifts` or with a single yaw.
+/// makes (the coarse grid's step when coarse-to-fine; 12.5 degrees at most, as a shift
+/// stands for a turn only near the image centre); 0 without `yaw_shifts` or with a single
+/// yaw.
 pub fn yaw_shift_px(search: &SearchConfig, small: &PinholeCamera) -> u32 {
     if !search.yaw_shifts || search.step_yaw_deg >= 360.0 {
         return 0;
     }
-    let half = (search.step_yaw_deg / 2.0).min(10.0).to_radians();
+    let step = if search.coarse_to_fine {
+        search.step_yaw_deg * search.coarse_factor
+    } else {
+        search.step_yaw_deg
+    };
+    let half = (step / 2.0).min(12.5).to_radians();
     ((small.fx * half.tan()).round() as u32).min(small.width / 4)
 }
 
@@ -971,6 +978,12 @@ mod tests {
         let search = SearchConfig::default();
         // 5 degrees at fx 69: 6.04 pixels.
         assert_eq!(yaw_shift_px(&search, &cam), 6);
+        // Coarse-to-fine: half the coarse step, 12.5 degrees: 15.3 pixels.
+        let coarse = SearchConfig {
+            coarse_to_fine: true,
+            ..search.clone()
+        };
+        assert_eq!(yaw_shift_px(&coarse, &cam), 15);
         let one_yaw = SearchConfig {
             step_yaw_deg: 360.0,
             ..search.clone()
