@@ -214,13 +214,19 @@ mod tests {
         let car = MotionConfig::default().first_velocity(&last, &measured, 0.1);
         assert_eq!((car[0], car[1]), (0.0, 0.0), "{car}");
         assert!((car[2] - 15.0).abs() < 0.1, "{car}");
-        assert!((car[4].abs() - 1f64.to_radians() / 0.1).abs() < 1e-3, "{car}");
+        assert!(
+            (car[4].abs() - 1f64.to_radians() / 0.1).abs() < 1e-3,
+            "{car}"
+        );
         let handheld = MotionConfig {
             first_velocity_along_only: false,
             ..MotionConfig::default()
         }
         .first_velocity(&last, &measured, 0.1);
-        assert!(handheld[0].abs() > 0.5 && handheld[1].abs() > 0.2, "{handheld}");
+        assert!(
+            handheld[0].abs() > 0.5 && handheld[1].abs() > 0.2,
+            "{handheld}"
+        );
     }
 
     #[test]
