@@ -1,8 +1,10 @@
 //! The relocalizer: from one image and a coarse prior (metres and tens of degrees off) to a
 //! pose, as the paper does it. The submap around the prior is loaded into the GPU renderer;
 //! candidate poses on a grid around the prior are rendered in batches at reduced size and
-//! scored by NCC on the GPU; the best candidates are refined by features and PnP against the
-//! render. Every outcome is a report: a failure says why and never carries a success status.
+//! scored by NCC on the GPU (on images with their local contrast taken out, each at the
+//! sideways shifts that stand for turns within its yaw cell); the best distinct candidates
+//! are refined by features and PnP against the render. Every outcome is a report: a
+//! failure says why and never carries a success status.
 
 use std::time::Instant;
 
@@ -313,14 +315,13 @@ pub fn grid_within(
 }
 
 /// The sideways shift, in pixels of `small`, that a turn of half the search's yaw step
-/// makes (the coarse grid's step when coarse-to-fine; 12.5 degrees at most, as a shift
-/// stands for a turn only near the image centre); 0 without `yaw_shifts` or with a single
-/// yaw.
-pub fn yaw_shift_px(search: &SearchConfig, small: &PinholeCamera) -> u32 {
+/// makes (of the coarse grid's step for `coarse`; 12.5 degrees at most, as a shift stands
+/// for a turn only near the image centre); 0 without `yaw_shifts` or with a single yaw.
+pub fn yaw_shift_px(search: &SearchConfig, small: &PinholeCamera, coarse: bool) -> u32 {
     if !search.yaw_shifts || search.step_yaw_deg >= 360.0 {
         return 0;
     }
-    let step = if search.coarse_to_fine {
+    let step = if coarse {
         search.step_yaw_deg * search.coarse_factor
     } else {
         search.step_yaw_deg
@@ -379,6 +380,8 @@ pub struct Relocalizer {
     cfg: RelocConfig,
     splat: GpuSplatter,
     ncc: ShiftedNcc,
+    /// The coarse grid's scoring, at the shifts of its wider yaw step (coarse-to-fine only).
+    ncc_coarse: Option<ShiftedNcc>,
     matcher: GpuMatcher,
     features: Box<dyn FeatureExtractor>,
     /// The inliers of every step of the refinement under way.
@@ -401,9 +404,14 @@ impl Relocalizer {
             ..SplatCapacities::single_view(cfg.max_gaussians, cam.width, cam.height)
         };
         let small = cam.box_filtered(cfg.search.downsample);
-        let max_shift = yaw_shift_px(&cfg.search, &small);
         let batch = cfg.search.batch.max(1);
-        let ncc_bytes = ShiftedNcc::bytes(small.width, small.height, max_shift, batch);
+        let shifts = [false, true].map(|coarse| yaw_shift_px(&cfg.search, &small, coarse));
+        let coarse_bytes = match cfg.search.coarse_to_fine {
+            true => ShiftedNcc::bytes(small.width, small.height, shifts[1], batch),
+            false => 0,
+        };
+        let ncc_bytes =
+            ShiftedNcc::bytes(small.width, small.height, shifts[0], batch) + coarse_bytes;
         let (md, mh) = GpuMatcher::bytes(4096, 256);
         let spare_half = if cfg.double_buffered {
             caps.max_gaussians as u64 * 56
@@ -423,13 +431,25 @@ impl Relocalizer {
         } else {
             GpuSplatter::new(gpu, &arena, caps)?
         };
-        let ncc = ShiftedNcc::new(gpu, &arena, small.width, small.height, max_shift, batch)?;
+        let ncc = ShiftedNcc::new(gpu, &arena, small.width, small.height, shifts[0], batch)?;
+        let ncc_coarse = match cfg.search.coarse_to_fine {
+            true => Some(ShiftedNcc::new(
+                gpu,
+                &arena,
+                small.width,
+                small.height,
+                shifts[1],
+                batch,
+            )?),
+            false => None,
+        };
         let matcher = GpuMatcher::new(gpu, &arena, 4096, 256)?;
         Ok(Relocalizer {
             cam,
             cfg,
             splat,
             ncc,
+            ncc_coarse,
             matcher,
             features,
             evidence: Evidence::default(),
@@ -469,7 +489,7 @@ impl Relocalizer {
         self.load_submap(set, c.x, c.y)?;
         let small = to_f32(&box_gray(query, self.cfg.search.downsample));
         Ok(self
-            .score(&small, poses)?
+            .score(&small, poses, false)?
             .into_iter()
             .map(|c| c.1)
             .collect())
@@ -492,11 +512,13 @@ impl Relocalizer {
     }
 
     /// NCC of each candidate against the small query, in batches: each candidate turned to
-    /// the yaw of its best shift, with that score.
+    /// the yaw of its best shift, with that score (at the coarse grid's shifts for
+    /// `coarse`).
     fn score(
         &mut self,
         query: &[f32],
         candidates: &[CameraToWorld],
+        coarse: bool,
     ) -> Result<Vec<(CameraToWorld, f32)>, RelocError> {
         let small = self.cam.box_filtered(self.cfg.search.downsample);
         let (w, h, radius) = (
@@ -522,7 +544,11 @@ impl Relocalizer {
                     self.splat.read_view(v)?.luma_over(self.cfg.background),
                 ));
             }
-            self.ncc.score(&query, &batch, &mut best)?;
+            let ncc = match (coarse, self.ncc_coarse.as_mut()) {
+                (true, Some(c)) => c,
+                _ => &mut self.ncc,
+            };
+            ncc.score(&query, &batch, &mut best)?;
             for (pose, &(score, shift)) in chunk.iter().zip(&best) {
                 scored.push((turned_by_shift(pose, shift, small.fx), score));
             }
@@ -856,7 +882,7 @@ impl Relocalizer {
                 s.step_yaw_deg * s.coarse_factor,
                 s.yaw_range_deg,
             );
-            let mut ranked = self.score(small, &coarse)?;
+            let mut ranked = self.score(small, &coarse, true)?;
             ranked.sort_by(|a, b| b.1.total_cmp(&a.1));
             let keep = distinct_best(
                 &ranked,
@@ -878,7 +904,7 @@ impl Relocalizer {
                     dr <= s.step_yaw_deg * s.coarse_factor / 2.0 + 1e-6
                 })
                 .collect::<Vec<_>>();
-                scored.extend(self.score(small, &fine)?);
+                scored.extend(self.score(small, &fine, false)?);
             }
         } else {
             let mut all = grid_within(
@@ -891,7 +917,7 @@ impl Relocalizer {
             let mut rng = rand_pcg::Pcg64::seed_from_u64(s.seed);
             let early = ((all.len() as f64 * s.early_fraction).ceil() as usize).min(all.len());
             all.shuffle(&mut rng);
-            scored.extend(self.score(small, &all[..early])?);
+            scored.extend(self.score(small, &all[..early], false)?);
             let best = scored.iter().copied().max_by(|a, b| a.1.total_cmp(&b.1));
             if let Some((pose, ncc)) = best.filter(|b| b.1 >= s.early_ncc) {
                 report.candidates_scored = scored.len();
@@ -904,7 +930,7 @@ impl Relocalizer {
                     return Ok(refined);
                 }
             }
-            scored.extend(self.score(small, &all[early..])?);
+            scored.extend(self.score(small, &all[early..], false)?);
         }
         scored.sort_by(|a, b| b.1.total_cmp(&a.1));
         report.candidates_scored = scored.len();
@@ -977,23 +1003,19 @@ mod tests {
         let cam = street_camera();
         let search = SearchConfig::default();
         // 5 degrees at fx 69: 6.04 pixels.
-        assert_eq!(yaw_shift_px(&search, &cam), 6);
-        // Coarse-to-fine: half the coarse step, 12.5 degrees: 15.3 pixels.
-        let coarse = SearchConfig {
-            coarse_to_fine: true,
-            ..search.clone()
-        };
-        assert_eq!(yaw_shift_px(&coarse, &cam), 15);
+        assert_eq!(yaw_shift_px(&search, &cam, false), 6);
+        // The coarse grid: half its step, 12.5 degrees: 15.3 pixels.
+        assert_eq!(yaw_shift_px(&search, &cam, true), 15);
         let one_yaw = SearchConfig {
             step_yaw_deg: 360.0,
             ..search.clone()
         };
-        assert_eq!(yaw_shift_px(&one_yaw, &cam), 0);
+        assert_eq!(yaw_shift_px(&one_yaw, &cam, false), 0);
         let off = SearchConfig {
             yaw_shifts: false,
             ..search
         };
-        assert_eq!(yaw_shift_px(&off, &cam), 0);
+        assert_eq!(yaw_shift_px(&off, &cam, false), 0);
     }
 
     #[test]
