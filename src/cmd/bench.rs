@@ -3,7 +3,7 @@
 use std::time::Instant;
 
 use gsreloc::loc::ncc::{
-    locally_normalised, ncc_cpu, ncc_shifted, structured_images, GpuNcc, ShiftedNcc,
+    ncc_cpu, ncc_shifted, search_image, structured_images, GpuNcc, ShiftedNcc,
 };
 
 use super::{open_gpu, ArenaArgs};
@@ -103,7 +103,7 @@ fn bench_search(a: &SearchBenchArgs) -> anyhow::Result<()> {
         small.height as usize,
         search.local_radius as usize,
     );
-    let normalised = |image: &[f32]| locally_normalised(image, w, h, r);
+    let normalised = |image: Vec<f32>| search_image(image, w, h, r);
     let ncc_bytes = ShiftedNcc::bytes(small.width, small.height, max_shift, batch);
     let base = caps.arena(ncc_bytes);
     let (gpu, arena) = super::open_gpu_with(gsreloc::gpu::ArenaCapacities {
@@ -125,7 +125,7 @@ fn bench_search(a: &SearchBenchArgs) -> anyhow::Result<()> {
     let mut ncc = ShiftedNcc::new(&gpu, &arena, small.width, small.height, max_shift, batch)?;
     // The query: the first candidate's own render, so the scores are meaningful.
     splat.render(&small, &[candidates[0].inverse()])?;
-    let query = normalised(&splat.read_view(0)?.luma_over([0.0; 3]));
+    let query = normalised(splat.read_view(0)?.luma_over([0.0; 3]));
     let start = Instant::now();
     let mut gpu_scores = Vec::new();
     let mut best = Vec::new();
@@ -134,7 +134,7 @@ fn bench_search(a: &SearchBenchArgs) -> anyhow::Result<()> {
         splat.render(&small, &views)?;
         let mut all = Vec::with_capacity(px * chunk.len());
         for v in 0..chunk.len() as u32 {
-            all.extend(normalised(&splat.read_view(v)?.luma_over([0.0; 3])));
+            all.extend(normalised(splat.read_view(v)?.luma_over([0.0; 3])));
         }
         ncc.score(&query, &all, &mut best)?;
         gpu_scores.extend(best.iter().map(|b| b.0));
@@ -150,7 +150,7 @@ fn bench_search(a: &SearchBenchArgs) -> anyhow::Result<()> {
             .iter()
             .map(|c| (0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2]) as f32)
             .collect();
-        cpu_scores.push(ncc_shifted(&query, &normalised(&luma), w, max_shift as usize).0);
+        cpu_scores.push(ncc_shifted(&query, &normalised(luma), w, max_shift as usize).0);
     }
     let cpu_rate = n_cpu as f64 / start.elapsed().as_secs_f64();
     let diff = cpu_scores

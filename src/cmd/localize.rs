@@ -31,12 +31,13 @@ pub struct RelocArgs {
     #[arg(long)]
     pub no_yaw_shifts: bool,
     /// Score NCC on the search's images with their local brightness and contrast taken out,
-    /// in windows of this radius (pixels of the reduced size; 0: on the luma itself).
-    #[arg(long, default_value_t = 3)]
-    pub search_local_radius: u32,
-    /// The best distinct candidates refined in turn until one succeeds.
-    #[arg(long, default_value_t = 5)]
-    pub refine_tries: usize,
+    /// in windows of this radius (pixels of the reduced size; 0: on the luma itself)
+    /// [default: 3].
+    #[arg(long)]
+    pub search_local_radius: Option<u32>,
+    /// The best distinct candidates refined in turn until one succeeds [default: 5].
+    #[arg(long)]
+    pub refine_tries: Option<usize>,
     /// NCC renders at 1/n size.
     #[arg(long, default_value_t = 8)]
     pub search_downsample: u32,
@@ -107,6 +108,7 @@ mod imp {
 
     pub fn config(a: &RelocArgs) -> RelocConfig {
         let d = RefineConfig::default();
+        let ds = SearchConfig::default();
         RelocConfig {
             search: SearchConfig {
                 range_xy: a.range,
@@ -114,11 +116,11 @@ mod imp {
                 step_yaw_deg: a.step_yaw,
                 coarse_to_fine: a.coarse_to_fine,
                 yaw_shifts: !a.no_yaw_shifts,
-                local_radius: a.search_local_radius,
-                refine_tries: a.refine_tries.max(1),
+                local_radius: a.search_local_radius.unwrap_or(ds.local_radius),
+                refine_tries: a.refine_tries.unwrap_or(ds.refine_tries).max(1),
                 downsample: a.search_downsample.max(1),
                 seed: a.seed,
-                ..SearchConfig::default()
+                ..ds
             },
             refine: RefineConfig {
                 max_iterations: a.refine_iterations.unwrap_or(d.max_iterations).max(1),

@@ -77,7 +77,6 @@ mod imp {
     use rand::{Rng, SeedableRng};
 
     use crate::cmd::localize::RelocArgs;
-    use gsreloc::loc::relocalize::SearchConfig;
 
     fn reloc_args(c: &TrackConfig) -> RelocArgs {
         RelocArgs {
@@ -89,8 +88,8 @@ mod imp {
             step_yaw: c.init_search.step_yaw_deg,
             coarse_to_fine: false,
             no_yaw_shifts: false,
-            search_local_radius: SearchConfig::default().local_radius,
-            refine_tries: SearchConfig::default().refine_tries,
+            search_local_radius: None,
+            refine_tries: None,
             search_downsample: c.search_downsample,
             refine_downsample: c.budget.levels[0].downsample,
             // The budget's level sets the iterations frame by frame.

@@ -132,6 +132,15 @@ pub fn locally_normalised(data: &[f32], w: usize, h: usize, radius: usize) -> Ve
     out
 }
 
+/// The search's image of a luma image: with its local contrast taken out in windows of
+/// `radius` (`locally_normalised`), or the luma itself for 0.
+pub fn search_image(luma: Vec<f32>, w: usize, h: usize, radius: usize) -> Vec<f32> {
+    match radius {
+        0 => luma,
+        r => locally_normalised(&luma, w, h, r),
+    }
+}
+
 /// `count` seeded grayscale images in [0, 1] with structure at several scales plus noise, so
 /// that NCC scores spread over (-1, 1): test and benchmark data.
 pub fn structured_images(seed: u64, width: u32, height: u32, count: u32) -> Vec<f32> {

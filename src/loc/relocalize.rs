@@ -526,10 +526,7 @@ impl Relocalizer {
             small.height as usize,
             self.cfg.search.local_radius as usize,
         );
-        let normalised = |image: Vec<f32>| match radius {
-            0 => image,
-            r => super::ncc::locally_normalised(&image, w, h, r),
-        };
+        let normalised = |image: Vec<f32>| super::ncc::search_image(image, w, h, radius);
         let query = normalised(query.to_vec());
         let mut scored = Vec::with_capacity(candidates.len());
         let mut batch = Vec::new();
