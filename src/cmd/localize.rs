@@ -26,6 +26,10 @@ pub struct RelocArgs {
     /// Coarse grid first, then the fine grid around its best.
     #[arg(long)]
     pub coarse_to_fine: bool,
+    /// Coarse-to-fine: rounds of 5 coarse places at most, a round searched only when every
+    /// refinement before it failed [default: 4].
+    #[arg(long)]
+    pub coarse_rounds: Option<usize>,
     /// Score each candidate at its own yaw only, not at the sideways shifts of a turn of up
     /// to half a yaw step (the search before those shifts, for comparison).
     #[arg(long)]
@@ -115,6 +119,7 @@ mod imp {
                 step_xy: a.step_xy,
                 step_yaw_deg: a.step_yaw,
                 coarse_to_fine: a.coarse_to_fine,
+                coarse_rounds: a.coarse_rounds.unwrap_or(ds.coarse_rounds).max(1),
                 yaw_shifts: !a.no_yaw_shifts,
                 local_radius: a.search_local_radius.unwrap_or(ds.local_radius),
                 refine_tries: a.refine_tries.unwrap_or(ds.refine_tries).max(1),

@@ -87,6 +87,7 @@ mod imp {
             step_xy: c.init_search.step_m,
             step_yaw: c.init_search.step_yaw_deg,
             coarse_to_fine: false,
+            coarse_rounds: None,
             no_yaw_shifts: false,
             search_local_radius: None,
             refine_tries: None,

@@ -51,6 +51,9 @@ pub struct SearchConfig {
     pub coarse_to_fine: bool,
     pub coarse_factor: f64,
     pub coarse_keep: usize,
+    /// Rounds of `coarse_keep` coarse places at most: the next round's places are searched
+    /// only when every candidate refined in the rounds before failed.
+    pub coarse_rounds: usize,
     /// Refine the best this many distinct candidates in turn until one succeeds.
     pub refine_tries: usize,
     /// Score each candidate at every sideways shift of its render that a turn of up to half
@@ -80,6 +83,7 @@ impl Default for SearchConfig {
             coarse_to_fine: false,
             coarse_factor: 2.5,
             coarse_keep: 5,
+            coarse_rounds: 4,
             refine_tries: 5,
             yaw_shifts: true,
             local_radius: 3,
@@ -353,6 +357,36 @@ fn turned_by_shift(pose: &CameraToWorld, shift: i32, fx: f64) -> CameraToWorld {
 /// again, and refining it would end where that one did. Keeping only the top few of a
 /// ranking let one look-alike (a street seen from its other end scores as well as the
 /// truth at 1/8 size) take every slot.
+/// The best `keep` distinct coarse cells of `ranked` (best first) whose own cell no place in
+/// `searched` covers. A cell beside a better one is left out of that round (the same
+/// hypothesis, most likely) but not out of the next: the fine grid around a place reaches
+/// only half a coarse step, and the truth's own cell can lie beside a look-alike's.
+fn next_places(
+    ranked: &[(CameraToWorld, f32)],
+    searched: &[CameraToWorld],
+    keep: usize,
+    coarse_xy: f64,
+    coarse_yaw_deg: f64,
+) -> Vec<(CameraToWorld, f32)> {
+    let fresh: Vec<_> = ranked
+        .iter()
+        .copied()
+        .filter(|(p, _)| {
+            !searched.iter().any(|c| {
+                let (dt, dr) = pose_delta(c, p);
+                dt <= coarse_xy / 2.0 + 1e-6 && dr <= coarse_yaw_deg / 2.0 + 1e-6
+            })
+        })
+        .collect();
+    distinct_best(&fresh, keep, coarse_xy, coarse_yaw_deg)
+}
+
+/// Within 1.5 grid steps in position and yaw: one hypothesis, not two.
+fn same_place(a: &CameraToWorld, b: &CameraToWorld, step_xy: f64, step_yaw_deg: f64) -> bool {
+    let (dt, dr) = pose_delta(a, b);
+    dt <= 1.5 * step_xy && dr <= 1.5 * step_yaw_deg
+}
+
 fn distinct_best(
     ranked: &[(CameraToWorld, f32)],
     k: usize,
@@ -364,11 +398,10 @@ fn distinct_best(
         if taken.len() == k {
             break;
         }
-        let same = taken.iter().any(|(t, _)| {
-            let (dt, dr) = pose_delta(t, &pose);
-            dt <= 1.5 * step_xy && dr <= 1.5 * step_yaw_deg
-        });
-        if !same {
+        if !taken
+            .iter()
+            .any(|(t, _)| same_place(t, &pose, step_xy, step_yaw_deg))
+        {
             taken.push((pose, score));
         }
     }
@@ -870,70 +903,110 @@ impl Relocalizer {
         report: &mut Report,
     ) -> Result<Option<CameraToWorld>, RelocError> {
         let s = self.cfg.search.clone();
-        let mut scored: Vec<(CameraToWorld, f32)> = Vec::new();
         if s.coarse_to_fine {
-            let coarse = grid_within(
-                prior,
-                s.range_xy,
-                s.step_xy * s.coarse_factor,
-                s.step_yaw_deg * s.coarse_factor,
-                s.yaw_range_deg,
-            );
-            let mut ranked = self.score(small, &coarse, true)?;
-            ranked.sort_by(|a, b| b.1.total_cmp(&a.1));
-            let keep = distinct_best(
-                &ranked,
-                s.coarse_keep,
-                s.step_xy * s.coarse_factor,
-                s.step_yaw_deg * s.coarse_factor,
-            );
-            scored.extend(ranked.iter().copied());
-            for (centre, _) in keep {
-                let fine = grid(
-                    &centre,
-                    s.step_xy * s.coarse_factor / 2.0,
-                    s.step_xy,
-                    s.step_yaw_deg,
-                )
-                .into_iter()
-                .filter(|p| {
-                    let (_, dr) = pose_delta(p, &centre);
-                    dr <= s.step_yaw_deg * s.coarse_factor / 2.0 + 1e-6
-                })
-                .collect::<Vec<_>>();
-                scored.extend(self.score(small, &fine, false)?);
-            }
-        } else {
-            let mut all = grid_within(
-                prior,
-                s.range_xy,
-                s.step_xy,
-                s.step_yaw_deg,
-                s.yaw_range_deg,
-            );
-            let mut rng = rand_pcg::Pcg64::seed_from_u64(s.seed);
-            let early = ((all.len() as f64 * s.early_fraction).ceil() as usize).min(all.len());
-            all.shuffle(&mut rng);
-            scored.extend(self.score(small, &all[..early], false)?);
-            let best = scored.iter().copied().max_by(|a, b| a.1.total_cmp(&b.1));
-            if let Some((pose, ncc)) = best.filter(|b| b.1 >= s.early_ncc) {
-                report.candidates_scored = scored.len();
-                report.best_ncc = ncc;
-                let t = Instant::now();
-                report.candidates_refined += 1;
-                let refined = self.refine(query, pose, report)?;
-                report.seconds.refine += t.elapsed().as_secs_f64();
-                if refined.is_some() {
-                    return Ok(refined);
-                }
-            }
-            scored.extend(self.score(small, &all[early..], false)?);
+            return self.search_coarse_to_fine(small, prior, query, report);
         }
+        let mut all = grid_within(
+            prior,
+            s.range_xy,
+            s.step_xy,
+            s.step_yaw_deg,
+            s.yaw_range_deg,
+        );
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(s.seed);
+        let early = ((all.len() as f64 * s.early_fraction).ceil() as usize).min(all.len());
+        all.shuffle(&mut rng);
+        let mut scored = self.score(small, &all[..early], false)?;
+        note_scores(report, &scored);
+        let best = scored.iter().copied().max_by(|a, b| a.1.total_cmp(&b.1));
+        if let Some(candidate) = best.filter(|b| b.1 >= s.early_ncc) {
+            if let Some(pose) = self.refine_in_turn(query, &[candidate], report)? {
+                return Ok(Some(pose));
+            }
+        }
+        let rest = self.score(small, &all[early..], false)?;
+        note_scores(report, &rest);
+        scored.extend(rest);
         scored.sort_by(|a, b| b.1.total_cmp(&a.1));
-        report.candidates_scored = scored.len();
-        report.best_ncc = scored.first().map(|s| s.1).unwrap_or(f32::NAN);
         let tries = distinct_best(&scored, s.refine_tries.max(1), s.step_xy, s.step_yaw_deg);
-        for (pose, ncc) in tries {
+        self.refine_in_turn(query, &tries, report)
+    }
+
+    /// The coarse grid over the whole range, then round by round the fine grid around the
+    /// next `coarse_keep` distinct coarse places, best first, and the best distinct fine
+    /// candidates refined; a round runs only when every refinement before it failed, so a
+    /// query costs more only where the coarse grid ranked a look-alike over the truth.
+    fn search_coarse_to_fine(
+        &mut self,
+        small: &[f32],
+        prior: &CameraToWorld,
+        query: &QueryAtLevel,
+        report: &mut Report,
+    ) -> Result<Option<CameraToWorld>, RelocError> {
+        let s = self.cfg.search.clone();
+        let (coarse_xy, coarse_yaw) = (
+            s.step_xy * s.coarse_factor,
+            s.step_yaw_deg * s.coarse_factor,
+        );
+        let coarse = grid_within(prior, s.range_xy, coarse_xy, coarse_yaw, s.yaw_range_deg);
+        let mut ranked = self.score(small, &coarse, true)?;
+        note_scores(report, &ranked);
+        ranked.sort_by(|a, b| b.1.total_cmp(&a.1));
+        let keep = s.coarse_keep.max(1);
+        let mut searched: Vec<CameraToWorld> = Vec::new();
+        let mut tried: Vec<(CameraToWorld, f32)> = Vec::new();
+        for round in 0..s.coarse_rounds.max(1) {
+            let chunk = next_places(&ranked, &searched, keep, coarse_xy, coarse_yaw);
+            if chunk.is_empty() {
+                break;
+            }
+            searched.extend(chunk.iter().map(|c| c.0));
+            let mut scored = chunk.to_vec();
+            for (centre, ncc) in &chunk {
+                let c = centre.centre();
+                tracing::debug!(
+                    "round {round}: the coarse place at x {:.2} y {:.2} yaw {:.1} (NCC {ncc:.3})",
+                    c.x,
+                    c.y,
+                    yaw(centre).to_degrees()
+                );
+                let fine: Vec<_> = grid(centre, coarse_xy / 2.0, s.step_xy, s.step_yaw_deg)
+                    .into_iter()
+                    .filter(|p| pose_delta(p, centre).1 <= coarse_yaw / 2.0 + 1e-6)
+                    .collect();
+                let fine_scores = self.score(small, &fine, false)?;
+                note_scores(report, &fine_scores);
+                scored.extend(fine_scores);
+            }
+            scored.sort_by(|a, b| b.1.total_cmp(&a.1));
+            // Candidates beside one refined in an earlier round are that hypothesis again.
+            scored.retain(|(p, _)| {
+                !tried
+                    .iter()
+                    .any(|(t, _)| same_place(t, p, s.step_xy, s.step_yaw_deg))
+            });
+            let tries = distinct_best(&scored, s.refine_tries.max(1), s.step_xy, s.step_yaw_deg);
+            tracing::debug!(
+                "coarse-to-fine round {round}: {} places, {} to refine",
+                chunk.len(),
+                tries.len()
+            );
+            if let Some(pose) = self.refine_in_turn(query, &tries, report)? {
+                return Ok(Some(pose));
+            }
+            tried.extend(tries);
+        }
+        Ok(None)
+    }
+
+    /// Refines the candidates in the order given until one succeeds.
+    fn refine_in_turn(
+        &mut self,
+        query: &QueryAtLevel,
+        candidates: &[(CameraToWorld, f32)],
+        report: &mut Report,
+    ) -> Result<Option<CameraToWorld>, RelocError> {
+        for &(pose, ncc) in candidates {
             let c = pose.centre();
             tracing::debug!(
                 "refining the candidate at x {:.2} y {:.2} yaw {:.1} (NCC {ncc:.3})",
@@ -950,6 +1023,15 @@ impl Relocalizer {
             }
         }
         Ok(None)
+    }
+}
+
+/// Counts the scored candidates into the report and keeps its best score.
+fn note_scores(report: &mut Report, scored: &[(CameraToWorld, f32)]) {
+    report.candidates_scored += scored.len();
+    for &(_, ncc) in scored {
+        // `max` keeps the number where the report's start is NaN.
+        report.best_ncc = report.best_ncc.max(ncc);
     }
 }
 
@@ -1033,5 +1115,35 @@ mod tests {
         let scores: Vec<f32> = taken.iter().map(|t| t.1).collect();
         assert_eq!(scores, [0.62, 0.55, 0.50]);
         assert_eq!(distinct_best(&ranked, 10, 2.0, 10.0).len(), 3);
+    }
+
+    #[test]
+    fn a_cell_beside_a_look_alike_is_searched_in_the_next_round() {
+        let at = |x: f64, y: f64, yaw_deg: f64| {
+            level_camera(Vector3::new(x, y, 1.6), yaw_deg.to_radians())
+        };
+        // A 5 m, 25 degree coarse grid: the look-alike at the origin, the truth's cell its
+        // diagonal neighbour one yaw step round, and a third place far off.
+        let ranked = [
+            (at(0.0, 0.0, 0.0), 0.30),
+            (at(5.0, -5.0, 25.0), 0.28),
+            (at(20.0, 10.0, 90.0), 0.20),
+            (at(0.0, 0.0, 10.0), 0.19),
+        ];
+        let first = next_places(&ranked, &[], 2, 5.0, 25.0);
+        let scores: Vec<f32> = first.iter().map(|p| p.1).collect();
+        assert_eq!(scores, [0.30, 0.20], "one place per hypothesis in a round");
+        let searched: Vec<_> = first.iter().map(|p| p.0).collect();
+        // The origin's other yaw lies within its fine grid (12.5 degrees): not again.
+        let second = next_places(&ranked, &searched, 2, 5.0, 25.0);
+        let scores: Vec<f32> = second.iter().map(|p| p.1).collect();
+        assert_eq!(
+            scores,
+            [0.28],
+            "the neighbour's own cell, which no fine grid reached"
+        );
+        let mut all = searched;
+        all.extend(second.iter().map(|p| p.0));
+        assert!(next_places(&ranked, &all, 2, 5.0, 25.0).is_empty());
     }
 }
