@@ -42,6 +42,14 @@ pub struct MotionConfig {
     /// trusts little sideways change, takes many frames to unlearn. Off for a camera that
     /// moves every way alike (handheld).
     pub first_velocity_along_only: bool,
+    /// The camera's calibrated height above the road, metres (0: not held to the road, as
+    /// for a handheld camera). The map's road under a measured pose is a second measure of
+    /// its height, far better than PnP's on a straight street, where up and down trades
+    /// against pitch.
+    pub camera_height_m: f64,
+    /// The spread (1 sigma, metres) of that measure: the map's road, the car's heave on its
+    /// springs.
+    pub road_noise_m: f64,
 }
 
 impl Default for MotionConfig {
@@ -54,6 +62,8 @@ impl Default for MotionConfig {
             gain_rotation: 1.0,
             innovation_gate: 3.0,
             first_velocity_along_only: true,
+            camera_height_m: 0.0,
+            road_noise_m: 0.02,
         }
     }
 }
@@ -80,6 +90,18 @@ impl MotionConfig {
             return Err(format!(
                 "motion.innovation_gate = {}: expected a number of sigmas, 0 or more",
                 self.innovation_gate
+            ));
+        }
+        if !(self.camera_height_m >= 0.0 && self.camera_height_m.is_finite()) {
+            return Err(format!(
+                "motion.camera_height_m = {}: expected metres above the road, 0 (off) or more",
+                self.camera_height_m
+            ));
+        }
+        if !(self.road_noise_m > 0.0 && self.road_noise_m.is_finite()) {
+            return Err(format!(
+                "motion.road_noise_m = {}: expected a positive number of metres",
+                self.road_noise_m
             ));
         }
         if !(self.gain_rotation > 0.0 && self.gain_rotation <= 1.0) {
@@ -127,6 +149,19 @@ impl MotionConfig {
             v[1] = 0.0;
         }
         v
+    }
+
+    /// A measured pose with its height fused with `camera_height_m` above the road at
+    /// `road_z` (world z up), each weighed by its spread; the orientation as measured.
+    pub fn held_to_road(&self, measured: &CameraToWorld, road_z: f64) -> CameraToWorld {
+        if self.camera_height_m <= 0.0 {
+            return *measured;
+        }
+        let (pnp, road) = (self.position_noise_m.powi(2), self.road_noise_m.powi(2));
+        let k = if pnp > 0.0 { pnp / (pnp + road) } else { 0.0 };
+        let mut centre = measured.centre();
+        centre.z += k * (road_z + self.camera_height_m - centre.z);
+        CameraToWorld(Se3::from_rt(measured.0.rotation(), centre))
     }
 
     /// The pose `dt` seconds on from `last` at `velocity` (a twist per second).
@@ -195,6 +230,28 @@ mod tests {
         // more there than along the road.
         let (alpha, _) = MotionConfig::default().gains(0.1);
         assert!(alpha[1] < alpha[0] && alpha[0] < alpha[2], "{alpha:?}");
+    }
+
+    #[test]
+    fn a_measured_height_is_pulled_to_the_camera_height_above_the_road() {
+        let measured =
+            crate::geom::kitti360::level_camera(nalgebra::Vector3::new(4.0, -1.0, 1.72), 0.4);
+        let held = MotionConfig {
+            position_noise_m: 0.08,
+            camera_height_m: 1.6,
+            road_noise_m: 0.02,
+            ..MotionConfig::default()
+        };
+        // The road at 0.02: the camera belongs at 1.62, PnP says 10 cm higher.
+        let p = held.held_to_road(&measured, 0.02);
+        let c = p.centre();
+        // Weighed 0.08 against 0.02: 1/17 of the 10 cm is left.
+        assert!((c.z - (1.62 + 0.1 / 17.0)).abs() < 1e-9, "{}", c.z);
+        assert_eq!((c.x, c.y), (4.0, -1.0));
+        let (_, turned) = pose_delta(&measured, &p);
+        assert!(turned < 1e-9, "the orientation as measured");
+        let off = MotionConfig::default();
+        assert_eq!(off.held_to_road(&measured, 0.02), measured);
     }
 
     #[test]

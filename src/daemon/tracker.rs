@@ -17,6 +17,7 @@ use super::{Frame, FrameTracker, TrackOutput, TrackStatus};
 use crate::geom::CameraToWorld;
 use crate::loc::refine::pose_delta;
 use crate::loc::relocalize::{RefineLevel, RelocError, Relocalizer, Status};
+use crate::map::road::RoadGrid;
 use crate::map::{submap, TileSet};
 use crate::splat::Gaussian;
 
@@ -39,11 +40,25 @@ enum State {
     },
 }
 
-/// A submap selected off the tracking thread.
+/// A submap selected off the tracking thread, and its road.
 struct ReadySubmap {
     x: f64,
     y: f64,
     gaussians: Vec<Gaussian>,
+    road: RoadGrid,
+}
+
+/// The road grid's cells, metres: a lane's width, so a cell under the camera holds road and
+/// seldom the kerb.
+const ROAD_CELL_M: f64 = 2.0;
+
+/// The road under a submap, where the tracker holds its height to the road (else empty).
+fn road_of(gaussians: &[Gaussian], held: bool) -> RoadGrid {
+    if held {
+        RoadGrid::from_gaussians(gaussians, ROAD_CELL_M)
+    } else {
+        RoadGrid::default()
+    }
 }
 
 pub struct Tracker {
@@ -55,6 +70,8 @@ pub struct Tracker {
     requests: Sender<(f64, f64)>,
     ready: Receiver<ReadySubmap>,
     in_flight: bool,
+    /// The road under the current submap.
+    road: RoadGrid,
 }
 
 fn search_box(r: &mut Relocalizer, b: &SearchBox) {
@@ -81,6 +98,16 @@ impl Tracker {
         let streamer_set = Arc::clone(&set);
         let radius = cfg.submap_radius;
         let capacity = reloc.config().max_gaussians;
+        let held = cfg.motion.camera_height_m > 0.0;
+        // The first submap is the one the first search loads, around the prior.
+        let c = prior.centre();
+        let road = if held {
+            submap::select(&set, c.x, c.y, radius, capacity)
+                .map(|s| road_of(&s.gaussians, held))
+                .unwrap_or_default()
+        } else {
+            RoadGrid::default()
+        };
         std::thread::Builder::new()
             .name("gsreloc-submaps".into())
             .spawn(move || {
@@ -94,7 +121,14 @@ impl Tracker {
                             Vec::new()
                         }
                     };
-                    if ready_tx.send(ReadySubmap { x, y, gaussians }).is_err() {
+                    let road = road_of(&gaussians, held);
+                    let ready = ReadySubmap {
+                        x,
+                        y,
+                        gaussians,
+                        road,
+                    };
+                    if ready_tx.send(ready).is_err() {
                         break;
                     }
                 }
@@ -114,6 +148,7 @@ impl Tracker {
             requests: req_tx,
             ready: ready_rx,
             in_flight: false,
+            road,
         }
     }
 
@@ -206,7 +241,11 @@ impl Tracker {
                     reason = format!("{dt_m:.2} m and {dr_deg:.1} degrees from the prediction");
                     None
                 } else {
-                    Some(p)
+                    let c = p.centre();
+                    Some(match self.road.height_at(c.x, c.y) {
+                        Some(z) => self.cfg.motion.held_to_road(&p, z),
+                        None => p,
+                    })
                 }
             }
             None => None,
@@ -330,6 +369,7 @@ impl FrameTracker for Tracker {
         match self.reloc.swap_in_submap(&s.gaussians) {
             Ok(()) => {
                 self.submap_centre = Some((s.x, s.y));
+                self.road = s.road;
                 tracing::info!(
                     "submap around ({:.1}, {:.1}) swapped in: {} Gaussians, {:.1} ms",
                     s.x,

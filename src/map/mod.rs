@@ -5,6 +5,7 @@
 pub mod cloud;
 pub mod grid;
 pub mod init;
+pub mod road;
 pub mod submap;
 pub mod tileset;
 
