@@ -30,6 +30,9 @@ pub struct RelocArgs {
     /// refinement before it failed [default: 4].
     #[arg(long)]
     pub coarse_rounds: Option<usize>,
+    /// Coarse-to-fine: the coarse grid's steps, in steps of the fine grid [default: 2].
+    #[arg(long)]
+    pub coarse_factor: Option<f64>,
     /// Score each candidate at its own yaw only, not at the sideways shifts of a turn of up
     /// to half a yaw step (the search before those shifts, for comparison).
     #[arg(long)]
@@ -120,6 +123,7 @@ mod imp {
                 step_yaw_deg: a.step_yaw,
                 coarse_to_fine: a.coarse_to_fine,
                 coarse_rounds: a.coarse_rounds.unwrap_or(ds.coarse_rounds).max(1),
+                coarse_factor: a.coarse_factor.unwrap_or(ds.coarse_factor).max(1.0),
                 yaw_shifts: !a.no_yaw_shifts,
                 local_radius: a.search_local_radius.unwrap_or(ds.local_radius),
                 refine_tries: a.refine_tries.unwrap_or(ds.refine_tries).max(1),

@@ -88,6 +88,7 @@ mod imp {
             step_yaw: c.init_search.step_yaw_deg,
             coarse_to_fine: false,
             coarse_rounds: None,
+            coarse_factor: None,
             no_yaw_shifts: false,
             search_local_radius: None,
             refine_tries: None,

@@ -47,7 +47,9 @@ pub struct SearchConfig {
     pub early_fraction: f64,
     pub early_ncc: f32,
     /// Coarse-to-fine: the grid at `coarse_factor` times the steps, then the fine grid only
-    /// within one coarse step of the `coarse_keep` best.
+    /// within half a coarse step of the `coarse_keep` best. 2 (4 m, 20 degrees): at 2.5 the
+    /// revisit's frame 1152, in the turn, where the view changes fastest with position, had
+    /// its nearest cells 2.2-2.8 m off and below 20 places; at 2 the best cell lay 1.4 m off.
     pub coarse_to_fine: bool,
     pub coarse_factor: f64,
     pub coarse_keep: usize,
@@ -81,7 +83,7 @@ impl Default for SearchConfig {
             early_fraction: 0.2,
             early_ncc: 0.2,
             coarse_to_fine: false,
-            coarse_factor: 2.5,
+            coarse_factor: 2.0,
             coarse_keep: 5,
             coarse_rounds: 4,
             refine_tries: 5,
@@ -1083,8 +1085,8 @@ mod tests {
         let search = SearchConfig::default();
         // 5 degrees at fx 69: 6.04 pixels.
         assert_eq!(yaw_shift_px(&search, &cam, false), 6);
-        // The coarse grid: half its step, 12.5 degrees: 15.3 pixels.
-        assert_eq!(yaw_shift_px(&search, &cam, true), 15);
+        // The coarse grid: half its step, 10 degrees: 12.2 pixels.
+        assert_eq!(yaw_shift_px(&search, &cam, true), 12);
         let one_yaw = SearchConfig {
             step_yaw_deg: 360.0,
             ..search.clone()
