@@ -69,6 +69,10 @@ pub struct RelocArgs {
     /// the answer) [default: 0].
     #[arg(long)]
     pub align_renders: Option<u32>,
+    /// The alignment leaves out render pixels more than this many metres below the camera
+    /// (0: keeps all) [default: 0].
+    #[arg(long)]
+    pub align_max_drop: Option<f64>,
     /// Submap radius, metres.
     #[arg(long, default_value_t = 150.0)]
     pub radius: f64,
@@ -140,6 +144,9 @@ mod imp {
             },
             align: AlignConfig {
                 renders: a.align_renders.unwrap_or(AlignConfig::default().renders),
+                max_drop_m: a
+                    .align_max_drop
+                    .unwrap_or(AlignConfig::default().max_drop_m),
                 ..AlignConfig::default()
             },
             submap_radius: a.radius,

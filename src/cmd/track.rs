@@ -100,6 +100,7 @@ mod imp {
             max_depth_jump: None,
             joint_px: None,
             align_renders: Some(c.align_renders),
+            align_max_drop: Some(c.align_max_drop_m),
             radius: c.submap_radius,
             seed: c.replay.seed,
         }

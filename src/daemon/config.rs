@@ -28,6 +28,9 @@ pub struct TrackConfig {
     /// Photometric alignments after PnP, each against a fresh render at the refined pose
     /// (0: PnP's pose is the measurement).
     pub align_renders: u32,
+    /// The alignment leaves out render pixels more than this far below the camera (metres;
+    /// 0 keeps all): the road, where another sun casts the facades' shadows elsewhere.
+    pub align_max_drop_m: f64,
     /// Consecutive failed frames before the tracker relocalizes around its prediction.
     pub lost_after: u32,
     /// While lost, the last motion is carried on for at most this long (seconds): a
@@ -98,6 +101,7 @@ impl Default for TrackConfig {
             max_jump_m: 1.0,
             max_jump_deg: 5.0,
             align_renders: 0,
+            align_max_drop_m: 0.0,
             lost_after: 2,
             max_coast_s: 1.0,
             motion: MotionConfig::default(),

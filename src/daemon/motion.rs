@@ -1,5 +1,6 @@
 //! The tracker's motion model: a constant-velocity alpha-beta filter on SE(3), its velocity
-//! a twist in the camera frame.
+//! a twist in the camera frame, and along the road a constant-acceleration (alpha-beta-gamma)
+//! one, for a car brakes and speeds up for seconds at a time.
 //!
 //! One frame's refined pose is noisy (centimetres to a decimetre on the demo map, most of it
 //! sideways, where a shift trades against a turn), while a car's path is smooth: it cannot
@@ -7,11 +8,42 @@
 //! balance, per camera axis, as the steady state of a Kalman filter for a constant-velocity
 //! target (Kalata's tracking index: the acceleration's spread over one frame against the
 //! measurement's); the orientation, which a camera measures well, takes a gain of its own.
+//!
+//! Along the road a constant velocity lags a braking car: at 3 m/s^2 the steady state of
+//! the filter sits about 5 cm ahead of it (`a dt^2 (1 - alpha) / beta`), and as far behind
+//! while it speeds up again. There the filter also tracks the acceleration, driven by the
+//! spread of its change (jerk), with the steady-state Kalman gains of that model.
 
-use nalgebra::Vector6;
+use nalgebra::{Matrix3, Vector3, Vector6};
 use serde::{Deserialize, Serialize};
 
 use crate::geom::{CameraToWorld, Se3};
+
+/// What the filter holds of the motion: a twist per second in the camera frame, and the
+/// rate of change of its along-road part (the camera's z).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Motion {
+    pub velocity: Vector6<f64>,
+    /// m/s^2 (0 unless `jerk_along` is on).
+    pub accel_along: f64,
+}
+
+impl Motion {
+    /// A motion at `velocity`, not accelerating.
+    pub fn steady(velocity: Vector6<f64>) -> Motion {
+        Motion {
+            velocity,
+            accel_along: 0.0,
+        }
+    }
+
+    /// The motion `dt` seconds on, unmeasured: its acceleration carried into the velocity.
+    pub fn carried(&self, dt: f64) -> Motion {
+        let mut m = *self;
+        m.velocity[2] += self.accel_along * dt;
+        m
+    }
+}
 
 #[derive(Debug, Clone, Copy, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -28,6 +60,11 @@ pub struct MotionConfig {
     pub accel_across: f64,
     /// ...and up and down (the camera's y axis).
     pub accel_vertical: f64,
+    /// The spread (1 sigma, m/s^3) of the change of the acceleration along the road: with
+    /// it the filter tracks that acceleration too, and `accel_along` is not used (0: a
+    /// constant velocity along the road as across it). A car takes about half a second to
+    /// brake from 0 to 3 m/s^2.
+    pub jerk_along: f64,
     /// The fraction of the way from the predicted orientation to the measured one (1: the
     /// measurement).
     pub gain_rotation: f64,
@@ -59,6 +96,7 @@ impl Default for MotionConfig {
             accel_along: 3.0,
             accel_across: 1.0,
             accel_vertical: 0.5,
+            jerk_along: 5.0,
             gain_rotation: 1.0,
             innovation_gate: 3.0,
             first_velocity_along_only: true,
@@ -85,6 +123,12 @@ impl MotionConfig {
             if !(a > 0.0 && a.is_finite()) {
                 return Err(format!("motion.{name} = {a}: expected a positive m/s^2"));
             }
+        }
+        if !(self.jerk_along >= 0.0 && self.jerk_along.is_finite()) {
+            return Err(format!(
+                "motion.jerk_along = {}: expected m/s^3, 0 (off) or more",
+                self.jerk_along
+            ));
         }
         if !(self.innovation_gate >= 0.0 && self.innovation_gate.is_finite()) {
             return Err(format!(
@@ -134,6 +178,34 @@ impl MotionConfig {
         (alpha, beta)
     }
 
+    /// The gains of the along-road position, velocity and acceleration on the along-road
+    /// innovation, when the filter tracks that acceleration (`jerk_along` and
+    /// `position_noise_m` on): the steady state of the Kalman filter for a constant
+    /// acceleration driven by a jerk held over each interval.
+    pub fn along_gains(&self, dt: f64) -> Option<Vector3<f64>> {
+        if self.jerk_along <= 0.0 || self.position_noise_m <= 0.0 || dt <= 0.0 {
+            return None;
+        }
+        let f = Matrix3::new(1.0, dt, dt * dt / 2.0, 0.0, 1.0, dt, 0.0, 0.0, 1.0);
+        let g = Vector3::new(dt.powi(3) / 6.0, dt * dt / 2.0, dt) * self.jerk_along;
+        let q = g * g.transpose();
+        let r = self.position_noise_m.powi(2);
+        // The Riccati recursion from a wide start; it settles in some tens of steps.
+        let mut p = Matrix3::identity();
+        let mut k = Vector3::zeros();
+        for _ in 0..1000 {
+            let predicted = f * p * f.transpose() + q;
+            let next = predicted.column(0) / (predicted[(0, 0)] + r);
+            p = predicted - next * predicted.row(0);
+            let settled = (next - k).norm() < 1e-12;
+            k = next;
+            if settled {
+                break;
+            }
+        }
+        Some(k)
+    }
+
     /// The velocity (a twist per second in the camera frame) of the first interval, from
     /// `last` to `measured` over `dt` seconds.
     pub fn first_velocity(
@@ -164,20 +236,22 @@ impl MotionConfig {
         CameraToWorld(Se3::from_rt(measured.0.rotation(), centre))
     }
 
-    /// The pose `dt` seconds on from `last` at `velocity` (a twist per second).
-    pub fn predict(last: &CameraToWorld, velocity: &Vector6<f64>, dt: f64) -> CameraToWorld {
-        CameraToWorld(last.0.compose(&Se3::exp(&(velocity * dt))))
+    /// The pose `dt` seconds on from `last` at `motion`.
+    pub fn predict(last: &CameraToWorld, motion: &Motion, dt: f64) -> CameraToWorld {
+        let mut twist = motion.velocity * dt;
+        twist[2] += motion.accel_along * dt * dt / 2.0;
+        CameraToWorld(last.0.compose(&Se3::exp(&twist)))
     }
 
-    /// The filtered pose and velocity from the prediction over `dt` seconds and a measured
-    /// pose.
+    /// The filtered pose and motion from the prediction over `dt` seconds (from a pose at
+    /// `motion`) and a measured pose.
     pub fn update(
         &self,
         predicted: &CameraToWorld,
-        velocity: &Vector6<f64>,
+        motion: &Motion,
         measured: &CameraToWorld,
         dt: f64,
-    ) -> (CameraToWorld, Vector6<f64>) {
+    ) -> (CameraToWorld, Motion) {
         let mut innovation = predicted.0.inverse().compose(&measured.0).log();
         let limit = self.innovation_gate * self.position_noise_m;
         let moved = innovation.fixed_rows::<3>(0).norm();
@@ -186,12 +260,22 @@ impl MotionConfig {
         }
         let (alpha, beta) = self.gains(dt);
         let mut step = innovation;
-        let mut v = *velocity;
+        let mut m = *motion;
         for k in 0..6 {
             step[k] *= alpha[k];
-            v[k] += beta[k] * innovation[k] / dt.max(1e-6);
+            m.velocity[k] += beta[k] * innovation[k] / dt.max(1e-6);
         }
-        (CameraToWorld(predicted.0.compose(&Se3::exp(&step))), v)
+        if let Some(g) = self.along_gains(dt) {
+            // The velocity at the predicted pose is the last one carried on by the
+            // acceleration.
+            let r = innovation[2];
+            step[2] = g[0] * r;
+            m.velocity[2] = motion.velocity[2] + motion.accel_along * dt + g[1] * r;
+            m.accel_along += g[2] * r;
+        } else {
+            m.accel_along = 0.0;
+        }
+        (CameraToWorld(predicted.0.compose(&Se3::exp(&step))), m)
     }
 }
 
@@ -289,7 +373,7 @@ mod tests {
     #[test]
     fn one_bad_measurement_moves_the_track_a_bounded_step() {
         let dt = 0.1;
-        let velocity = Vector6::new(0.0, 0.0, 10.0, 0.0, 0.0, 0.0);
+        let velocity = Motion::steady(Vector6::new(0.0, 0.0, 10.0, 0.0, 0.0, 0.0));
         let predicted = CameraToWorld(Se3::identity());
         // A refinement that slid 1.5 m sideways.
         let bad = CameraToWorld(Se3::exp(&Vector6::new(1.5, 0.0, 0.0, 0.0, 0.0, 0.0)));
@@ -312,31 +396,36 @@ mod tests {
         assert!((step(&a) - step(&b)).abs() < 1e-12);
     }
 
+    /// `truth` measured with a position noise uniform within `spread` an axis (camera frame),
+    /// and that noise.
+    fn measure(
+        truth: &CameraToWorld,
+        spread: f64,
+        rng: &mut impl Rng,
+    ) -> (CameraToWorld, nalgebra::Vector3<f64>) {
+        let noise = nalgebra::Vector3::from_fn(|_, _| rng.random_range(-spread..spread));
+        let twist = Vector6::new(noise.x, noise.y, noise.z, 0.0, 0.0, 0.0);
+        (CameraToWorld(truth.0.compose(&Se3::exp(&twist))), noise)
+    }
+
     #[test]
     fn the_filter_follows_a_turning_car_without_lag_and_cuts_the_noise() {
         // A car at 10 m/s turning at 0.3 rad/s: a constant twist in the camera frame
         // (z forward, y down).
-        let truth_v = Vector6::new(0.0, 0.0, 10.0, 0.0, -0.3, 0.0);
+        let truth_v = Motion::steady(Vector6::new(0.0, 0.0, 10.0, 0.0, -0.3, 0.0));
         let dt = 0.1;
         let cfg = MotionConfig::default();
         let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
         let mut truth = CameraToWorld(Se3::identity());
         let mut pose = truth;
         // It starts from a wrong velocity, which it has to learn.
-        let mut velocity = Vector6::new(0.0, 0.0, 8.0, 0.0, -0.2, 0.0);
+        let mut velocity = Motion::steady(Vector6::new(0.0, 0.0, 8.0, 0.0, -0.2, 0.0));
         let (mut raw, mut filtered) = (0.0, 0.0);
         let mut bias = nalgebra::Vector3::zeros();
         let n = 200;
         for i in 0..n + 50 {
             truth = MotionConfig::predict(&truth, &truth_v, dt);
-            let noise = Vector6::from_fn(|k, _| {
-                if k < 3 {
-                    rng.random_range(-0.1..0.1)
-                } else {
-                    0.0
-                }
-            });
-            let measured = CameraToWorld(truth.0.compose(&Se3::exp(&noise)));
+            let (measured, noise) = measure(&truth, 0.1, &mut rng);
             let predicted = MotionConfig::predict(&pose, &velocity, dt);
             (pose, velocity) = cfg.update(&predicted, &velocity, &measured, dt);
             if i < 50 {
@@ -354,6 +443,85 @@ mod tests {
             filtered < 0.75 * raw,
             "filtered {filtered} m against {raw} m"
         );
-        assert!((velocity - truth_v).norm() < 0.5, "{velocity}");
+        assert!(
+            (velocity.velocity - truth_v.velocity).norm() < 0.5,
+            "{velocity:?}"
+        );
+    }
+
+    /// RMS error, mean along-road lead and the measurements' RMS error over a car braking
+    /// at 3 m/s^2 from 17 m/s for 4 s, measured every 0.1 s with 8 cm of noise an axis.
+    fn braking(cfg: &MotionConfig) -> (f64, f64, f64) {
+        let dt = 0.1;
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
+        let mut truth = CameraToWorld(Se3::identity());
+        let mut truth_m = Motion::steady(Vector6::new(0.0, 0.0, 17.0, 0.0, 0.0, 0.0));
+        let mut pose = truth;
+        let mut m = truth_m;
+        let (mut sq, mut lead, mut raw, mut n) = (0.0, 0.0, 0.0, 0.0);
+        for i in 0..80 {
+            // Steady for 4 s, then braking.
+            truth_m.accel_along = if i < 40 { 0.0 } else { -3.0 };
+            truth = MotionConfig::predict(&truth, &truth_m, dt);
+            truth_m = truth_m.carried(dt);
+            let (measured, noise) = measure(&truth, 0.14, &mut rng);
+            let predicted = MotionConfig::predict(&pose, &m, dt);
+            (pose, m) = cfg.update(&predicted, &m, &measured, dt);
+            // Judged once braking has gone on for a second.
+            if i >= 50 {
+                let e = truth.0.inverse().compose(&pose.0).translation();
+                sq += e.norm_squared();
+                raw += noise.norm_squared();
+                lead += e.z;
+                n += 1.0;
+            }
+        }
+        ((sq / n).sqrt(), lead / n, (raw / n).sqrt())
+    }
+
+    #[test]
+    fn the_filter_follows_a_braking_car_without_lag() {
+        let cfg = MotionConfig {
+            position_noise_m: 0.08,
+            ..MotionConfig::default()
+        };
+        let steady = MotionConfig {
+            jerk_along: 0.0,
+            ..cfg
+        };
+        let (rms, lead, raw) = braking(&cfg);
+        let (rms_cv, lead_cv, _) = braking(&steady);
+        // A constant velocity runs ahead of the braking car by centimetres; tracking the
+        // acceleration takes that lag away, and the noise it cuts stays cut.
+        assert!(lead_cv > 0.03, "constant velocity: {lead_cv} m ahead");
+        assert!(lead.abs() < 0.015, "with the acceleration: {lead} m ahead");
+        assert!(
+            rms < rms_cv && rms < 0.75 * raw,
+            "{rms} against {rms_cv} m (measured {raw} m)"
+        );
+    }
+
+    #[test]
+    fn along_gains_grow_with_the_jerk_and_are_off_without_it() {
+        let cfg = MotionConfig {
+            position_noise_m: 0.08,
+            ..MotionConfig::default()
+        };
+        let g = cfg.along_gains(0.1).unwrap();
+        // Position, velocity and acceleration gains all positive, the position gain a
+        // fraction.
+        assert!(g[0] > 0.0 && g[0] < 1.0 && g[1] > 0.0 && g[2] > 0.0, "{g}");
+        let off = MotionConfig {
+            jerk_along: 0.0,
+            ..cfg
+        };
+        assert!(off.along_gains(0.1).is_none());
+        // More jerk (a livelier car) against the same noise: larger gains.
+        let lively = MotionConfig {
+            jerk_along: 20.0,
+            ..cfg
+        };
+        let h = lively.along_gains(0.1).unwrap();
+        assert!(h[0] > g[0] && h[2] > g[2], "{h} against {g}");
     }
 }

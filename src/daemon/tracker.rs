@@ -12,7 +12,7 @@ use crossbeam::channel::{Receiver, Sender};
 use nalgebra::Vector6;
 
 use super::config::{SearchBox, TrackConfig};
-use super::motion::MotionConfig;
+use super::motion::{Motion, MotionConfig};
 use super::{Frame, FrameTracker, TrackOutput, TrackStatus};
 use crate::geom::CameraToWorld;
 use crate::loc::refine::pose_delta;
@@ -23,19 +23,19 @@ use crate::splat::Gaussian;
 
 enum State {
     /// No pose yet, or the track was lost: search around `around` (at `at` seconds) carried
-    /// on by the last known motion to the frame's time.
+    /// on by the last known velocity to the frame's time (not its acceleration: coasting for
+    /// up to `max_coast_s`, a braking estimate would stop the car or turn it back).
     Searching {
         around: CameraToWorld,
         at: f64,
         velocity: Option<Vector6<f64>>,
         first: bool,
     },
-    /// `last` at `last_t`, moving at `velocity` (a twist per second in the camera frame;
-    /// none until a second pose).
+    /// `last` at `last_t`, moving at `motion` (none until a second pose).
     Tracking {
         last: CameraToWorld,
         last_t: f64,
-        velocity: Option<Vector6<f64>>,
+        motion: Option<Motion>,
         failures: u32,
     },
 }
@@ -181,7 +181,7 @@ impl Tracker {
                 self.state = State::Tracking {
                     last: p,
                     last_t: frame.timestamp,
-                    velocity: None,
+                    motion: None,
                     failures: 0,
                 };
                 Self::output(frame, TrackStatus::Relocalizing, Some(p), String::new())
@@ -204,7 +204,7 @@ impl Tracker {
         let State::Tracking {
             last,
             last_t,
-            velocity,
+            motion,
             failures,
         } = self.state
         else {
@@ -214,14 +214,14 @@ impl Tracker {
         // A clock that stands still, runs back or jumps further than coasting may go says
         // nothing about the motion: the velocity is learned again.
         let clock_ok = dt > 0.0 && dt <= self.cfg.max_coast_s;
-        let velocity = velocity.filter(|_| clock_ok);
-        // A constant velocity needs two poses; the first interval predicts standing still,
-        // with no gating on it.
-        let predicted = match &velocity {
-            Some(v) => MotionConfig::predict(&last, v, dt),
+        let motion = motion.filter(|_| clock_ok);
+        // A velocity needs two poses; the first interval predicts standing still, with no
+        // gating on it.
+        let predicted = match &motion {
+            Some(m) => MotionConfig::predict(&last, m, dt),
             None => last,
         };
-        let has_velocity = velocity.is_some();
+        let has_velocity = motion.is_some();
         let s = self
             .reloc
             .track(&frame.image, &predicted, level, has_velocity)?;
@@ -252,22 +252,23 @@ impl Tracker {
         };
         // With a velocity the prediction carries information of its own: fuse the two.
         // Without one, the measurement is the pose and the first interval the velocity.
-        let good = good.map(|p| match &velocity {
-            Some(v) => {
-                let (p, v) = self.cfg.motion.update(&predicted, v, &p, dt);
-                (p, Some(v))
+        let good = good.map(|p| match &motion {
+            Some(m) => {
+                let (p, m) = self.cfg.motion.update(&predicted, m, &p, dt);
+                (p, Some(m))
             }
             None => {
-                let first = clock_ok.then(|| self.cfg.motion.first_velocity(&last, &p, dt));
+                let first =
+                    clock_ok.then(|| Motion::steady(self.cfg.motion.first_velocity(&last, &p, dt)));
                 (p, first)
             }
         });
         let (status, pose) = match good {
-            Some((p, v)) => {
+            Some((p, m)) => {
                 self.state = State::Tracking {
                     last: p,
                     last_t: frame.timestamp,
-                    velocity: v,
+                    motion: m,
                     failures: 0,
                 };
                 reason.clear();
@@ -279,14 +280,14 @@ impl Tracker {
                     State::Searching {
                         around: predicted,
                         at: frame.timestamp,
-                        velocity,
+                        velocity: motion.map(|m| m.velocity),
                         first: false,
                     }
                 } else {
                     State::Tracking {
                         last: predicted,
                         last_t: frame.timestamp,
-                        velocity,
+                        motion: motion.map(|m| m.carried(dt)),
                         failures,
                     }
                 };
@@ -332,7 +333,9 @@ impl FrameTracker for Tracker {
             } => {
                 let dt = (frame.timestamp - at).clamp(0.0, self.cfg.max_coast_s);
                 let centre = match &velocity {
-                    Some(v) if dt.is_finite() => MotionConfig::predict(&around, v, dt),
+                    Some(v) if dt.is_finite() => {
+                        MotionConfig::predict(&around, &Motion::steady(*v), dt)
+                    }
                     _ => around,
                 };
                 self.search(frame, centre, first)

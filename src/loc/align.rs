@@ -57,6 +57,11 @@ pub struct AlignConfig {
     /// pose it started at is not trusted.
     pub max_shift: f64,
     pub max_turn_deg: f64,
+    /// Render pixels whose point lies more than this below the camera (metres, along the
+    /// world's z, up) are left out (0: keep all). On a street the road near the camera
+    /// carries the shadows of the facades: cast by another sun they lie elsewhere, and
+    /// their long edges along the road would pull the camera sideways.
+    pub max_drop_m: f64,
 }
 
 impl Default for AlignConfig {
@@ -74,6 +79,7 @@ impl Default for AlignConfig {
             min_pixels: 500,
             max_shift: 0.5,
             max_turn_deg: 2.0,
+            max_drop_m: 0.0,
         }
     }
 }

@@ -8,6 +8,7 @@
 
 use std::time::Instant;
 
+use nalgebra::Vector2;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use serde::Serialize;
@@ -737,7 +738,16 @@ impl Relocalizer {
         let depth: Vec<f32> = (0..w * h)
             .map(|k| {
                 let (x, y) = ((k % w) as f32 + 0.5, (k / w) as f32 + 0.5);
-                depth_at(&img.depth, &img.alpha, w, h, x, y, refine).unwrap_or(0.0)
+                let z = depth_at(&img.depth, &img.alpha, w, h, x, y, refine).unwrap_or(0.0);
+                let drop = self.cfg.align.max_drop_m;
+                let up = (pose.0.rotation()
+                    * cam.unproject(&Vector2::new(x as f64, y as f64), z as f64))
+                .z;
+                if drop > 0.0 && up < -drop {
+                    0.0
+                } else {
+                    z
+                }
             })
             .collect();
         let key = Keyframe {
