@@ -425,7 +425,7 @@ mod tests {
         let n = 200;
         for i in 0..n + 50 {
             truth = MotionConfig::predict(&truth, &truth_v, dt);
-            let (measured, noise) = measure(&truth, 0.1, &mut rng);
+            let (measured, _) = measure(&truth, 0.1, &mut rng);
             let predicted = MotionConfig::predict(&pose, &velocity, dt);
             (pose, velocity) = cfg.update(&predicted, &velocity, &measured, dt);
             if i < 50 {
