@@ -16,7 +16,7 @@
 //! solved for beside the pose. A Huber weight keeps cars and other things the map lacks
 //! from pulling the pose.
 
-use nalgebra::{SMatrix, SVector, Vector3, Vector6};
+use nalgebra::{Matrix3, SMatrix, SVector, Vector3, Vector6};
 
 use crate::geom::{PinholeCamera, Se3};
 
@@ -351,6 +351,29 @@ fn build_level(
 
 /// Aligns `query` (luma at the keyframe's size) to `key`, starting from the identity motion.
 /// `max_jump` is the relative depth step that marks an edge when the depth is halved.
+/// Leaves out (depth 0) the render pixels whose point lies more than `max_drop` metres
+/// under the camera along the world's z (up), for a camera turned by `rotation` (camera to
+/// world); `max_drop` 0 leaves every pixel. `depth` is along the optical axis, row-major over
+/// `cam`'s pixels.
+pub fn leave_out_low(
+    depth: &mut [f32],
+    cam: &PinholeCamera,
+    rotation: &Matrix3<f64>,
+    max_drop: f64,
+) {
+    if max_drop <= 0.0 {
+        return;
+    }
+    let w = cam.width.max(1);
+    for (k, z) in depth.iter_mut().enumerate() {
+        let uv = PinholeCamera::pixel_centre(k as u32 % w, k as u32 / w);
+        let up = (rotation * cam.unproject(&uv, *z as f64)).z;
+        if up < -max_drop {
+            *z = 0.0;
+        }
+    }
+}
+
 pub fn align(
     key: &Keyframe,
     query: &[f32],
@@ -466,6 +489,51 @@ fn descend(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_road_and_what_stands_low_on_it_are_left_out() {
+        // A level camera 1.6 m above a flat road (z = 0) facing a wall 10 m ahead.
+        let cam = camera();
+        let pose = crate::geom::kitti360::level_camera(Vector3::new(0.0, 0.0, 1.6), 0.3);
+        let r = pose.0.rotation();
+        let (w, h) = (cam.width, cam.height);
+        let mut depth = Vec::new();
+        let mut height = Vec::new();
+        for y in 0..h {
+            for x in 0..w {
+                let ray = r * cam.unproject(&PinholeCamera::pixel_centre(x, y), 1.0);
+                // The road where the ray reaches it before the wall, else the wall.
+                let to_road = if ray.z < 0.0 {
+                    1.6 / -ray.z
+                } else {
+                    f64::INFINITY
+                };
+                let z = to_road.min(10.0);
+                depth.push(z as f32);
+                height.push(1.6 + ray.z * z);
+            }
+        }
+        let all = depth.clone();
+        let mut kept = depth.clone();
+        leave_out_low(&mut kept, &cam, &r, 0.6);
+        let mut left_out = 0;
+        for k in 0..depth.len() {
+            if height[k] < 0.99 {
+                assert_eq!(kept[k], 0.0, "pixel {k} at {:.2} m kept", height[k]);
+                left_out += 1;
+            } else if height[k] > 1.01 {
+                assert_eq!(
+                    kept[k], depth[k],
+                    "pixel {k} at {:.2} m left out",
+                    height[k]
+                );
+            }
+        }
+        // The road fills the lower part of the image; some of it must be there to leave out.
+        assert!(left_out > depth.len() / 4, "{left_out} of {}", depth.len());
+        leave_out_low(&mut depth, &cam, &r, 0.0);
+        assert_eq!(depth, all, "0 leaves every pixel");
+    }
 
     /// A street canyon seen from its middle: ground 1.5 m below the camera, walls 4 m to
     /// either side, a facade 30 m ahead; each surface painted with a smooth texture. Returns

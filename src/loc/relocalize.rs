@@ -8,12 +8,11 @@
 
 use std::time::Instant;
 
-use nalgebra::Vector2;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use serde::Serialize;
 
-use super::align::{align, AlignConfig, Keyframe};
+use super::align::{align, leave_out_low, AlignConfig, Keyframe};
 use super::ncc::ShiftedNcc;
 use super::refine::{depth_at, pnp_joint, pnp_step, pose_delta, Evidence, RefineConfig};
 pub use super::RefineLevel;
@@ -735,21 +734,18 @@ impl Relocalizer {
         let img = self.splat.read_view(0)?;
         let refine = &self.cfg.refine;
         let (w, h) = (cam.width, cam.height);
-        let depth: Vec<f32> = (0..w * h)
+        let mut depth: Vec<f32> = (0..w * h)
             .map(|k| {
                 let (x, y) = ((k % w) as f32 + 0.5, (k / w) as f32 + 0.5);
-                let z = depth_at(&img.depth, &img.alpha, w, h, x, y, refine).unwrap_or(0.0);
-                let drop = self.cfg.align.max_drop_m;
-                let up = (pose.0.rotation()
-                    * cam.unproject(&Vector2::new(x as f64, y as f64), z as f64))
-                .z;
-                if drop > 0.0 && up < -drop {
-                    0.0
-                } else {
-                    z
-                }
+                depth_at(&img.depth, &img.alpha, w, h, x, y, refine).unwrap_or(0.0)
             })
             .collect();
+        leave_out_low(
+            &mut depth,
+            cam,
+            &pose.0.rotation(),
+            self.cfg.align.max_drop_m,
+        );
         let key = Keyframe {
             cam: *cam,
             luma: &img.luma_over(self.cfg.background),
