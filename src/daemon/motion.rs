@@ -190,7 +190,7 @@ impl MotionConfig {
         let g = Vector3::new(dt.powi(3) / 6.0, dt * dt / 2.0, dt) * self.jerk_along;
         let q = g * g.transpose();
         let r = self.position_noise_m.powi(2);
-        // The Riccati recursion from a wide start; it settles in some tens of steps.
+        // The Riccati recursion from a wide start; it settles in about 70 steps at 0.1 s.
         let mut p = Matrix3::identity();
         let mut k = Vector3::zeros();
         for _ in 0..1000 {
@@ -259,21 +259,26 @@ impl MotionConfig {
             innovation.fixed_rows_mut::<3>(0).scale_mut(limit / moved);
         }
         let (alpha, beta) = self.gains(dt);
+        let along = self.along_gains(dt);
         let mut step = innovation;
         let mut m = *motion;
         for k in 0..6 {
+            if k == 2 && along.is_some() {
+                continue;
+            }
             step[k] *= alpha[k];
             m.velocity[k] += beta[k] * innovation[k] / dt.max(1e-6);
         }
-        if let Some(g) = self.along_gains(dt) {
-            // The velocity at the predicted pose is the last one carried on by the
-            // acceleration.
-            let r = innovation[2];
-            step[2] = g[0] * r;
-            m.velocity[2] = motion.velocity[2] + motion.accel_along * dt + g[1] * r;
-            m.accel_along += g[2] * r;
-        } else {
-            m.accel_along = 0.0;
+        match along {
+            Some(g) => {
+                // The velocity at the predicted pose is the last one carried on by the
+                // acceleration.
+                let r = innovation[2];
+                step[2] = g[0] * r;
+                m.velocity[2] = motion.carried(dt).velocity[2] + g[1] * r;
+                m.accel_along += g[2] * r;
+            }
+            None => m.accel_along = 0.0,
         }
         (CameraToWorld(predicted.0.compose(&Se3::exp(&step))), m)
     }

@@ -101,13 +101,11 @@ impl Tracker {
         let held = cfg.motion.camera_height_m > 0.0;
         // The first submap is the one the first search loads, around the prior.
         let c = prior.centre();
-        let road = if held {
-            submap::select(&set, c.x, c.y, radius, capacity)
-                .map(|s| road_of(&s.gaussians, held))
-                .unwrap_or_default()
-        } else {
-            RoadGrid::default()
-        };
+        let road = held
+            .then(|| submap::select(&set, c.x, c.y, radius, capacity).ok())
+            .flatten()
+            .map(|s| road_of(&s.gaussians, held))
+            .unwrap_or_default();
         std::thread::Builder::new()
             .name("gsreloc-submaps".into())
             .spawn(move || {

@@ -349,8 +349,6 @@ fn build_level(
     }
 }
 
-/// Aligns `query` (luma at the keyframe's size) to `key`, starting from the identity motion.
-/// `max_jump` is the relative depth step that marks an edge when the depth is halved.
 /// Leaves out (depth 0) the render pixels whose point lies more than `max_drop` metres
 /// under the camera along the world's z (up), for a camera turned by `rotation` (camera to
 /// world); `max_drop` 0 leaves every pixel. `depth` is along the optical axis, row-major over
@@ -374,6 +372,8 @@ pub fn leave_out_low(
     }
 }
 
+/// Aligns `query` (luma at the keyframe's size) to `key`, starting from the identity motion.
+/// `max_jump` is the relative depth step that marks an edge when the depth is halved.
 pub fn align(
     key: &Keyframe,
     query: &[f32],
