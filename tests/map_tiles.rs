@@ -77,6 +77,15 @@ fn a_tile_set_round_trips_through_the_mapped_reader() {
     a.sort();
     b.sort();
     assert_eq!(a, b);
+    // read_all, the start of a further training pass, returns the same Gaussians.
+    let mut all: Vec<[u32; 3]> = set
+        .read_all()
+        .unwrap()
+        .iter()
+        .map(|g| g.mean.map(f32::to_bits))
+        .collect();
+    all.sort();
+    assert_eq!(all, a);
     // Radius queries: nearest first, all within the radius.
     let hits = set.within(60.0, 0.0, 10.0);
     assert!(!hits.is_empty());
@@ -128,6 +137,11 @@ fn corrupted_files_are_refused_by_name() {
     );
     assert!(set
         .verify_all()
+        .unwrap_err()
+        .to_string()
+        .contains("gaussians.bin"));
+    assert!(set
+        .read_all()
         .unwrap_err()
         .to_string()
         .contains("gaussians.bin"));

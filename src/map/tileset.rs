@@ -436,6 +436,13 @@ impl TileSet {
         Ok(range)
     }
 
+    /// Every Gaussian of the map, in voxel order, after checking every CRC: the start of a
+    /// further training pass over a baked map.
+    pub fn read_all(&self) -> Result<Vec<Gaussian>, TileSetError> {
+        self.verify_all()?;
+        Ok(self.all_gaussians().to_vec())
+    }
+
     /// Voxels within `radius` of `(x, y)`, nearest first, with their distances.
     pub fn within(&self, x: f64, y: f64, radius: f64) -> Vec<(usize, f64)> {
         self.grid.within(x, y, radius)

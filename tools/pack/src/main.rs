@@ -21,7 +21,7 @@ use gsreloc::geom::{CameraToWorld, PinholeCamera};
 use gsreloc::gpu::{Arena, Gpu, GpuConfig};
 use gsreloc::map::cloud::{kitti360_cloud, rgbd_cloud, CloudConfig};
 use gsreloc::map::init::{gaussians_from_points, InitConfig};
-use gsreloc::map::tileset::{write_tileset, Source};
+use gsreloc::map::tileset::{write_tileset, Source, TileSet};
 use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
 use gsreloc::splat::{ply, Gaussian};
 use gsreloc::train::adam::AdamConfig;
@@ -92,6 +92,11 @@ struct Args {
     /// The log-scales' rate in the second pass (default: --lr-scale).
     #[arg(long)]
     fine_lr_scale: Option<f32>,
+    /// Start from this baked map's Gaussians instead of the drive's point cloud (a map of
+    /// the same drive): `--iterations 0 --fine-iterations N --fine-downsample 1` trains it
+    /// further at full size without rebuilding it.
+    #[arg(long)]
+    from_map: Option<PathBuf>,
     /// Weight of D-SSIM in the photometric loss.
     #[arg(long, default_value_t = 0.2)]
     lambda: f64,
@@ -427,21 +432,32 @@ fn main() -> anyhow::Result<()> {
     );
     let (used, held) = split(&all, a.holdout);
 
-    let cloud = match &data {
-        Data::Kitti(d) => kitti360_cloud(d, &used, &used, &cfg, &progress)?,
-        Data::Rgbd(d) => rgbd_cloud(d, &used, &used, &cfg, &progress)?,
+    let (gaussians, t_cloud, t_init) = match &a.from_map {
+        Some(dir) => {
+            progress_bar.finish_and_clear();
+            let t1 = Instant::now();
+            let map =
+                TileSet::open(dir).with_context(|| format!("--from-map {}", dir.display()))?;
+            let g = map.read_all()?;
+            (g, 0.0, t1.elapsed().as_secs_f64())
+        }
+        None => {
+            let cloud = match &data {
+                Data::Kitti(d) => kitti360_cloud(d, &used, &used, &cfg, &progress)?,
+                Data::Rgbd(d) => rgbd_cloud(d, &used, &used, &cfg, &progress)?,
+            };
+            progress_bar.finish_and_clear();
+            let t_cloud = t0.elapsed().as_secs_f64();
+            anyhow::ensure!(!cloud.is_empty(), "no point of the drive could be coloured");
+            let t1 = Instant::now();
+            let init = InitConfig {
+                opacity: a.init_opacity,
+                flatness: a.init_flatness,
+            };
+            let g = gaussians_from_points(&cloud, &init);
+            (g, t_cloud, t1.elapsed().as_secs_f64())
+        }
     };
-    progress_bar.finish_and_clear();
-    let t_cloud = t0.elapsed().as_secs_f64();
-    anyhow::ensure!(!cloud.is_empty(), "no point of the drive could be coloured");
-
-    let t1 = Instant::now();
-    let init = InitConfig {
-        opacity: a.init_opacity,
-        flatness: a.init_flatness,
-    };
-    let gaussians = gaussians_from_points(&cloud, &init);
-    let t_init = t1.elapsed().as_secs_f64();
 
     let cam_full = match &data {
         Data::Kitti(d) => d.camera(),
@@ -465,72 +481,69 @@ fn main() -> anyhow::Result<()> {
     };
     let cam_train = cam_full.box_filtered(train_factor);
     let mut fine_submaps = Vec::new();
-    let mut t_coarse = 0.0;
-    let gaussians = if a.iterations > 0 {
-        let cfg = train::TrainConfig {
-            iterations: a.iterations,
-            lambda: a.lambda,
-            w_photo: a.w_photo,
-            w_reproj: a.w_reproj,
-            densify: DensifyConfig {
-                start: a.densify_from,
-                stop: a.densify_until,
-                every: a.densify_every,
-                grad_threshold: a.grad_threshold,
-                reset_every: a.opacity_reset_every,
-                ..DensifyConfig::default()
-            },
-            adam: AdamConfig {
-                lr_mean: a.lr_mean,
-                lr_scale: a.lr_scale,
-                lr_rotation: a.lr_rotation,
-                lr_colour: a.lr_colour,
-                lr_opacity: a.lr_opacity,
-                ..AdamConfig::default()
-            },
-            mean_lr_final: 0.01,
-            submap_length: a.submap_length,
-            overlap: a.overlap,
-            growth: a.growth,
-            seed: a.seed,
-        };
+    let cfg = train::TrainConfig {
+        iterations: a.iterations,
+        lambda: a.lambda,
+        w_photo: a.w_photo,
+        w_reproj: a.w_reproj,
+        densify: DensifyConfig {
+            start: a.densify_from,
+            stop: a.densify_until,
+            every: a.densify_every,
+            grad_threshold: a.grad_threshold,
+            reset_every: a.opacity_reset_every,
+            ..DensifyConfig::default()
+        },
+        adam: AdamConfig {
+            lr_mean: a.lr_mean,
+            lr_scale: a.lr_scale,
+            lr_rotation: a.lr_rotation,
+            lr_colour: a.lr_colour,
+            lr_opacity: a.lr_opacity,
+            ..AdamConfig::default()
+        },
+        mean_lr_final: 0.01,
+        submap_length: a.submap_length,
+        overlap: a.overlap,
+        growth: a.growth,
+        seed: a.seed,
+    };
+    let mut trained = gaussians;
+    if a.iterations > 0 {
         let cam = cam_full.box_filtered(coarse_factor);
         let frames = load_training_frames(&data, &used, &cam, coarse_factor)?;
         let b = bar("training");
-        let (mut trained, reports) =
-            train::train_submaps(&gpu, gaussians, &frames, &cam, &cfg, &b)?;
+        let (t, reports) = train::train_submaps(&gpu, trained, &frames, &cam, &cfg, &b)?;
         b.finish_and_clear();
         drop(frames);
+        trained = t;
         submaps = reports;
-        t_coarse = t_train_start.elapsed().as_secs_f64();
-        if a.fine_iterations > 0 {
-            let fine_cfg = train::TrainConfig {
-                iterations: a.fine_iterations,
-                densify: DensifyConfig {
-                    start: u32::MAX,
-                    reset_every: 0,
-                    ..cfg.densify.clone()
-                },
-                adam: AdamConfig {
-                    lr_mean: cfg.adam.lr_mean * cfg.mean_lr_final,
-                    lr_scale: a.fine_lr_scale.unwrap_or(cfg.adam.lr_scale),
-                    ..cfg.adam
-                },
-                mean_lr_final: 1.0,
-                ..cfg.clone()
-            };
-            let frames = load_training_frames(&data, &used, &cam_train, fine_factor)?;
-            let b = bar("training at the fine size");
-            let (t, reports) =
-                train::train_submaps(&gpu, trained, &frames, &cam_train, &fine_cfg, &b)?;
-            b.finish_and_clear();
-            trained = t;
-            fine_submaps = reports;
-        }
-        trained
-    } else {
-        gaussians
-    };
+    }
+    let t_coarse = t_train_start.elapsed().as_secs_f64();
+    if a.fine_iterations > 0 {
+        let fine_cfg = train::TrainConfig {
+            iterations: a.fine_iterations,
+            densify: DensifyConfig {
+                start: u32::MAX,
+                reset_every: 0,
+                ..cfg.densify.clone()
+            },
+            adam: AdamConfig {
+                lr_mean: cfg.adam.lr_mean * cfg.mean_lr_final,
+                lr_scale: a.fine_lr_scale.unwrap_or(cfg.adam.lr_scale),
+                ..cfg.adam
+            },
+            mean_lr_final: 1.0,
+            ..cfg.clone()
+        };
+        let frames = load_training_frames(&data, &used, &cam_train, fine_factor)?;
+        let b = bar("training at the fine size");
+        let (t, reports) = train::train_submaps(&gpu, trained, &frames, &cam_train, &fine_cfg, &b)?;
+        b.finish_and_clear();
+        trained = t;
+        fine_submaps = reports;
+    }
+    let gaussians = trained;
     let t_train = t_train_start.elapsed().as_secs_f64();
     let mut r = Renderer::new(&gpu, &gaussians, &cam_full)?;
 
@@ -649,6 +662,9 @@ fn main() -> anyhow::Result<()> {
     let t_eval = t3.elapsed().as_secs_f64();
 
     let bytes = manifest.voxel_file.bytes + manifest.gaussian_file.bytes;
+    if let Some(from) = &a.from_map {
+        println!("map: {} (from the map {})", a.out.display(), from.display());
+    }
     if a.iterations > 0 {
         println!(
             "map: {} ({} submaps of {} m, {} iterations each at 1/{} size, w1 {}, w2 {})",
@@ -661,14 +677,15 @@ fn main() -> anyhow::Result<()> {
             a.w_reproj
         );
         print_submaps(&submaps);
-        if a.fine_iterations > 0 {
-            println!(
-                "  then {} iterations each at 1/{} size, without densification:",
-                a.fine_iterations, fine_factor
-            );
-            print_submaps(&fine_submaps);
-        }
-    } else {
+    }
+    if a.fine_iterations > 0 {
+        println!(
+            "  then {} iterations each at 1/{} size, without densification:",
+            a.fine_iterations, fine_factor
+        );
+        print_submaps(&fine_submaps);
+    }
+    if a.iterations == 0 && a.fine_iterations == 0 && a.from_map.is_none() {
         println!(
             "map: {} (untrained: the LiDAR initialisation)",
             a.out.display()
@@ -688,17 +705,15 @@ fn main() -> anyhow::Result<()> {
         a.holdout
     );
     println!(
-        "  time: point cloud {t_cloud:.1} s, initialisation {t_init:.1} s, training {t_train:.1} s ({:.2} iterations/s at 1/{coarse_factor}{}), writing {t_write:.1} s, evaluation {t_eval:.1} s",
-        (a.iterations as usize * submaps.len()) as f64 / t_coarse.max(1e-9),
-        if a.fine_iterations > 0 {
-            format!(
-                ", {:.2} at 1/{fine_factor}",
-                (a.fine_iterations as usize * fine_submaps.len()) as f64
-                    / (t_train - t_coarse).max(1e-9)
-            )
-        } else {
-            String::new()
-        }
+        "  time: point cloud {t_cloud:.1} s, initialisation {t_init:.1} s, training {t_train:.1} s ({}), writing {t_write:.1} s, evaluation {t_eval:.1} s",
+        training_rates(&[
+            (a.iterations as usize * submaps.len(), t_coarse, coarse_factor),
+            (
+                a.fine_iterations as usize * fine_submaps.len(),
+                t_train - t_coarse,
+                fine_factor
+            ),
+        ])
     );
     println!(
         "  held-out frames: PSNR median {:.2} dB (min {:.2}){}; depth median relative error {:.2}%",
@@ -717,6 +732,21 @@ fn main() -> anyhow::Result<()> {
         eval.psnr_train_size.iter().cloned().fold(f64::INFINITY, f64::min),
     );
     Ok(())
+}
+
+/// "0.94 iterations/s at 1/4, 0.56 at 1/2" over the passes that ran: (iterations,
+/// seconds, downsampling) each.
+fn training_rates(passes: &[(usize, f64, u32)]) -> String {
+    let rates: Vec<String> = passes
+        .iter()
+        .filter(|p| p.0 > 0)
+        .map(|&(n, t, f)| format!("{:.2} at 1/{f}", n as f64 / t.max(1e-9)))
+        .collect();
+    if rates.is_empty() {
+        "no iterations".into()
+    } else {
+        format!("iterations/s: {}", rates.join(", "))
+    }
 }
 
 /// Each submap's training report.

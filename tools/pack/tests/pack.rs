@@ -58,28 +58,35 @@ fn pack_writes_a_map_that_opens_and_reports_held_out_quality() {
     assert_eq!(set.manifest.source.frames, "0-39");
 }
 
-fn gaussians_packed(name: &str, extra: &[&str]) -> (u64, String) {
-    let out = std::env::temp_dir().join(format!("gsreloc-pack-{name}-{}", std::process::id()));
-    let run = Command::new(env!("CARGO_BIN_EXE_gsreloc-pack"))
+/// gsreloc-pack on the small town into `out`, with the voxel and size of the tests below.
+fn run_pack(out: &std::path::Path, extra: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_gsreloc-pack"))
         .arg("--dataset")
         .arg(dataset())
         .arg("--out")
-        .arg(&out)
+        .arg(out)
         .args(["--voxel", "0.15", "--train-downsample", "4"])
         .args(extra)
         .output()
-        .unwrap();
+        .unwrap()
+}
+
+/// The run's standard output; a failed run fails the test with its standard error.
+fn succeeded(run: &std::process::Output) -> String {
     assert!(
         run.status.success(),
         "{}",
         String::from_utf8_lossy(&run.stderr)
     );
+    String::from_utf8_lossy(&run.stdout).into_owned()
+}
+
+fn gaussians_packed(name: &str, extra: &[&str]) -> (u64, String) {
+    let out = std::env::temp_dir().join(format!("gsreloc-pack-{name}-{}", std::process::id()));
+    let text = succeeded(&run_pack(&out, extra));
     let set = gsreloc::map::TileSet::open(&out).unwrap();
     let _ = std::fs::remove_dir_all(&out);
-    (
-        set.manifest.gaussians,
-        String::from_utf8_lossy(&run.stdout).into_owned(),
-    )
+    (set.manifest.gaussians, text)
 }
 
 #[test]
@@ -131,4 +138,56 @@ fn a_pack_killed_midway_leaves_no_map() {
     child.kill().unwrap();
     child.wait().unwrap();
     assert!(!out.exists(), "a killed pack left {}", out.display());
+}
+
+#[test]
+fn a_further_pass_starts_from_a_baked_map_and_keeps_its_gaussians() {
+    let dir =
+        |n: &str| std::env::temp_dir().join(format!("gsreloc-pack-{n}-{}", std::process::id()));
+    let (base, further) = (dir("base"), dir("further"));
+    succeeded(&run_pack(&base, &["--iterations", "0"]));
+    let from = base.to_str().unwrap();
+    let text = succeeded(&run_pack(
+        &further,
+        &[
+            "--from-map",
+            from,
+            "--iterations",
+            "0",
+            "--fine-iterations",
+            "3",
+            "--fine-downsample",
+            "2",
+        ],
+    ));
+    assert!(
+        text.contains("from the map") && text.contains("3 iterations each"),
+        "{text}"
+    );
+    let read = |d: &PathBuf| gsreloc::map::TileSet::open(d).unwrap().read_all().unwrap();
+    let (a, b) = (read(&base), read(&further));
+    assert_eq!(a.len(), b.len(), "no densification in the further pass");
+    let colours = |g: &[gsreloc::splat::Gaussian]| {
+        let mut c: Vec<[u32; 3]> = g.iter().map(|g| g.colour.map(f32::to_bits)).collect();
+        c.sort();
+        c
+    };
+    assert_ne!(
+        colours(&a),
+        colours(&b),
+        "three iterations changed no colour"
+    );
+    // A missing map is an error that names it.
+    let missing = dir("missing");
+    let run = run_pack(
+        &further,
+        &["--from-map", missing.to_str().unwrap(), "--iterations", "0"],
+    );
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        !run.status.success() && err.contains("gsreloc-pack-missing"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&base);
+    let _ = std::fs::remove_dir_all(&further);
 }
