@@ -434,7 +434,6 @@ fn main() -> anyhow::Result<()> {
 
     let (gaussians, t_cloud, t_init) = match &a.from_map {
         Some(dir) => {
-            progress_bar.finish_and_clear();
             let t1 = Instant::now();
             let map =
                 TileSet::open(dir).with_context(|| format!("--from-map {}", dir.display()))?;
@@ -446,7 +445,6 @@ fn main() -> anyhow::Result<()> {
                 Data::Kitti(d) => kitti360_cloud(d, &used, &used, &cfg, &progress)?,
                 Data::Rgbd(d) => rgbd_cloud(d, &used, &used, &cfg, &progress)?,
             };
-            progress_bar.finish_and_clear();
             let t_cloud = t0.elapsed().as_secs_f64();
             anyhow::ensure!(!cloud.is_empty(), "no point of the drive could be coloured");
             let t1 = Instant::now();
@@ -458,6 +456,7 @@ fn main() -> anyhow::Result<()> {
             (g, t_cloud, t1.elapsed().as_secs_f64())
         }
     };
+    progress_bar.finish_and_clear();
 
     let cam_full = match &data {
         Data::Kitti(d) => d.camera(),
