@@ -26,8 +26,8 @@ type Vec8 = SVector<f64, 8>;
 #[derive(Debug, Clone)]
 pub struct AlignConfig {
     /// Renders at the refined pose, each followed by an alignment (0: off, the default:
-    /// on the demo map's revisit, under another sun, it halves the frame-to-frame jitter
-    /// but shifts the track 9 cm sideways; see the README).
+    /// under another sun it needs `max_drop_m`, which needs a camera at a known height over
+    /// a road, as `tools/track_lavapipe.toml` sets them; see the README).
     pub renders: u32,
     /// Pyramid levels, each half the size of the one before.
     pub levels: u32,
