@@ -87,6 +87,11 @@ pub struct MotionConfig {
     /// The spread (1 sigma, metres) of that measure: the map's road, the car's heave on its
     /// springs.
     pub road_noise_m: f64,
+    /// The PnP inliers at which one frame's position spreads `position_noise_m`. A frame
+    /// with n inliers spreads `sqrt(reference_inliers / n)` times that, as a least-squares
+    /// pose from n like points does, so a frame of few matches (a turn past close walls)
+    /// moves the track less and one of many more. 0: every frame alike.
+    pub reference_inliers: usize,
 }
 
 impl Default for MotionConfig {
@@ -102,6 +107,7 @@ impl Default for MotionConfig {
             first_velocity_along_only: true,
             camera_height_m: 0.0,
             road_noise_m: 0.02,
+            reference_inliers: 0,
         }
     }
 }
@@ -155,6 +161,19 @@ impl MotionConfig {
             ));
         }
         Ok(())
+    }
+
+    /// This model for a measurement from `inliers` PnP inliers: its position noise scaled
+    /// by `reference_inliers` (see there).
+    pub fn for_inliers(&self, inliers: usize) -> MotionConfig {
+        if self.reference_inliers == 0 || inliers == 0 {
+            return *self;
+        }
+        let scale = (self.reference_inliers as f64 / inliers as f64).sqrt();
+        MotionConfig {
+            position_noise_m: self.position_noise_m * scale,
+            ..*self
+        }
     }
 
     /// The gains (alpha on the pose, beta on the velocity) per twist component, translation
@@ -319,6 +338,32 @@ mod tests {
         // more there than along the road.
         let (alpha, _) = MotionConfig::default().gains(0.1);
         assert!(alpha[1] < alpha[0] && alpha[0] < alpha[2], "{alpha:?}");
+    }
+
+    #[test]
+    fn a_frame_of_few_inliers_moves_the_track_less() {
+        let cfg = MotionConfig {
+            position_noise_m: 0.08,
+            reference_inliers: 100,
+            ..MotionConfig::default()
+        };
+        assert_eq!(cfg.for_inliers(100).position_noise_m, 0.08);
+        assert!((cfg.for_inliers(25).position_noise_m - 0.16).abs() < 1e-12);
+        let (few, _) = cfg.for_inliers(25).gains(0.1);
+        let (many, _) = cfg.for_inliers(400).gains(0.1);
+        for k in 0..3 {
+            assert!(few[k] < many[k], "axis {k}: {few:?} against {many:?}");
+        }
+        let (a, b) = (
+            cfg.for_inliers(25).along_gains(0.1).unwrap(),
+            cfg.for_inliers(400).along_gains(0.1).unwrap(),
+        );
+        assert!(a[0] < b[0], "{a} against {b}");
+        let off = MotionConfig {
+            reference_inliers: 0,
+            ..cfg
+        };
+        assert_eq!(off.for_inliers(25).position_noise_m, 0.08);
     }
 
     #[test]

@@ -224,6 +224,7 @@ impl Tracker {
             .reloc
             .track(&frame.image, &predicted, level, has_velocity)?;
         let mut reason = s.reason.clone();
+        let model = self.cfg.motion.for_inliers(s.inliers);
         let good = match s.pose {
             Some(p) => {
                 let (dt_m, dr_deg) = pose_delta(&predicted, &p);
@@ -241,7 +242,7 @@ impl Tracker {
                 } else {
                     let c = p.centre();
                     Some(match self.road.height_at(c.x, c.y) {
-                        Some(z) => self.cfg.motion.held_to_road(&p, z),
+                        Some(z) => model.held_to_road(&p, z),
                         None => p,
                     })
                 }
@@ -252,7 +253,7 @@ impl Tracker {
         // Without one, the measurement is the pose and the first interval the velocity.
         let good = good.map(|p| match &motion {
             Some(m) => {
-                let (p, m) = self.cfg.motion.update(&predicted, m, &p, dt);
+                let (p, m) = model.update(&predicted, m, &p, dt);
                 (p, Some(m))
             }
             None => {
