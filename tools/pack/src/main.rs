@@ -432,11 +432,17 @@ fn main() -> anyhow::Result<()> {
     );
     let (used, held) = split(&all, a.holdout);
 
+    let cam_full = match &data {
+        Data::Kitti(d) => d.camera(),
+        Data::Rgbd(d) => d.camera,
+    };
     let (gaussians, t_cloud, t_init) = match &a.from_map {
         Some(dir) => {
             let t1 = Instant::now();
             let map =
                 TileSet::open(dir).with_context(|| format!("--from-map {}", dir.display()))?;
+            same_drive(&map.manifest.source, &source.sequence, &cam_full)
+                .with_context(|| format!("--from-map {}", dir.display()))?;
             let g = map.read_all()?;
             (g, 0.0, t1.elapsed().as_secs_f64())
         }
@@ -458,10 +464,6 @@ fn main() -> anyhow::Result<()> {
     };
     progress_bar.finish_and_clear();
 
-    let cam_full = match &data {
-        Data::Kitti(d) => d.camera(),
-        Data::Rgbd(d) => d.camera,
-    };
     let source = Source {
         camera: Some(cam_full),
         background: sky_colour(&data, &used)?,
@@ -733,7 +735,7 @@ fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// "0.94 iterations/s at 1/4, 0.56 at 1/2" over the passes that ran: (iterations,
+/// "iterations/s: 0.94 at 1/4, 0.56 at 1/2" over the passes that ran: (iterations,
 /// seconds, downsampling) each.
 fn training_rates(passes: &[(usize, f64, u32)]) -> String {
     let rates: Vec<String> = passes
@@ -746,6 +748,24 @@ fn training_rates(passes: &[(usize, f64, u32)]) -> String {
     } else {
         format!("iterations/s: {}", rates.join(", "))
     }
+}
+
+/// A map trained further must be of the drive it is trained on: the same sequence and, where
+/// the map records it, the same camera. Another drive's frames would pull every Gaussian
+/// towards views of somewhere else.
+fn same_drive(map: &Source, sequence: &str, camera: &PinholeCamera) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        map.sequence == sequence,
+        "the map is of sequence {:?}, the dataset's is {sequence:?}",
+        map.sequence
+    );
+    if let Some(c) = &map.camera {
+        anyhow::ensure!(
+            c == camera,
+            "the map's camera {c:?} is not the dataset's {camera:?}"
+        );
+    }
+    Ok(())
 }
 
 /// Each submap's training report.
@@ -794,5 +814,45 @@ impl Renderer {
     ) -> anyhow::Result<gsreloc::splat::gpu::GpuImage> {
         self.splat.render(cam, &[pose.inverse()])?;
         Ok(self.splat.read_view(0)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_further_pass_refuses_a_map_of_another_drive() {
+        let camera = PinholeCamera {
+            fx: 552.0,
+            fy: 552.0,
+            cx: 704.0,
+            cy: 188.0,
+            width: 1408,
+            height: 376,
+        };
+        let map = Source {
+            dataset: "/data/town".into(),
+            sequence: "drive_0000".into(),
+            frames: "0-349".into(),
+            camera: Some(camera),
+            background: None,
+        };
+        assert!(same_drive(&map, "drive_0000", &camera).is_ok());
+        let err = same_drive(&map, "drive_0003", &camera)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("drive_0000") && err.contains("drive_0003"),
+            "{err}"
+        );
+        let half = camera.box_filtered(2);
+        assert!(same_drive(&map, "drive_0000", &half).is_err());
+        // A map that does not record its camera is judged by its sequence alone.
+        let older = Source {
+            camera: None,
+            ..map
+        };
+        assert!(same_drive(&older, "drive_0000", &half).is_ok());
     }
 }
