@@ -2,8 +2,8 @@
 //! Gaussians, the tile set (and optionally a PLY), then the held-out frames rendered and
 //! compared with the real ones.
 //!
-//! Training (see `train.rs`) runs on submaps along the drive: photometric and reprojection
-//! losses over static pixels, backward and Adam on the GPU, 3DGS densification.
+//! Training (see `train.rs`) runs on submaps along the drive: photometric, reprojection and
+//! (optionally) range-sensor depth losses over static pixels, backward and Adam on the GPU, 3DGS densification.
 
 mod train;
 
@@ -17,7 +17,7 @@ use gsreloc::data::kitti360::{labels, Kitti360};
 use gsreloc::data::manifest::{parse_range, Manifest};
 use gsreloc::data::rgbd::RgbdDataset;
 use gsreloc::eval::photometric::{median_depth_error, psnr};
-use gsreloc::geom::{CameraToWorld, PinholeCamera};
+use gsreloc::geom::{CameraToWorld, PinholeCamera, Se3};
 use gsreloc::gpu::{Arena, Gpu, GpuConfig};
 use gsreloc::map::cloud::{kitti360_cloud, rgbd_cloud, CloudConfig};
 use gsreloc::map::init::{gaussians_from_points, InitConfig};
@@ -26,6 +26,7 @@ use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
 use gsreloc::splat::{ply, Gaussian};
 use gsreloc::train::adam::AdamConfig;
 use gsreloc::train::densify::DensifyConfig;
+use gsreloc::train::depth::nearest_per_pixel;
 
 #[derive(Parser)]
 #[command(
@@ -106,6 +107,10 @@ struct Args {
     /// Weight of the reprojection loss (w2; 0 turns it off).
     #[arg(long, default_value_t = 0.5)]
     w_reproj: f64,
+    /// Weight of the range-sensor depth loss (w3: the rendered depth against the LiDAR's,
+    /// or the RGB-D depth, of each training frame; 0 turns it off).
+    #[arg(long, default_value_t = 0.0)]
+    w_depth: f64,
     /// Submap length along the drive, metres.
     #[arg(long, default_value_t = 120.0)]
     submap_length: f64,
@@ -199,6 +204,53 @@ fn downsample(img: &RgbImage, keep: &dyn Fn(usize) -> bool, f: u32) -> (RgbImage
     (out, mask)
 }
 
+/// The LiDAR scan of frame `f` in camera 0's image at full size: (x, y, depth along the
+/// camera's z) of each point that lands inside it.
+fn scan_pixels(d: &Kitti360, f: u32, velo_to_cam: &Se3) -> anyhow::Result<Vec<(u32, u32, f32)>> {
+    let cam = d.camera();
+    Ok(d.load_scan(f)?
+        .iter()
+        .filter_map(|p| {
+            let pc = velo_to_cam.transform_point(&nalgebra::Vector3::new(
+                p[0] as f64,
+                p[1] as f64,
+                p[2] as f64,
+            ));
+            let uv = cam.project(&pc)?;
+            cam.contains(&uv)
+                .then_some((uv.x as u32, uv.y as u32, pc.z as f32))
+        })
+        .collect())
+}
+
+/// The range sensor's depths of frame `i` at 1/`f` size (`width` wide), the nearest per
+/// pixel, where `mask` (static pixels) holds.
+fn range_at_size(
+    data: &Data,
+    i: u32,
+    f: u32,
+    width: u32,
+    mask: &[bool],
+) -> anyhow::Result<Vec<(usize, f32)>> {
+    let full: Vec<(u32, u32, f32)> = match data {
+        Data::Kitti(d) => scan_pixels(d, i, &d.calibration.velo_to_cam())?,
+        Data::Rgbd(d) => {
+            let depth = d.load_depth(i)?;
+            let w = depth.width as usize;
+            depth
+                .data
+                .iter()
+                .enumerate()
+                .map(|(k, &z)| ((k % w) as u32, (k / w) as u32, z))
+                .collect()
+        }
+    };
+    let f = f.max(1);
+    let mut range = nearest_per_pixel(width, full.into_iter().map(|(x, y, z)| (x / f, y / f, z)));
+    range.retain(|&(k, _)| mask.get(k).copied().unwrap_or(false));
+    Ok(range)
+}
+
 fn bar(stage: &str) -> indicatif::ProgressBar {
     let b = indicatif::ProgressBar::new(0);
     b.set_style(
@@ -253,12 +305,14 @@ fn sky_colour(data: &Data, frames: &[u32]) -> anyhow::Result<Option<[f32; 3]>> {
     Ok((n > 0).then(|| sum.map(|s| (s / n as f64) as f32)))
 }
 
-/// The training frames at 1/`f` size, in drive order, with their static-pixel masks.
+/// The training frames at 1/`f` size, in drive order, with their static-pixel masks (and,
+/// `with_range`, the range sensor's depths).
 fn load_training_frames(
     data: &Data,
     used: &[u32],
     cam: &PinholeCamera,
     f: u32,
+    with_range: bool,
 ) -> anyhow::Result<Vec<train::TrainFrame>> {
     let load_bar = bar("training images");
     load_bar.set_length(used.len() as u64);
@@ -297,11 +351,17 @@ fn load_training_frames(
             cam.height
         );
         let target_f = target.data.iter().map(|&v| v as f32 / 255.0).collect();
+        let range = if with_range {
+            range_at_size(data, i, f, cam.width, &mask)?
+        } else {
+            Vec::new()
+        };
         frames.push(train::TrainFrame {
             pose,
             target,
             target_f,
             mask,
+            range,
         });
         load_bar.inc(1);
     }
@@ -487,6 +547,7 @@ fn main() -> anyhow::Result<()> {
         lambda: a.lambda,
         w_photo: a.w_photo,
         w_reproj: a.w_reproj,
+        w_depth: a.w_depth,
         densify: DensifyConfig {
             start: a.densify_from,
             stop: a.densify_until,
@@ -512,7 +573,7 @@ fn main() -> anyhow::Result<()> {
     let mut trained = gaussians;
     if a.iterations > 0 {
         let cam = cam_full.box_filtered(coarse_factor);
-        let frames = load_training_frames(&data, &used, &cam, coarse_factor)?;
+        let frames = load_training_frames(&data, &used, &cam, coarse_factor, a.w_depth > 0.0)?;
         let b = bar("training");
         let (t, reports) = train::train_submaps(&gpu, trained, &frames, &cam, &cfg, &b)?;
         b.finish_and_clear();
@@ -537,7 +598,7 @@ fn main() -> anyhow::Result<()> {
             mean_lr_final: 1.0,
             ..cfg.clone()
         };
-        let frames = load_training_frames(&data, &used, &cam_train, fine_factor)?;
+        let frames = load_training_frames(&data, &used, &cam_train, fine_factor, a.w_depth > 0.0)?;
         let b = bar("training at the fine size");
         let (t, reports) = train::train_submaps(&gpu, trained, &frames, &cam_train, &fine_cfg, &b)?;
         b.finish_and_clear();
@@ -590,23 +651,9 @@ fn main() -> anyhow::Result<()> {
                     &keep,
                     train_factor,
                 )?;
-                let measured: Vec<(usize, f32)> = d
-                    .load_scan(f)?
-                    .iter()
-                    .filter_map(|p| {
-                        let pc = velo_to_cam.transform_point(&nalgebra::Vector3::new(
-                            p[0] as f64,
-                            p[1] as f64,
-                            p[2] as f64,
-                        ));
-                        let uv = cam.project(&pc)?;
-                        cam.contains(&uv).then(|| {
-                            (
-                                (uv.y as u32 * cam.width + uv.x as u32) as usize,
-                                pc.z as f32,
-                            )
-                        })
-                    })
+                let measured: Vec<(usize, f32)> = scan_pixels(d, f, &velo_to_cam)?
+                    .into_iter()
+                    .map(|(x, y, z)| ((y * cam.width + x) as usize, z))
                     .collect();
                 if std::env::var_os("GSRELOC_DEBUG").is_some() {
                     for (k, z) in measured.iter().step_by(measured.len().max(8) / 8) {
@@ -668,21 +715,22 @@ fn main() -> anyhow::Result<()> {
     }
     if a.iterations > 0 {
         println!(
-            "map: {} ({} submaps of {} m, {} iterations each at 1/{} size, w1 {}, w2 {})",
+            "map: {} ({} submaps of {} m, {} iterations each at 1/{} size, w1 {}, w2 {}, w3 {})",
             a.out.display(),
             submaps.len(),
             a.submap_length,
             a.iterations,
             a.train_downsample,
             a.w_photo,
-            a.w_reproj
+            a.w_reproj,
+            a.w_depth
         );
         print_submaps(&submaps);
     }
     if a.fine_iterations > 0 {
         println!(
-            "  then {} iterations each at 1/{} size, without densification:",
-            a.fine_iterations, fine_factor
+            "  then {} iterations each at 1/{} size, without densification (w1 {}, w2 {}, w3 {}):",
+            a.fine_iterations, fine_factor, a.w_photo, a.w_reproj, a.w_depth
         );
         print_submaps(&fine_submaps);
     }

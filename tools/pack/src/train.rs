@@ -6,8 +6,9 @@
 //! previous one left in its margin.
 //!
 //! An iteration renders one frame t at training size on the GPU and takes
-//! `L = w1 ((1 - λ) L1 + λ D-SSIM) + w2 L_reproj` over its static pixels, where the
-//! reprojection loss warps image t into frame t+1 through the rendered depth; the backward
+//! `L = w1 ((1 - λ) L1 + λ D-SSIM) + w2 L_reproj + w3 L_depth` over its static pixels, where
+//! the reprojection loss warps image t into frame t+1 through the rendered depth and the
+//! depth loss holds that depth to the range sensor's where it hit; the backward
 //! pass and Adam run on the GPU; densification follows the 3DGS schedule.
 
 use anyhow::Context;
@@ -20,6 +21,7 @@ use gsreloc::train::adam::{AdamConfig, GpuAdam};
 use gsreloc::train::densify::{
     camera_extent, densify, reset_opacity, DensifyConfig, DensifyReport, DensifyStats,
 };
+use gsreloc::train::depth::depth_loss;
 use gsreloc::train::loss::photometric_loss;
 use gsreloc::train::reproj::{reprojection_loss, FloatImage};
 use kiddo::{KdTree, SquaredEuclidean};
@@ -32,6 +34,9 @@ pub struct TrainFrame {
     /// The target as floats in [0, 1] (the reprojection loss samples it).
     pub target_f: Vec<f32>,
     pub mask: Vec<bool>,
+    /// The range sensor's depths at training size (pixel index, metres along the camera's
+    /// z; the nearest per pixel, static pixels only).
+    pub range: Vec<(usize, f32)>,
 }
 
 #[derive(Debug, Clone)]
@@ -41,6 +46,8 @@ pub struct TrainConfig {
     pub lambda: f64,
     pub w_photo: f64,
     pub w_reproj: f64,
+    /// Weight of the range-sensor depth loss (w3; 0 turns it off).
+    pub w_depth: f64,
     pub densify: DensifyConfig,
     pub adam: AdamConfig,
     /// The mean's learning rate decays exponentially to this fraction by the last iteration.
@@ -264,6 +271,10 @@ fn train_one(
                 );
                 loss += cfg.w_reproj * r.loss;
             }
+        }
+        if cfg.w_depth > 0.0 {
+            let r = depth_loss(&img.depth, &img.alpha, &tf.range, cfg.w_depth, &mut d_depth);
+            loss += cfg.w_depth * r.loss;
         }
         lap(1, &mut report);
         let timings = t.splat.backward_on_device(&d_colour, &d_depth, &d_alpha)?;
