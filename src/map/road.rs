@@ -27,36 +27,6 @@ pub struct RoadGrid {
     z: Vec<f32>,
 }
 
-/// Each cell that has a height takes the median of the heights in its 3x3 neighbourhood.
-/// A road is smooth over a few cells, while one cell's height is not: where the map drive
-/// saw the road from afar (a side street's mouth) its few, coarse Gaussians sat 6-9 cm
-/// under the road, and the tracker rode that dip. A kerb's or a pavement's cells are the
-/// minority of a lane's neighbourhood, so the median keeps to the road.
-fn neighbourhood_median(z: &[f32], nx: usize, ny: usize) -> Vec<f32> {
-    let mut out = z.to_vec();
-    let mut around = Vec::with_capacity(9);
-    for iy in 0..ny {
-        for ix in 0..nx {
-            if !z[iy * nx + ix].is_finite() {
-                continue;
-            }
-            around.clear();
-            for jy in iy.saturating_sub(1)..(iy + 2).min(ny) {
-                for jx in ix.saturating_sub(1)..(ix + 2).min(nx) {
-                    let h = z[jy * nx + jx];
-                    if h.is_finite() {
-                        around.push(h);
-                    }
-                }
-            }
-            around.sort_by(f32::total_cmp);
-            let n = around.len();
-            out[iy * nx + ix] = 0.5 * (around[(n - 1) / 2] + around[n / 2]);
-        }
-    }
-    out
-}
-
 impl RoadGrid {
     /// The grid of `cell` metres over the extent of `gaussians`.
     pub fn from_gaussians(gaussians: &[Gaussian], cell: f64) -> RoadGrid {
@@ -79,7 +49,7 @@ impl RoadGrid {
             let iy = ((g.mean[1] as f64 - lo[1]) / cell) as usize;
             heights[iy.min(ny - 1) * nx + ix.min(nx - 1)].push(g.mean[2]);
         }
-        let z: Vec<f32> = heights
+        let z = heights
             .into_iter()
             .map(|mut h| {
                 if h.len() < MIN_PER_CELL {
@@ -102,7 +72,7 @@ impl RoadGrid {
             cell,
             nx,
             ny,
-            z: neighbourhood_median(&z, nx, ny),
+            z,
         }
     }
 
@@ -166,23 +136,5 @@ mod tests {
         assert_eq!(grid.height_at(-5.0, 0.0), None);
         assert_eq!(grid.height_at(20.0, 50.0), None);
         assert_eq!(RoadGrid::from_gaussians(&[], 2.0).height_at(0.0, 0.0), None);
-    }
-
-    #[test]
-    fn one_low_cell_keeps_to_the_road_around_it() {
-        // A flat road at 0 on 10 x 10 m of 2 m cells, but in the cell at (5, 5) its
-        // Gaussians sit 8 cm low, as the map's did at the side street's mouth.
-        let mut g = Vec::new();
-        for i in 0..100 {
-            for j in 0..100 {
-                let (x, y) = (i as f32 / 10.0, j as f32 / 10.0);
-                let low = (4.0..6.0).contains(&x) && (4.0..6.0).contains(&y);
-                g.push(at(x, y, if low { -0.08 } else { 0.0 }));
-            }
-        }
-        let grid = RoadGrid::from_gaussians(&g, 2.0);
-        let z = grid.height_at(5.0, 5.0).expect("a road here");
-        assert!(z.abs() < 1e-6, "the low cell: {z}");
-        assert!(grid.height_at(1.0, 9.0).expect("a road").abs() < 1e-6);
     }
 }
