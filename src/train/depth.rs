@@ -14,8 +14,9 @@
 /// map's median error before this loss).
 pub const HUBER: f64 = 0.05;
 
-/// Rendered pixels with less alpha than this carry no surface to score.
-pub const MIN_ALPHA: f32 = 0.5;
+// Rendered pixels with less alpha than the reprojection loss's threshold carry no surface
+// to score here either.
+use super::reproj::MIN_ALPHA;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DepthLossValue {

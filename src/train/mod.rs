@@ -1,5 +1,5 @@
-//! Training the map: the photometric, reprojection and range-sensor depth losses and their gradients, Adam on
-//! the GPU, and densification.
+//! Training the map: the photometric, reprojection and range-sensor depth losses and their
+//! gradients, Adam on the GPU, and densification.
 
 pub mod adam;
 pub mod densify;

@@ -3,7 +3,8 @@
 //! compared with the real ones.
 //!
 //! Training (see `train.rs`) runs on submaps along the drive: photometric, reprojection and
-//! (optionally) range-sensor depth losses over static pixels, backward and Adam on the GPU, 3DGS densification.
+//! (optionally) range-sensor depth losses over static pixels, backward and Adam on the GPU,
+//! 3DGS densification.
 
 mod train;
 
