@@ -78,6 +78,11 @@ pub struct TrackOutput {
     pub matches: usize,
     pub ncc: f32,
     pub iterations: u32,
+    /// The 1-sigma spread (metres) of the refined position along the camera's x, y and z
+    /// that the PnP fit's residuals imply (`refine::position_spread`): its proportions say
+    /// which way the frame pinned the camera least; its size leaves out the map's own
+    /// errors, which on the demo map are several times larger.
+    pub position_spread_m: Option<[f64; 3]>,
     /// The budget level the frame ran at (0 is the best).
     pub level: usize,
     pub latency_s: f64,
@@ -103,6 +108,7 @@ impl TrackOutput {
             matches: 0,
             ncc: f32::NAN,
             iterations: 0,
+            position_spread_m: None,
             level: 0,
             latency_s: 0.0,
             deadline_missed: false,

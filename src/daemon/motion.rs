@@ -92,6 +92,15 @@ pub struct MotionConfig {
     /// pose from n like points does, so a frame of few matches (a turn past close walls)
     /// moves the track less and one of many more. 0: every frame alike.
     pub reference_inliers: usize,
+    /// Adds each frame's step scatter (how far its refinement's renders disagreed,
+    /// `refine::Evidence::step_scatter`, per camera axis) to its position noise, in
+    /// quadrature: where the map misleads, the renders disagree, and that frame moves the
+    /// track less along the axis they disagree on. Off: the noise as set.
+    pub noise_from_step_scatter: bool,
+    /// The factor on `position_noise_m` per camera axis (x, y, z) for the measurement at
+    /// hand: set by [`MotionConfig::for_measurement`], not configured.
+    #[serde(skip)]
+    pub axis_factor: [f64; 3],
 }
 
 impl Default for MotionConfig {
@@ -108,6 +117,8 @@ impl Default for MotionConfig {
             camera_height_m: 0.0,
             road_noise_m: 0.02,
             reference_inliers: 0,
+            noise_from_step_scatter: false,
+            axis_factor: [1.0; 3],
         }
     }
 }
@@ -176,6 +187,25 @@ impl MotionConfig {
         }
     }
 
+    /// This model for a measurement from `inliers` PnP inliers whose refinement's steps
+    /// scattered by `scatter` (metres along the camera's x, y, z): the noise scaled by the
+    /// inliers, and with `noise_from_step_scatter` the scatter added to it per axis.
+    pub fn for_measurement(&self, inliers: usize, scatter: Option<[f64; 3]>) -> MotionConfig {
+        let mut m = self.for_inliers(inliers);
+        let base = m.position_noise_m;
+        if let (true, Some(s)) = (self.noise_from_step_scatter, scatter) {
+            if base > 0.0 && s.iter().all(|v| v.is_finite()) {
+                m.axis_factor = s.map(|v| (1.0 + (v / base).powi(2)).sqrt());
+            }
+        }
+        m
+    }
+
+    /// The position noise (metres) along camera axis `k`.
+    fn noise_along(&self, k: usize) -> f64 {
+        self.position_noise_m * self.axis_factor[k]
+    }
+
     /// The gains (alpha on the pose, beta on the velocity) per twist component, translation
     /// first, for a frame interval of `dt` seconds.
     pub fn gains(&self, dt: f64) -> ([f64; 6], [f64; 6]) {
@@ -185,7 +215,7 @@ impl MotionConfig {
             // Camera axes: x across the road, y down, z along it.
             let accel = [self.accel_across, self.accel_vertical, self.accel_along];
             for k in 0..3 {
-                (alpha[k], beta[k]) = alpha_beta(accel[k] * dt * dt / self.position_noise_m);
+                (alpha[k], beta[k]) = alpha_beta(accel[k] * dt * dt / self.noise_along(k));
             }
         }
         let a = self.gain_rotation;
@@ -208,7 +238,7 @@ impl MotionConfig {
         let f = Matrix3::new(1.0, dt, dt * dt / 2.0, 0.0, 1.0, dt, 0.0, 0.0, 1.0);
         let g = Vector3::new(dt.powi(3) / 6.0, dt * dt / 2.0, dt) * self.jerk_along;
         let q = g * g.transpose();
-        let r = self.position_noise_m.powi(2);
+        let r = self.noise_along(2).powi(2);
         // The Riccati recursion from a wide start; it settles in about 70 steps at 0.1 s.
         let mut p = Matrix3::identity();
         let mut k = Vector3::zeros();
@@ -243,12 +273,13 @@ impl MotionConfig {
     }
 
     /// A measured pose with its height fused with `camera_height_m` above the road at
-    /// `road_z` (world z up), each weighed by its spread; the orientation as measured.
+    /// `road_z` (world z up), each weighed by its spread (the measurement's that along the
+    /// camera's y, which on a car points down); the orientation as measured.
     pub fn held_to_road(&self, measured: &CameraToWorld, road_z: f64) -> CameraToWorld {
         if self.camera_height_m <= 0.0 {
             return *measured;
         }
-        let (pnp, road) = (self.position_noise_m.powi(2), self.road_noise_m.powi(2));
+        let (pnp, road) = (self.noise_along(1).powi(2), self.road_noise_m.powi(2));
         let k = if pnp > 0.0 { pnp / (pnp + road) } else { 0.0 };
         let mut centre = measured.centre();
         centre.z += k * (road_z + self.camera_height_m - centre.z);
@@ -364,6 +395,56 @@ mod tests {
             ..cfg
         };
         assert_eq!(off.for_inliers(25).position_noise_m, 0.08);
+    }
+
+    #[test]
+    fn a_frame_whose_renders_disagree_moves_the_track_less_where_they_do() {
+        let cfg = MotionConfig {
+            position_noise_m: 0.08,
+            reference_inliers: 100,
+            noise_from_step_scatter: true,
+            ..MotionConfig::default()
+        };
+        // The steps agreed across and up and down, and scattered 12 cm along the view.
+        let scatter = Some([0.0, 0.0, 0.12]);
+        let m = cfg.for_measurement(25, scatter);
+        // 16 cm from the inliers, 12 from the scatter: 20 cm along the view.
+        assert!((m.position_noise_m - 0.16).abs() < 1e-12);
+        assert!(
+            (m.noise_along(2) - 0.2).abs() < 1e-12,
+            "{:?}",
+            m.axis_factor
+        );
+        assert_eq!(m.noise_along(0), 0.16);
+        let (scattered, _) = m.gains(0.1);
+        let (alike, _) = cfg.for_inliers(25).gains(0.1);
+        assert_eq!(scattered[0], alike[0]);
+        let (g, g_alike) = (
+            m.along_gains(0.1).unwrap(),
+            cfg.for_inliers(25).along_gains(0.1).unwrap(),
+        );
+        assert!(g[0] < g_alike[0], "{g} against {g_alike}");
+        // Scattered up and down instead: the road holds the height harder.
+        let held = MotionConfig {
+            camera_height_m: 1.6,
+            ..cfg
+        };
+        let level =
+            crate::geom::kitti360::level_camera(nalgebra::Vector3::new(4.0, -1.0, 1.72), 0.4);
+        let z = |s: [f64; 3]| {
+            held.for_measurement(100, Some(s))
+                .held_to_road(&level, 0.0)
+                .centre()
+                .z
+        };
+        assert!(z([0.0, 0.1, 0.0]) < z([0.0, 0.0, 0.0]));
+        // Off, or without a scatter: the noise as set.
+        let off = MotionConfig {
+            noise_from_step_scatter: false,
+            ..cfg
+        };
+        assert_eq!(off.for_measurement(25, scatter).axis_factor, [1.0; 3]);
+        assert_eq!(cfg.for_measurement(25, None).axis_factor, [1.0; 3]);
     }
 
     #[test]

@@ -63,6 +63,9 @@ struct Line<'a> {
     matches: usize,
     ncc: Option<f32>,
     iterations: u32,
+    /// Metres along the camera's x, y, z (see `TrackOutput::position_spread_m`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    position_spread_m: Option<[f64; 3]>,
     level: usize,
     latency_ms: f64,
     deadline_missed: bool,
@@ -183,6 +186,7 @@ fn json_line(o: &TrackOutput) -> String {
         matches: o.matches,
         ncc: o.ncc.is_finite().then_some(o.ncc),
         iterations: o.iterations,
+        position_spread_m: o.position_spread_m,
         level: o.level,
         latency_ms: o.latency_s * 1e3,
         deadline_missed: o.deadline_missed,
@@ -217,7 +221,10 @@ mod tests {
             TrackStatus::Rejected,
         ];
         for (i, s) in statuses.into_iter().enumerate() {
-            let o = output(i as u64, s);
+            let mut o = output(i as u64, s);
+            if s == TrackStatus::Tracking {
+                o.position_spread_m = Some([0.01, 0.02, 0.03]);
+            }
             tum.write(&o).unwrap();
             socket.write(&o).unwrap();
         }
@@ -238,6 +245,8 @@ mod tests {
         assert_eq!(lines[2]["status"], "lost");
         assert_eq!(lines[3]["seq"], 3);
         assert_eq!(lines[0]["q"][3], 1.0);
+        assert_eq!(lines[1]["position_spread_m"][2], 0.03);
+        assert!(lines[0].get("position_spread_m").is_none());
         std::fs::remove_dir_all(&dir).ok();
     }
 

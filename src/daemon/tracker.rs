@@ -195,6 +195,7 @@ impl Tracker {
         out.matches = r.matches;
         out.ncc = r.best_ncc;
         out.iterations = r.iterations;
+        out.position_spread_m = r.position_spread_m;
         Ok(out)
     }
 
@@ -224,7 +225,7 @@ impl Tracker {
             .reloc
             .track(&frame.image, &predicted, level, has_velocity)?;
         let mut reason = s.reason.clone();
-        let model = self.cfg.motion.for_inliers(s.inliers);
+        let model = self.cfg.motion.for_measurement(s.inliers, s.step_scatter_m);
         let good = match s.pose {
             Some(p) => {
                 let (dt_m, dr_deg) = pose_delta(&predicted, &p);
@@ -298,6 +299,7 @@ impl Tracker {
         out.matches = s.matches;
         out.ncc = s.ncc;
         out.iterations = s.iterations;
+        out.position_spread_m = s.position_spread_m;
         Ok(out)
     }
 

@@ -12,7 +12,7 @@
 //! every step are kept as [`Evidence`] (world points against query pixels), and the final pose
 //! is one solve over all of them ([`pnp_joint`]), which averages the renders' errors.
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Matrix2x3, Matrix3, Matrix6, Vector3};
 use opencv::calib3d;
 use opencv::core::{Mat, Point2d, Point3d, TermCriteria, TermCriteria_Type, Vector};
 use opencv::prelude::*;
@@ -78,12 +78,37 @@ impl Default for RefineConfig {
 pub struct Evidence {
     world: Vec<Vector3<f64>>,
     image: Vec<Point2d>,
+    /// Each step's camera centre (world).
+    centres: Vec<Vector3<f64>>,
 }
 
 impl Evidence {
     pub fn clear(&mut self) {
         self.world.clear();
         self.image.clear();
+        self.centres.clear();
+    }
+
+    /// How far the steps' poses scatter about `pose` (RMS metres along its camera's x, y
+    /// and z), when there were two or more. Each step rendered the map from another pose
+    /// and read its own matches and depths, so where the map misleads (a blurred near
+    /// field, texture seen from 3.5 m aside) they disagree by as much as it misleads: a
+    /// frame's measure of its map error, which the fit's residuals do not see.
+    pub fn step_scatter(&self, pose: &CameraToWorld) -> Option<Vector3<f64>> {
+        if self.centres.len() < 2 {
+            return None;
+        }
+        // A step's centre in the camera at `pose` is its offset along that camera's axes.
+        let w2c = pose.inverse();
+        let sq = self
+            .centres
+            .iter()
+            .map(|p| {
+                let d = w2c.world_to_camera_point(p);
+                d.component_mul(&d)
+            })
+            .sum::<Vector3<f64>>();
+        Some(sq.map(|v| (v / self.centres.len() as f64).sqrt()))
     }
 
     pub fn len(&self) -> usize {
@@ -103,6 +128,20 @@ pub struct PnpStep {
     /// Matches with a usable rendered depth.
     pub lifted: usize,
     pub inliers: usize,
+    /// The spread of the pose's position in its own camera's axes: see [`position_spread`].
+    pub spread: Option<Vector3<f64>>,
+}
+
+/// What the solve over every step's evidence found.
+#[derive(Debug, Clone, Copy)]
+pub struct Joint {
+    pub pose: CameraToWorld,
+    /// Correspondences it reprojects within `joint_px`.
+    pub agree: usize,
+    /// The spread of its position in its own camera's axes: see [`position_spread`].
+    pub spread: Option<Vector3<f64>>,
+    /// How far the steps' poses scatter about it: see [`Evidence::step_scatter`].
+    pub scatter: Option<Vector3<f64>>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -208,11 +247,14 @@ pub fn pnp_step(
             .push(render_pose.camera_to_world_point(&Vector3::new(o.x, o.y, o.z)));
         evidence.image.push(i);
     }
+    let pose = render_motion(render_pose, solved.r, solved.t);
+    evidence.centres.push(pose.centre());
     Ok(PnpStep {
-        pose: render_motion(render_pose, solved.r, solved.t),
+        pose,
         matches: matches.len(),
         lifted: object.len(),
         inliers: solved.object.len(),
+        spread: position_spread(cam, &solved.object, &solved.image, &solved.r, &solved.t),
     })
 }
 
@@ -308,13 +350,13 @@ fn render_motion(from: &CameraToWorld, r: Matrix3<f64>, t: Vector3<f64>) -> Came
 /// disagreements, which the solve over all of them averages. (Trimming at twice RANSAC's
 /// threshold tracked the demo map's revisit worse: APE 0.14 against 0.11 m over frames
 /// 1000-1059; at half of it, 1.5 pixels, refinement ends closer: see the README.) Returns
-/// the pose and how many correspondences it reprojects within `joint_px`.
+/// the pose, how many correspondences it reprojects within `joint_px` and its spread.
 pub fn pnp_joint(
     cam: &PinholeCamera,
     pose: &CameraToWorld,
     evidence: &Evidence,
     cfg: &RefineConfig,
-) -> Result<(CameraToWorld, usize), RefineError> {
+) -> Result<Joint, RefineError> {
     let w2c = pose.inverse();
     let object: Vector<Point3d> = evidence
         .world
@@ -346,7 +388,60 @@ pub fn pnp_joint(
     if agree < needed {
         return Err(inconsistent(agree));
     }
-    Ok((render_motion(pose, r, t), agree))
+    let (object, image) = reprojecting(&object, &image, cam, &r, &t, px);
+    let joint = render_motion(pose, r, t);
+    Ok(Joint {
+        pose: joint,
+        agree,
+        spread: position_spread(cam, &object, &image, &r, &t),
+        scatter: evidence.step_scatter(&joint),
+    })
+}
+
+/// The 1-sigma spread (metres) of the query camera's position along its own x, y and z
+/// axes, from the correspondences that the motion (`r`, `t`) fits: the translation block of
+/// `s^2 (J^T J)^-1`, J the reprojection's Jacobian in the camera's pose and s^2 the
+/// residuals' variance. Far points pin the camera across its view far better than along
+/// it, and a scene of one depth trades a sideways shift against a turn; this says how much
+/// per axis. `None` where the geometry leaves a direction unconstrained.
+pub fn position_spread(
+    cam: &PinholeCamera,
+    object: &Vector<Point3d>,
+    image: &Vector<Point2d>,
+    r: &Matrix3<f64>,
+    t: &Vector3<f64>,
+) -> Option<Vector3<f64>> {
+    let mut info = Matrix6::<f64>::zeros();
+    let mut sq = 0.0;
+    let mut n = 0usize;
+    for (o, i) in object.iter().zip(image.iter()) {
+        let p = r * Vector3::new(o.x, o.y, o.z) + t;
+        let uv = cam.project(&p)?;
+        sq += (uv.x - 0.5 - i.x).powi(2) + (uv.y - 0.5 - i.y).powi(2);
+        // The camera moved by (rho, phi) in its own frame sees p at p - rho - phi x p.
+        let z = p.z;
+        let a = Matrix2x3::new(
+            cam.fx / z,
+            0.0,
+            -cam.fx * p.x / (z * z),
+            0.0,
+            cam.fy / z,
+            -cam.fy * p.y / (z * z),
+        );
+        let mut j = nalgebra::Matrix2x6::<f64>::zeros();
+        j.fixed_view_mut::<2, 3>(0, 0).copy_from(&(-a));
+        j.fixed_view_mut::<2, 3>(0, 3)
+            .copy_from(&(a * p.cross_matrix()));
+        info += j.transpose() * j;
+        n += 1;
+    }
+    if n < 4 {
+        return None;
+    }
+    let variance = sq / (2 * n - 6) as f64;
+    let cov = info.try_inverse()? * variance;
+    let spread = Vector3::from_fn(|k, _| cov[(k, k)].max(0.0).sqrt());
+    spread.iter().all(|s| s.is_finite()).then_some(spread)
 }
 
 fn opencv_k(cam: &PinholeCamera) -> Result<Mat, RefineError> {
@@ -635,8 +730,10 @@ mod tests {
             joint_px: 3.0,
             ..RefineConfig::default()
         };
-        let (alone, _) = pnp_joint(&cam, &start, &left, &cfg).unwrap();
-        let (joint, agree) = pnp_joint(&cam, &start, &both, &cfg).unwrap();
+        let alone = pnp_joint(&cam, &start, &left, &cfg).unwrap().pose;
+        let Joint {
+            pose: joint, agree, ..
+        } = pnp_joint(&cam, &start, &both, &cfg).unwrap();
         let (dt_alone, _) = pose_delta(&alone, &truth);
         let (dt, dr) = pose_delta(&joint, &truth);
         assert!(
@@ -673,8 +770,12 @@ mod tests {
         };
         let tight = RefineConfig::default();
         assert_eq!(tight.joint_px, 1.5);
-        let (p_wide, agree_wide) = pnp_joint(&cam, &start, &e, &wide).unwrap();
-        let (p_tight, agree_tight) = pnp_joint(&cam, &start, &e, &tight).unwrap();
+        let (wide, tight) = (
+            pnp_joint(&cam, &start, &e, &wide).unwrap(),
+            pnp_joint(&cam, &start, &e, &tight).unwrap(),
+        );
+        let (p_wide, agree_wide) = (wide.pose, wide.agree);
+        let (p_tight, agree_tight) = (tight.pose, tight.agree);
         let (t_wide, r_wide) = pose_delta(&p_wide, &truth);
         let (dt, dr) = pose_delta(&p_tight, &truth);
         assert_eq!(agree_wide, 200, "all within 3 px of the pulled pose");
@@ -688,5 +789,156 @@ mod tests {
         );
         // Exactly the 133 true ones (the pose measured 0.007 degrees off against 0.079).
         assert_eq!(agree_tight, 133);
+    }
+
+    /// The query camera's position (in its own axes) of `trials` solves, each of `points`
+    /// (in the query camera's frame) seen through pixels with Gaussian noise of `px`.
+    fn solved_positions(
+        cam: &PinholeCamera,
+        points: &[Vector3<f64>],
+        px: f64,
+        trials: usize,
+    ) -> Vec<Vector3<f64>> {
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
+        let noise = Normal::new(0.0, px).unwrap();
+        let kmat = opencv_k(cam).unwrap();
+        let object: Vector<Point3d> = points.iter().map(|p| Point3d::new(p.x, p.y, p.z)).collect();
+        (0..trials)
+            .map(|_| {
+                let image: Vector<Point2d> = points
+                    .iter()
+                    .map(|p| {
+                        let uv = cam.project(p).unwrap();
+                        Point2d::new(
+                            uv.x - 0.5 + noise.sample(&mut rng),
+                            uv.y - 0.5 + noise.sample(&mut rng),
+                        )
+                    })
+                    .collect();
+                let (r, t) = polish(
+                    &object,
+                    &image,
+                    &kmat,
+                    zero_vec().unwrap(),
+                    zero_vec().unwrap(),
+                )
+                .unwrap();
+                // The query camera's centre in the points' frame, which is its own.
+                -(r.transpose() * t)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_position_spread_matches_the_solves_spread_and_is_widest_along_a_far_view() {
+        let cam = vga();
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
+        // A street's view: most points 25-60 m ahead, a few near ones at the sides.
+        let points: Vec<Vector3<f64>> = (0..120)
+            .map(|k| {
+                let uv = Vector2::new(rng.random_range(20.0..620.0), rng.random_range(20.0..460.0));
+                let z = if k % 6 == 0 {
+                    rng.random_range(5.0..10.0)
+                } else {
+                    rng.random_range(25.0..60.0)
+                };
+                cam.unproject(&uv, z)
+            })
+            .collect();
+        let px = 1.0;
+        let solved = solved_positions(&cam, &points, px, 400);
+        let n = solved.len() as f64;
+        let mean = solved.iter().sum::<Vector3<f64>>() / n;
+        let measured = solved
+            .iter()
+            .map(|c| (c - mean).component_mul(&(c - mean)))
+            .sum::<Vector3<f64>>()
+            .map(|v| (v / (n - 1.0)).sqrt());
+        // The formula on one noiseless fit, its residual variance given as px^2: the
+        // same geometry, so the same spread the solves show.
+        let object: Vector<Point3d> = points.iter().map(|p| Point3d::new(p.x, p.y, p.z)).collect();
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(12);
+        use rand_distr::{Distribution, Normal};
+        let noise = Normal::new(0.0, px).unwrap();
+        let image: Vector<Point2d> = points
+            .iter()
+            .map(|p| {
+                let uv = cam.project(p).unwrap();
+                Point2d::new(
+                    uv.x - 0.5 + noise.sample(&mut rng),
+                    uv.y - 0.5 + noise.sample(&mut rng),
+                )
+            })
+            .collect();
+        let spread = position_spread(
+            &cam,
+            &object,
+            &image,
+            &Matrix3::identity(),
+            &Vector3::zeros(),
+        )
+        .unwrap();
+        for k in 0..3 {
+            let ratio = spread[k] / measured[k];
+            assert!(
+                (0.75..1.33).contains(&ratio),
+                "axis {k}: predicted {spread} against the solves' {measured}"
+            );
+        }
+        // Along the view (z) the far scene pins the camera least.
+        assert!(
+            spread.z > 1.5 * spread.x && spread.z > 1.5 * spread.y,
+            "{spread}"
+        );
+        // Twice the pixel noise, twice the spread.
+        let doubled: Vector<Point2d> = points
+            .iter()
+            .zip(image.iter())
+            .map(|(p, i)| {
+                let uv = cam.project(p).unwrap();
+                Point2d::new(2.0 * i.x - (uv.x - 0.5), 2.0 * i.y - (uv.y - 0.5))
+            })
+            .collect();
+        let wider = position_spread(
+            &cam,
+            &object,
+            &doubled,
+            &Matrix3::identity(),
+            &Vector3::zeros(),
+        )
+        .unwrap();
+        assert!(
+            ((wider.x / spread.x) - 2.0).abs() < 1e-6,
+            "{wider} against {spread}"
+        );
+        // Three points cannot pin six degrees of freedom.
+        let three: Vector<Point3d> = object.iter().take(3).collect();
+        let three_px: Vector<Point2d> = image.iter().take(3).collect();
+        assert!(position_spread(
+            &cam,
+            &three,
+            &three_px,
+            &Matrix3::identity(),
+            &Vector3::zeros()
+        )
+        .is_none());
+    }
+
+    #[test]
+    fn the_step_scatter_is_the_steps_rms_offset_along_each_camera_axis() {
+        let pose = CameraToWorld(Se3::exp(&Vector6::new(300.0, 80.0, 1.6, 0.2, -0.4, 1.1)));
+        let mut e = Evidence::default();
+        let along = |dz: f64| pose.camera_to_world_point(&Vector3::new(0.0, 0.0, dz));
+        e.centres.push(along(0.05));
+        assert!(e.step_scatter(&pose).is_none(), "one step scatters nothing");
+        e.centres.push(along(-0.05));
+        let s = e.step_scatter(&pose).unwrap();
+        assert!(
+            (s.z - 0.05).abs() < 1e-9 && s.x.abs() < 1e-9 && s.y.abs() < 1e-9,
+            "{s}"
+        );
+        e.clear();
+        assert!(e.step_scatter(&pose).is_none());
     }
 }

@@ -153,6 +153,12 @@ pub struct Report {
     pub matches: usize,
     pub inliers: usize,
     pub iterations: u32,
+    /// The 1-sigma spread (metres) of the refined position along the camera's x, y and z
+    /// from the PnP evidence (`refine::position_spread`), when it pins all three.
+    pub position_spread_m: Option<[f64; 3]>,
+    /// How far the refinement's steps scattered about its pose (RMS metres along the
+    /// camera's x, y, z; `refine::Evidence::step_scatter`), when the joint solve ran.
+    pub step_scatter_m: Option<[f64; 3]>,
     /// Pixels the photometric alignment used (0: it did not run or was not trusted).
     pub align_pixels: usize,
     pub gaussians: usize,
@@ -186,6 +192,8 @@ impl Report {
             matches: 0,
             inliers: 0,
             iterations: 0,
+            position_spread_m: None,
+            step_scatter_m: None,
             align_pixels: 0,
             gaussians: 0,
             seconds: StageTimes::default(),
@@ -207,6 +215,9 @@ pub struct TrackStep {
     pub matches: usize,
     pub inliers: usize,
     pub iterations: u32,
+    /// As in [`Report::position_spread_m`] and [`Report::step_scatter_m`].
+    pub position_spread_m: Option<[f64; 3]>,
+    pub step_scatter_m: Option<[f64; 3]>,
     /// Why it failed (empty when it converged).
     pub reason: String,
 }
@@ -630,6 +641,8 @@ impl Relocalizer {
         max_shift_px: Option<f32>,
     ) -> Result<(Option<CameraToWorld>, f32), RelocError> {
         let query = &query_at.features;
+        report.position_spread_m = None;
+        report.step_scatter_m = None;
         let cam = self.cam.box_filtered(level.downsample.max(1));
         let mut pose = start;
         let mut ncc = f32::NAN;
@@ -666,6 +679,7 @@ impl Relocalizer {
             ) {
                 Ok(step) => {
                     report.inliers = step.inliers;
+                    report.position_spread_m = step.spread.map(|s| s.into());
                     let (dt, dr) = pose_delta(&pose, &step.pose);
                     let (st, sr) = pose_delta(&start, &step.pose);
                     if st > self.cfg.refine.max_shift || sr > self.cfg.refine.max_turn_deg {
@@ -695,13 +709,18 @@ impl Relocalizer {
         }
         if report.iterations > 1 {
             match pnp_joint(&cam, &pose, &self.evidence, &self.cfg.refine) {
-                Ok((joint, agree)) => {
-                    let (dt, dr) = pose_delta(&pose, &joint);
+                Ok(joint) => {
+                    let (dt, dr) = pose_delta(&pose, &joint.pose);
                     tracing::debug!(
-                        "joint: {agree} of {} agree, {dt:.4} m {dr:.3} deg from the last step",
-                        self.evidence.len()
+                        "joint: {} of {} agree, {dt:.4} m {dr:.3} deg from the last step, spread {:?} m, steps scatter {:?} m",
+                        joint.agree,
+                        self.evidence.len(),
+                        joint.spread.map(|s| [s.x, s.y, s.z]),
+                        joint.scatter.map(|s| [s.x, s.y, s.z])
                     );
-                    pose = joint;
+                    pose = joint.pose;
+                    report.position_spread_m = joint.spread.map(|s| s.into());
+                    report.step_scatter_m = joint.scatter.map(|s| s.into());
                 }
                 Err(e) => {
                     report.reason = e.to_string();
@@ -805,6 +824,8 @@ impl Relocalizer {
             matches: report.matches,
             inliers: report.inliers,
             iterations: report.iterations,
+            position_spread_m: report.position_spread_m,
+            step_scatter_m: report.step_scatter_m,
             reason: report.reason,
         })
     }
