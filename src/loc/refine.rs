@@ -384,11 +384,11 @@ pub fn pnp_joint(
         return Err(inconsistent(object.len()));
     }
     let (r, t) = polish(&object, &image, &kmat, zero_vec()?, zero_vec()?)?;
-    let agree = agreeing(&object, &image, cam, &r, &t, px);
+    let (object, image) = reprojecting(&object, &image, cam, &r, &t, px);
+    let agree = object.len();
     if agree < needed {
         return Err(inconsistent(agree));
     }
-    let (object, image) = reprojecting(&object, &image, cam, &r, &t, px);
     let joint = render_motion(pose, r, t);
     Ok(Joint {
         pose: joint,
@@ -791,6 +791,27 @@ mod tests {
         assert_eq!(agree_tight, 133);
     }
 
+    /// The pixels of `points` (in the camera's frame) with Gaussian noise of `px`.
+    fn noisy_pixels(
+        cam: &PinholeCamera,
+        points: &[Vector3<f64>],
+        px: f64,
+        rng: &mut impl Rng,
+    ) -> Vector<Point2d> {
+        use rand_distr::{Distribution, Normal};
+        let noise = Normal::new(0.0, px).unwrap();
+        points
+            .iter()
+            .map(|p| {
+                let uv = cam.project(p).unwrap();
+                Point2d::new(
+                    uv.x - 0.5 + noise.sample(rng),
+                    uv.y - 0.5 + noise.sample(rng),
+                )
+            })
+            .collect()
+    }
+
     /// The query camera's position (in its own axes) of `trials` solves, each of `points`
     /// (in the query camera's frame) seen through pixels with Gaussian noise of `px`.
     fn solved_positions(
@@ -799,23 +820,12 @@ mod tests {
         px: f64,
         trials: usize,
     ) -> Vec<Vector3<f64>> {
-        use rand_distr::{Distribution, Normal};
         let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
-        let noise = Normal::new(0.0, px).unwrap();
         let kmat = opencv_k(cam).unwrap();
         let object: Vector<Point3d> = points.iter().map(|p| Point3d::new(p.x, p.y, p.z)).collect();
         (0..trials)
             .map(|_| {
-                let image: Vector<Point2d> = points
-                    .iter()
-                    .map(|p| {
-                        let uv = cam.project(p).unwrap();
-                        Point2d::new(
-                            uv.x - 0.5 + noise.sample(&mut rng),
-                            uv.y - 0.5 + noise.sample(&mut rng),
-                        )
-                    })
-                    .collect();
+                let image = noisy_pixels(cam, points, px, &mut rng);
                 let (r, t) = polish(
                     &object,
                     &image,
@@ -855,22 +865,11 @@ mod tests {
             .map(|c| (c - mean).component_mul(&(c - mean)))
             .sum::<Vector3<f64>>()
             .map(|v| (v / (n - 1.0)).sqrt());
-        // The formula on one noiseless fit, its residual variance given as px^2: the
-        // same geometry, so the same spread the solves show.
+        // The formula at the true motion on one more set of noisy pixels: the same
+        // geometry and noise, so the same spread the solves show.
         let object: Vector<Point3d> = points.iter().map(|p| Point3d::new(p.x, p.y, p.z)).collect();
         let mut rng = rand_pcg::Pcg64::seed_from_u64(12);
-        use rand_distr::{Distribution, Normal};
-        let noise = Normal::new(0.0, px).unwrap();
-        let image: Vector<Point2d> = points
-            .iter()
-            .map(|p| {
-                let uv = cam.project(p).unwrap();
-                Point2d::new(
-                    uv.x - 0.5 + noise.sample(&mut rng),
-                    uv.y - 0.5 + noise.sample(&mut rng),
-                )
-            })
-            .collect();
+        let image = noisy_pixels(&cam, &points, px, &mut rng);
         let spread = position_spread(
             &cam,
             &object,
