@@ -13,6 +13,13 @@
 //! the filter sits about 5 cm ahead of it (`a dt^2 (1 - alpha) / beta`), and as far behind
 //! while it speeds up again. There the filter also tracks the acceleration, driven by the
 //! spread of its change (jerk), with the steady-state Kalman gains of that model.
+//!
+//! Steady-state gains assume a filter that has settled: from its first pose they hold that
+//! one measurement, errors and all, as if it were many, and let it go as slowly as they let
+//! any error go. With `kalman_from_start` the filter carries its covariance instead, from
+//! the spread of its first two poses, and each frame's gains come from the spread reached
+//! and that frame's own noise: the first frames are averaged, the gains settle on the
+//! steady state, and a noisy frame amid good ones weighs as little as it should.
 
 use nalgebra::{Matrix3, Vector3, Vector6};
 use serde::{Deserialize, Serialize};
@@ -26,6 +33,10 @@ pub struct Motion {
     pub velocity: Vector6<f64>,
     /// m/s^2 (0 unless `jerk_along` is on).
     pub accel_along: f64,
+    /// With `kalman_from_start`: the covariance of position, velocity and acceleration along
+    /// each camera axis (x, y, z; the acceleration is a state only along z, with
+    /// `jerk_along` on). None: the steady-state gains.
+    pub spread: Option<[Matrix3<f64>; 3]>,
 }
 
 impl Motion {
@@ -34,6 +45,7 @@ impl Motion {
         Motion {
             velocity,
             accel_along: 0.0,
+            spread: None,
         }
     }
 
@@ -101,6 +113,9 @@ pub struct MotionConfig {
     /// hand: set by [`MotionConfig::for_measurement`], not configured.
     #[serde(skip)]
     pub axis_factor: [f64; 3],
+    /// Gains from the filter's covariance, carried from its first two poses (see the
+    /// module's comment), rather than its steady state from the first frame on.
+    pub kalman_from_start: bool,
 }
 
 impl Default for MotionConfig {
@@ -119,6 +134,7 @@ impl Default for MotionConfig {
             reference_inliers: 0,
             noise_from_step_scatter: false,
             axis_factor: [1.0; 3],
+            kalman_from_start: false,
         }
     }
 }
@@ -235,24 +251,101 @@ impl MotionConfig {
         if self.jerk_along <= 0.0 || self.position_noise_m <= 0.0 || dt <= 0.0 {
             return None;
         }
+        Some(self.settled(2, dt).0)
+    }
+
+    /// Whether camera axis `k` carries an acceleration state.
+    fn accelerates(&self, k: usize) -> bool {
+        k == 2 && self.jerk_along > 0.0
+    }
+
+    /// Camera axis `k`'s model over `dt`: the transition of (position, velocity,
+    /// acceleration) and the column that the process noise enters by. Without an
+    /// acceleration state the acceleration is white, held over each interval (the model of
+    /// Kalata's tracking index); with one, so is the jerk.
+    fn axis_model(&self, k: usize, dt: f64) -> (Matrix3<f64>, Vector3<f64>) {
         let f = Matrix3::new(1.0, dt, dt * dt / 2.0, 0.0, 1.0, dt, 0.0, 0.0, 1.0);
-        let g = Vector3::new(dt.powi(3) / 6.0, dt * dt / 2.0, dt) * self.jerk_along;
-        let q = g * g.transpose();
-        let r = self.noise_along(2).powi(2);
+        let g = if self.accelerates(k) {
+            Vector3::new(dt.powi(3) / 6.0, dt * dt / 2.0, dt) * self.jerk_along
+        } else {
+            let accel = [self.accel_across, self.accel_vertical, self.accel_along];
+            Vector3::new(dt * dt / 2.0, dt, 0.0) * accel[k]
+        };
+        (f, g)
+    }
+
+    /// The covariance of axis `k` carried `dt` seconds on, unmeasured.
+    fn predicted_spread(&self, k: usize, p: &Matrix3<f64>, dt: f64) -> Matrix3<f64> {
+        let (f, g) = self.axis_model(k, dt);
+        f * p * f.transpose() + g * g.transpose()
+    }
+
+    /// One Kalman step of axis `k` from covariance `p`: the gains on its position
+    /// innovation, and the covariance after the measurement.
+    fn kalman_step(&self, k: usize, p: &Matrix3<f64>, dt: f64) -> (Vector3<f64>, Matrix3<f64>) {
+        let predicted = self.predicted_spread(k, p, dt);
+        let r = self.noise_along(k).powi(2);
+        let gain = predicted.column(0) / (predicted[(0, 0)] + r);
+        (gain, predicted - gain * predicted.row(0))
+    }
+
+    /// The steady state of axis `k`: its gains and its covariance after a measurement.
+    fn settled(&self, k: usize, dt: f64) -> (Vector3<f64>, Matrix3<f64>) {
         // The Riccati recursion from a wide start; it settles in about 70 steps at 0.1 s.
-        let mut p = Matrix3::identity();
-        let mut k = Vector3::zeros();
+        let wide = if self.accelerates(k) { 1.0 } else { 0.0 };
+        let mut p = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, wide));
+        let mut k_last = Vector3::zeros();
         for _ in 0..1000 {
-            let predicted = f * p * f.transpose() + q;
-            let next = predicted.column(0) / (predicted[(0, 0)] + r);
-            p = predicted - next * predicted.row(0);
-            let settled = (next - k).norm() < 1e-12;
-            k = next;
+            let (gain, next) = self.kalman_step(k, &p, dt);
+            p = next;
+            let settled = (gain - k_last).norm() < 1e-12;
+            k_last = gain;
             if settled {
                 break;
             }
         }
-        Some(k)
+        (k_last, p)
+    }
+
+    /// The motion that the first two poses, `dt` seconds apart, start the filter with:
+    /// `velocity` between them, and with `kalman_from_start` its spread. The position
+    /// spreads as this measurement does; the velocity as the difference of two such (along
+    /// the view, or every way with `first_velocity_along_only` off), or across and up and
+    /// down, where a car does not slide, as little as a settled filter knows it; the
+    /// acceleration by `accel_along`.
+    pub fn start(&self, velocity: Vector6<f64>, dt: f64) -> Motion {
+        let mut m = Motion::steady(velocity);
+        if !self.kalman_from_start || self.position_noise_m <= 0.0 || dt <= 0.0 {
+            return m;
+        }
+        let spread = std::array::from_fn(|k| {
+            let r = self.noise_along(k).powi(2);
+            let v = if k == 2 || !self.first_velocity_along_only {
+                2.0 * r / (dt * dt)
+            } else {
+                self.settled(k, dt).1[(1, 1)]
+            };
+            let a = if self.accelerates(k) {
+                self.accel_along.powi(2)
+            } else {
+                0.0
+            };
+            Matrix3::from_diagonal(&Vector3::new(r, v, a))
+        });
+        m.spread = Some(spread);
+        m
+    }
+
+    /// The motion `dt` seconds on, unmeasured (a frame that failed): its acceleration
+    /// carried into the velocity and its spread grown by the model's.
+    pub fn coasted(&self, motion: &Motion, dt: f64) -> Motion {
+        let mut m = motion.carried(dt);
+        if let Some(spread) = &mut m.spread {
+            for (k, p) in spread.iter_mut().enumerate() {
+                *p = self.predicted_spread(k, p, dt);
+            }
+        }
+        m
     }
 
     /// The velocity (a twist per second in the camera frame) of the first interval, from
@@ -309,9 +402,31 @@ impl MotionConfig {
             innovation.fixed_rows_mut::<3>(0).scale_mut(limit / moved);
         }
         let (alpha, beta) = self.gains(dt);
-        let along = self.along_gains(dt);
         let mut step = innovation;
         let mut m = *motion;
+        if let Some(spread) = &mut m.spread {
+            // The velocity at the predicted pose is the last one carried on by the
+            // acceleration; each axis takes its own Kalman step.
+            let carried = motion.carried(dt);
+            for (k, p) in spread.iter_mut().enumerate() {
+                let (gain, next) = self.kalman_step(k, p, dt);
+                *p = next;
+                step[k] = gain[0] * innovation[k];
+                m.velocity[k] = carried.velocity[k] + gain[1] * innovation[k];
+                if self.accelerates(k) {
+                    m.accel_along = carried.accel_along + gain[2] * innovation[k];
+                }
+            }
+            if self.jerk_along <= 0.0 {
+                m.accel_along = 0.0;
+            }
+            for k in 3..6 {
+                step[k] *= alpha[k];
+                m.velocity[k] += beta[k] * innovation[k] / dt.max(1e-6);
+            }
+            return (CameraToWorld(predicted.0.compose(&Se3::exp(&step))), m);
+        }
+        let along = self.along_gains(dt);
         for k in 0..6 {
             if k == 2 && along.is_some() {
                 continue;
@@ -629,6 +744,112 @@ mod tests {
         assert!(
             rms < rms_cv && rms < 0.75 * raw,
             "{rms} against {rms_cv} m (measured {raw} m)"
+        );
+    }
+
+    fn from_start() -> MotionConfig {
+        MotionConfig {
+            position_noise_m: 0.08,
+            kalman_from_start: true,
+            ..MotionConfig::default()
+        }
+    }
+
+    #[test]
+    fn gains_carried_from_the_start_settle_on_the_steady_state() {
+        let (cfg, dt) = (from_start(), 0.1);
+        let mut m = cfg.start(Vector6::new(0.0, 0.0, 15.0, 0.0, 0.0, 0.0), dt);
+        let pose = CameraToWorld(Se3::identity());
+        let first = m.spread.unwrap();
+        for _ in 0..300 {
+            let predicted = MotionConfig::predict(&pose, &m, dt);
+            (_, m) = cfg.update(&predicted, &m, &predicted, dt);
+        }
+        let spread = m.spread.unwrap();
+        let (alpha, beta) = cfg.gains(dt);
+        for k in 0..2 {
+            let (gain, _) = cfg.kalman_step(k, &spread[k], dt);
+            assert!(
+                (gain[0] - alpha[k]).abs() < 1e-6,
+                "axis {k}: {gain} against {alpha:?}"
+            );
+            assert!(
+                (gain[1] * dt - beta[k]).abs() < 1e-6,
+                "axis {k}: {gain} against {beta:?}"
+            );
+            // From the start the first pose is one measurement: a larger gain than settled.
+            let (early, _) = cfg.kalman_step(k, &first[k], dt);
+            assert!(
+                early[0] > alpha[k] + 0.1,
+                "axis {k}: {early} against {alpha:?}"
+            );
+        }
+        let (gain, _) = cfg.kalman_step(2, &spread[2], dt);
+        let along = cfg.along_gains(dt).unwrap();
+        assert!((gain - along).norm() < 1e-6, "{gain} against {along}");
+        // Without it the filter starts settled, as before.
+        let settled = MotionConfig {
+            kalman_from_start: false,
+            ..cfg
+        };
+        assert!(settled.start(Vector6::zeros(), dt).spread.is_none());
+    }
+
+    #[test]
+    fn a_frame_that_fails_widens_the_spread_and_the_next_gains() {
+        let (cfg, dt) = (from_start(), 0.1);
+        let mut m = cfg.start(Vector6::new(0.0, 0.0, 15.0, 0.0, 0.0, 0.0), dt);
+        let pose = CameraToWorld(Se3::identity());
+        for _ in 0..100 {
+            let predicted = MotionConfig::predict(&pose, &m, dt);
+            (_, m) = cfg.update(&predicted, &m, &predicted, dt);
+        }
+        let coasted = cfg.coasted(&m, dt);
+        for k in 0..3 {
+            let (after, _) = cfg.kalman_step(k, &coasted.spread.unwrap()[k], dt);
+            let (settled, _) = cfg.kalman_step(k, &m.spread.unwrap()[k], dt);
+            assert!(after[0] > settled[0], "axis {k}: {after} against {settled}");
+        }
+        assert_eq!(coasted.velocity, m.carried(dt).velocity);
+    }
+
+    /// RMS position error over frames 2-11 of a car at 15 m/s measured with a noise
+    /// uniform within 14 cm an axis (8 cm RMS), over 300 drives, the filter started from the
+    /// first two measured poses as the tracker starts it.
+    fn first_frames(cfg: &MotionConfig) -> f64 {
+        let dt = 0.1;
+        let truth_m = Motion::steady(Vector6::new(0.0, 0.0, 15.0, 0.0, 0.0, 0.0));
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
+        let (mut sq, mut n) = (0.0, 0.0);
+        for _ in 0..300 {
+            let mut truth = CameraToWorld(Se3::identity());
+            let (first, _) = measure(&truth, 0.14, &mut rng);
+            truth = MotionConfig::predict(&truth, &truth_m, dt);
+            let (mut pose, _) = measure(&truth, 0.14, &mut rng);
+            let mut m = cfg.start(cfg.first_velocity(&first, &pose, dt), dt);
+            for _ in 2..12 {
+                truth = MotionConfig::predict(&truth, &truth_m, dt);
+                let (measured, _) = measure(&truth, 0.14, &mut rng);
+                let predicted = MotionConfig::predict(&pose, &m, dt);
+                (pose, m) = cfg.update(&predicted, &m, &measured, dt);
+                sq += pose_delta(&truth, &pose).0.powi(2);
+                n += 1.0;
+            }
+        }
+        (sq / n).sqrt()
+    }
+
+    #[test]
+    fn a_filter_run_from_its_first_poses_averages_the_first_frames() {
+        // 0.094 against 0.111 m when written; over frames 2-59, 0.085 against 0.089 m.
+        let carried = first_frames(&from_start());
+        let settled = first_frames(&MotionConfig {
+            kalman_from_start: false,
+            ..from_start()
+        });
+        assert!(
+            carried < 0.9 * settled,
+            "from the start {carried} m against settled gains {settled} m"
         );
     }
 

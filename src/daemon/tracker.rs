@@ -21,6 +21,9 @@ use crate::map::road::RoadGrid;
 use crate::map::{submap, TileSet};
 use crate::splat::Gaussian;
 
+// One state lives in the tracker, so the size costs nothing; boxing the filter's covariance
+// would allocate in the frame loop, which must not.
+#[allow(clippy::large_enum_variant)]
 enum State {
     /// No pose yet, or the track was lost: search around `around` (at `at` seconds) carried
     /// on by the last known velocity to the frame's time (not its acceleration: coasting for
@@ -258,8 +261,8 @@ impl Tracker {
                 (p, Some(m))
             }
             None => {
-                let first =
-                    clock_ok.then(|| Motion::steady(self.cfg.motion.first_velocity(&last, &p, dt)));
+                let first = clock_ok
+                    .then(|| model.start(self.cfg.motion.first_velocity(&last, &p, dt), dt));
                 (p, first)
             }
         });
@@ -287,7 +290,7 @@ impl Tracker {
                     State::Tracking {
                         last: predicted,
                         last_t: frame.timestamp,
-                        motion: motion.map(|m| m.carried(dt)),
+                        motion: motion.map(|m| self.cfg.motion.coasted(&m, dt)),
                         failures,
                     }
                 };
