@@ -417,9 +417,6 @@ impl MotionConfig {
                     m.accel_along = carried.accel_along + gain[2] * innovation[k];
                 }
             }
-            if self.jerk_along <= 0.0 {
-                m.accel_along = 0.0;
-            }
             for k in 3..6 {
                 step[k] *= alpha[k];
                 m.velocity[k] += beta[k] * innovation[k] / dt.max(1e-6);
