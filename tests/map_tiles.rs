@@ -3,7 +3,8 @@
 
 use std::path::PathBuf;
 
-use gsreloc::map::tileset::{write_tileset, Source};
+use gsreloc::map::road::RoadGrid;
+use gsreloc::map::tileset::{write_road, write_tileset, Source};
 use gsreloc::map::{TileSet, VoxelKey};
 use gsreloc::splat::Gaussian;
 use rand::{Rng, SeedableRng};
@@ -174,6 +175,57 @@ fn corrupted_files_are_refused_by_name() {
     assert!(err.contains("manifest.toml"), "{err}");
 }
 
+/// A road sloping 1% along x under a 4 m wall, as a range sensor's points would show it.
+fn road_points() -> Vec<[f32; 3]> {
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
+    let mut p = Vec::new();
+    for _ in 0..20_000 {
+        let (x, y): (f32, f32) = (rng.random_range(0.0..30.0), rng.random_range(-6.0..6.0));
+        p.push([x, y, 0.01 * x + rng.random_range(-0.01..0.01)]);
+        p.push([x, 6.0, 0.01 * x + rng.random_range(0.0..4.0)]);
+    }
+    p
+}
+
+#[test]
+fn a_road_grid_round_trips_and_a_damaged_one_is_refused_by_name() {
+    let dir = folder("road");
+    write_tileset(&dir, &street(3000, 4), 1.0, source()).unwrap();
+    assert!(TileSet::open(&dir).unwrap().road().is_none());
+
+    let road = RoadGrid::from_points(&road_points(), 2.0);
+    let m = write_road(&dir, &road).unwrap();
+    assert_eq!(m.road.as_ref().unwrap().file.name, "road.bin");
+    let set = TileSet::open(&dir).unwrap();
+    let back = set.road().expect("the road is in the map");
+    for (x, y) in [(1.0, 0.0), (15.5, -5.0), (29.0, 3.9)] {
+        let z = back.height_at(x, y).expect("a road here");
+        assert_eq!(Some(z), road.height_at(x, y));
+        assert!((z - 0.01 * x).abs() < 0.015, "({x}, {y}): {z}");
+    }
+    assert_eq!(back.height_at(-3.0, 0.0), None);
+    // The Gaussians are as they were.
+    assert_eq!(set.manifest.gaussians, 3000);
+    drop(set);
+
+    flip_byte(&dir.join("road.bin"), 32 + 4 * 7);
+    let err = TileSet::open(&dir).err().unwrap().to_string();
+    assert!(
+        err.contains("road.bin") && err.contains("checksum"),
+        "{err}"
+    );
+
+    write_road(&dir, &road).unwrap();
+    let r = dir.join("road.bin");
+    let bytes = std::fs::read(&r).unwrap();
+    std::fs::write(&r, &bytes[..bytes.len() - 4]).unwrap();
+    let err = TileSet::open(&dir).err().unwrap().to_string();
+    assert!(
+        err.contains("road.bin") && err.contains("truncated"),
+        "{err}"
+    );
+}
+
 #[test]
 fn info_checks_and_summarises_a_map() {
     let dir = folder("info");
@@ -194,7 +246,9 @@ fn info_checks_and_summarises_a_map() {
         String::from_utf8_lossy(&ok.stderr)
     );
     assert!(
-        text.contains("gaussians:          3000") && text.contains("frames 0-349"),
+        text.contains("gaussians:          3000")
+            && text.contains("frames 0-349")
+            && text.contains("road:               none"),
         "{text}"
     );
     flip_byte(&dir.join("gaussians.bin"), 40);

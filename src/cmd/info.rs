@@ -61,6 +61,14 @@ fn map_info(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
             c.width, c.height, c.fx, c.fy, c.cx, c.cy
         );
     }
+    match set.road() {
+        Some(road) => {
+            let (_, cell, nx, ny, z) = road.parts();
+            let known = z.iter().filter(|v| v.is_finite()).count();
+            println!("road:               {nx} x {ny} cells of {cell} m, {known} with a height");
+        }
+        None => println!("road:               none (the tracker takes it from the Gaussians)"),
+    }
     Ok(())
 }
 

@@ -26,8 +26,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::geom::{CameraToWorld, Se3};
 
-/// What the filter holds of the motion: a twist per second in the camera frame, and the
-/// rate of change of its along-road part (the camera's z).
+/// What the filter holds of the motion: a twist per second in the pivot's frame (the
+/// camera's axes at `MotionConfig::pivot_m`), and the rate of change of its along-road part
+/// (the camera's z).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Motion {
     pub velocity: Vector6<f64>,
@@ -116,6 +117,14 @@ pub struct MotionConfig {
     /// Gains from the filter's covariance, carried from its first two poses (see the
     /// module's comment), rather than its steady state from the first frame on.
     pub kalman_from_start: bool,
+    /// Where the car turns about, in camera 0's frame (metres; x right, y down, z forward):
+    /// the point whose velocity points along the car's heading, its rear axle's midpoint
+    /// (on the synthetic rig the IMU, which the drives steer). The filter's constant
+    /// velocity is that point's: the camera ahead of it swings sideways in a turn, at the
+    /// yaw rate times its lever arm (1.3 m at 0.65 rad/s is 0.85 m/s), which a
+    /// camera-frame filter that trusts little sideways change takes many frames to learn.
+    /// [0, 0, 0]: the camera's own (a handheld camera).
+    pub pivot_m: [f64; 3],
 }
 
 impl Default for MotionConfig {
@@ -135,6 +144,7 @@ impl Default for MotionConfig {
             noise_from_step_scatter: false,
             axis_factor: [1.0; 3],
             kalman_from_start: false,
+            pivot_m: [0.0; 3],
         }
     }
 }
@@ -179,6 +189,16 @@ impl MotionConfig {
             return Err(format!(
                 "motion.road_noise_m = {}: expected a positive number of metres",
                 self.road_noise_m
+            ));
+        }
+        if !self
+            .pivot_m
+            .iter()
+            .all(|v| v.is_finite() && v.abs() <= 20.0)
+        {
+            return Err(format!(
+                "motion.pivot_m = {:?}: expected metres in the camera's frame, within 20 m",
+                self.pivot_m
             ));
         }
         if !(self.gain_rotation > 0.0 && self.gain_rotation <= 1.0) {
@@ -348,7 +368,7 @@ impl MotionConfig {
         m
     }
 
-    /// The velocity (a twist per second in the camera frame) of the first interval, from
+    /// The velocity (a twist per second in the pivot's frame) of the first interval, from
     /// `last` to `measured` over `dt` seconds.
     pub fn first_velocity(
         &self,
@@ -356,7 +376,12 @@ impl MotionConfig {
         measured: &CameraToWorld,
         dt: f64,
     ) -> Vector6<f64> {
-        let mut v = last.0.inverse().compose(&measured.0).log() / dt;
+        let mut v = self
+            .at_pivot(last)
+            .inverse()
+            .compose(&self.at_pivot(measured))
+            .log()
+            / dt;
         if self.first_velocity_along_only {
             // Camera axes: x across the road, y down.
             v[0] = 0.0;
@@ -379,11 +404,27 @@ impl MotionConfig {
         CameraToWorld(Se3::from_rt(measured.0.rotation(), centre))
     }
 
+    /// The pivot's pose (pivot to world) when the camera is at `camera`.
+    fn at_pivot(&self, camera: &CameraToWorld) -> Se3 {
+        camera.0.compose(&Se3::from_rt(
+            Matrix3::identity(),
+            Vector3::from(self.pivot_m),
+        ))
+    }
+
+    /// The camera's pose when the pivot is at `pivot`.
+    fn camera_at(&self, pivot: &Se3) -> CameraToWorld {
+        CameraToWorld(pivot.compose(&Se3::from_rt(
+            Matrix3::identity(),
+            -Vector3::from(self.pivot_m),
+        )))
+    }
+
     /// The pose `dt` seconds on from `last` at `motion`.
-    pub fn predict(last: &CameraToWorld, motion: &Motion, dt: f64) -> CameraToWorld {
+    pub fn predict(&self, last: &CameraToWorld, motion: &Motion, dt: f64) -> CameraToWorld {
         let mut twist = motion.velocity * dt;
         twist[2] += motion.accel_along * dt * dt / 2.0;
-        CameraToWorld(last.0.compose(&Se3::exp(&twist)))
+        self.camera_at(&self.at_pivot(last).compose(&Se3::exp(&twist)))
     }
 
     /// The filtered pose and motion from the prediction over `dt` seconds (from a pose at
@@ -395,7 +436,8 @@ impl MotionConfig {
         measured: &CameraToWorld,
         dt: f64,
     ) -> (CameraToWorld, Motion) {
-        let mut innovation = predicted.0.inverse().compose(&measured.0).log();
+        let predicted = self.at_pivot(predicted);
+        let mut innovation = predicted.inverse().compose(&self.at_pivot(measured)).log();
         let limit = self.innovation_gate * self.position_noise_m;
         let moved = innovation.fixed_rows::<3>(0).norm();
         if limit > 0.0 && moved > limit {
@@ -421,7 +463,7 @@ impl MotionConfig {
                 step[k] *= alpha[k];
                 m.velocity[k] += beta[k] * innovation[k] / dt.max(1e-6);
             }
-            return (CameraToWorld(predicted.0.compose(&Se3::exp(&step))), m);
+            return (self.camera_at(&predicted.compose(&Se3::exp(&step))), m);
         }
         let along = self.along_gains(dt);
         for k in 0..6 {
@@ -442,7 +484,7 @@ impl MotionConfig {
             }
             None => m.accel_along = 0.0,
         }
-        (CameraToWorld(predicted.0.compose(&Se3::exp(&step))), m)
+        (self.camera_at(&predicted.compose(&Se3::exp(&step))), m)
     }
 }
 
@@ -667,9 +709,9 @@ mod tests {
         let mut bias = nalgebra::Vector3::zeros();
         let n = 200;
         for i in 0..n + 50 {
-            truth = MotionConfig::predict(&truth, &truth_v, dt);
+            truth = MotionConfig::default().predict(&truth, &truth_v, dt);
             let (measured, _) = measure(&truth, 0.1, &mut rng);
-            let predicted = MotionConfig::predict(&pose, &velocity, dt);
+            let predicted = cfg.predict(&pose, &velocity, dt);
             (pose, velocity) = cfg.update(&predicted, &velocity, &measured, dt);
             if i < 50 {
                 continue;
@@ -692,6 +734,65 @@ mod tests {
         );
     }
 
+    /// RMS position error of a filter `cfg` over a car whose rear axle drives at 5 m/s
+    /// straight for 2 s, turns a quarter at 0.65 rad/s, then drives straight, with its camera
+    /// at `rig` from that axle; measured every 0.1 s with 3 cm of noise an axis. Judged from
+    /// the turn's start to a second after its end.
+    fn quarter_turn(cfg: &MotionConfig, rig: [f64; 3]) -> f64 {
+        let dt = 0.1;
+        let truth_cfg = MotionConfig {
+            pivot_m: rig,
+            ..MotionConfig::default()
+        };
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
+        let mut truth = CameraToWorld(Se3::identity());
+        let straight = Motion::steady(Vector6::new(0.0, 0.0, 5.0, 0.0, 0.0, 0.0));
+        let turning = Motion::steady(Vector6::new(0.0, 0.0, 5.0, 0.0, -0.65, 0.0));
+        let (mut pose, mut m) = (truth, straight);
+        let (mut sq, mut n) = (0.0, 0.0);
+        for i in 0..70 {
+            let turns = (20..44).contains(&i);
+            truth = truth_cfg.predict(&truth, if turns { &turning } else { &straight }, dt);
+            let (measured, _) = measure(&truth, 0.03, &mut rng);
+            let predicted = cfg.predict(&pose, &m, dt);
+            (pose, m) = cfg.update(&predicted, &m, &measured, dt);
+            if (20..54).contains(&i) {
+                sq += pose_delta(&truth, &pose).0.powi(2);
+                n += 1.0;
+            }
+        }
+        (sq / n).sqrt()
+    }
+
+    #[test]
+    fn a_car_turns_about_its_rear_axle_not_its_camera() {
+        // The synthetic rig's camera: 1.3 m ahead of the IMU that the drives steer, 0.25 m
+        // left of it and 0.7 m above.
+        let rig = [0.25, 0.7, -1.3];
+        let about_axle = MotionConfig {
+            pivot_m: rig,
+            ..MotionConfig::default()
+        };
+        let about_camera = MotionConfig::default();
+        let (a, c) = (
+            quarter_turn(&about_axle, rig),
+            quarter_turn(&about_camera, rig),
+        );
+        // About the camera the filter takes the camera's sideways swing into and out of the
+        // turn (0.85 m/s) for a slide it hardly believes in, and lags it (4.1 cm RMS against
+        // 1.9 here).
+        assert!(a < 0.6 * c, "about the axle {a} m, about the camera {c} m");
+        assert!(a < 0.03, "{a}");
+        // A camera that does turn about itself is tracked as before by the default.
+        assert!(quarter_turn(&about_camera, [0.0; 3]) < 0.03);
+        assert!(MotionConfig {
+            pivot_m: [0.0, f64::NAN, 0.0],
+            ..MotionConfig::default()
+        }
+        .check()
+        .is_err());
+    }
+
     /// RMS error, mean along-road lead and the measurements' RMS error over a car braking
     /// at 3 m/s^2 from 17 m/s for 4 s, measured every 0.1 s with 8 cm of noise an axis.
     fn braking(cfg: &MotionConfig) -> (f64, f64, f64) {
@@ -705,10 +806,10 @@ mod tests {
         for i in 0..80 {
             // Steady for 4 s, then braking.
             truth_m.accel_along = if i < 40 { 0.0 } else { -3.0 };
-            truth = MotionConfig::predict(&truth, &truth_m, dt);
+            truth = MotionConfig::default().predict(&truth, &truth_m, dt);
             truth_m = truth_m.carried(dt);
             let (measured, noise) = measure(&truth, 0.14, &mut rng);
-            let predicted = MotionConfig::predict(&pose, &m, dt);
+            let predicted = cfg.predict(&pose, &m, dt);
             (pose, m) = cfg.update(&predicted, &m, &measured, dt);
             // Judged once braking has gone on for a second.
             if i >= 50 {
@@ -759,7 +860,7 @@ mod tests {
         let pose = CameraToWorld(Se3::identity());
         let first = m.spread.unwrap();
         for _ in 0..300 {
-            let predicted = MotionConfig::predict(&pose, &m, dt);
+            let predicted = cfg.predict(&pose, &m, dt);
             (_, m) = cfg.update(&predicted, &m, &predicted, dt);
         }
         let spread = m.spread.unwrap();
@@ -798,7 +899,7 @@ mod tests {
         let mut m = cfg.start(Vector6::new(0.0, 0.0, 15.0, 0.0, 0.0, 0.0), dt);
         let pose = CameraToWorld(Se3::identity());
         for _ in 0..100 {
-            let predicted = MotionConfig::predict(&pose, &m, dt);
+            let predicted = cfg.predict(&pose, &m, dt);
             (_, m) = cfg.update(&predicted, &m, &predicted, dt);
         }
         let coasted = cfg.coasted(&m, dt);
@@ -821,13 +922,13 @@ mod tests {
         for _ in 0..300 {
             let mut truth = CameraToWorld(Se3::identity());
             let (first, _) = measure(&truth, 0.14, &mut rng);
-            truth = MotionConfig::predict(&truth, &truth_m, dt);
+            truth = MotionConfig::default().predict(&truth, &truth_m, dt);
             let (mut pose, _) = measure(&truth, 0.14, &mut rng);
             let mut m = cfg.start(cfg.first_velocity(&first, &pose, dt), dt);
             for _ in 2..12 {
-                truth = MotionConfig::predict(&truth, &truth_m, dt);
+                truth = MotionConfig::default().predict(&truth, &truth_m, dt);
                 let (measured, _) = measure(&truth, 0.14, &mut rng);
-                let predicted = MotionConfig::predict(&pose, &m, dt);
+                let predicted = cfg.predict(&pose, &m, dt);
                 (pose, m) = cfg.update(&predicted, &m, &measured, dt);
                 sq += pose_delta(&truth, &pose).0.powi(2);
                 n += 1.0;

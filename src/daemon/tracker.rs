@@ -12,7 +12,7 @@ use crossbeam::channel::{Receiver, Sender};
 use nalgebra::Vector6;
 
 use super::config::{SearchBox, TrackConfig};
-use super::motion::{Motion, MotionConfig};
+use super::motion::Motion;
 use super::{Frame, FrameTracker, TrackOutput, TrackStatus};
 use crate::geom::CameraToWorld;
 use crate::loc::refine::pose_delta;
@@ -51,14 +51,10 @@ struct ReadySubmap {
     road: RoadGrid,
 }
 
-/// The road grid's cells, metres: a lane's width, so a cell under the camera holds road and
-/// seldom the kerb.
-const ROAD_CELL_M: f64 = 2.0;
-
 /// The road under a submap, where the tracker holds its height to the road (else empty).
 fn road_of(gaussians: &[Gaussian], held: bool) -> RoadGrid {
     if held {
-        RoadGrid::from_gaussians(gaussians, ROAD_CELL_M)
+        RoadGrid::from_gaussians(gaussians, crate::map::road::CELL_M)
     } else {
         RoadGrid::default()
     }
@@ -73,8 +69,9 @@ pub struct Tracker {
     requests: Sender<(f64, f64)>,
     ready: Receiver<ReadySubmap>,
     in_flight: bool,
-    /// The road under the current submap.
+    /// The road: the map's own grid when it has one, else the one under the current submap.
     road: RoadGrid,
+    road_from_map: bool,
 }
 
 fn search_box(r: &mut Relocalizer, b: &SearchBox) {
@@ -102,13 +99,27 @@ impl Tracker {
         let radius = cfg.submap_radius;
         let capacity = reloc.config().max_gaussians;
         let held = cfg.motion.camera_height_m > 0.0;
+        // A map baked with its road (from the range sensor) holds to that; an older map to
+        // the road under each submap's Gaussians.
+        let map_road = set.road().filter(|_| held).cloned();
+        let road_from_map = map_road.is_some();
+        let per_submap = held && !road_from_map;
+        if road_from_map {
+            tracing::info!("the camera's height is held to the map's road grid (road.bin)");
+        } else if held {
+            tracing::info!(
+                "the map has no road grid: the camera's height is held to the road under each submap's Gaussians"
+            );
+        }
         // The first submap is the one the first search loads, around the prior.
         let c = prior.centre();
-        let road = held
-            .then(|| submap::select(&set, c.x, c.y, radius, capacity).ok())
-            .flatten()
-            .map(|s| road_of(&s.gaussians, held))
-            .unwrap_or_default();
+        let road = map_road.unwrap_or_else(|| {
+            per_submap
+                .then(|| submap::select(&set, c.x, c.y, radius, capacity).ok())
+                .flatten()
+                .map(|s| road_of(&s.gaussians, per_submap))
+                .unwrap_or_default()
+        });
         std::thread::Builder::new()
             .name("gsreloc-submaps".into())
             .spawn(move || {
@@ -122,7 +133,7 @@ impl Tracker {
                             Vec::new()
                         }
                     };
-                    let road = road_of(&gaussians, held);
+                    let road = road_of(&gaussians, per_submap);
                     let ready = ReadySubmap {
                         x,
                         y,
@@ -150,6 +161,7 @@ impl Tracker {
             ready: ready_rx,
             in_flight: false,
             road,
+            road_from_map,
         }
     }
 
@@ -220,7 +232,7 @@ impl Tracker {
         // A velocity needs two poses; the first interval predicts standing still, with no
         // gating on it.
         let predicted = match &motion {
-            Some(m) => MotionConfig::predict(&last, m, dt),
+            Some(m) => self.cfg.motion.predict(&last, m, dt),
             None => last,
         };
         let has_velocity = motion.is_some();
@@ -338,7 +350,7 @@ impl FrameTracker for Tracker {
                 let dt = (frame.timestamp - at).clamp(0.0, self.cfg.max_coast_s);
                 let centre = match &velocity {
                     Some(v) if dt.is_finite() => {
-                        MotionConfig::predict(&around, &Motion::steady(*v), dt)
+                        self.cfg.motion.predict(&around, &Motion::steady(*v), dt)
                     }
                     _ => around,
                 };
@@ -376,7 +388,9 @@ impl FrameTracker for Tracker {
         match self.reloc.swap_in_submap(&s.gaussians) {
             Ok(()) => {
                 self.submap_centre = Some((s.x, s.y));
-                self.road = s.road;
+                if !self.road_from_map {
+                    self.road = s.road;
+                }
                 tracing::info!(
                     "submap around ({:.1}, {:.1}) swapped in: {} Gaussians, {:.1} ms",
                     s.x,

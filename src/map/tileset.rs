@@ -7,6 +7,9 @@
 //!                 then VoxelRecord x count, sorted by key
 //! gaussians.bin   32-byte header (b"GSRGAU\0\0", version, count, record size),
 //!                 then Gaussian (56 bytes) x count, grouped by voxel
+//! road.bin        optional: 32-byte header (b"GSRROAD\0", version, cells, columns, rows),
+//!                 then the road's height (f32, NaN where none) x cells, row-major in y;
+//!                 the grid's origin and cell size are in the manifest's [road]
 //! ```
 //! Opening checks the manifest, the voxel table (size and CRC) and the Gaussian file's header
 //! and size, and reads no Gaussian: each voxel's range carries its own CRC, checked when the
@@ -20,12 +23,15 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::grid::{VoxelGrid, VoxelKey};
+use super::road::RoadGrid;
 use crate::splat::Gaussian;
 
 pub const FORMAT: &str = "gsreloc-tiles";
 pub const VERSION: u32 = 1;
 const VOXEL_MAGIC: &[u8; 8] = b"GSRVOX\0\0";
 const GAUSS_MAGIC: &[u8; 8] = b"GSRGAU\0\0";
+const ROAD_MAGIC: &[u8; 8] = b"GSRROAD\0";
+const ROAD_FILE: &str = "road.bin";
 const HEADER: usize = 32;
 
 /// One voxel of the table. 32 bytes.
@@ -108,6 +114,20 @@ pub struct Manifest {
     pub voxel_file: FileEntry,
     pub gaussian_file: FileEntry,
     pub source: Source,
+    /// The road's height grid, when the map has one (maps baked before it have none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub road: Option<RoadEntry>,
+}
+
+/// Where `road.bin` is and the grid it holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoadEntry {
+    pub file: FileEntry,
+    /// World x, y of the first cell's corner, metres.
+    pub origin: [f64; 2],
+    pub cell: f64,
+    pub columns: u32,
+    pub rows: u32,
 }
 
 fn header(magic: &[u8; 8], count: u32, a: u32, b: u32) -> [u8; HEADER] {
@@ -235,6 +255,7 @@ pub fn write_tileset(
             crc32: gcrc,
         },
         source,
+        road: None,
     };
     let text = toml::to_string_pretty(&manifest).map_err(|e| format_err(&tmp, e.to_string()))?;
     write_synced(&tmp.join("manifest.toml"), &[text.as_bytes()])?;
@@ -254,6 +275,107 @@ pub fn write_tileset(
     Ok(manifest)
 }
 
+/// Adds `road` to the tile set at `dir` (replacing any road it had): `road.bin` is synced
+/// first and the manifest naming it replaced by rename, so a crash leaves the map as it was
+/// or with its road, never a manifest naming a half-written file.
+pub fn write_road(dir: &Path, road: &RoadGrid) -> Result<Manifest, TileSetError> {
+    let mpath = dir.join("manifest.toml");
+    let mut manifest = read_manifest(&mpath)?;
+    let (origin, cell, nx, ny, z) = road.parts();
+    let too_big = || format_err(dir, format!("a road grid of {nx} x {ny} cells is too big"));
+    let cells = u32::try_from(z.len()).map_err(|_| too_big())?;
+    let (columns, rows) = (
+        u32::try_from(nx).map_err(|_| too_big())?,
+        u32::try_from(ny).map_err(|_| too_big())?,
+    );
+    let tmp_road = dir.join(format!(".{ROAD_FILE}.tmp-{}", std::process::id()));
+    let h = header(ROAD_MAGIC, cells, columns, rows);
+    let (bytes, crc32) = write_synced(&tmp_road, &[&h, bytemuck::cast_slice(z)])?;
+    let road_path = dir.join(ROAD_FILE);
+    std::fs::rename(&tmp_road, &road_path).map_err(|e| io_err(&road_path, e))?;
+    manifest.road = Some(RoadEntry {
+        file: FileEntry {
+            name: ROAD_FILE.into(),
+            bytes,
+            crc32,
+        },
+        origin,
+        cell,
+        columns,
+        rows,
+    });
+    let text = toml::to_string_pretty(&manifest).map_err(|e| format_err(&mpath, e.to_string()))?;
+    let tmp_manifest = dir.join(format!(".manifest.toml.tmp-{}", std::process::id()));
+    write_synced(&tmp_manifest, &[text.as_bytes()])?;
+    std::fs::rename(&tmp_manifest, &mpath).map_err(|e| io_err(&mpath, e))?;
+    Ok(manifest)
+}
+
+fn read_manifest(mpath: &Path) -> Result<Manifest, TileSetError> {
+    let text = std::fs::read_to_string(mpath).map_err(|e| io_err(mpath, e))?;
+    let manifest: Manifest = toml::from_str(&text).map_err(|e| format_err(mpath, e.to_string()))?;
+    if manifest.format != FORMAT || manifest.version != VERSION {
+        return Err(format_err(
+            mpath,
+            format!(
+                "{} version {}, this build reads {FORMAT} version {VERSION}",
+                manifest.format, manifest.version
+            ),
+        ));
+    }
+    Ok(manifest)
+}
+
+/// The road grid the manifest names, checked against its header, size and CRC.
+fn read_road(dir: &Path, entry: &RoadEntry) -> Result<RoadGrid, TileSetError> {
+    let path = dir.join(&entry.file.name);
+    let bytes = std::fs::read(&path).map_err(|e| io_err(&path, e))?;
+    let cells = entry.columns as u64 * entry.rows as u64;
+    check_header(&path, &bytes, ROAD_MAGIC, 4, cells)?;
+    let word = |o: usize| u32::from_le_bytes([bytes[o], bytes[o + 1], bytes[o + 2], bytes[o + 3]]);
+    if (word(16), word(20)) != (entry.columns, entry.rows) {
+        return Err(format_err(
+            &path,
+            format!(
+                "a grid of {} x {} cells, the manifest says {} x {}",
+                word(16),
+                word(20),
+                entry.columns,
+                entry.rows
+            ),
+        ));
+    }
+    let found = crc32fast::hash(&bytes);
+    if found != entry.file.crc32 {
+        return Err(TileSetError::Checksum {
+            path: path.display().to_string(),
+            what: "whole file".into(),
+            expected: entry.file.crc32,
+            found,
+        });
+    }
+    let z: Vec<f32> = bytes[HEADER..]
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    RoadGrid::from_parts(
+        entry.origin,
+        entry.cell,
+        entry.columns as usize,
+        entry.rows as usize,
+        z,
+    )
+    .ok_or_else(|| {
+        format_err(
+            &dir.join("manifest.toml"),
+            format!(
+                "[road]: origin {:?} and cell {} m: expected finite values and a positive cell",
+                entry.origin, entry.cell
+            ),
+        )
+    })
+}
+
 /// An open tile set: the manifest, the mapped voxel table and Gaussian file, the KD-tree.
 pub struct TileSet {
     pub dir: PathBuf,
@@ -261,6 +383,7 @@ pub struct TileSet {
     voxels: memmap2::Mmap,
     gaussians: memmap2::Mmap,
     grid: VoxelGrid,
+    road: Option<RoadGrid>,
 }
 
 fn map_file(path: &Path) -> Result<memmap2::Mmap, TileSetError> {
@@ -281,7 +404,7 @@ fn check_header(
             path,
             format!(
                 "not a gsreloc tile file (expected magic {:?})",
-                String::from_utf8_lossy(&magic[..6])
+                String::from_utf8_lossy(magic).trim_end_matches('\0')
             ),
         ));
     }
@@ -317,19 +440,11 @@ fn check_header(
 
 impl TileSet {
     pub fn open(dir: &Path) -> Result<TileSet, TileSetError> {
-        let mpath = dir.join("manifest.toml");
-        let text = std::fs::read_to_string(&mpath).map_err(|e| io_err(&mpath, e))?;
-        let manifest: Manifest =
-            toml::from_str(&text).map_err(|e| format_err(&mpath, e.to_string()))?;
-        if manifest.format != FORMAT || manifest.version != VERSION {
-            return Err(format_err(
-                &mpath,
-                format!(
-                    "{} version {}, this build reads {FORMAT} version {VERSION}",
-                    manifest.format, manifest.version
-                ),
-            ));
-        }
+        let manifest = read_manifest(&dir.join("manifest.toml"))?;
+        let road = match &manifest.road {
+            Some(entry) => Some(read_road(dir, entry)?),
+            None => None,
+        };
         let vpath = dir.join(&manifest.voxel_file.name);
         let voxels = map_file(&vpath)?;
         check_header(&vpath, &voxels, VOXEL_MAGIC, 32, manifest.voxels)?;
@@ -385,7 +500,13 @@ impl TileSet {
             voxels,
             gaussians,
             grid,
+            road,
         })
+    }
+
+    /// The road's height grid baked with the map, if it has one.
+    pub fn road(&self) -> Option<&RoadGrid> {
+        self.road.as_ref()
     }
 
     /// The camera of the drive the map was built from (query images must match it).

@@ -22,7 +22,8 @@ use gsreloc::geom::{CameraToWorld, PinholeCamera, Se3};
 use gsreloc::gpu::{Arena, Gpu, GpuConfig};
 use gsreloc::map::cloud::{kitti360_cloud, rgbd_cloud, CloudConfig};
 use gsreloc::map::init::{gaussians_from_points, InitConfig};
-use gsreloc::map::tileset::{write_tileset, Source, TileSet};
+use gsreloc::map::road::{kitti360_road, RoadGrid};
+use gsreloc::map::tileset::{write_road, write_tileset, Source, TileSet};
 use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
 use gsreloc::splat::{ply, Gaussian};
 use gsreloc::train::adam::AdamConfig;
@@ -157,6 +158,11 @@ struct Args {
     /// Write each held-out frame, the real image above the render, as a PNG into this folder.
     #[arg(long)]
     renders: Option<PathBuf>,
+    /// Only (re)build the road's height grid from the drive's LiDAR and add it to the map
+    /// already at --out (same drive), leaving its Gaussians as they are: what a map baked
+    /// before the road grid needs for the tracker to hold its height to the measured road.
+    #[arg(long)]
+    road_only: bool,
 }
 
 /// The real image above the rendered one.
@@ -396,6 +402,16 @@ impl Eval {
     }
 }
 
+/// One line on the road grid written into `dir`.
+fn road_summary(dir: &std::path::Path, road: &RoadGrid) -> String {
+    let (_, cell, nx, ny, z) = road.parts();
+    let known = z.iter().filter(|v| v.is_finite()).count();
+    format!(
+        "{}: road grid of {nx} x {ny} cells of {cell} m, {known} with a height",
+        dir.join("road.bin").display()
+    )
+}
+
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
     if v.is_empty() {
@@ -492,6 +508,27 @@ fn main() -> anyhow::Result<()> {
         source.frames
     );
     let (used, held) = split(&all, a.holdout);
+    if a.road_only {
+        let Data::Kitti(d) = &data else {
+            anyhow::bail!("--road-only: an RGB-D map has no road (the camera is not on a car)");
+        };
+        let map = TileSet::open(&a.out).with_context(|| format!("--out {}", a.out.display()))?;
+        same_drive(&map.manifest.source, &source.sequence, &d.camera())
+            .with_context(|| format!("--out {}", a.out.display()))?;
+        drop(map);
+    }
+    // The road from the LiDAR, not from the trained Gaussians: a plain road's height barely
+    // changes a render, so training leaves its Gaussians free to sink or rise.
+    let road = match &data {
+        Data::Kitti(d) => Some(kitti360_road(d, &used, &cfg, &progress)?),
+        Data::Rgbd(_) => None,
+    };
+    if let (true, Some(road)) = (a.road_only, &road) {
+        progress_bar.finish_and_clear();
+        write_road(&a.out, road)?;
+        println!("{}", road_summary(&a.out, road));
+        return Ok(());
+    }
 
     let cam_full = match &data {
         Data::Kitti(d) => d.camera(),
@@ -611,7 +648,10 @@ fn main() -> anyhow::Result<()> {
     let mut r = Renderer::new(&gpu, &gaussians, &cam_full)?;
 
     let t2 = Instant::now();
-    let manifest = write_tileset(&a.out, &gaussians, 1.0, source)?;
+    let mut manifest = write_tileset(&a.out, &gaussians, 1.0, source)?;
+    if let Some(road) = &road {
+        manifest = write_road(&a.out, road)?;
+    }
     if let Some(p) = &a.ply {
         ply::write_ply(p, &gaussians)?;
     }
@@ -748,6 +788,9 @@ fn main() -> anyhow::Result<()> {
         bytes as f64 / manifest.gaussians as f64,
         bytes as f64 / (1u64 << 20) as f64
     );
+    if let Some(road) = &road {
+        println!("  {}", road_summary(&a.out, road));
+    }
     println!(
         "  frames: {} used, {} held out (every {}th)",
         used.len(),

@@ -191,3 +191,49 @@ fn a_further_pass_starts_from_a_baked_map_and_keeps_its_gaussians() {
     let _ = std::fs::remove_dir_all(&base);
     let _ = std::fs::remove_dir_all(&further);
 }
+
+#[test]
+fn the_road_grid_comes_from_the_lidar_and_can_be_added_to_a_baked_map() {
+    let dir =
+        |n: &str| std::env::temp_dir().join(format!("gsreloc-pack-{n}-{}", std::process::id()));
+    let map = dir("road");
+    let text = succeeded(&run_pack(&map, &["--iterations", "0"]));
+    assert!(text.contains("road.bin: road grid of"), "{text}");
+    // The rig rides its camera 1.6 m over the road: the grid under each camera says so.
+    let manifest = gsreloc::data::manifest::Manifest::read(dataset()).unwrap();
+    let drive =
+        gsreloc::data::kitti360::Kitti360::open(dataset(), &manifest.sequence, None).unwrap();
+    let road_under = |set: &gsreloc::map::TileSet| -> Vec<f64> {
+        let road = set.road().expect("a road grid in the map");
+        drive
+            .frames
+            .iter()
+            .take(40)
+            .map(|f| {
+                let c = f.cam_to_world.centre();
+                c.z - 1.6 - road.height_at(c.x, c.y).expect("a road under the camera")
+            })
+            .collect()
+    };
+    let set = gsreloc::map::TileSet::open(&map).unwrap();
+    for e in road_under(&set) {
+        assert!(e.abs() < 0.03, "the camera {e} m off 1.6 m over the road");
+    }
+    let before = set.read_all().unwrap();
+    drop(set);
+    // Rebuilt on its own, the grid replaces the old one and leaves every Gaussian as it was.
+    let text = succeeded(&run_pack(&map, &["--road-only"]));
+    assert!(text.contains("road grid of"), "{text}");
+    let set = gsreloc::map::TileSet::open(&map).unwrap();
+    assert_eq!(set.read_all().unwrap(), before);
+    assert_eq!(road_under(&set).len(), 40);
+    // No map at --out: an error that names it.
+    let missing = dir("road-missing");
+    let run = run_pack(&missing, &["--road-only"]);
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        !run.status.success() && err.contains("gsreloc-pack-road-missing"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&map);
+}
