@@ -298,21 +298,31 @@ fn a_sender_that_reconnects_is_tracked_again() {
     let done = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let src_path = path.clone();
     let source: Source = Box::new(move |ing| serve_socket(&src_path, ing));
-    // The socket source serves until told to stop: once the sender is done.
+    // The socket source serves until told to stop: once the sender is done and every frame
+    // it sent has come out, or a minute after it is done (a loaded machine tracks slowly,
+    // and a fixed wait stopped the loop with frames still queued).
     let stopper = {
         let done = Arc::clone(&done);
         std::thread::spawn(move || {
             sender.join().unwrap();
-            std::thread::sleep(Duration::from_secs(3));
+            let until = Instant::now() + Duration::from_secs(60);
+            let mut outs = Vec::new();
+            while outs.len() < 12 && Instant::now() < until {
+                if let Ok(o) = rx.recv_timeout(Duration::from_millis(200)) {
+                    outs.push(o);
+                }
+            }
             done.store(true, std::sync::atomic::Ordering::SeqCst);
+            // And whatever else comes out before the loop drops its sink.
+            outs.extend(rx.iter());
+            outs
         })
     };
     let lc = loop_config(&cfg, true);
     let summary =
         gsreloc::daemon::run_loop_until(&mut tr, source, vec![Sink::Channel(tx)], &lc, &done)
             .unwrap();
-    stopper.join().unwrap();
-    let outs: Vec<TrackOutput> = rx.try_iter().collect();
+    let outs: Vec<TrackOutput> = stopper.join().unwrap();
     println!("{summary}");
     assert_eq!(outs.len(), 12, "both connections' frames were tracked");
     assert!(

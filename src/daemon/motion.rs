@@ -69,7 +69,7 @@ pub struct MotionConfig {
     pub accel_along: f64,
     /// ...across it (x: a car does not slide sideways, and the turn itself is in the
     /// velocity's rotation, so what is left is the lever arm from the rear axle to the
-    /// camera times the yaw rate's change)...
+    /// camera times the yaw rate's change, unless `pivot_m` puts the filter on that axle)...
     pub accel_across: f64,
     /// ...and up and down (the camera's y axis).
     pub accel_vertical: f64,
