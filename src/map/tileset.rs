@@ -326,6 +326,20 @@ fn read_manifest(mpath: &Path) -> Result<Manifest, TileSetError> {
     Ok(manifest)
 }
 
+/// A whole file's bytes against the CRC-32 its manifest records.
+fn check_whole_file(path: &Path, bytes: &[u8], expected: u32) -> Result<(), TileSetError> {
+    let found = crc32fast::hash(bytes);
+    if found != expected {
+        return Err(TileSetError::Checksum {
+            path: path.display().to_string(),
+            what: "whole file".into(),
+            expected,
+            found,
+        });
+    }
+    Ok(())
+}
+
 /// The road grid the manifest names, checked against its header, size and CRC.
 fn read_road(dir: &Path, entry: &RoadEntry) -> Result<RoadGrid, TileSetError> {
     let path = dir.join(&entry.file.name);
@@ -345,15 +359,7 @@ fn read_road(dir: &Path, entry: &RoadEntry) -> Result<RoadGrid, TileSetError> {
             ),
         ));
     }
-    let found = crc32fast::hash(&bytes);
-    if found != entry.file.crc32 {
-        return Err(TileSetError::Checksum {
-            path: path.display().to_string(),
-            what: "whole file".into(),
-            expected: entry.file.crc32,
-            found,
-        });
-    }
+    check_whole_file(&path, &bytes, entry.file.crc32)?;
     let z: Vec<f32> = bytes[HEADER..]
         .chunks_exact(4)
         .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
@@ -448,15 +454,7 @@ impl TileSet {
         let vpath = dir.join(&manifest.voxel_file.name);
         let voxels = map_file(&vpath)?;
         check_header(&vpath, &voxels, VOXEL_MAGIC, 32, manifest.voxels)?;
-        let found = crc32fast::hash(&voxels);
-        if found != manifest.voxel_file.crc32 {
-            return Err(TileSetError::Checksum {
-                path: vpath.display().to_string(),
-                what: "whole file".into(),
-                expected: manifest.voxel_file.crc32,
-                found,
-            });
-        }
+        check_whole_file(&vpath, &voxels, manifest.voxel_file.crc32)?;
         let gpath = dir.join(&manifest.gaussian_file.name);
         let gaussians = map_file(&gpath)?;
         check_header(&gpath, &gaussians, GAUSS_MAGIC, 56, manifest.gaussians)?;
