@@ -105,6 +105,13 @@ pub struct MotionConfig {
     /// pose from n like points does, so a frame of few matches (a turn past close walls)
     /// moves the track less and one of many more. 0: every frame alike.
     pub reference_inliers: usize,
+    /// The render's NCC against the frame at which one frame's position spreads
+    /// `position_noise_m` (0: off). A frame whose refined render matches it at NCC c spreads
+    /// `sqrt((1 - c) / (1 - reference_ncc))` times that: the residual of two normalised
+    /// images is 2 (1 - c) a pixel, and a photometric fit's pose spreads as the square root
+    /// of its residual, so where the map renders a corner badly (the side street's mouth,
+    /// NCC 0.33 against 0.6-0.7 on the straights) that frame moves the track less.
+    pub reference_ncc: f64,
     /// Adds each frame's step scatter (how far its refinement's renders disagreed,
     /// `refine::Evidence::step_scatter`, per camera axis) to its position noise, in
     /// quadrature: where the map misleads, the renders disagree, and that frame moves the
@@ -141,6 +148,7 @@ impl Default for MotionConfig {
             camera_height_m: 0.0,
             road_noise_m: 0.02,
             reference_inliers: 0,
+            reference_ncc: 0.0,
             noise_from_step_scatter: false,
             axis_factor: [1.0; 3],
             kalman_from_start: false,
@@ -201,6 +209,12 @@ impl MotionConfig {
                 self.pivot_m
             ));
         }
+        if !(self.reference_ncc >= 0.0 && self.reference_ncc < 1.0) {
+            return Err(format!(
+                "motion.reference_ncc = {}: expected an NCC in [0, 1) (0: off)",
+                self.reference_ncc
+            ));
+        }
         if !(self.gain_rotation > 0.0 && self.gain_rotation <= 1.0) {
             return Err(format!(
                 "motion.gain_rotation = {}: expected a fraction in (0, 1]",
@@ -223,11 +237,31 @@ impl MotionConfig {
         }
     }
 
-    /// This model for a measurement from `inliers` PnP inliers whose refinement's steps
-    /// scattered by `scatter` (metres along the camera's x, y, z): the noise scaled by the
-    /// inliers, and with `noise_from_step_scatter` the scatter added to it per axis.
-    pub fn for_measurement(&self, inliers: usize, scatter: Option<[f64; 3]>) -> MotionConfig {
-        let mut m = self.for_inliers(inliers);
+    /// This model for a measurement whose render matched the frame at NCC `ncc`: its
+    /// position noise scaled by `reference_ncc` (see there). An NCC outside (-1, 1), as a
+    /// frame that was not rendered gives (NaN), leaves it as it is.
+    pub fn for_ncc(&self, ncc: f64) -> MotionConfig {
+        if self.reference_ncc <= 0.0 || !(ncc > -1.0 && ncc < 1.0) {
+            return *self;
+        }
+        let scale = ((1.0 - ncc) / (1.0 - self.reference_ncc)).sqrt();
+        MotionConfig {
+            position_noise_m: self.position_noise_m * scale,
+            ..*self
+        }
+    }
+
+    /// This model for a measurement from `inliers` PnP inliers, whose render matched the
+    /// frame at NCC `ncc` and whose refinement's steps scattered by `scatter` (metres along
+    /// the camera's x, y, z): the noise scaled by the inliers and the NCC, and with
+    /// `noise_from_step_scatter` the scatter added to it per axis.
+    pub fn for_measurement(
+        &self,
+        inliers: usize,
+        ncc: f64,
+        scatter: Option<[f64; 3]>,
+    ) -> MotionConfig {
+        let mut m = self.for_inliers(inliers).for_ncc(ncc);
         let base = m.position_noise_m;
         if let (true, Some(s)) = (self.noise_from_step_scatter, scatter) {
             if base > 0.0 && s.iter().all(|v| v.is_finite()) {
@@ -552,6 +586,53 @@ mod tests {
     }
 
     #[test]
+    fn a_frame_whose_render_matches_it_badly_moves_the_track_less() {
+        let cfg = MotionConfig {
+            position_noise_m: 0.08,
+            reference_ncc: 0.6,
+            ..MotionConfig::default()
+        };
+        assert!((cfg.for_ncc(0.6).position_noise_m - 0.08).abs() < 1e-12);
+        // NCC 0.2: twice the residual, sqrt(2) times the spread.
+        let bad = cfg.for_ncc(0.2).position_noise_m;
+        assert!((bad - 0.08 * 2f64.sqrt()).abs() < 1e-12, "{bad}");
+        let good = cfg.for_ncc(0.8).position_noise_m;
+        assert!(good < 0.08, "{good}");
+        let (a, b) = (
+            cfg.for_ncc(0.3).along_gains(0.1).unwrap(),
+            cfg.for_ncc(0.7).along_gains(0.1).unwrap(),
+        );
+        assert!(a[0] < b[0], "{a} against {b}");
+        // It composes with the inliers' scaling.
+        let both = MotionConfig {
+            reference_inliers: 100,
+            ..cfg
+        }
+        .for_measurement(25, 0.2, None);
+        assert!((both.position_noise_m - 0.16 * 2f64.sqrt()).abs() < 1e-12);
+        // Off, or a frame that was not rendered: the noise as set.
+        let off = MotionConfig {
+            reference_ncc: 0.0,
+            ..cfg
+        };
+        assert_eq!(off.for_ncc(0.2).position_noise_m, 0.08);
+        assert_eq!(cfg.for_ncc(f64::NAN).position_noise_m, 0.08);
+        assert_eq!(cfg.for_ncc(1.0).position_noise_m, 0.08);
+        assert!(MotionConfig {
+            reference_ncc: 1.0,
+            ..cfg
+        }
+        .check()
+        .is_err());
+        assert!(MotionConfig {
+            reference_ncc: f64::NAN,
+            ..cfg
+        }
+        .check()
+        .is_err());
+    }
+
+    #[test]
     fn a_frame_whose_renders_disagree_moves_the_track_less_where_they_do() {
         let cfg = MotionConfig {
             position_noise_m: 0.08,
@@ -561,7 +642,7 @@ mod tests {
         };
         // The steps agreed across and up and down, and scattered 12 cm along the view.
         let scatter = Some([0.0, 0.0, 0.12]);
-        let m = cfg.for_measurement(25, scatter);
+        let m = cfg.for_measurement(25, f64::NAN, scatter);
         // 16 cm from the inliers, 12 from the scatter: 20 cm along the view.
         assert!((m.position_noise_m - 0.16).abs() < 1e-12);
         assert!(
@@ -586,7 +667,7 @@ mod tests {
         let level =
             crate::geom::kitti360::level_camera(nalgebra::Vector3::new(4.0, -1.0, 1.72), 0.4);
         let z = |s: [f64; 3]| {
-            held.for_measurement(100, Some(s))
+            held.for_measurement(100, f64::NAN, Some(s))
                 .held_to_road(&level, 0.0)
                 .centre()
                 .z
@@ -597,8 +678,14 @@ mod tests {
             noise_from_step_scatter: false,
             ..cfg
         };
-        assert_eq!(off.for_measurement(25, scatter).axis_factor, [1.0; 3]);
-        assert_eq!(cfg.for_measurement(25, None).axis_factor, [1.0; 3]);
+        assert_eq!(
+            off.for_measurement(25, f64::NAN, scatter).axis_factor,
+            [1.0; 3]
+        );
+        assert_eq!(
+            cfg.for_measurement(25, f64::NAN, None).axis_factor,
+            [1.0; 3]
+        );
     }
 
     #[test]

@@ -240,10 +240,26 @@ impl Tracker {
             .reloc
             .track(&frame.image, &predicted, level, has_velocity)?;
         let mut reason = s.reason.clone();
-        let model = self.cfg.motion.for_measurement(s.inliers, s.step_scatter_m);
+        let model = self
+            .cfg
+            .motion
+            .for_measurement(s.inliers, s.ncc as f64, s.step_scatter_m);
         let good = match s.pose {
             Some(p) => {
                 let (dt_m, dr_deg) = pose_delta(&predicted, &p);
+                // The raw measurement before the filter: what a corner that misleads the
+                // refinement looks like (GSRELOC_LOG=gsreloc::daemon::tracker=debug).
+                let off = predicted.0.inverse().compose(&p.0).translation();
+                tracing::debug!(
+                    t = frame.timestamp,
+                    inliers = s.inliers,
+                    ncc = s.ncc,
+                    scatter = ?s.step_scatter_m,
+                    "measured {:+.3} {:+.3} {:+.3} m from the prediction (camera x, y, z)",
+                    off.x,
+                    off.y,
+                    off.z
+                );
                 if s.inliers < self.cfg.min_inliers {
                     reason = format!("{} inliers, fewer than {}", s.inliers, self.cfg.min_inliers);
                     None
