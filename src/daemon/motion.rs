@@ -110,7 +110,8 @@ pub struct MotionConfig {
     /// `sqrt((1 - c) / (1 - reference_ncc))` times that: the residual of two normalised
     /// images is 2 (1 - c) a pixel, and a photometric fit's pose spreads as the square root
     /// of its residual, so where the map renders a corner badly (the side street's mouth,
-    /// NCC 0.33 against 0.6-0.7 on the straights) that frame moves the track less.
+    /// NCC 0.34-0.38, against a median of 0.50 over the revisit drive) that frame moves the
+    /// track less.
     pub reference_ncc: f64,
     /// Adds each frame's step scatter (how far its refinement's renders disagreed,
     /// `refine::Evidence::step_scatter`, per camera axis) to its position noise, in
@@ -230,7 +231,11 @@ impl MotionConfig {
         if self.reference_inliers == 0 || inliers == 0 {
             return *self;
         }
-        let scale = (self.reference_inliers as f64 / inliers as f64).sqrt();
+        self.with_noise_scaled((self.reference_inliers as f64 / inliers as f64).sqrt())
+    }
+
+    /// This model with its position noise `scale` times as large.
+    fn with_noise_scaled(&self, scale: f64) -> MotionConfig {
         MotionConfig {
             position_noise_m: self.position_noise_m * scale,
             ..*self
@@ -244,11 +249,7 @@ impl MotionConfig {
         if self.reference_ncc <= 0.0 || !(ncc > -1.0 && ncc < 1.0) {
             return *self;
         }
-        let scale = ((1.0 - ncc) / (1.0 - self.reference_ncc)).sqrt();
-        MotionConfig {
-            position_noise_m: self.position_noise_m * scale,
-            ..*self
-        }
+        self.with_noise_scaled(((1.0 - ncc) / (1.0 - self.reference_ncc)).sqrt())
     }
 
     /// This model for a measurement from `inliers` PnP inliers, whose render matched the

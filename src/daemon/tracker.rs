@@ -249,17 +249,19 @@ impl Tracker {
                 let (dt_m, dr_deg) = pose_delta(&predicted, &p);
                 // The raw measurement before the filter: what a corner that misleads the
                 // refinement looks like (GSRELOC_LOG=gsreloc::daemon::tracker=debug).
-                let off = predicted.0.inverse().compose(&p.0).translation();
-                tracing::debug!(
-                    t = frame.timestamp,
-                    inliers = s.inliers,
-                    ncc = s.ncc,
-                    scatter = ?s.step_scatter_m,
-                    "measured {:+.3} {:+.3} {:+.3} m from the prediction (camera x, y, z)",
-                    off.x,
-                    off.y,
-                    off.z
-                );
+                if tracing::enabled!(tracing::Level::DEBUG) {
+                    let off = predicted.0.inverse().compose(&p.0).translation();
+                    tracing::debug!(
+                        t = frame.timestamp,
+                        inliers = s.inliers,
+                        ncc = s.ncc,
+                        scatter = ?s.step_scatter_m,
+                        "measured {:+.3} {:+.3} {:+.3} m from the prediction (camera x, y, z)",
+                        off.x,
+                        off.y,
+                        off.z
+                    );
+                }
                 if s.inliers < self.cfg.min_inliers {
                     reason = format!("{} inliers, fewer than {}", s.inliers, self.cfg.min_inliers);
                     None
