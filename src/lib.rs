@@ -1,5 +1,6 @@
 //! gsreloc: visual relocalization and tracking on 3D Gaussian Splatting maps, on Vulkan compute.
 
+pub mod assets;
 pub mod daemon;
 pub mod data;
 pub mod eval;

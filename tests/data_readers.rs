@@ -262,13 +262,14 @@ fn tum_files_round_trip_and_reject_bad_quaternions() {
 }
 
 fn chess() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/7scenes-chess")
+    gsreloc::assets::chess_subset()
 }
 
 #[test]
 fn seven_scenes_reads_real_frames() {
     let d = RgbdDataset::open(&chess(), None).unwrap();
-    assert_eq!(d.frames.len(), 500);
+    // The committed subset: every second frame of 0-80.
+    assert_eq!(d.frames.len(), 41);
     assert_eq!((d.camera.width, d.camera.height), (640, 480));
     assert!((d.camera.fx - 585.0).abs() < 1e-9 && (d.camera.cx - 320.5).abs() < 1e-9);
     let img = d.load_color(0).unwrap();
@@ -285,8 +286,8 @@ fn seven_scenes_reads_real_frames() {
     // Consecutive frames are centimetres apart, as a hand-held camera moves.
     let step = (d.frames[1].cam_to_world.centre() - d.frames[0].cam_to_world.centre()).norm();
     assert!(step < 0.1, "{step}");
-    let sub = RgbdDataset::open(&chess(), Some(0..=98)).unwrap();
-    assert_eq!(sub.frames.len(), 50);
+    let sub = RgbdDataset::open(&chess(), Some(0..=38)).unwrap();
+    assert_eq!(sub.frames.len(), 20);
 }
 
 #[test]

@@ -15,12 +15,12 @@ use gsreloc::gpu::ArenaCapacities;
 use nalgebra::Vector2;
 
 fn chess() -> RgbdDataset {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/7scenes-chess");
+    let root = gsreloc::assets::chess_subset();
     RgbdDataset::open(&root, Some(0..=20)).unwrap()
 }
 
 fn model() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/models/xfeat_backbone.onnx")
+    gsreloc::assets::xfeat_model()
 }
 
 /// Share of matches whose frame-0 keypoint, lifted with frame 0's depth and moved by the

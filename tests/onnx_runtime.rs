@@ -6,9 +6,7 @@ use std::path::PathBuf;
 use gsreloc::onnx::{runtime_version, OnnxModel};
 
 fn models_dir() -> PathBuf {
-    std::env::var_os("GSRELOC_MODELS")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/models"))
+    gsreloc::assets::models_dir()
 }
 
 #[test]

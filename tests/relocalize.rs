@@ -5,16 +5,15 @@
 
 mod common;
 
-use std::path::PathBuf;
 
 use common::test_gpu;
 use gsreloc::data::image::RgbImage;
 use gsreloc::data::rgbd::RgbdDataset;
 use gsreloc::features::{extractor, FeatureKind};
 use gsreloc::geom::kitti360::perturb;
+use gsreloc::geom::pose::pose_delta;
 use gsreloc::geom::CameraToWorld;
 use gsreloc::gpu::ArenaCapacities;
-use gsreloc::loc::refine::pose_delta;
 use gsreloc::loc::relocalize::{RelocConfig, RelocError, Relocalizer, SearchConfig, Status};
 use gsreloc::map::cloud::{rgbd_cloud, CloudConfig};
 use gsreloc::map::init::{gaussians_from_points, InitConfig};
@@ -22,7 +21,7 @@ use gsreloc::map::tileset::{write_tileset, Source};
 use gsreloc::map::TileSet;
 
 fn chess_map(name: &str) -> (RgbdDataset, TileSet) {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/7scenes-chess");
+    let root = gsreloc::assets::chess_subset();
     let d = RgbdDataset::open(&root, Some(0..=80)).unwrap();
     let frames: Vec<u32> = d
         .frames
@@ -99,8 +98,7 @@ fn refinement_brings_a_perturbed_prior_to_the_truth() {
     });
     // No search: the prior is the only candidate, so this tests the refinement.
     let cfg = refine_only(&set, 1);
-    let model =
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/models/xfeat_backbone.onnx");
+    let model = gsreloc::assets::xfeat_model();
     let f = extractor(FeatureKind::Xfeat, 2048, Some(&model)).unwrap();
     let mut reloc = Relocalizer::new(&t.gpu, d.camera, cfg, f).unwrap();
     let (truth, prior, query) = held_out_query(&d);

@@ -6,9 +6,9 @@
 # (the paper's Table II).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-ORT_DYLIB_PATH="$(bash tools/setup.sh)"
-export ORT_DYLIB_PATH
-DATA="${GSRELOC_DATA:-../shared/data/7scenes-chess}"
+start=$(date +%s)
+bash tools/setup.sh >/dev/null
+DATA="${GSRELOC_DATA:-tests/data/7scenes-chess}"
 cargo build --release --quiet
 cargo build --release --quiet -p gsreloc-synth
 ./target/release/gsreloc info
@@ -28,3 +28,4 @@ mkdir -p out/track
   --sink tum:out/track/est.tum --sink jsonl:- --gt-out out/track/gt.tum > out/track/status.jsonl
 ./target/release/gsreloc eval live --gt out/track/gt.tum --est out/track/est.tum --out out/track \
   || echo "demo: no tracked pose to evaluate (see out/track/status.jsonl)"
+echo "tools/demo.sh: done in $(( $(date +%s) - start )) s"

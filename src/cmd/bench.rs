@@ -96,8 +96,8 @@ fn bench_search(a: &SearchBenchArgs) -> anyhow::Result<()> {
     };
     let px = (small.width * small.height) as usize;
     // Scored as the search scores: local contrast out, at the shifts of half a yaw step.
-    let search = gsreloc::loc::relocalize::SearchConfig::default();
-    let max_shift = gsreloc::loc::relocalize::yaw_shift_px(&search, &small, false);
+    let search = gsreloc::loc::search::SearchConfig::default();
+    let max_shift = gsreloc::loc::search::yaw_shift_px(&search, &small, false);
     let (w, h, r) = (
         small.width as usize,
         small.height as usize,

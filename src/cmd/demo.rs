@@ -38,9 +38,9 @@ pub struct NccDemoArgs {
 
 #[derive(clap::Args, Debug)]
 pub struct SplatDemoArgs {
-    /// A 7-Scenes-layout folder.
-    #[arg(long, default_value = "../shared/data/7scenes-chess")]
-    pub rgbd: PathBuf,
+    /// A 7-Scenes-layout folder [default: the repository's tests/data/7scenes-chess].
+    #[arg(long)]
+    pub rgbd: Option<PathBuf>,
     #[arg(long, default_value_t = 0)]
     pub frame: u32,
     /// One Gaussian every `stride` pixels.
@@ -61,11 +61,12 @@ fn demo_splat(a: &SplatDemoArgs) -> anyhow::Result<()> {
     use gsreloc::splat::{ply, Gaussian};
     use nalgebra::Vector6;
 
-    let data = RgbdDataset::open(&a.rgbd, Some(a.frame..=a.frame))?;
+    let rgbd = a.rgbd.clone().unwrap_or_else(gsreloc::assets::chess_subset);
+    let data = RgbdDataset::open(&rgbd, Some(a.frame..=a.frame))?;
     let frame = data
         .frames
         .first()
-        .ok_or_else(|| anyhow::anyhow!("{}: no frame {}", a.rgbd.display(), a.frame))?;
+        .ok_or_else(|| anyhow::anyhow!("{}: no frame {}", rgbd.display(), a.frame))?;
     let colour = data.load_color(frame.index)?;
     let depth = data.load_depth(frame.index)?;
     let cam = data.camera;
@@ -149,7 +150,7 @@ fn demo_splat(a: &SplatDemoArgs) -> anyhow::Result<()> {
         "{} Gaussians from frame {} of {} ({}x{}, stride {stride})",
         gaussians.len(),
         frame.index,
-        a.rgbd.display(),
+        rgbd.display(),
         w,
         h
     );

@@ -8,9 +8,12 @@
 use std::io::Write;
 use std::path::PathBuf;
 
+#[cfg(feature = "opencv")]
 use anyhow::Context;
 
 use super::localize::RelocArgs;
+#[cfg(feature = "opencv")]
+use gsreloc::eval::plot::{self, Line, Panel, ESTIMATE, HIGHLIGHT};
 
 #[derive(clap::Subcommand, Debug)]
 pub enum EvalCommand {
@@ -85,6 +88,7 @@ pub fn run(c: &EvalCommand) -> anyhow::Result<()> {
 }
 
 /// Mean and standard deviation.
+#[cfg(feature = "opencv")]
 fn mean_std(v: &[f64]) -> (f64, f64) {
     if v.is_empty() {
         return (f64::NAN, f64::NAN);
@@ -94,75 +98,7 @@ fn mean_std(v: &[f64]) -> (f64, f64) {
     (m, var.sqrt())
 }
 
-/// A bar histogram of `values` in `bins` bins over [0, max], as a PNG.
-pub fn histogram_png(
-    path: &std::path::Path,
-    values: &[f64],
-    max: f64,
-    bins: usize,
-) -> anyhow::Result<()> {
-    let (w, h) = (40 * bins as u32, 200u32);
-    let mut counts = vec![0usize; bins];
-    for &v in values {
-        let b = ((v / max * bins as f64) as usize).min(bins - 1);
-        counts[b] += 1;
-    }
-    let top = counts.iter().copied().max().unwrap_or(1).max(1);
-    let mut img = image::RgbImage::from_pixel(w, h, image::Rgb([255, 255, 255]));
-    for (b, &c) in counts.iter().enumerate() {
-        let bar = (c as f64 / top as f64 * (h - 10) as f64) as u32;
-        for x in (b as u32 * 40 + 4)..(b as u32 * 40 + 36) {
-            for y in (h - bar)..h {
-                img.put_pixel(x, y, image::Rgb([40, 90, 170]));
-            }
-        }
-    }
-    img.save(path)
-        .with_context(|| format!("{}: cannot write", path.display()))
-}
-
-/// Draws `curve` (x, score) into `img` inside the box at `(x0, y0)` of `w x h`: axes at zero
-/// offset and zero score, the curve, and a dot at its maximum.
-fn plot_curve(img: &mut image::RgbImage, x0: u32, y0: u32, w: u32, h: u32, curve: &[(f64, f32)]) {
-    let grey = image::Rgb([200, 200, 200]);
-    let (xmin, xmax) = (
-        curve.first().map(|c| c.0).unwrap_or(-1.0),
-        curve.last().map(|c| c.0).unwrap_or(1.0),
-    );
-    let px = |x: f64| x0 + (((x - xmin) / (xmax - xmin).max(1e-9)) * (w - 1) as f64) as u32;
-    let py = |s: f32| y0 + (((1.0 - (s.clamp(-1.0, 1.0) + 1.0) / 2.0) * (h - 1) as f32) as u32);
-    for x in x0..x0 + w {
-        img.put_pixel(x, py(0.0), grey);
-    }
-    for y in y0..y0 + h {
-        img.put_pixel(px(0.0).min(x0 + w - 1), y, grey);
-    }
-    for pair in curve.windows(2) {
-        let (a, b) = (
-            (px(pair[0].0), py(pair[0].1)),
-            (px(pair[1].0), py(pair[1].1)),
-        );
-        let steps = (a.0.abs_diff(b.0)).max(a.1.abs_diff(b.1)).max(1);
-        for t in 0..=steps {
-            let f = t as f64 / steps as f64;
-            let x = a.0 as f64 + f * (b.0 as f64 - a.0 as f64);
-            let y = a.1 as f64 + f * (b.1 as f64 - a.1 as f64);
-            img.put_pixel(x as u32, y as u32, image::Rgb([30, 80, 200]));
-        }
-    }
-    if let Some(best) = curve.iter().max_by(|a, b| a.1.total_cmp(&b.1)) {
-        let (cx, cy) = (px(best.0) as i64, py(best.1) as i64);
-        for dy in -3..=3i64 {
-            for dx in -3..=3i64 {
-                let (x, y) = (cx + dx, cy + dy);
-                if x >= x0 as i64 && y >= y0 as i64 && x < (x0 + w) as i64 && y < (y0 + h) as i64 {
-                    img.put_pixel(x as u32, y as u32, image::Rgb([220, 40, 40]));
-                }
-            }
-        }
-    }
-}
-
+#[cfg(feature = "opencv")]
 fn paste(
     img: &mut image::RgbImage,
     g: &gsreloc::data::image::GrayImage,
@@ -177,6 +113,35 @@ fn paste(
                 img.put_pixel(x0 + x, y0 + y, image::Rgb([v, v, v]));
             }
         }
+    }
+}
+
+/// One NCC profile: the score against an offset, the best offset marked.
+#[cfg(feature = "opencv")]
+fn profile_panel<'a>(
+    title: &str,
+    x_label: &'a str,
+    curve: &'a [(f64, f64)],
+    best: &'a [(f64, f64)],
+) -> Panel<'a> {
+    Panel {
+        title: title.into(),
+        x_label,
+        y_label: "NCC",
+        lines: vec![
+            Line {
+                label: "NCC of the render against the query",
+                points: curve,
+                colour: ESTIMATE,
+            },
+            Line {
+                label: "best",
+                points: best,
+                colour: HIGHLIGHT,
+            },
+        ],
+        y_range: Some((-1.0, 1.0)),
+        equal_aspect: false,
     }
 }
 
@@ -237,49 +202,52 @@ fn ncc_profile(a: &ProfileArgs) -> anyhow::Result<()> {
         .unwrap_or(truth);
     let (best_img, query_small) = reloc.search_view(&best, &query)?;
     let (worst_img, _) = reloc.search_view(&worst, &query)?;
-    // Top: the two curves; below: query | best | worst, at twice the search size.
-    let (tw, th) = (query_small.width * 2, query_small.height * 2);
-    let (w, h) = (3 * tw + 20, 220 + th);
-    let mut img = image::RgbImage::from_pixel(w, h, image::Rgb([255, 255, 255]));
-    let half = (w - 30) / 2;
-    plot_curve(
-        &mut img,
-        10,
-        10,
-        half,
-        200,
-        &xs.iter()
-            .copied()
-            .zip(sx.iter().copied())
-            .collect::<Vec<_>>(),
-    );
-    plot_curve(
-        &mut img,
-        20 + half,
-        10,
-        half,
-        200,
-        &yaws
+    let curve = |offsets: &[f64], scores: &[f32]| -> Vec<(f64, f64)> {
+        offsets
             .iter()
+            .zip(scores)
+            .map(|(&o, &s)| (o, s as f64))
+            .collect()
+    };
+    let (cx, cyaw) = (curve(&xs, &sx), curve(&yaws, &syaw));
+    let peak = |c: &[(f64, f64)]| -> Vec<(f64, f64)> {
+        c.iter()
             .copied()
-            .zip(syaw.iter().copied())
-            .collect::<Vec<_>>(),
-    );
-    paste(&mut img, &query_small, 0, 220, 2);
-    paste(&mut img, &best_img, tw + 10, 220, 2);
-    paste(&mut img, &worst_img, 2 * tw + 20, 220, 2);
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .into_iter()
+            .collect()
+    };
+    let (px, pyaw) = (peak(&cx), peak(&cyaw));
     if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)?;
     }
-    img.save(&a.out)
-        .with_context(|| format!("{}: cannot write", a.out.display()))?;
+    plot::panels(
+        &a.out,
+        &format!("NCC around the true pose of frame {}", a.frame),
+        2,
+        (560, 360),
+        &[
+            profile_panel("offset along x", "offset x [m]", &cx, &px),
+            profile_panel("offset in yaw", "offset yaw [deg]", &cyaw, &pyaw),
+        ],
+    )?;
+    // The renders beside the query: query | best | worst, at twice the search size.
+    let (tw, th) = (query_small.width * 2, query_small.height * 2);
+    let mut img = image::RgbImage::from_pixel(3 * tw + 20, th, image::Rgb([255, 255, 255]));
+    paste(&mut img, &query_small, 0, 0, 2);
+    paste(&mut img, &best_img, tw + 10, 0, 2);
+    paste(&mut img, &worst_img, 2 * tw + 20, 0, 2);
+    let views = a.out.with_extension("views.png");
+    img.save(&views)
+        .with_context(|| format!("{}: cannot write", views.display()))?;
     println!(
-        "{}: NCC against x (left, {:.1}..{:.1} m) and yaw (right, {:.0}..{:.0} deg), y from -1 to 1, red: the best; below: query | best | worst render",
+        "{}: NCC against x ({:.1}..{:.1} m) and yaw ({:.0}..{:.0} deg), the best marked; {}: query | best | worst render",
         a.out.display(),
         -a.x_range,
         a.x_range,
         -a.yaw_range,
-        a.yaw_range
+        a.yaw_range,
+        views.display()
     );
     super::save_pipeline_cache(&gpu);
     Ok(())
@@ -330,7 +298,7 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
         // rotation column is the whole rotation error.
         let (ex, ey, eyaw) = match r.camera_to_world() {
             Some(pose) if a.rgbd => {
-                let (_, rot) = gsreloc::loc::refine::pose_delta(truth, &pose);
+                let (_, rot) = gsreloc::geom::pose::pose_delta(truth, &pose);
                 ((r.x - tc.x).abs(), (r.y - tc.y).abs(), rot)
             }
             Some(_) => (
@@ -397,15 +365,20 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
         ("refine", &refined, 1.0),
     ] {
         let xy: Vec<f64> = v.iter().map(|e| e[0].hypot(e[1])).collect();
-        histogram_png(
+        let xy_max = max.min(a.noise_xy * 1.5);
+        plot::histogram(
             &a.out.join(format!("{name}_xy.png")),
+            &format!("{name}: position error in x-y"),
+            "error in x-y [m]",
             &xy,
-            max.min(a.noise_xy * 1.5),
+            xy_max,
             12,
         )?;
         let yw: Vec<f64> = v.iter().map(|e| e[2]).collect();
-        histogram_png(
+        plot::histogram(
             &a.out.join(format!("{name}_yaw.png")),
+            &format!("{name}: yaw error"),
+            "yaw error [deg]",
             &yw,
             if name == "init" { a.noise_yaw } else { 5.0 },
             12,

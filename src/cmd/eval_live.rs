@@ -6,8 +6,8 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use gsreloc::data::tum::{self, Stamped};
-use gsreloc::eval::plot::{stacked_panels, Series, ESTIMATE, GROUND_TRUTH};
-use gsreloc::eval::trajectory::live_table;
+use gsreloc::eval::plot::{self, readable_range, Line, Panel, ESTIMATE, GROUND_TRUTH, HIGHLIGHT};
+use gsreloc::eval::trajectory::{ape_errors, associate, live_table};
 
 #[derive(clap::Args, Debug)]
 pub struct LiveArgs {
@@ -36,38 +36,104 @@ pub fn live(a: &LiveArgs) -> anyhow::Result<()> {
     let json = a.out.join("table.json");
     std::fs::write(&json, serde_json::to_string_pretty(&table)?)
         .with_context(|| format!("{}: cannot write", json.display()))?;
-    let t0 = gt.first().map(|s| s.timestamp).unwrap_or(0.0);
     let png = a.out.join("trajectory_xyz_rpy.png");
-    let panels = pose_components(&gt, t0);
-    let estp = pose_components(&est, t0);
-    let img = stacked_panels(
-        900,
-        110,
-        &panels
-            .iter()
-            .zip(&estp)
-            .map(|(g, e)| {
-                vec![
-                    Series {
-                        points: g,
-                        colour: GROUND_TRUTH,
-                    },
-                    Series {
-                        points: e,
-                        colour: ESTIMATE,
-                    },
-                ]
-            })
-            .collect::<Vec<_>>(),
-    );
-    img.save(&png)
-        .with_context(|| format!("{}: cannot write", png.display()))?;
+    let pairs = associate(&gt, &est, a.max_dt);
+    trajectory_plot(&png, &gt, &est, &pairs, &table)?;
     println!(
-        "wrote {} (panels x, y, z [m], roll, pitch, yaw [deg] against time; black ground truth, blue estimate) and {}",
+        "wrote {} (the path from above, the error against time, x, y, z [m] and roll, pitch, \
+         yaw [deg] against time; truth black, estimate blue) and {}",
         png.display(),
         json.display()
     );
     Ok(())
+}
+
+/// The figure of a tracked run: the path from above, the translation error against time,
+/// and each of x, y, z, roll, pitch, yaw against time.
+fn trajectory_plot(
+    png: &std::path::Path,
+    gt: &[Stamped],
+    est: &[Stamped],
+    pairs: &[(Stamped, Stamped)],
+    table: &gsreloc::eval::trajectory::LiveTable,
+) -> anyhow::Result<()> {
+    let t0 = gt.first().map(|s| s.timestamp).unwrap_or(0.0);
+    let (g, e) = (pose_components(gt, t0), pose_components(est, t0));
+    let path = |traj: &[Stamped]| -> Vec<(f64, f64)> {
+        traj.iter()
+            .map(|s| (s.pose.centre().x, s.pose.centre().y))
+            .collect()
+    };
+    let (gpath, epath) = (path(gt), path(est));
+    let errors: Vec<(f64, f64)> = pairs
+        .iter()
+        .zip(ape_errors(pairs))
+        .map(|((g, _), err)| (g.timestamp - t0, err))
+        .collect();
+    let names = ["x", "y", "z", "roll", "pitch", "yaw"];
+    let mut list = vec![
+        Panel {
+            title: "path from above".into(),
+            x_label: "x [m]",
+            y_label: "y [m]",
+            lines: truth_and_estimate(&gpath, &epath),
+            y_range: None,
+            equal_aspect: true,
+        },
+        Panel {
+            title: format!("translation error (APE RMSE {:.3} m)", table.ape.rmse),
+            x_label: "time [s]",
+            y_label: "error [m]",
+            lines: vec![Line {
+                label: "|estimate - truth|",
+                points: &errors,
+                colour: HIGHLIGHT,
+            }],
+            // From zero: an error is a length, and a 2 cm floor keeps noise from filling it.
+            y_range: Some((0.0, 1.1 * errors.iter().map(|e| e.1).fold(0.02, f64::max))),
+            equal_aspect: false,
+        },
+    ];
+    for (i, name) in names.iter().enumerate() {
+        // Never narrower than half a metre or two degrees: see `readable_range`.
+        let (unit, min_span) = if i < 3 { ("[m]", 0.5) } else { ("[deg]", 2.0) };
+        let range = readable_range(&[&g[i], &e[i]], min_span);
+        list.push(Panel {
+            title: format!("{name} {unit}"),
+            x_label: "time [s]",
+            y_label: if i < 3 { "metres" } else { "degrees" },
+            lines: truth_and_estimate(&g[i], &e[i]),
+            y_range: Some(range),
+            equal_aspect: false,
+        });
+    }
+    plot::panels(
+        png,
+        &format!(
+            "tracked trajectory against the truth: {} of {} frames with a pose",
+            pairs.len(),
+            gt.len()
+        ),
+        2,
+        (620, 300),
+        &list,
+    )?;
+    Ok(())
+}
+
+fn truth_and_estimate<'a>(truth: &'a [(f64, f64)], estimate: &'a [(f64, f64)]) -> Vec<Line<'a>> {
+    vec![
+        Line {
+            label: "truth",
+            points: truth,
+            colour: GROUND_TRUTH,
+        },
+        Line {
+            label: "estimate",
+            points: estimate,
+            colour: ESTIMATE,
+        },
+    ]
 }
 
 /// x, y, z in metres and roll, pitch, yaw in degrees (of the camera-to-world rotation, as
@@ -86,7 +152,13 @@ fn pose_components(traj: &[Stamped], t0: f64) -> [Vec<(f64, f64)>; 6] {
             p.to_degrees(),
             y.to_degrees(),
         ];
-        for (o, v) in out.iter_mut().zip(v) {
+        for (k, (o, v)) in out.iter_mut().zip(v).enumerate() {
+            // Angles are unwrapped (the nearest turn to the previous value), so that a
+            // heading through 180 degrees is a line, not a jump across the panel.
+            let v = match (k >= 3, o.last()) {
+                (true, Some(&(_, prev))) => v + 360.0 * ((prev - v) / 360.0).round(),
+                _ => v,
+            };
             o.push((t, v));
         }
     }

@@ -11,9 +11,10 @@ pub struct RelocArgs {
     /// Features: sift, orb or xfeat.
     #[arg(long, default_value = "xfeat")]
     pub features: String,
-    /// The XFeat backbone (ONNX).
-    #[arg(long, default_value = "../shared/models/xfeat_backbone.onnx")]
-    pub model: PathBuf,
+    /// The XFeat backbone (ONNX) [default: models/xfeat_backbone.onnx, beside the executable
+    /// or in the repository it was built from; GSRELOC_MODELS names another folder].
+    #[arg(long)]
+    pub model: Option<PathBuf>,
     #[arg(long, default_value_t = 1024)]
     pub max_keypoints: usize,
     /// Search range around the prior in x and y, metres.
@@ -184,7 +185,8 @@ mod imp {
     ) -> anyhow::Result<(PinholeCamera, Relocalizer)> {
         let cam = set.camera()?;
         let kind: FeatureKind = a.features.parse()?;
-        let f = extractor(kind, a.max_keypoints, Some(&a.model))?;
+        let model = a.model.clone().unwrap_or_else(gsreloc::assets::xfeat_model);
+        let f = extractor(kind, a.max_keypoints, Some(&model))?;
         let mut cfg = config(a);
         cfg.background = set.manifest.source.background.unwrap_or([0.0; 3]);
         cfg.max_gaussians = (set.manifest.gaussians as usize).clamp(1, cfg.max_gaussians);

@@ -3,6 +3,7 @@
 
 use std::path::PathBuf;
 
+#[cfg(feature = "opencv")]
 use gsreloc::daemon::config::TrackConfig;
 use gsreloc::daemon::sink::SinkSpec;
 use gsreloc::daemon::source::SourceSpec;
@@ -53,6 +54,7 @@ pub fn run(a: &TrackArgs) -> anyhow::Result<()> {
     imp::run(a)
 }
 
+#[cfg(feature = "opencv")]
 pub fn config(a: &TrackArgs) -> anyhow::Result<TrackConfig> {
     Ok(match &a.config {
         Some(p) => TrackConfig::read(p)?,
@@ -81,7 +83,7 @@ mod imp {
     fn reloc_args(c: &TrackConfig) -> RelocArgs {
         RelocArgs {
             features: c.features.clone(),
-            model: c.model.clone(),
+            model: Some(c.model.clone()),
             max_keypoints: c.max_keypoints,
             range: c.init_search.range_m,
             step_xy: c.init_search.step_m,

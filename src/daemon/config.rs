@@ -94,7 +94,7 @@ impl Default for TrackConfig {
         TrackConfig {
             deadline_ms: 100.0,
             features: "xfeat".into(),
-            model: PathBuf::from("../shared/models/xfeat_backbone.onnx"),
+            model: crate::assets::xfeat_model(),
             max_keypoints: 1024,
             min_inliers: 25,
             min_ncc: 0.2,

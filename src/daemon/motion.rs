@@ -534,7 +534,7 @@ pub fn alpha_beta(lambda: f64) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::loc::refine::pose_delta;
+    use crate::geom::pose::pose_delta;
     use rand::{Rng, SeedableRng};
 
     #[test]

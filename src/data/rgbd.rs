@@ -1,4 +1,4 @@
-//! The 7-Scenes RGB-D layout (`../shared/data/7scenes-chess`): `frame-XXXXXX.color.jpg`,
+//! The 7-Scenes RGB-D layout (`tests/data/7scenes-chess`): `frame-XXXXXX.color.jpg`,
 //! `frame-XXXXXX.depth.png` (u16 millimetres, 0 and 65535 = none), `frame-XXXXXX.pose.txt`
 //! (4x4 camera-to-world, OpenCV camera axes) and `camera-intrinsics.txt` (3x3 K).
 //! Depth stands in for the LiDAR, so the whole pipeline runs on real images.

@@ -122,9 +122,7 @@ pub fn extractor(
         FeatureKind::Xfeat => {
             let path = model.ok_or_else(|| FeatureError::Unavailable {
                 kind: "xfeat".into(),
-                what:
-                    "a model: set the XFeat model path (xfeat_backbone.onnx, in ../shared/models)"
-                        .into(),
+                what: "a model: set the XFeat model path (models/xfeat_backbone.onnx)".into(),
             })?;
             Ok(Box::new(xfeat::Xfeat::new(path, max_keypoints)?))
         }

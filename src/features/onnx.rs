@@ -1,5 +1,6 @@
-//! ONNX Runtime, loaded at run time from the `onnxruntime` wheel's shared library
-//! (`ORT_DYLIB_PATH`), and the learned models in `../shared/models`.
+//! ONNX Runtime, loaded at run time from the `onnxruntime` wheel's shared library: the one
+//! `ORT_DYLIB_PATH` names, else the one `tools/setup.sh` installed (found in Python's
+//! package folders), so that no user has to export a path by hand.
 //!
 //! ort panics when the library it is pointed at does not exist, so the path is checked here
 //! first and a missing library is an error that says how to install it.
@@ -10,8 +11,9 @@ use std::sync::OnceLock;
 #[derive(Debug, thiserror::Error)]
 pub enum OnnxError {
     #[error(
-        "ONNX Runtime library not found: {0} (install it with `python3 -m pip install \
-         onnxruntime==1.31.1` and set ORT_DYLIB_PATH to its capi/libonnxruntime.so.*)"
+        "ONNX Runtime library not found: {0}; install it with `python3 -m pip install \
+         onnxruntime=={ver}` (or `bash tools/setup.sh`) and gsreloc finds it",
+        ver = ORT_VERSION
     )]
     LibraryMissing(String),
     #[error("ONNX Runtime could not be initialised from {path}: {message}")]
@@ -24,18 +26,107 @@ pub enum OnnxError {
 
 static RUNTIME: OnceLock<Result<String, String>> = OnceLock::new();
 
-/// The library named by `ORT_DYLIB_PATH`, if that file exists.
+/// The ONNX Runtime version `tools/setup.sh` installs.
+pub const ORT_VERSION: &str = "1.31.1";
+
+/// The library named by `ORT_DYLIB_PATH` if it is set (it must exist), else the wheel's
+/// library found where pip installs it.
 pub fn library_path() -> Result<PathBuf, OnnxError> {
-    let value = std::env::var("ORT_DYLIB_PATH")
-        .map_err(|_| OnnxError::LibraryMissing("ORT_DYLIB_PATH is not set".into()))?;
-    let path = PathBuf::from(&value);
-    if path.is_file() {
-        Ok(path)
-    } else {
-        Err(OnnxError::LibraryMissing(format!(
-            "ORT_DYLIB_PATH={value} is not a file"
-        )))
+    if let Some(value) = std::env::var_os("ORT_DYLIB_PATH") {
+        let path = PathBuf::from(&value);
+        return if path.is_file() {
+            Ok(path)
+        } else {
+            Err(OnnxError::LibraryMissing(format!(
+                "ORT_DYLIB_PATH={} is not a file",
+                path.display()
+            )))
+        };
     }
+    installed_library().ok_or_else(|| {
+        OnnxError::LibraryMissing(
+            "ORT_DYLIB_PATH is not set and no onnxruntime wheel is in Python's package folders"
+                .into(),
+        )
+    })
+}
+
+/// `onnxruntime/capi/libonnxruntime.so.*` in the folders pip installs into (the user's, a
+/// virtual environment's, pyenv's and the system's), the wanted version first; then what
+/// `python3` itself says, for a layout not listed.
+fn installed_library() -> Option<PathBuf> {
+    let mut found: Vec<PathBuf> = site_package_dirs()
+        .iter()
+        .flat_map(|d| wheel_libraries(&d.join("onnxruntime/capi")))
+        .collect();
+    found.sort_by_key(|p| !p.to_string_lossy().ends_with(ORT_VERSION));
+    found.into_iter().next().or_else(python_reported_library)
+}
+
+fn wheel_libraries(capi: &Path) -> Vec<PathBuf> {
+    let Ok(entries) = std::fs::read_dir(capi) else {
+        return Vec::new();
+    };
+    let mut libs: Vec<PathBuf> = entries
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with("libonnxruntime.so."))
+        })
+        .collect();
+    libs.sort();
+    libs.reverse();
+    libs
+}
+
+/// `base/lib/python3*/{site,dist}-packages` for each installation base pip may use.
+fn site_package_dirs() -> Vec<PathBuf> {
+    let mut bases: Vec<PathBuf> = Vec::new();
+    if let Some(v) = std::env::var_os("VIRTUAL_ENV") {
+        bases.push(PathBuf::from(v));
+    }
+    if let Some(home) = std::env::var_os("HOME").map(PathBuf::from) {
+        bases.push(home.join(".local"));
+        let pyenv = std::env::var_os("PYENV_ROOT")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| home.join(".pyenv"));
+        bases.extend(children(&pyenv.join("versions")));
+    }
+    bases.extend(["/usr/local", "/usr"].map(PathBuf::from));
+    let mut dirs = Vec::new();
+    for base in bases {
+        for py in children(&base.join("lib")) {
+            if py
+                .file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with("python3"))
+            {
+                dirs.push(py.join("site-packages"));
+                dirs.push(py.join("dist-packages"));
+            }
+        }
+    }
+    dirs.push(PathBuf::from("/usr/lib/python3/dist-packages"));
+    dirs
+}
+
+fn children(dir: &Path) -> Vec<PathBuf> {
+    std::fs::read_dir(dir)
+        .map(|e| e.flatten().map(|e| e.path()).collect())
+        .unwrap_or_default()
+}
+
+fn python_reported_library() -> Option<PathBuf> {
+    let out = std::process::Command::new("python3")
+        .args([
+            "-c",
+            "import os, onnxruntime; print(os.path.join(os.path.dirname(onnxruntime.__file__), 'capi'))",
+        ])
+        .stderr(std::process::Stdio::null())
+        .output()
+        .ok()?;
+    let capi = PathBuf::from(String::from_utf8(out.stdout).ok()?.trim());
+    wheel_libraries(&capi).into_iter().next()
 }
 
 /// Loads ONNX Runtime once per process and returns its build string (version, commit).
@@ -159,5 +250,45 @@ impl OnnxModel {
             out.push((n.to_string(), s.iter().copied().collect(), data.to_vec()));
         }
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_wheel_setup_installs_is_found_without_ort_dylib_path() {
+        // installed_library never reads ORT_DYLIB_PATH: this is the search a user's shell
+        // without it gets.
+        let lib = installed_library().expect("tools/setup.sh installs the onnxruntime wheel");
+        assert!(lib.is_file(), "{}", lib.display());
+        assert!(
+            lib.to_string_lossy().ends_with(ORT_VERSION),
+            "{} is not the pinned {ORT_VERSION}",
+            lib.display()
+        );
+    }
+
+    #[test]
+    fn libraries_in_a_capi_folder_are_listed_newest_first() {
+        let dir = std::env::temp_dir().join(format!("gsreloc-capi-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for name in [
+            "libonnxruntime.so.1.20.0",
+            "libonnxruntime.so.1.31.1",
+            "other.so",
+        ] {
+            std::fs::write(dir.join(name), b"").unwrap();
+        }
+        let names: Vec<String> = wheel_libraries(&dir)
+            .iter()
+            .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(
+            names,
+            ["libonnxruntime.so.1.31.1", "libonnxruntime.so.1.20.0"]
+        );
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -1,4 +1,4 @@
-//! XFeat through ONNX Runtime: the backbone in `../shared/models/xfeat_backbone.onnx`, and
+//! XFeat through ONNX Runtime: the backbone in `models/xfeat_backbone.onnx`, and
 //! the sparse post-processing its README gives (softmax over 65 cells, pixel shuffle, 5x5
 //! NMS above 0.05, score times reliability, top-k, bicubic descriptor sampling).
 

@@ -107,6 +107,12 @@ pub struct CameraToWorld(pub Se3);
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct WorldToCamera(pub Se3);
 
+/// Translation (metres) and rotation (degrees) between two poses.
+pub fn pose_delta(a: &CameraToWorld, b: &CameraToWorld) -> (f64, f64) {
+    let d = a.0.inverse().compose(&b.0);
+    (d.translation().norm(), d.angle().to_degrees())
+}
+
 impl CameraToWorld {
     pub fn inverse(&self) -> WorldToCamera {
         WorldToCamera(self.0.inverse())

@@ -7,6 +7,7 @@ pub mod ncc;
 pub mod refine;
 #[cfg(feature = "opencv")]
 pub mod relocalize;
+pub mod search;
 
 /// How much refinement a frame can afford: render size (1/`downsample`) and iterations.
 /// (Outside the OpenCV-gated modules: the daemon's budget speaks of it in any build.)

@@ -552,16 +552,11 @@ fn reprojects(
         .is_some_and(|uv| (uv.x - 0.5 - i.x).hypot(uv.y - 0.5 - i.y) <= px)
 }
 
-/// Translation (metres) and rotation (degrees) between two poses.
-pub fn pose_delta(a: &CameraToWorld, b: &CameraToWorld) -> (f64, f64) {
-    let d = a.0.inverse().compose(&b.0);
-    (d.translation().norm(), d.angle().to_degrees())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::features::Keypoint;
+    use crate::geom::pose::pose_delta;
     use nalgebra::{Vector2, Vector6};
     use rand::{Rng, SeedableRng};
 
