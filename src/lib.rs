@@ -9,6 +9,7 @@ pub mod geom;
 pub mod gpu;
 pub mod loc;
 pub mod map;
+pub mod progress;
 pub mod splat;
 pub mod train;
 

@@ -5,7 +5,6 @@
 
 mod common;
 
-
 use common::test_gpu;
 use gsreloc::data::image::RgbImage;
 use gsreloc::data::rgbd::RgbdDataset;

@@ -280,7 +280,7 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
         .with_context(|| format!("{}: cannot create", csv_path.display()))?;
     writeln!(csv, "frame,status,reason,init_dx,init_dy,init_dyaw_deg,err_dx,err_dy,err_dyaw_deg,candidates,refined,renders,best_ncc,matches,inliers,iterations,seconds")?;
     let mut rng = rand_pcg::Pcg64::seed_from_u64(a.reloc.seed);
-    let bar = indicatif::ProgressBar::new(queries.len() as u64);
+    let bar = gsreloc::progress::Progress::new("queries", queries.len() as u64);
     let (mut init, mut refined) = (Vec::new(), Vec::new());
     let mut successes = 0;
     let (mut renders, mut seconds) = (0usize, 0.0f64);
@@ -335,7 +335,7 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
         )?;
         bar.inc(1);
     }
-    bar.finish_and_clear();
+    bar.finish();
     let col = |v: &[[f64; 3]], k: usize| -> Vec<f64> { v.iter().map(|e| e[k]).collect() };
     println!(
         "Success: {successes}/{} ({:.1}%)",

@@ -168,10 +168,13 @@ pub fn replay(
 ) -> Result<(), String> {
     let start = Instant::now();
     let t0 = frames.first().map(|f| f.timestamp).unwrap_or(0.0);
+    // A replay of a whole drive runs for hours on lavapipe: a log needs to see it move.
+    let progress = crate::progress::Progress::new("replay: frames sent", frames.len() as u64);
     for f in frames {
         if ing.should_stop() {
             break;
         }
+        progress.inc(1);
         let due = Duration::from_secs_f64(((f.timestamp - t0) / speed).max(0.0));
         if let Some(wait) = due.checked_sub(start.elapsed()) {
             std::thread::sleep(wait);
@@ -195,5 +198,6 @@ pub fn replay(
             Err(e) => ing.reject(seq, f.timestamp, e.to_string()),
         }
     }
+    progress.finish();
     Ok(())
 }

@@ -55,6 +55,8 @@ struct Block {
 
 // SAFETY: `mapped` is a persistent mapping owned by the block; buffers write disjoint ranges.
 unsafe impl Send for Block {}
+// SAFETY: the mapping is only read or written through buffers that own disjoint ranges of it,
+// and the block's other fields are immutable handles, so sharing it between threads is sound.
 unsafe impl Sync for Block {}
 
 impl Drop for Block {
@@ -142,15 +144,21 @@ impl Arena {
         // SAFETY: valid create info; the buffer is destroyed on every error path below.
         let handle =
             unsafe { device.create_buffer(&info, None) }.map_err(vk_err("vkCreateBuffer"))?;
+        // SAFETY: `handle` is a live buffer of this device.
         let req = unsafe { device.get_buffer_memory_requirements(handle) };
         let offset = match block.reserve(req.size, req.alignment) {
             Ok(o) => o,
             Err(e) => {
+                // SAFETY: `handle` was created above on this device, is bound to nothing and used
+                // nowhere else.
                 unsafe { device.destroy_buffer(handle, None) };
                 return Err(e);
             }
         };
+        // SAFETY: `handle` and `block.memory` belong to this device; `offset` was reserved for
+        // this buffer's size and alignment.
         if let Err(e) = unsafe { device.bind_buffer_memory(handle, block.memory, offset) } {
+            // SAFETY: binding failed, so `handle` is unused and can be destroyed.
             unsafe { device.destroy_buffer(handle, None) };
             return Err(GpuError::from_vk("vkBindBufferMemory", e));
         }
@@ -186,11 +194,14 @@ impl Block {
             unsafe { device.allocate_memory(&info, None) }.map_err(vk_err("vkAllocateMemory"))?;
         gpu.shared.memory_allocations.fetch_add(1, Ordering::SeqCst);
         let mapped = if kind == MemoryKind::HostVisible {
+            // SAFETY: the allocation is host-visible (chosen above) and not mapped yet; it is
+            // unmapped in the block's Drop.
             match unsafe {
                 device.map_memory(memory, 0, vk::WHOLE_SIZE, vk::MemoryMapFlags::empty())
             } {
                 Ok(p) => p as *mut u8,
                 Err(e) => {
+                    // SAFETY: mapping failed, so `memory` is unused and is freed here, once.
                     unsafe { device.free_memory(memory, None) };
                     return Err(GpuError::from_vk("vkMapMemory", e));
                 }
@@ -239,6 +250,8 @@ fn probe_memory_type_bits(shared: &DeviceShared) -> GpuResult<u32> {
         .size(256)
         .usage(ALL_USAGE)
         .sharing_mode(vk::SharingMode::EXCLUSIVE);
+    // SAFETY: a throwaway buffer with a valid create info, destroyed before the block ends; only
+    // its memory requirements are read.
     unsafe {
         let probe = shared
             .device

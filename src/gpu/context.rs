@@ -136,6 +136,8 @@ unsafe extern "system" fn on_validation_message(
     };
     if severity.contains(vk::DebugUtilsMessageSeverityFlagsEXT::ERROR) {
         if !user.is_null() {
+            // SAFETY: `user` is the `ValidationSink` passed as p_user_data when the messenger was
+            // created; the instance, and so the sink, outlives the messenger.
             let sink = unsafe { &*(user as *const ValidationSink) };
             sink.errors.fetch_add(1, Ordering::SeqCst);
         }
@@ -218,9 +220,13 @@ impl Gpu {
                 p_next: std::ptr::null(),
                 ..debug_info
             };
+            // SAFETY: the instance is alive and `info` is a valid messenger create info whose
+            // user data outlives the messenger.
             match unsafe { loader.create_debug_utils_messenger(&info, None) } {
                 Ok(m) => Some((loader, m)),
                 Err(e) => {
+                    // SAFETY: no object was created from the instance yet, so it can be
+                    // destroyed.
                     unsafe { instance.destroy_instance(None) };
                     return Err(GpuError::from_vk("vkCreateDebugUtilsMessengerEXT", e));
                 }
@@ -248,6 +254,8 @@ impl Gpu {
                     .unwrap_or_default(),
             }),
             Err(e) => {
+                // SAFETY: device creation failed: the messenger and the instance are destroyed
+                // once, messenger first, and nothing else uses them.
                 unsafe {
                     if let Some((loader, m)) = debug {
                         loader.destroy_debug_utils_messenger(m, None);
@@ -292,6 +300,8 @@ impl Gpu {
         let atomic_ext = has_ext(ash::ext::shader_atomic_float::NAME);
         if atomic_ext {
             let mut features2 = vk::PhysicalDeviceFeatures2::default().push_next(&mut atomic_float);
+            // SAFETY: `physical` was enumerated from this instance; `features2` chains only
+            // structs that live on this stack frame.
             unsafe { instance.get_physical_device_features2(physical, &mut features2) };
         }
         let float_atomics = atomic_ext && atomic_float.shader_buffer_float32_atomic_add == vk::TRUE;
@@ -301,11 +311,14 @@ impl Gpu {
         let mut props2 = vk::PhysicalDeviceProperties2::default()
             .push_next(&mut subgroup)
             .push_next(&mut maintenance3);
+        // SAFETY: `physical` was enumerated from this instance; `props2` chains only structs that
+        // live on this stack frame.
         unsafe { instance.get_physical_device_properties2(physical, &mut props2) };
         let props = props2.properties;
         let limits = props.limits;
 
         let queue_families =
+            // SAFETY: `physical` was enumerated from this instance.
             unsafe { instance.get_physical_device_queue_family_properties(physical) };
         let queue_family = chosen.compute_family;
         let timestamp_bits = queue_families[queue_family as usize].timestamp_valid_bits;
@@ -330,7 +343,10 @@ impl Gpu {
         // SAFETY: the create info and its chain live across the call.
         let device = unsafe { instance.create_device(physical, &device_info, None) }
             .map_err(vk_err("vkCreateDevice"))?;
+        // SAFETY: `queue_family` has a compute queue and the device was created with one queue in
+        // it.
         let queue = unsafe { device.get_device_queue(queue_family, 0) };
+        // SAFETY: `physical` was enumerated from this instance.
         let memory_properties = unsafe { instance.get_physical_device_memory_properties(physical) };
 
         let info = DeviceInfo {
@@ -359,6 +375,9 @@ impl Gpu {
     }
 
     fn finish(p: FinishParts) -> GpuResult<Gpu> {
+        // SAFETY: called only on failure during set-up, when nothing created from these handles
+        // is in use; each is destroyed once, children before the device and the device before the
+        // instance.
         let destroy_all = |p: &FinishParts| unsafe {
             p.device.destroy_device(None);
             if let Some((loader, m)) = &p.debug {
@@ -369,7 +388,10 @@ impl Gpu {
         let seeded = vk::PipelineCacheCreateInfo::default().initial_data(&p.cache_seed);
         let empty = vk::PipelineCacheCreateInfo::default();
         // A seed the driver rejects outright is dropped rather than failing start-up.
+        // SAFETY: the device is alive; `seeded` points at the cache bytes, which outlive the
+        // call.
         let created = unsafe { p.device.create_pipeline_cache(&seeded, None) }
+            // SAFETY: the device is alive; `empty` is a valid create info.
             .or_else(|_| unsafe { p.device.create_pipeline_cache(&empty, None) });
         let pipeline_cache = match created {
             Ok(c) => c,
@@ -386,9 +408,12 @@ impl Gpu {
             .flags(vk::DescriptorPoolCreateFlags::FREE_DESCRIPTOR_SET)
             .max_sets(p.max_sets)
             .pool_sizes(&sizes);
+        // SAFETY: the device is alive; `pool_info` points at `sizes`, which outlives the call.
         let descriptor_pool = match unsafe { p.device.create_descriptor_pool(&pool_info, None) } {
             Ok(pool) => pool,
             Err(e) => {
+                // SAFETY: the pool failed, so the pipeline cache created above is unused and is
+                // destroyed once.
                 unsafe { p.device.destroy_pipeline_cache(pipeline_cache, None) };
                 destroy_all(&p);
                 return Err(GpuError::from_vk("vkCreateDescriptorPool", e));
@@ -431,6 +456,8 @@ impl Gpu {
     }
 
     fn pipeline_cache_data(&self) -> GpuResult<Vec<u8>> {
+        // SAFETY: the pipeline cache belongs to this live device; the first call reads its size,
+        // the second fills a buffer of that size.
         unsafe {
             self.shared
                 .device
@@ -483,13 +510,17 @@ struct FinishParts {
 
 /// Lists the Vulkan devices there are, as `name (kind)`, without creating one.
 pub fn list_devices() -> GpuResult<Vec<String>> {
+    // SAFETY: loading the system's Vulkan loader runs no Rust code that could break our
+    // invariants; failure is an error.
     let entry = unsafe { ash::Entry::load() }.map_err(|e| GpuError::Loader(e.to_string()))?;
     let app = vk::ApplicationInfo::default().api_version(vk::API_VERSION_1_2);
     let info = vk::InstanceCreateInfo::default().application_info(&app);
     let instance =
+        // SAFETY: `info` points at `app`, which outlives the call.
         unsafe { entry.create_instance(&info, None) }.map_err(vk_err("vkCreateInstance"))?;
     let names =
         DeviceCandidate::enumerate(&instance).map(|c| c.iter().map(|d| d.label()).collect());
+    // SAFETY: the instance is used only to list devices above and created nothing that lives on.
     unsafe { instance.destroy_instance(None) };
     names
 }

@@ -71,6 +71,8 @@ impl Kernel {
         // From here on, an early return drops `k`, which destroys what was created so far
         // (destroying a null handle is a no-op in Vulkan).
         let module_info = vk::ShaderModuleCreateInfo::default().code(spirv);
+        // SAFETY: `spirv` is SPIR-V words embedded at build time by shaderc; the module is
+        // destroyed in Drop.
         k.module = unsafe { d.create_shader_module(&module_info, None) }
             .map_err(vk_err("vkCreateShaderModule"))?;
         let bindings: Vec<vk::DescriptorSetLayoutBinding> = (0..storage_buffers)
@@ -83,6 +85,8 @@ impl Kernel {
             })
             .collect();
         let set_info = vk::DescriptorSetLayoutCreateInfo::default().bindings(&bindings);
+        // SAFETY: `set_info` points at `bindings`, which outlives the call; the layout is
+        // destroyed in Drop.
         k.set_layout = unsafe { d.create_descriptor_set_layout(&set_info, None) }
             .map_err(vk_err("vkCreateDescriptorSetLayout"))?;
         let ranges = [vk::PushConstantRange::default()
@@ -94,6 +98,8 @@ impl Kernel {
         if push_constant_bytes > 0 {
             layout_info = layout_info.push_constant_ranges(&ranges);
         }
+        // SAFETY: `layout_info` points at the set layout and ranges, which outlive the call;
+        // destroyed in Drop.
         k.layout = unsafe { d.create_pipeline_layout(&layout_info, None) }
             .map_err(vk_err("vkCreatePipelineLayout"))?;
         let stage = vk::PipelineShaderStageCreateInfo::default()
@@ -103,6 +109,8 @@ impl Kernel {
         let info = [vk::ComputePipelineCreateInfo::default()
             .stage(stage)
             .layout(k.layout)];
+        // SAFETY: the module, the layout and the pipeline cache belong to this device and are
+        // alive; destroyed in Drop.
         k.pipeline = unsafe { d.create_compute_pipelines(shared.pipeline_cache, &info, None) }
             .map_err(|(_, e)| GpuError::from_vk("vkCreateComputePipelines", e))?[0];
         Ok(Arc::new(k))
@@ -142,6 +150,8 @@ impl Kernel {
         let alloc = vk::DescriptorSetAllocateInfo::default()
             .descriptor_pool(pool)
             .set_layouts(&layouts);
+        // SAFETY: `pool` and the layouts belong to this device; the pool was sized for every set
+        // the kernels take.
         let set = unsafe { d.allocate_descriptor_sets(&alloc) }
             .map_err(vk_err("vkAllocateDescriptorSets"))?[0];
         let infos: Vec<vk::DescriptorBufferInfo> = buffers
@@ -164,6 +174,8 @@ impl Kernel {
                     .buffer_info(std::slice::from_ref(info))
             })
             .collect();
+        // SAFETY: each write names a set allocated above and a live buffer of this device, within
+        // its size.
         unsafe { d.update_descriptor_sets(&writes, &[]) };
         Ok(BoundKernel {
             kernel: self.clone(),

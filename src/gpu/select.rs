@@ -17,16 +17,19 @@ pub struct DeviceCandidate {
 impl DeviceCandidate {
     /// Every device that has a compute queue.
     pub fn enumerate(instance: &ash::Instance) -> GpuResult<Vec<DeviceCandidate>> {
+        // SAFETY: the instance is alive for the whole call.
         let physicals = unsafe { instance.enumerate_physical_devices() }
             .map_err(vk_err("vkEnumeratePhysicalDevices"))?;
         let mut out = Vec::new();
         for physical in physicals {
+            // SAFETY: `physical` was enumerated from this instance.
             let props = unsafe { instance.get_physical_device_properties(physical) };
             let name = props
                 .device_name_as_c_str()
                 .map(|n| n.to_string_lossy().into_owned())
                 .unwrap_or_else(|_| "(unnamed device)".into());
             let families =
+                // SAFETY: `physical` was enumerated from this instance.
                 unsafe { instance.get_physical_device_queue_family_properties(physical) };
             let compute: Vec<(u32, &vk::QueueFamilyProperties)> = families
                 .iter()

@@ -58,6 +58,8 @@ fn full_barrier(d: &ash::Device, cmd: vk::CommandBuffer) {
                 | vk::AccessFlags::TRANSFER_READ
                 | vk::AccessFlags::TRANSFER_WRITE,
         );
+    // SAFETY: `cmd` is in the recording state (callers check `ensure_recording`); the barrier
+    // lives on this stack frame.
     unsafe {
         d.cmd_pipeline_barrier(
             cmd,
@@ -92,22 +94,28 @@ impl Stream {
         let pool_info = vk::CommandPoolCreateInfo::default()
             .flags(vk::CommandPoolCreateFlags::RESET_COMMAND_BUFFER)
             .queue_family_index(shared.queue_family);
+        // SAFETY: `pool_info` names the device's compute queue family; the pool is destroyed in
+        // Drop.
         s.pool = unsafe { d.create_command_pool(&pool_info, None) }
             .map_err(vk_err("vkCreateCommandPool"))?;
         let alloc = vk::CommandBufferAllocateInfo::default()
             .command_pool(s.pool)
             .level(vk::CommandBufferLevel::PRIMARY)
             .command_buffer_count(1);
+        // SAFETY: `alloc` names the pool created above; the buffer is freed with the pool.
         s.cmd = unsafe { d.allocate_command_buffers(&alloc) }
             .map_err(vk_err("vkAllocateCommandBuffers"))?[0];
         // Created signalled so that Drop's wait returns at once on an unused stream.
         let fence_info = vk::FenceCreateInfo::default().flags(vk::FenceCreateFlags::SIGNALED);
+        // SAFETY: a valid fence create info; the fence is destroyed in Drop after a wait.
         s.fence = unsafe { d.create_fence(&fence_info, None) }.map_err(vk_err("vkCreateFence"))?;
         if shared.info.timestamps && max_timed_dispatches > 0 {
             let q_info = vk::QueryPoolCreateInfo::default()
                 .query_type(vk::QueryType::TIMESTAMP)
                 .query_count(2 * max_timed_dispatches);
             s.queries = Some(
+                // SAFETY: a valid timestamp query pool create info; the pool is destroyed in
+                // Drop.
                 unsafe { d.create_query_pool(&q_info, None) }
                     .map_err(vk_err("vkCreateQueryPool"))?,
             );
@@ -129,6 +137,8 @@ impl Stream {
     /// Starts a new submission.
     pub fn begin(&mut self) -> GpuResult<()> {
         let d = &self.shared.device;
+        // SAFETY: the fence, the command buffer and the query pool belong to this stream; waiting
+        // on the fence first means the GPU no longer uses the command buffer when it is reset.
         unsafe {
             d.wait_for_fences(&[self.fence], true, u64::MAX)
                 .map_err(vk_err("vkWaitForFences"))?;
@@ -180,6 +190,8 @@ impl Stream {
             size: bytes,
         };
         let d = &self.shared.device;
+        // SAFETY: recording (checked above); both buffers are live and the region lies within
+        // both (checked above).
         unsafe { d.cmd_copy_buffer(self.cmd, src.handle(), dst.handle(), &[region]) };
         full_barrier(d, self.cmd);
         Ok(())
@@ -189,6 +201,7 @@ impl Stream {
     pub fn fill(&mut self, dst: &Buffer, value: u32) -> GpuResult<()> {
         self.ensure_recording("Stream::fill")?;
         let d = &self.shared.device;
+        // SAFETY: recording (checked above); `dst` is a live buffer of this device.
         unsafe { d.cmd_fill_buffer(self.cmd, dst.handle(), 0, vk::WHOLE_SIZE, value) };
         full_barrier(d, self.cmd);
         Ok(())
@@ -222,6 +235,9 @@ impl Stream {
             }
             _ => None,
         };
+        // SAFETY: recording (checked above); the pipeline, layout and set are the bound kernel's,
+        // alive while `bound` is; the push constants have the kernel's size (checked above); a
+        // timed query index is below the pool's count.
         unsafe {
             d.cmd_bind_pipeline(
                 self.cmd,
@@ -270,6 +286,8 @@ impl Stream {
         self.ensure_recording("Stream::submit_and_wait")?;
         self.recording = false;
         let d = &self.shared.device;
+        // SAFETY: recording (checked above); the queue is used under its lock; the fence is
+        // waited on before the command buffer is touched again.
         unsafe {
             d.end_command_buffer(self.cmd)
                 .map_err(vk_err("vkEndCommandBuffer"))?;
@@ -306,6 +324,8 @@ impl Stream {
             return Ok(());
         }
         let raw = &mut self.raw[..2 * n];
+        // SAFETY: the submission was waited on, so the `2 n` queries written by this stream's
+        // dispatches are available; `raw` holds exactly `2 n` u64s.
         unsafe {
             self.shared
                 .device

@@ -24,6 +24,7 @@ use gsreloc::map::cloud::{kitti360_cloud, rgbd_cloud, CloudConfig};
 use gsreloc::map::init::{gaussians_from_points, InitConfig};
 use gsreloc::map::road::{kitti360_road, RoadGrid};
 use gsreloc::map::tileset::{write_road, write_tileset, Source, TileSet};
+use gsreloc::progress::Progress;
 use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
 use gsreloc::splat::{ply, Gaussian};
 use gsreloc::train::adam::AdamConfig;
@@ -258,14 +259,9 @@ fn range_at_size(
     Ok(range)
 }
 
-fn bar(stage: &str) -> indicatif::ProgressBar {
-    let b = indicatif::ProgressBar::new(0);
-    b.set_style(
-        indicatif::ProgressStyle::with_template("{prefix:>20} [{bar:30}] {pos}/{len} {elapsed}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    b.set_prefix(stage.to_string());
-    b
+/// A stage's progress: a bar on a terminal, a line every 30 s in a log.
+fn bar(stage: &str) -> Progress {
+    Progress::new(stage, 0)
 }
 
 /// Frames of a drive split into the ones used and the held-out ones.
@@ -372,7 +368,7 @@ fn load_training_frames(
         });
         load_bar.inc(1);
     }
-    load_bar.finish_and_clear();
+    load_bar.finish();
     Ok(frames)
 }
 
@@ -433,11 +429,7 @@ fn main() -> anyhow::Result<()> {
     };
     let t0 = Instant::now();
     let progress_bar = bar("point cloud");
-    let progress = |stage: &str, pos: u64, len: u64| {
-        progress_bar.set_prefix(stage.to_string());
-        progress_bar.set_length(len);
-        progress_bar.set_position(pos);
-    };
+    let progress = |stage: &str, pos: u64, len: u64| progress_bar.report(stage, pos, len);
 
     // The drive, its frames, and what is held out.
     let (data, source) = if a.rgbd {
@@ -524,7 +516,7 @@ fn main() -> anyhow::Result<()> {
         Data::Rgbd(_) => None,
     };
     if let (true, Some(road)) = (a.road_only, &road) {
-        progress_bar.finish_and_clear();
+        progress_bar.finish();
         write_road(&a.out, road)?;
         println!("{}", road_summary(&a.out, road));
         return Ok(());
@@ -560,7 +552,7 @@ fn main() -> anyhow::Result<()> {
             (g, t_cloud, t1.elapsed().as_secs_f64())
         }
     };
-    progress_bar.finish_and_clear();
+    progress_bar.finish();
 
     let source = Source {
         camera: Some(cam_full),
@@ -614,7 +606,7 @@ fn main() -> anyhow::Result<()> {
         let frames = load_training_frames(&data, &used, &cam, coarse_factor, a.w_depth > 0.0)?;
         let b = bar("training");
         let (t, reports) = train::train_submaps(&gpu, trained, &frames, &cam, &cfg, &b)?;
-        b.finish_and_clear();
+        b.finish();
         drop(frames);
         trained = t;
         submaps = reports;
@@ -639,7 +631,7 @@ fn main() -> anyhow::Result<()> {
         let frames = load_training_frames(&data, &used, &cam_train, fine_factor, a.w_depth > 0.0)?;
         let b = bar("training at the fine size");
         let (t, reports) = train::train_submaps(&gpu, trained, &frames, &cam_train, &fine_cfg, &b)?;
-        b.finish_and_clear();
+        b.finish();
         trained = t;
         fine_submaps = reports;
     }
@@ -747,7 +739,7 @@ fn main() -> anyhow::Result<()> {
             }
         }
     }
-    bar_eval.finish_and_clear();
+    bar_eval.finish();
     let t_eval = t3.elapsed().as_secs_f64();
 
     let bytes = manifest.voxel_file.bytes + manifest.gaussian_file.bytes;

@@ -112,7 +112,7 @@ pub fn train_submaps(
     frames: &[TrainFrame],
     cam: &PinholeCamera,
     cfg: &TrainConfig,
-    bar: &indicatif::ProgressBar,
+    bar: &gsreloc::progress::Progress,
 ) -> anyhow::Result<(Vec<Gaussian>, Vec<SubmapReport>)> {
     let s = arc_lengths(frames);
     let mut tree: KdTree<f64, 3> = KdTree::with_capacity(frames.len().max(1));
@@ -158,9 +158,10 @@ pub fn train_submaps(
                 outside.push(*g);
             }
         }
-        bar.set_prefix(format!("training {}/{}", k + 1, n_sub));
-        bar.set_length(cfg.iterations as u64);
-        bar.set_position(0);
+        bar.set_stage(
+            &format!("training {}/{}", k + 1, n_sub),
+            cfg.iterations as u64,
+        );
         let start = std::time::Instant::now();
         let gaussians_in = inside.len();
         let (trained, owner, mut report) =
@@ -200,7 +201,7 @@ fn train_one(
     cam: &PinholeCamera,
     cfg: &TrainConfig,
     submap: usize,
-    bar: &indicatif::ProgressBar,
+    bar: &gsreloc::progress::Progress,
 ) -> anyhow::Result<(Vec<Gaussian>, Vec<u32>, SubmapReport)> {
     let mut report = SubmapReport::default();
     if gaussians.is_empty() || cfg.iterations == 0 {

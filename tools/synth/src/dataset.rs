@@ -203,17 +203,10 @@ pub fn write_dataset_frames(
         })
         .collect();
     let bar = if progress {
-        indicatif::ProgressBar::new(jobs.len() as u64)
+        gsreloc::progress::Progress::new("rendering frames", jobs.len() as u64)
     } else {
-        indicatif::ProgressBar::hidden()
+        gsreloc::progress::Progress::hidden()
     };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{prefix} [{bar:40}] {pos}/{len} frames, {elapsed} (eta {eta})",
-        )
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    bar.set_prefix("rendering");
     let next = AtomicUsize::new(0);
     let camera = town.rig.camera();
     let lidar = town.lidar();
@@ -267,7 +260,7 @@ pub fn write_dataset_frames(
         Ok(())
     });
     result?;
-    bar.finish_and_clear();
+    bar.finish();
     Ok(Summary {
         frames: jobs.len(),
         bytes: folder_bytes(out),
