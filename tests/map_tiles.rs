@@ -1,6 +1,7 @@
 //! The tile-set format: round trip through the memory-mapped reader, radius queries, and
 //! refusal of corrupted files by name.
 
+use gsreloc::splat::gaussian::GAUSSIAN_BYTES;
 use std::path::PathBuf;
 
 use gsreloc::map::road::RoadGrid;
@@ -123,7 +124,10 @@ fn corrupted_files_are_refused_by_name() {
     );
 
     write_tileset(&dir, &street(5000, 2), 1.0, source()).unwrap();
-    flip_byte(&dir.join("gaussians.bin"), 32 + 56 * 10 + 4);
+    flip_byte(
+        &dir.join("gaussians.bin"),
+        32 + GAUSSIAN_BYTES as usize * 10 + 4,
+    );
     // Opening reads no Gaussian, so it succeeds; the damaged voxel is refused when read.
     let set = TileSet::open(&dir).unwrap();
     let bad: Vec<String> = (0..set.voxels().len())
@@ -151,7 +155,7 @@ fn corrupted_files_are_refused_by_name() {
     write_tileset(&dir, &street(5000, 2), 1.0, source()).unwrap();
     let g = dir.join("gaussians.bin");
     let bytes = std::fs::read(&g).unwrap();
-    std::fs::write(&g, &bytes[..bytes.len() - 56]).unwrap();
+    std::fs::write(&g, &bytes[..bytes.len() - GAUSSIAN_BYTES as usize]).unwrap();
     let err = TileSet::open(&dir).err().unwrap().to_string();
     assert!(
         err.contains("gaussians.bin") && err.contains("truncated"),

@@ -148,7 +148,7 @@ fn bench_search(a: &SearchBenchArgs) -> anyhow::Result<()> {
         let luma: Vec<f32> = r
             .colour
             .iter()
-            .map(|c| (0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2]) as f32)
+            .map(|c| gsreloc::data::image::luma(c.map(|v| v as f32)))
             .collect();
         cpu_scores.push(ncc_shifted(&query, &normalised(luma), w, max_shift as usize).0);
     }

@@ -179,7 +179,7 @@ mod imp {
             gpu.info().name
         );
         let mut tracker = Tracker::new(reloc, Arc::clone(&set), cfg, prior);
-        install_signal_handlers();
+        install_signal_handlers().context("installing the SIGINT and SIGTERM handlers")?;
         let allocations = gpu.memory_allocations();
         let summary =
             run_loop(&mut tracker, source, sinks, &loop_cfg).map_err(anyhow::Error::msg)?;

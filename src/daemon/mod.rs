@@ -133,19 +133,16 @@ pub trait FrameTracker {
 }
 
 /// Set by SIGINT and SIGTERM; every thread of the loop watches it.
-static STOP: AtomicBool = AtomicBool::new(false);
+static STOP: std::sync::LazyLock<Arc<AtomicBool>> =
+    std::sync::LazyLock::new(|| Arc::new(AtomicBool::new(false)));
 
-extern "C" fn on_signal(_: libc::c_int) {
-    STOP.store(true, Ordering::SeqCst);
-}
-
-/// SIGINT and SIGTERM finish the current frame, flush the sinks and end the loop.
-pub fn install_signal_handlers() {
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-    unsafe {
-        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
-        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+/// SIGINT and SIGTERM finish the current frame, flush the sinks and end the loop
+/// (signal-hook's flag: the handler only stores to the atomic).
+pub fn install_signal_handlers() -> std::io::Result<()> {
+    for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(signal, STOP.clone())?;
     }
+    Ok(())
 }
 
 pub fn stop_requested() -> bool {

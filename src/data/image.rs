@@ -4,6 +4,12 @@ use std::path::Path;
 
 use super::{DataError, DataResult};
 
+/// Luma (Rec. 601) of linear RGB, in the units of its input: the grey that NCC, the search
+/// and the feature models see, for camera images and renders alike.
+pub fn luma([r, g, b]: [f32; 3]) -> f32 {
+    0.299 * r + 0.587 * g + 0.114 * b
+}
+
 /// 8-bit RGB, row-major, origin top-left.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RgbImage {
@@ -41,7 +47,7 @@ impl RgbImage {
     pub fn to_gray_f32(&self) -> Vec<f32> {
         self.data
             .chunks_exact(3)
-            .map(|p| (0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32) / 255.0)
+            .map(|p| luma([p[0], p[1], p[2]].map(f32::from)) / 255.0)
             .collect()
     }
 

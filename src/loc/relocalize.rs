@@ -378,7 +378,7 @@ impl Relocalizer {
             ShiftedNcc::bytes(small.width, small.height, shifts[0], batch) + coarse_bytes;
         let (md, mh) = GpuMatcher::bytes(4096, 256);
         let spare_half = if cfg.double_buffered {
-            caps.max_gaussians as u64 * 56
+            caps.max_gaussians as u64 * crate::splat::gaussian::GAUSSIAN_BYTES
         } else {
             0
         };

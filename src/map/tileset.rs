@@ -24,6 +24,7 @@ use serde::{Deserialize, Serialize};
 
 use super::grid::{VoxelGrid, VoxelKey};
 use super::road::RoadGrid;
+use crate::splat::gaussian::GAUSSIAN_BYTES;
 use crate::splat::Gaussian;
 
 pub const FORMAT: &str = "gsreloc-tiles";
@@ -231,7 +232,7 @@ pub fn write_tileset(
         &tmp.join("voxels.bin"),
         &[&vh, bytemuck::cast_slice(&records)],
     )?;
-    let gh = header(GAUSS_MAGIC, sorted.len() as u32, 56, 0);
+    let gh = header(GAUSS_MAGIC, sorted.len() as u32, GAUSSIAN_BYTES as u32, 0);
     let (gbytes, gcrc) = write_synced(
         &tmp.join("gaussians.bin"),
         &[&gh, bytemuck::cast_slice(&sorted)],
@@ -457,7 +458,13 @@ impl TileSet {
         check_whole_file(&vpath, &voxels, manifest.voxel_file.crc32)?;
         let gpath = dir.join(&manifest.gaussian_file.name);
         let gaussians = map_file(&gpath)?;
-        check_header(&gpath, &gaussians, GAUSS_MAGIC, 56, manifest.gaussians)?;
+        check_header(
+            &gpath,
+            &gaussians,
+            GAUSS_MAGIC,
+            GAUSSIAN_BYTES as usize,
+            manifest.gaussians,
+        )?;
         let records: &[VoxelRecord] = bytemuck::try_cast_slice(&voxels[HEADER..])
             .map_err(|e| format_err(&vpath, format!("voxel table not castable: {e}")))?;
         let mut end = 0u64;

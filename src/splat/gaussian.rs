@@ -17,6 +17,11 @@ pub struct Gaussian {
     pub opacity_logit: f32,
 }
 
+/// Bytes of one [`Gaussian`] record, on the GPU and in the tile files (`splat_types.glsl`
+/// mirrors it).
+pub const GAUSSIAN_BYTES: u64 = std::mem::size_of::<Gaussian>() as u64;
+const _: () = assert!(GAUSSIAN_BYTES == 56);
+
 /// Parameters per Gaussian, in the order of [`Gaussian`]'s fields.
 pub const PARAMS: usize = 14;
 

@@ -15,7 +15,7 @@ use crate::gpu::{
 };
 
 use super::cpu::{NEAR, TILE};
-use super::gaussian::{Gaussian, PARAMS};
+use super::gaussian::{Gaussian, GAUSSIAN_BYTES, PARAMS};
 
 /// Mirrors `View` in `shaders-glsl/splat_types.glsl`.
 #[repr(C)]
@@ -72,7 +72,6 @@ const _: () = assert!(std::mem::size_of::<RadixParams>() == 16);
 const _: () = assert!(std::mem::size_of::<GpuView>() == 48);
 const _: () = assert!(std::mem::size_of::<GpuProjected>() == 64);
 const _: () = assert!(std::mem::size_of::<RenderParams>() == 64);
-const _: () = assert!(std::mem::size_of::<Gaussian>() == 56);
 
 const PUSH: u32 = std::mem::size_of::<RenderParams>() as u32;
 const PROJ_GRAD: u64 = 10;
@@ -125,7 +124,7 @@ impl SplatCapacities {
 
     /// The staging buffer for uploads: Gaussians, pixel gradients or view matrices.
     fn upload_bytes(&self) -> u64 {
-        (self.max_gaussians as u64 * 56)
+        (self.max_gaussians as u64 * GAUSSIAN_BYTES)
             .max(self.pixels() * 20)
             .max(self.max_views as u64 * 48)
     }
@@ -143,7 +142,7 @@ impl SplatCapacities {
         let i = self.max_intersections as u64;
         let t = self.tiles_per_view() as u64 * self.max_views as u64;
         let px = self.width as u64 * self.height as u64 * self.max_views as u64;
-        self.max_gaussians as u64 * (56 + 56)
+        self.max_gaussians as u64 * (2 * GAUSSIAN_BYTES)
             + nv * (64 + 4 + 4 + 40)
             + i * 24
             + i.div_ceil(1024) * 64
@@ -190,8 +189,7 @@ impl GpuImage {
             .iter()
             .zip(&self.alpha)
             .map(|(c, a)| {
-                let [r, g, b] = [0, 1, 2].map(|k| c[k] + (1.0 - a) * background[k]);
-                0.299 * r + 0.587 * g + 0.114 * b
+                crate::data::image::luma([0, 1, 2].map(|k| c[k] + (1.0 - a) * background[k]))
             })
             .collect()
     }
@@ -460,7 +458,7 @@ impl GpuSplatter {
         let t = caps.tiles_per_view() as u64 * caps.max_views as u64;
         let px = caps.width as u64 * caps.height as u64 * caps.max_views as u64;
         let b = Buffers {
-            gaussians: dl(caps.max_gaussians as u64 * 56 * halves as u64)?,
+            gaussians: dl(caps.max_gaussians as u64 * GAUSSIAN_BYTES * halves as u64)?,
             views: dl(caps.max_views as u64 * 48)?,
             projected: dl(nv * 64)?,
             counts: dl(nv * 4)?,
@@ -629,8 +627,8 @@ impl GpuSplatter {
             &self.b.upload,
             0,
             &self.b.gaussians,
-            half as u64 * self.caps.max_gaussians as u64 * 56,
-            (gaussians.len() * 56) as u64,
+            half as u64 * self.caps.max_gaussians as u64 * GAUSSIAN_BYTES,
+            gaussians.len() as u64 * GAUSSIAN_BYTES,
         )?;
         self.stream.submit_and_wait()?;
         Ok(())
@@ -1009,10 +1007,10 @@ impl GpuSplatter {
         self.stream.begin()?;
         self.stream.copy_region(
             &self.b.gaussians,
-            self.active as u64 * self.caps.max_gaussians as u64 * 56,
+            self.active as u64 * self.caps.max_gaussians as u64 * GAUSSIAN_BYTES,
             &self.b.readback,
             0,
-            n as u64 * 56,
+            n as u64 * GAUSSIAN_BYTES,
         )?;
         self.stream.submit_and_wait()?;
         let mut out = vec![Gaussian::from_params(&[0.0; PARAMS]); n];

@@ -209,7 +209,7 @@ fn train_one(
     }
     let capacity = ((gaussians.len() as f64 * cfg.growth) as usize).max(gaussians.len());
     let caps = SplatCapacities::single_view(capacity, cam.width, cam.height);
-    let mut arena_caps = caps.arena(2 * capacity as u64 * 56);
+    let mut arena_caps = caps.arena(2 * capacity as u64 * gsreloc::splat::gaussian::GAUSSIAN_BYTES);
     arena_caps.host_visible += GpuAdam::host_bytes(capacity as u32);
     let arena = Arena::new(gpu, arena_caps)?;
     let mut splat = GpuSplatter::new(gpu, &arena, caps)?;
