@@ -377,6 +377,10 @@ fn overload_keeps_the_newest_frame_and_memory_flat() {
     println!("probe: {probe_summary}; {:.1} ms a frame", service_s * 1e3);
     cfg.deadline_ms = service_s * 1e3 * 0.9;
     let frame = wire(*ts0, img);
+    // The stream runs at twice the service rate, so its length is FRAMES / 2 service
+    // times: 800 frames keep it to minutes on a slow lavapipe and still measure memory over
+    // 600 frames after the first 200.
+    const FRAMES: u32 = 800;
     let interval = Duration::from_secs_f64(service_s / 2.0);
     let path = std::env::temp_dir().join(format!("gsreloc-overload-{}.sock", std::process::id()));
     let rss = Arc::new(std::sync::Mutex::new(Vec::new()));
@@ -392,10 +396,10 @@ fn overload_keeps_the_newest_frame_and_memory_flat() {
             };
             let start = Instant::now();
             let mut f = frame;
-            for i in 0..2000u32 {
+            for i in 0..FRAMES {
                 f[8..16].copy_from_slice(&(100.0 + i as f64 * 0.05).to_le_bytes());
                 c.write_all(&f).unwrap();
-                if i == 200 || i == 1999 {
+                if i == 200 || i == FRAMES - 1 {
                     rss.lock().unwrap().push(rss_kib());
                 }
                 if let Some(w) = (interval * (i + 1)).checked_sub(start.elapsed()) {
@@ -415,14 +419,18 @@ fn overload_keeps_the_newest_frame_and_memory_flat() {
     println!("overload: {summary}");
     let rss = rss.lock().unwrap().clone();
     println!(
-        "resident memory at frame 200: {} KiB, at frame 2000: {} KiB",
+        "resident memory at frame 200: {} KiB, at frame {FRAMES}: {} KiB",
         rss[0], rss[1]
     );
-    assert_eq!(summary.counts.frames_received, 2000);
-    assert_eq!(summary.frames_processed + summary.counts.dropped, 2000);
+    assert_eq!(summary.counts.frames_received, FRAMES as u64);
+    assert_eq!(
+        summary.frames_processed + summary.counts.dropped,
+        FRAMES as u64
+    );
+    // At twice the rate about half are dropped; 30% is the floor.
     assert!(
-        summary.counts.dropped > 600,
-        "{} dropped of 2000 at twice the rate",
+        summary.counts.dropped > (FRAMES as u64 * 3) / 10,
+        "{} dropped of {FRAMES} at twice the rate",
         summary.counts.dropped
     );
     assert!(

@@ -196,3 +196,20 @@ fn the_pipeline_cache_survives_a_restart() {
     Kernel::embedded(&gpu, "ncc", 3, 16).unwrap();
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn the_device_rates_are_measured_and_bound_a_kernel_by_the_slower_of_the_two() {
+    let t = test_gpu(small_arena());
+    let rates = gsreloc::gpu::rates::measure(&t.gpu).unwrap();
+    // lavapipe on two cores: gigabytes and gigaflops a second, not zero, not absurd.
+    assert!(
+        (1e8..1e13).contains(&rates.bandwidth_bytes_per_s),
+        "{rates:?}"
+    );
+    assert!((1e8..1e14).contains(&rates.flops_per_s), "{rates:?}");
+    let bytes_only = rates.bound_s(rates.bandwidth_bytes_per_s, 0.0);
+    assert!((bytes_only - 1.0).abs() < 1e-9, "{bytes_only}");
+    let both = rates.bound_s(rates.bandwidth_bytes_per_s, 2.0 * rates.flops_per_s);
+    assert!((both - 2.0).abs() < 1e-9, "{both}");
+    t.finish();
+}

@@ -252,6 +252,21 @@ pub struct RenderBenchArgs {
     pub repeats: u32,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Render this tile set's submap instead of random scenes (with --dataset and --frame):
+    /// per kernel, its device time against its bound on this device.
+    #[arg(long)]
+    pub map: Option<std::path::PathBuf>,
+    /// The drive whose frame gives the pose (KITTI-360 layout; 7-Scenes with --rgbd).
+    #[arg(long)]
+    pub dataset: Option<std::path::PathBuf>,
+    #[arg(long)]
+    pub rgbd: bool,
+    /// The frame whose true pose the map is rendered at.
+    #[arg(long)]
+    pub frame: Option<u32>,
+    /// The submap's radius around the pose, metres (the tracker's).
+    #[arg(long, default_value_t = 150.0)]
+    pub radius: f64,
 }
 
 #[derive(clap::Args, Debug)]
@@ -355,7 +370,7 @@ fn bench_ncc(a: &NccBenchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn parse_list<T: std::str::FromStr>(s: &str, what: &str) -> anyhow::Result<Vec<T>> {
+pub(super) fn parse_list<T: std::str::FromStr>(s: &str, what: &str) -> anyhow::Result<Vec<T>> {
     s.split(',')
         .map(|x| {
             x.trim()
@@ -365,7 +380,7 @@ fn parse_list<T: std::str::FromStr>(s: &str, what: &str) -> anyhow::Result<Vec<T
         .collect()
 }
 
-fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
+pub(super) fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
     let (w, h) = s
         .split_once('x')
         .ok_or_else(|| anyhow::anyhow!("--sizes: `{s}` is not WxH"))?;
@@ -373,6 +388,9 @@ fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
 }
 
 fn bench_render(a: &RenderBenchArgs) -> anyhow::Result<()> {
+    if let Some(map) = &a.map {
+        return super::bench_render_map::run(a, map);
+    }
     use gsreloc::geom::{PinholeCamera, WorldToCamera};
     use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
     use gsreloc::splat::{cpu, random_scene};

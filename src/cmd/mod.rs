@@ -1,6 +1,7 @@
 //! One file per subcommand; each parses its arguments and calls the library.
 
 pub mod bench;
+pub mod bench_render_map;
 pub mod bench_track;
 pub mod demo;
 pub mod eval;

@@ -4,6 +4,7 @@ mod arena;
 mod context;
 mod error;
 mod kernel;
+pub mod rates;
 mod select;
 pub mod shaders;
 mod stream;
