@@ -42,9 +42,14 @@ impl Progress {
 
     /// Neither bar nor lines (a test, or a caller that reports otherwise).
     pub fn hidden() -> Progress {
+        Progress::quiet(indicatif::ProgressBar::hidden(), "", 0)
+    }
+
+    /// A progress without a ticker: the bar is all it shows.
+    fn quiet(bar: indicatif::ProgressBar, stage: &str, len: u64) -> Progress {
         Progress {
-            bar: indicatif::ProgressBar::hidden(),
-            state: Arc::new(Mutex::new(State::new("", 0))),
+            bar,
+            state: Arc::new(Mutex::new(State::new(stage, len))),
             stop: None,
             ticker: None,
         }
@@ -59,12 +64,7 @@ impl Progress {
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
         );
         bar.set_prefix(stage.to_string());
-        Progress {
-            bar,
-            state: Arc::new(Mutex::new(State::new(stage, len))),
-            stop: None,
-            ticker: None,
-        }
+        Progress::quiet(bar, stage, len)
     }
 
     /// Lines to stderr every `interval` (public for the test of the log format).
@@ -146,21 +146,19 @@ impl Progress {
         self.state.lock().map(|s| s.line()).unwrap_or_default()
     }
 
-    /// Clears the bar; a log gets the stage's last line.
-    pub fn finish(mut self) {
+    /// Clears the bar; a log gets the stage's last line. (Dropping stops the ticker.)
+    pub fn finish(self) {
         self.bar.finish_and_clear();
-        if self.stop.take().is_some() {
+        if self.stop.is_some() {
             eprintln!("{}", self.line());
-        }
-        if let Some(t) = self.ticker.take() {
-            let _ = t.join();
         }
     }
 }
 
 impl Drop for Progress {
     fn drop(&mut self) {
-        // Dropping the sender wakes the ticker, which then ends.
+        // Dropping the sender wakes the ticker, which then ends; joining it means no line
+        // is written after the stage is over.
         self.stop.take();
         if let Some(t) = self.ticker.take() {
             let _ = t.join();
