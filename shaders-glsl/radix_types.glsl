@@ -3,9 +3,17 @@ struct RadixParams {
     uint count;    // keys to sort
     uint shift;    // bit offset of this pass's 4-bit digit
     uint word;     // 0: the low key word (depth bits), 1: the high word (tile)
-    uint blocks;   // workgroups of 1024 keys
+    uint blocks;   // workgroups of BLOCK keys
 };
 
 #define RADIX_BITS 4u
 #define RADIX 16u
 #define BLOCK 1024u
+// A block is shared by LANES invocations, each counting and moving a run of BLOCK / LANES
+// consecutive keys serially. On llvmpipe 8 invocations are one 8-lane vector, so a block
+// has one coroutine to switch at a barrier and no subgroup scan: with 256 invocations of 4
+// keys each (a GPU's shape) a scatter pass took 105 ms over 1.1 M keys, with 8 it takes 72
+// (docs/results.md). On a GPU this leaves most lanes idle: a shape to revisit when one is
+// measured.
+#define LANES 8u
+#define RUN (BLOCK / LANES)
