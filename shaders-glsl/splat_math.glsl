@@ -101,3 +101,11 @@ bool project_gaussian(Gaussian gs, View view, RenderParams P, out Projected p) {
     p.tiles = tiles;
     return true;
 }
+
+// The radix sort's 16-bit depth code: log-spaced from NEAR to DEPTH_CODE_FAR, steps of
+// 1.7e-4 relative (fine enough for front-to-back order, and half the sort passes of the
+// float's 32 bits).
+uint depth_code(float depth) {
+    float code = log(depth / NEAR) / log(DEPTH_CODE_FAR / NEAR);
+    return uint(clamp(code, 0.0, 1.0) * 65535.0 + 0.5);
+}

@@ -1,6 +1,7 @@
 #version 450
 // Projects every Gaussian into every view: EWA covariance, conic, opacity-aware radius, the
-// tiles it touches and how many (0 when culled). x: Gaussian, y: view.
+// tiles it touches and how many (0 when culled); and the depth sort's key and value of each
+// (view, Gaussian) slot: its depth code and the slot. x: Gaussian, y: view.
 #extension GL_GOOGLE_include_directive : require
 #include "splat_types.glsl"
 #include "splat_math.glsl"
@@ -11,6 +12,8 @@ layout(std430, binding = 0) readonly buffer Gaussians { Gaussian gaussians[]; };
 layout(std430, binding = 1) readonly buffer Views { View views[]; };
 layout(std430, binding = 2) writeonly buffer Proj { Projected projected[]; };
 layout(std430, binding = 3) writeonly buffer Counts { uint counts[]; };
+layout(std430, binding = 4) writeonly buffer DepthKey { uint depth_key[]; };
+layout(std430, binding = 5) writeonly buffer SlotOf { uint slot_of[]; };
 
 void main() {
     uint g = gl_GlobalInvocationID.x;
@@ -26,4 +29,7 @@ void main() {
     }
     projected[slot] = p;
     counts[slot] = count;
+    // A culled slot emits nothing: its key does not matter.
+    depth_key[slot] = count > 0u ? depth_code(p.depth) : 65535u;
+    slot_of[slot] = slot;
 }

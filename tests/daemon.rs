@@ -23,6 +23,7 @@ use gsreloc::daemon::{run_loop, LoopConfig, Source, TrackOutput, TrackStatus};
 use gsreloc::data::image::RgbImage;
 use gsreloc::features::{extractor, FeatureKind};
 use gsreloc::geom::PinholeCamera;
+use gsreloc::loc::refine::RefineConfig;
 use gsreloc::loc::relocalize::{RefineLevel, RelocConfig, Relocalizer, SearchConfig};
 use gsreloc::map::TileSet;
 
@@ -115,6 +116,11 @@ fn tracker(t: &common::TestGpu, s: &Street, cfg: &TrackConfig) -> Tracker {
             early_ncc: -1.0,
             downsample: 4,
             ..SearchConfig::default()
+        },
+        // The tracker's inlier threshold for the relocalizer's refinement too.
+        refine: RefineConfig {
+            min_inliers: cfg.min_inliers,
+            ..RefineConfig::default()
         },
         submap_radius: cfg.submap_radius,
         max_gaussians: s.gaussians,

@@ -46,6 +46,7 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
     use gsreloc::data::tum::Stamped;
     use gsreloc::eval::trajectory::live_table;
     use gsreloc::features::{extractor, FeatureKind};
+    use gsreloc::loc::refine::RefineConfig;
     use gsreloc::loc::relocalize::{RelocConfig, Relocalizer, SearchConfig};
 
     let gpu = super::open_device()?;
@@ -113,6 +114,11 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
                 batch: 1,
                 early_ncc: -1.0,
                 ..SearchConfig::default()
+            },
+            // The tracker's inlier threshold for the relocalizer's refinement too.
+            refine: RefineConfig {
+                min_inliers: cfg.min_inliers,
+                ..RefineConfig::default()
             },
             submap_radius: cfg.submap_radius,
             max_gaussians: gaussians.len(),

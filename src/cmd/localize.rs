@@ -173,16 +173,6 @@ mod imp {
         set: &TileSet,
         a: &RelocArgs,
     ) -> anyhow::Result<(PinholeCamera, Relocalizer)> {
-        relocalizer_for(gpu, set, a, false)
-    }
-
-    /// The same; `double_buffered` for a tracker, which swaps submaps in.
-    pub fn relocalizer_for(
-        gpu: &gsreloc::gpu::Gpu,
-        set: &TileSet,
-        a: &RelocArgs,
-        double_buffered: bool,
-    ) -> anyhow::Result<(PinholeCamera, Relocalizer)> {
         let cam = set.camera()?;
         let kind: FeatureKind = a.features.parse()?;
         let model = a.model.clone().unwrap_or_else(gsreloc::assets::xfeat_model);
@@ -190,7 +180,6 @@ mod imp {
         let mut cfg = config(a);
         cfg.background = set.manifest.source.background.unwrap_or([0.0; 3]);
         cfg.max_gaussians = (set.manifest.gaussians as usize).clamp(1, cfg.max_gaussians);
-        cfg.double_buffered = double_buffered;
         Ok((cam, Relocalizer::new(gpu, cam, cfg, f)?))
     }
 

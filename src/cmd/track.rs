@@ -78,36 +78,6 @@ mod imp {
     use gsreloc::map::TileSet;
     use rand::{Rng, SeedableRng};
 
-    use crate::cmd::localize::RelocArgs;
-
-    fn reloc_args(c: &TrackConfig) -> RelocArgs {
-        RelocArgs {
-            features: c.features.clone(),
-            model: Some(c.model.clone()),
-            max_keypoints: c.max_keypoints,
-            range: c.init_search.range_m,
-            step_xy: c.init_search.step_m,
-            step_yaw: c.init_search.step_yaw_deg,
-            coarse_to_fine: false,
-            coarse_rounds: None,
-            coarse_factor: None,
-            no_yaw_shifts: false,
-            search_local_radius: None,
-            refine_tries: None,
-            search_downsample: c.search_downsample,
-            refine_downsample: c.budget.levels[0].downsample,
-            // The budget's level sets the iterations frame by frame.
-            refine_iterations: None,
-            min_alpha: None,
-            max_depth_jump: None,
-            joint_px: None,
-            align_renders: Some(c.align_renders),
-            align_max_drop: Some(c.align_max_drop_m),
-            radius: c.submap_radius,
-            seed: c.replay.seed,
-        }
-    }
-
     pub fn run(a: &TrackArgs) -> anyhow::Result<()> {
         let cfg = config(a)?;
         if a.print_config {
@@ -119,9 +89,7 @@ mod imp {
         };
         let set = Arc::new(TileSet::open(map)?);
         let gpu = crate::cmd::open_device()?;
-        let (cam, mut reloc) =
-            crate::cmd::localize::relocalizer_for(&gpu, &set, &reloc_args(&cfg), true)?;
-        reloc.search_config_mut().yaw_range_deg = cfg.init_search.yaw_range_deg;
+        let cam = set.camera()?;
         let mut prior = match &a.prior {
             Some(p) => Some(crate::cmd::localize::prior_pose(p, &set, a.camera_height)?),
             None => None,
@@ -178,7 +146,7 @@ mod imp {
             cam.height,
             gpu.info().name
         );
-        let mut tracker = Tracker::new(reloc, Arc::clone(&set), cfg, prior);
+        let mut tracker = Tracker::open(&gpu, Arc::clone(&set), cfg, prior)?;
         install_signal_handlers().context("installing the SIGINT and SIGTERM handlers")?;
         let allocations = gpu.memory_allocations();
         let summary =

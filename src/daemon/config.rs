@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use super::budget::BudgetConfig;
 use super::motion::MotionConfig;
+use crate::loc::keyframe::KeyframeTrigger;
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -38,6 +39,8 @@ pub struct TrackConfig {
     pub max_coast_s: f64,
     /// The motion model that fuses each measured pose with the prediction.
     pub motion: MotionConfig,
+    /// When tracking makes a new keyframe (between frames) to match frames against.
+    pub keyframe: KeyframeTrigger,
     /// The first frame's search around the prior.
     pub init_search: SearchBox,
     /// The search that recovers a lost track, around the prediction.
@@ -105,6 +108,7 @@ impl Default for TrackConfig {
             lost_after: 2,
             max_coast_s: 1.0,
             motion: MotionConfig::default(),
+            keyframe: KeyframeTrigger::default(),
             init_search: SearchBox {
                 range_m: 2.0,
                 step_m: 1.0,

@@ -78,12 +78,19 @@ pub struct Counts {
     /// Outputs the publisher could not take in time (its queue was full).
     pub unpublished: u64,
     pub submap_swaps: u64,
+    /// Keyframes made between frames, and renders on the frames' own paths.
+    pub keyframes: u64,
+    pub live_renders: u64,
 }
 
 #[derive(Default)]
 pub struct Metrics {
     pub latency: LatencyHistogram,
+    /// The tracker's own time per frame (the live path).
+    pub live: LatencyHistogram,
     pub counts: Counts,
+    /// Seconds spent making keyframes between frames.
+    pub keyframe_s: f64,
 }
 
 /// A snapshot for logs and the exit summary.
@@ -96,6 +103,15 @@ pub struct Summary {
     pub latency_ms_p95: f64,
     pub latency_ms_p99: f64,
     pub latency_ms_max: f64,
+    pub live_ms_p50: f64,
+    pub live_ms_p95: f64,
+    pub live_ms_max: f64,
+    /// Keyframe work between frames: its total and mean time.
+    pub keyframe_s_total: f64,
+    pub keyframe_ms_mean: f64,
+    /// Renders per processed frame: on the frames' own paths, and with the keyframes.
+    pub live_renders_per_frame: f64,
+    pub renders_per_frame: f64,
 }
 
 impl Metrics {
@@ -111,6 +127,9 @@ impl Metrics {
 
     pub fn summary(&self) -> Summary {
         let ms = |q: f64| self.latency.quantile(q) * 1e3;
+        let live = |q: f64| self.live.quantile(q) * 1e3;
+        let frames = self.latency.count().max(1) as f64;
+        let c = &self.counts;
         Summary {
             counts: self.counts,
             frames_processed: self.latency.count(),
@@ -118,6 +137,13 @@ impl Metrics {
             latency_ms_p95: ms(0.95),
             latency_ms_p99: ms(0.99),
             latency_ms_max: self.latency.max_s * 1e3,
+            live_ms_p50: live(0.5),
+            live_ms_p95: live(0.95),
+            live_ms_max: self.live.max_s * 1e3,
+            keyframe_s_total: self.keyframe_s,
+            keyframe_ms_mean: self.keyframe_s * 1e3 / c.keyframes.max(1) as f64,
+            live_renders_per_frame: c.live_renders as f64 / frames,
+            renders_per_frame: (c.live_renders + c.keyframes) as f64 / frames,
         }
     }
 }
@@ -127,7 +153,9 @@ impl std::fmt::Display for Summary {
         write!(
             f,
             "frames {} received, {} processed, {} dropped, {} rejected; {} deadline misses; \
-             tracking {}, relocalizing {}, lost {}; latency p50 {:.1} ms, p95 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
+             tracking {}, relocalizing {}, lost {}; latency p50 {:.1} ms, p95 {:.1} ms, p99 {:.1} ms, max {:.1} ms; \
+             live path p50 {:.1} ms, p95 {:.1} ms; {} keyframes, {:.1} s ({:.0} ms each); \
+             renders a frame {:.2} live, {:.2} with the keyframes",
             self.counts.frames_received,
             self.frames_processed,
             self.counts.dropped,
@@ -139,7 +167,14 @@ impl std::fmt::Display for Summary {
             self.latency_ms_p50,
             self.latency_ms_p95,
             self.latency_ms_p99,
-            self.latency_ms_max
+            self.latency_ms_max,
+            self.live_ms_p50,
+            self.live_ms_p95,
+            self.counts.keyframes,
+            self.keyframe_s_total,
+            self.keyframe_ms_mean,
+            self.live_renders_per_frame,
+            self.renders_per_frame
         )
     }
 }

@@ -85,7 +85,14 @@ pub struct TrackOutput {
     pub position_spread_m: Option<[f64; 3]>,
     /// The budget level the frame ran at (0 is the best).
     pub level: usize,
+    /// Renders on the frame's own path (0 when it was tracked against a ready keyframe).
+    pub renders: u32,
+    /// The keyframe it was tracked against, and how far the frame's pose is from it.
+    pub keyframe: Option<crate::loc::keyframe::KeyframeUse>,
+    /// From the frame's arrival to its output, and of that the tracker's own time (the
+    /// live path, without the wait in the slot).
     pub latency_s: f64,
+    pub live_s: f64,
     pub deadline_missed: bool,
     pub reason: String,
 }
@@ -110,7 +117,10 @@ impl TrackOutput {
             iterations: 0,
             position_spread_m: None,
             level: 0,
+            renders: 0,
+            keyframe: None,
             latency_s: 0.0,
+            live_s: 0.0,
             deadline_missed: false,
             reason,
         }
@@ -126,10 +136,19 @@ pub trait FrameTracker {
     /// The frame size it accepts.
     fn frame_size(&self) -> (u32, u32);
     fn track(&mut self, frame: &Frame, level: RefineLevel) -> TrackOutput;
-    /// Work between frames (a submap that the streamer made ready); true when it swapped.
-    fn between_frames(&mut self) -> bool {
-        false
+    /// Work between frames, off the frame's path: a submap that the streamer made ready,
+    /// a keyframe that came due.
+    fn between_frames(&mut self) -> BetweenFrames {
+        BetweenFrames::default()
     }
+}
+
+/// What the tracker did between two frames.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct BetweenFrames {
+    pub swapped: bool,
+    /// Seconds spent making a keyframe (None: none was made).
+    pub keyframe_s: Option<f64>,
 }
 
 /// Set by SIGINT and SIGTERM; every thread of the loop watches it.
@@ -160,6 +179,9 @@ pub struct Ingest {
     finished: AtomicU64,
     unpublished: AtomicU64,
     swaps: AtomicU64,
+    /// Keyframes made between frames, and the time they took (microseconds).
+    keyframes: AtomicU64,
+    keyframe_us: AtomicU64,
     source_done: AtomicBool,
     stop: AtomicBool,
     /// Asked for by the embedding process (`run_loop_until`).
@@ -300,6 +322,8 @@ pub fn run_loop_until(
         finished: AtomicU64::new(0),
         unpublished: AtomicU64::new(0),
         swaps: AtomicU64::new(0),
+        keyframes: AtomicU64::new(0),
+        keyframe_us: AtomicU64::new(0),
         source_done: AtomicBool::new(false),
         stop: AtomicBool::new(false),
         external_stop: Arc::clone(stop),
@@ -363,12 +387,17 @@ fn track_frames(
             continue;
         };
         let level = budget.index();
+        let started = Instant::now();
         let mut out = tracker.track(&frame, budget.level());
         let latency = frame.arrived.elapsed().as_secs_f64();
         out.level = level;
         out.latency_s = latency;
+        out.live_s = started.elapsed().as_secs_f64();
         out.deadline_missed = latency > deadline;
-        budget.observe(latency / deadline);
+        // The budget governs the live path: the tracker's own time, not the wait behind
+        // keyframe work between frames (which yields to the frames: it never delays a frame
+        // that is being tracked).
+        budget.observe(out.live_s / deadline);
         ingest.recycle(frame);
         ingest.finished.fetch_add(1, Ordering::SeqCst);
         if let Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) =
@@ -376,8 +405,15 @@ fn track_frames(
         {
             ingest.unpublished.fetch_add(1, Ordering::SeqCst);
         }
-        if tracker.between_frames() {
+        let between = tracker.between_frames();
+        if between.swapped {
             ingest.swaps.fetch_add(1, Ordering::SeqCst);
+        }
+        if let Some(s) = between.keyframe_s {
+            ingest.keyframes.fetch_add(1, Ordering::SeqCst);
+            ingest
+                .keyframe_us
+                .fetch_add((s * 1e6) as u64, Ordering::SeqCst);
         }
     }
 }
@@ -396,12 +432,16 @@ fn publish(
         m.counts.dropped = ingest.dropped.load(Ordering::SeqCst);
         m.counts.unpublished = ingest.unpublished.load(Ordering::SeqCst);
         m.counts.submap_swaps = ingest.swaps.load(Ordering::SeqCst);
+        m.counts.keyframes = ingest.keyframes.load(Ordering::SeqCst);
+        m.keyframe_s = ingest.keyframe_us.load(Ordering::SeqCst) as f64 * 1e-6;
         m.summary()
     };
     while let Ok(Message::Output(o)) = rx.recv() {
         m.count_status(o.status);
         if o.status != TrackStatus::Rejected {
             m.latency.record(o.latency_s);
+            m.live.record(o.live_s);
+            m.counts.live_renders += o.renders as u64;
             m.counts.deadline_misses += o.deadline_missed as u64;
         }
         for s in &mut sinks {

@@ -67,7 +67,12 @@ struct Line<'a> {
     #[serde(skip_serializing_if = "Option::is_none")]
     position_spread_m: Option<[f64; 3]>,
     level: usize,
+    /// Renders on the frame's own path.
+    renders: u32,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    keyframe: Option<crate::loc::keyframe::KeyframeUse>,
     latency_ms: f64,
+    live_ms: f64,
     deadline_missed: bool,
 }
 
@@ -188,7 +193,10 @@ fn json_line(o: &TrackOutput) -> String {
         iterations: o.iterations,
         position_spread_m: o.position_spread_m,
         level: o.level,
+        renders: o.renders,
+        keyframe: o.keyframe,
         latency_ms: o.latency_s * 1e3,
+        live_ms: o.live_s * 1e3,
         deadline_missed: o.deadline_missed,
     };
     serde_json::to_string(&line).unwrap_or_else(|e| format!("{{\"error\":\"{e}\"}}"))
@@ -224,6 +232,12 @@ mod tests {
             let mut o = output(i as u64, s);
             if s == TrackStatus::Tracking {
                 o.position_spread_m = Some([0.01, 0.02, 0.03]);
+                o.renders = 1;
+                o.keyframe = Some(crate::loc::keyframe::KeyframeUse {
+                    id: 4,
+                    distance_m: 1.5,
+                    angle_deg: 0.25,
+                });
             }
             tum.write(&o).unwrap();
             socket.write(&o).unwrap();
@@ -247,6 +261,11 @@ mod tests {
         assert_eq!(lines[0]["q"][3], 1.0);
         assert_eq!(lines[1]["position_spread_m"][2], 0.03);
         assert!(lines[0].get("position_spread_m").is_none());
+        assert_eq!(lines[1]["renders"], 1);
+        assert_eq!(lines[0]["renders"], 0);
+        assert_eq!(lines[1]["keyframe"]["id"], 4);
+        assert_eq!(lines[1]["keyframe"]["distance_m"], 1.5);
+        assert!(lines[0].get("keyframe").is_none());
         std::fs::remove_dir_all(&dir).ok();
     }
 

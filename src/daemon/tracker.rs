@@ -1,9 +1,10 @@
-//! The tracker: the first frame relocalizes from the prior; after it each frame is refined
+//! The tracker: the first frame relocalizes from the prior; after it each frame is tracked
+//! against a keyframe (a render of the map made between frames, [`crate::loc::keyframe`])
 //! from a constant-velocity prediction on SE(3), and the measured pose is fused with the
-//! prediction by the motion model ([`super::motion`]). A frame with too few inliers, too low an
-//! NCC or too big a jump from the prediction fails; after `lost_after` failures in a row the
-//! tracker searches around its prediction. Submaps around the moving pose are selected on
-//! a streamer thread and swapped in between frames.
+//! prediction by the motion model ([`super::motion`]). A frame with too few inliers, too low
+//! an NCC or too big a jump from the prediction fails; after `lost_after` failures in a row
+//! the tracker searches around its prediction. Submaps around the moving pose are selected
+//! on a streamer thread and swapped in between frames, and keyframes are made there too.
 
 use std::sync::Arc;
 
@@ -12,11 +13,18 @@ use crossbeam::channel::{Receiver, Sender};
 use nalgebra::Vector6;
 
 use super::config::{SearchBox, TrackConfig};
-use super::motion::Motion;
-use super::{Frame, FrameTracker, TrackOutput, TrackStatus};
+use super::motion::{Motion, MotionConfig};
+use super::{BetweenFrames, Frame, FrameTracker, TrackOutput, TrackStatus};
+use crate::features::{extractor, FeatureKind};
 use crate::geom::pose::pose_delta;
 use crate::geom::CameraToWorld;
-use crate::loc::relocalize::{RefineLevel, RelocError, Relocalizer, Status};
+use crate::gpu::Gpu;
+use crate::loc::align::AlignConfig;
+use crate::loc::keyframe::Keyframe;
+use crate::loc::refine::RefineConfig;
+use crate::loc::relocalize::{
+    RefineLevel, RelocConfig, RelocError, Relocalizer, SearchArea, SearchConfig, Status, TrackStep,
+};
 use crate::map::road::RoadGrid;
 use crate::map::{submap, TileSet};
 use crate::splat::Gaussian;
@@ -41,6 +49,17 @@ enum State {
         motion: Option<Motion>,
         failures: u32,
     },
+}
+
+/// The prediction for a frame: from `last`, moving at `motion` (none until two poses, or
+/// when the clock jumped), `dt` seconds later.
+struct Prior {
+    last: CameraToWorld,
+    pose: CameraToWorld,
+    motion: Option<Motion>,
+    dt: f64,
+    clock_ok: bool,
+    failures: u32,
 }
 
 /// A submap selected off the tracking thread, and its road.
@@ -72,14 +91,56 @@ pub struct Tracker {
     /// The road: the map's own grid when it has one, else the one under the current submap.
     road: RoadGrid,
     road_from_map: bool,
+    /// The keyframe tracked frames are matched against, and the next one when it is due:
+    /// the pose to render it at (predicted for the next frame) and its size.
+    keyframe: Option<Keyframe>,
+    keyframe_due: Option<(CameraToWorld, u32)>,
+    keyframes_made: u64,
 }
 
-fn search_box(r: &mut Relocalizer, b: &SearchBox) {
-    let s = r.search_config_mut();
-    s.range_xy = b.range_m;
-    s.step_xy = b.step_m;
-    s.yaw_range_deg = b.yaw_range_deg;
-    s.step_yaw_deg = b.step_yaw_deg;
+impl SearchBox {
+    fn area(&self) -> SearchArea {
+        SearchArea {
+            range_xy: self.range_m,
+            step_xy: self.step_m,
+            yaw_range_deg: self.yaw_range_deg,
+            step_yaw_deg: self.step_yaw_deg,
+        }
+    }
+}
+
+impl TrackConfig {
+    /// The relocalizer a tracker of this configuration needs on `set`: the first search's
+    /// area, the searches' and the levels' sizes, the inlier threshold and the alignment.
+    pub fn reloc_config(&self, set: &TileSet) -> RelocConfig {
+        let d = RelocConfig::default();
+        let area = self.init_search.area();
+        RelocConfig {
+            search: SearchConfig {
+                downsample: self.search_downsample.max(1),
+                seed: self.replay.seed,
+                ..d.search.over(area)
+            },
+            refine: RefineConfig {
+                min_inliers: self.min_inliers,
+                ..d.refine
+            },
+            align: AlignConfig {
+                renders: self.align_renders,
+                max_drop_m: self.align_max_drop_m,
+                ..d.align
+            },
+            submap_radius: self.submap_radius,
+            max_gaussians: (set.manifest.gaussians as usize).clamp(1, d.max_gaussians),
+            refine_downsample: self
+                .budget
+                .levels
+                .first()
+                .map_or(1, |l| l.downsample.max(1)),
+            background: set.manifest.source.background.unwrap_or([0.0; 3]),
+            double_buffered: true,
+        }
+    }
 }
 
 impl Tracker {
@@ -87,12 +148,11 @@ impl Tracker {
     /// `reloc` should be double-buffered (`RelocConfig::double_buffered`): without a second
     /// GPU half the tracker keeps its first submap.
     pub fn new(
-        mut reloc: Relocalizer,
+        reloc: Relocalizer,
         set: Arc<TileSet>,
         cfg: TrackConfig,
         prior: CameraToWorld,
     ) -> Tracker {
-        reloc.refine_config_mut().min_inliers = cfg.min_inliers;
         let (req_tx, req_rx) = crossbeam::channel::bounded::<(f64, f64)>(1);
         let (ready_tx, ready_rx) = crossbeam::channel::bounded::<ReadySubmap>(1);
         let streamer_set = Arc::clone(&set);
@@ -162,7 +222,41 @@ impl Tracker {
             in_flight: false,
             road,
             road_from_map,
+            keyframe: None,
+            keyframe_due: None,
+            keyframes_made: 0,
         }
+    }
+
+    /// The tracker of `cfg` on `set`, from `prior`: its feature extractor and its
+    /// relocalizer ([`TrackConfig::reloc_config`]) on `gpu`.
+    pub fn open(
+        gpu: &Gpu,
+        set: Arc<TileSet>,
+        cfg: TrackConfig,
+        prior: CameraToWorld,
+    ) -> Result<Tracker, RelocError> {
+        let kind: FeatureKind = cfg.features.parse()?;
+        let features = extractor(kind, cfg.max_keypoints, Some(&cfg.model))?;
+        let reloc = Relocalizer::new(gpu, set.camera()?, cfg.reloc_config(&set), features)?;
+        Ok(Tracker::new(reloc, set, cfg, prior))
+    }
+
+    /// A keyframe at `pose` replaces the current one.
+    fn make_keyframe(&mut self, pose: &CameraToWorld, downsample: u32) -> Result<(), RelocError> {
+        self.keyframes_made += 1;
+        let kf = self
+            .reloc
+            .make_keyframe(self.keyframes_made, pose, downsample)?;
+        tracing::debug!(
+            id = kf.id,
+            keypoints = kf.features.len(),
+            "keyframe made at ({:.2}, {:.2})",
+            pose.centre().x,
+            pose.centre().y
+        );
+        self.keyframe = Some(kf);
+        Ok(())
     }
 
     fn output(
@@ -185,12 +279,15 @@ impl Tracker {
         } else {
             self.cfg.recover_search
         };
-        search_box(&mut self.reloc, &b);
-        let r = self.reloc.localize(&self.set, &frame.image, &around)?;
+        let r = self
+            .reloc
+            .localize_in(&self.set, &frame.image, &around, b.area())?;
         let c = around.centre();
         self.submap_centre = Some((c.x, c.y));
         let mut out = match (r.status, r.camera_to_world()) {
             (Status::Success, Some(p)) => {
+                let downsample = self.cfg.budget.levels.first().map_or(1, |l| l.downsample);
+                self.keyframe_due = Some((p, downsample));
                 self.state = State::Tracking {
                     last: p,
                     last_t: frame.timestamp,
@@ -214,7 +311,52 @@ impl Tracker {
         Ok(out)
     }
 
-    fn refine(&mut self, frame: &Frame, level: RefineLevel) -> Result<TrackOutput, RelocError> {
+    /// One tracked frame, as the algorithm reads: predict, pick the keyframe, match and
+    /// solve against it, check the measurement, fuse it with the prediction, and schedule
+    /// the next keyframe. Nothing here renders unless no keyframe is ready at all.
+    fn register_frame(
+        &mut self,
+        frame: &Frame,
+        level: RefineLevel,
+    ) -> Result<TrackOutput, RelocError> {
+        let prior = self.predict(frame.timestamp);
+        let downsample = level.downsample.max(1);
+        let renders = self.ensure_keyframe(&prior.pose, downsample)?;
+        let Some(kf) = self.keyframe.as_ref() else {
+            unreachable!("ensure_keyframe leaves a keyframe")
+        };
+        let s = self
+            .reloc
+            .track_keyframe(&frame.image, &prior.pose, kf, prior.motion.is_some())?;
+        let used = s.pose.map(|p| kf.used_from(&p));
+        let resized = kf.downsample != downsample;
+        let model = self
+            .cfg
+            .motion
+            .for_measurement(s.inliers, s.ncc as f64, s.step_scatter_m);
+        let checked = s.pose.ok_or_else(|| s.reason.clone()).and_then(|p| {
+            self.check(&s, &prior, &p)?;
+            let c = p.centre();
+            Ok(match self.road.height_at(c.x, c.y) {
+                Some(z) => model.held_to_road(&p, z),
+                None => p,
+            })
+        });
+        let fused = checked.map(|p| self.fuse(&model, &prior, p));
+        self.schedule_keyframe(&fused, &prior, s.inliers, resized, downsample);
+        let mut out = self.advance(frame, &prior, fused);
+        out.renders = renders;
+        out.keyframe = used;
+        out.inliers = s.inliers;
+        out.matches = s.matches;
+        out.ncc = s.ncc;
+        out.iterations = s.iterations;
+        out.position_spread_m = s.position_spread_m;
+        Ok(out)
+    }
+
+    /// The constant-velocity prediction for a frame at `t` from the last tracked pose.
+    fn predict(&self, t: f64) -> Prior {
         let State::Tracking {
             last,
             last_t,
@@ -222,118 +364,172 @@ impl Tracker {
             failures,
         } = self.state
         else {
-            unreachable!("refine is called while tracking")
+            unreachable!("frames are registered while tracking")
         };
-        let dt = frame.timestamp - last_t;
+        let dt = t - last_t;
         // A clock that stands still, runs back or jumps further than coasting may go says
         // nothing about the motion: the velocity is learned again.
         let clock_ok = dt > 0.0 && dt <= self.cfg.max_coast_s;
         let motion = motion.filter(|_| clock_ok);
         // A velocity needs two poses; the first interval predicts standing still, with no
         // gating on it.
-        let predicted = match &motion {
+        let pose = match &motion {
             Some(m) => self.cfg.motion.predict(&last, m, dt),
             None => last,
         };
-        let has_velocity = motion.is_some();
-        let s = self
-            .reloc
-            .track(&frame.image, &predicted, level, has_velocity)?;
-        let mut reason = s.reason.clone();
-        let model = self
-            .cfg
-            .motion
-            .for_measurement(s.inliers, s.ncc as f64, s.step_scatter_m);
-        let good = match s.pose {
-            Some(p) => {
-                let (dt_m, dr_deg) = pose_delta(&predicted, &p);
-                // The raw measurement before the filter: what a corner that misleads the
-                // refinement looks like (GSRELOC_LOG=gsreloc::daemon::tracker=debug).
-                if tracing::enabled!(tracing::Level::DEBUG) {
-                    let off = predicted.0.inverse().compose(&p.0).translation();
-                    tracing::debug!(
-                        t = frame.timestamp,
-                        inliers = s.inliers,
-                        ncc = s.ncc,
-                        scatter = ?s.step_scatter_m,
-                        "measured {:+.3} {:+.3} {:+.3} m from the prediction (camera x, y, z)",
-                        off.x,
-                        off.y,
-                        off.z
-                    );
-                }
-                if s.inliers < self.cfg.min_inliers {
-                    reason = format!("{} inliers, fewer than {}", s.inliers, self.cfg.min_inliers);
-                    None
-                } else if s.ncc.is_nan() || (s.ncc as f64) < self.cfg.min_ncc {
-                    reason = format!("NCC {:.3} below {}", s.ncc, self.cfg.min_ncc);
-                    None
-                } else if has_velocity
-                    && (dt_m > self.cfg.max_jump_m || dr_deg > self.cfg.max_jump_deg)
-                {
-                    reason = format!("{dt_m:.2} m and {dr_deg:.1} degrees from the prediction");
-                    None
-                } else {
-                    let c = p.centre();
-                    Some(match self.road.height_at(c.x, c.y) {
-                        Some(z) => model.held_to_road(&p, z),
-                        None => p,
-                    })
-                }
-            }
-            None => None,
-        };
-        // With a velocity the prediction carries information of its own: fuse the two.
-        // Without one, the measurement is the pose and the first interval the velocity.
-        let good = good.map(|p| match &motion {
+        Prior {
+            last,
+            pose,
+            motion,
+            dt,
+            clock_ok,
+            failures,
+        }
+    }
+
+    /// Renders a keyframe on the live path only when there is none (a relocalization's
+    /// could not be made between frames); returns the renders it took. A keyframe of
+    /// another size than the budget's serves until one of that size is made.
+    fn ensure_keyframe(&mut self, at: &CameraToWorld, downsample: u32) -> Result<u32, RelocError> {
+        if self.keyframe.is_some() {
+            return Ok(0);
+        }
+        self.make_keyframe(at, downsample)?;
+        Ok(1)
+    }
+
+    /// Why the measured pose `p` is not to be trusted: too few inliers, too low an NCC
+    /// against the keyframe, or too far from the prediction.
+    fn check(&self, s: &TrackStep, prior: &Prior, p: &CameraToWorld) -> Result<(), String> {
+        let (dt_m, dr_deg) = pose_delta(&prior.pose, p);
+        // The raw measurement before the filter: what a corner that misleads the
+        // refinement looks like (GSRELOC_LOG=gsreloc::daemon::tracker=debug).
+        if tracing::enabled!(tracing::Level::DEBUG) {
+            let off = prior.pose.0.inverse().compose(&p.0).translation();
+            tracing::debug!(
+                inliers = s.inliers,
+                ncc = s.ncc,
+                "measured {:+.3} {:+.3} {:+.3} m from the prediction (camera x, y, z)",
+                off.x,
+                off.y,
+                off.z
+            );
+        }
+        if s.inliers < self.cfg.min_inliers {
+            return Err(format!(
+                "{} inliers, fewer than {}",
+                s.inliers, self.cfg.min_inliers
+            ));
+        }
+        if s.ncc.is_nan() || (s.ncc as f64) < self.cfg.min_ncc {
+            return Err(format!("NCC {:.3} below {}", s.ncc, self.cfg.min_ncc));
+        }
+        if prior.motion.is_some() && (dt_m > self.cfg.max_jump_m || dr_deg > self.cfg.max_jump_deg)
+        {
+            return Err(format!(
+                "{dt_m:.2} m and {dr_deg:.1} degrees from the prediction"
+            ));
+        }
+        Ok(())
+    }
+
+    /// The measurement fused with the prediction. With a velocity the prediction carries
+    /// information of its own; without one, the measurement is the pose and the first
+    /// interval the velocity.
+    fn fuse(
+        &self,
+        model: &MotionConfig,
+        prior: &Prior,
+        p: CameraToWorld,
+    ) -> (CameraToWorld, Option<Motion>) {
+        match &prior.motion {
             Some(m) => {
-                let (p, m) = model.update(&predicted, m, &p, dt);
+                let (p, m) = model.update(&prior.pose, m, &p, prior.dt);
                 (p, Some(m))
             }
             None => {
-                let first = clock_ok
-                    .then(|| model.start(self.cfg.motion.first_velocity(&last, &p, dt), dt));
+                let first = prior.clock_ok.then(|| {
+                    let v = self.cfg.motion.first_velocity(&prior.last, &p, prior.dt);
+                    model.start(v, prior.dt)
+                });
                 (p, first)
             }
-        });
-        let (status, pose) = match good {
-            Some((p, m)) => {
+        }
+    }
+
+    /// The next keyframe, at the pose predicted for the next frame (rendered between
+    /// frames, ready when that frame comes), when the current one would be too far from
+    /// that frame, has lost its inliers, has another size than the budget's, or failed.
+    fn schedule_keyframe(
+        &mut self,
+        fused: &Result<(CameraToWorld, Option<Motion>), String>,
+        prior: &Prior,
+        inliers: usize,
+        resized: bool,
+        downsample: u32,
+    ) {
+        let due = match fused {
+            Ok((p, m)) => {
+                if let Some(k) = self.keyframe.as_mut() {
+                    k.first_inliers.get_or_insert(inliers);
+                }
+                let next = match m {
+                    Some(m) => self.cfg.motion.predict(p, m, prior.dt),
+                    None => *p,
+                };
+                let kf = self.keyframe.as_ref();
+                let why = kf.and_then(|k| self.cfg.keyframe.due(k, &next, inliers));
+                let why = why.or_else(|| resized.then(|| "the budget's size changed".into()));
+                why.map(|why| {
+                    tracing::debug!("keyframe due: {why}");
+                    next
+                })
+            }
+            Err(_) => Some(prior.pose),
+        };
+        if let Some(at) = due {
+            self.keyframe_due = Some((at, downsample));
+        }
+    }
+
+    /// The tracker's next state and the frame's output: tracking on, or a failure counted
+    /// (and after `lost_after` of them, a search around the prediction).
+    fn advance(
+        &mut self,
+        frame: &Frame,
+        prior: &Prior,
+        fused: Result<(CameraToWorld, Option<Motion>), String>,
+    ) -> TrackOutput {
+        match fused {
+            Ok((p, m)) => {
                 self.state = State::Tracking {
                     last: p,
                     last_t: frame.timestamp,
                     motion: m,
                     failures: 0,
                 };
-                reason.clear();
-                (TrackStatus::Tracking, p)
+                Self::output(frame, TrackStatus::Tracking, Some(p), String::new())
             }
-            None => {
-                let failures = failures + 1;
+            Err(reason) => {
+                let failures = prior.failures + 1;
                 self.state = if failures >= self.cfg.lost_after {
                     State::Searching {
-                        around: predicted,
+                        around: prior.pose,
                         at: frame.timestamp,
-                        velocity: motion.map(|m| m.velocity),
+                        velocity: prior.motion.map(|m| m.velocity),
                         first: false,
                     }
                 } else {
                     State::Tracking {
-                        last: predicted,
+                        last: prior.pose,
                         last_t: frame.timestamp,
-                        motion: motion.map(|m| self.cfg.motion.coasted(&m, dt)),
+                        motion: prior.motion.map(|m| self.cfg.motion.coasted(&m, prior.dt)),
                         failures,
                     }
                 };
-                (TrackStatus::Lost, predicted)
+                Self::output(frame, TrackStatus::Lost, Some(prior.pose), reason)
             }
-        };
-        let mut out = Self::output(frame, status, Some(pose), reason);
-        out.inliers = s.inliers;
-        out.matches = s.matches;
-        out.ncc = s.ncc;
-        out.iterations = s.iterations;
-        out.position_spread_m = s.position_spread_m;
-        Ok(out)
+        }
     }
 
     /// Asks the streamer for the submap around `pose` when it has moved far enough.
@@ -374,7 +570,7 @@ impl FrameTracker for Tracker {
                 };
                 self.search(frame, centre, first)
             }
-            State::Tracking { .. } => self.refine(frame, level),
+            State::Tracking { .. } => self.register_frame(frame, level),
         };
         match result {
             Ok(out) => {
@@ -388,7 +584,28 @@ impl FrameTracker for Tracker {
         }
     }
 
-    fn between_frames(&mut self) -> bool {
+    fn between_frames(&mut self) -> BetweenFrames {
+        let swapped = self.swap_in_ready_submap();
+        let keyframe_s = self.keyframe_due.take().and_then(|(pose, downsample)| {
+            let t = std::time::Instant::now();
+            match self.make_keyframe(&pose, downsample) {
+                Ok(()) => Some(t.elapsed().as_secs_f64()),
+                Err(e) => {
+                    tracing::warn!("keyframe failed: {e}");
+                    None
+                }
+            }
+        });
+        BetweenFrames {
+            swapped,
+            keyframe_s,
+        }
+    }
+}
+
+impl Tracker {
+    /// Swaps in the submap the streamer made ready, if there is one; true when it did.
+    fn swap_in_ready_submap(&mut self) -> bool {
         let Ok(s) = self.ready.try_recv() else {
             return false;
         };

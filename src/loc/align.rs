@@ -86,7 +86,7 @@ impl Default for AlignConfig {
 
 /// A render (the keyframe): its camera, luma and per-pixel depth along the optical axis, 0
 /// where the depth is not to be trusted (low alpha, depth edges).
-pub struct Keyframe<'a> {
+pub struct Reference<'a> {
     pub cam: PinholeCamera,
     pub luma: &'a [f32],
     pub depth: &'a [f32],
@@ -372,11 +372,13 @@ pub fn leave_out_low(
     }
 }
 
-/// Aligns `query` (luma at the keyframe's size) to `key`, starting from the identity motion.
+/// Aligns `query` (luma at the reference's size) to `key`, starting from the motion `start`
+/// (the identity when the reference was rendered at the query's predicted pose).
 /// `max_jump` is the relative depth step that marks an edge when the depth is halved.
 pub fn align(
-    key: &Keyframe,
+    key: &Reference,
     query: &[f32],
+    start: &Se3,
     max_jump: f32,
     cfg: &AlignConfig,
 ) -> Result<Alignment, AlignError> {
@@ -424,15 +426,15 @@ pub fn align(
             needed: cfg.min_pixels,
         });
     }
-    let (_, _, cost_before, _) = normal_equations(finest, &Se3::identity(), 1.0, 0.0, cfg);
-    let (mut t, mut a, mut b) = (Se3::identity(), 1.0, 0.0);
+    let (_, _, cost_before, _) = normal_equations(finest, start, 1.0, 0.0, cfg);
+    let (mut t, mut a, mut b) = (*start, 1.0, 0.0);
     for level in levels.iter().rev() {
         (t, a, b) = descend(level, t, a, b, cfg);
     }
     let (_, _, cost_after, pixels) = normal_equations(finest, &t, a, b, cfg);
     if cost_after.is_nan() || cost_after >= cost_before {
-        // The start explains the query best: no motion.
-        (t, a, b) = (Se3::identity(), 1.0, 0.0);
+        // The start explains the query best.
+        (t, a, b) = (*start, 1.0, 0.0);
     }
     Ok(Alignment {
         motion: t,
@@ -610,7 +612,7 @@ mod tests {
         let (luma, depth) = render(&render_pose, &cam);
         let (q, _) = render(&query_pose, &cam);
         let q: Vec<f32> = q.iter().map(|v| 0.9 * v + 0.04).collect();
-        let key = Keyframe {
+        let key = Reference {
             cam,
             luma: &luma,
             depth: &depth,
@@ -623,7 +625,7 @@ mod tests {
             min_gradient: 0.01,
             ..AlignConfig::default()
         };
-        let found = align(&key, &q, 0.15, &raw).unwrap();
+        let found = align(&key, &q, &Se3::identity(), 0.15, &raw).unwrap();
         let (dt, dr) = off_by(&found, &motion);
         assert!(
             dt < 0.005 && dr < 0.02,
@@ -637,7 +639,7 @@ mod tests {
         assert!(found.cost_after < 0.1 * found.cost_before);
         // Locally normalised, the brightness change is gone before the solve; the windows
         // do not move with the surfaces, which costs some precision.
-        let found = align(&key, &q, 0.15, &AlignConfig::default()).unwrap();
+        let found = align(&key, &q, &Se3::identity(), 0.15, &AlignConfig::default()).unwrap();
         let (dt, dr) = off_by(&found, &motion);
         assert!(
             dt < 0.02 && dr < 0.05,
@@ -690,12 +692,12 @@ mod tests {
         let cam = camera();
         let n = (cam.width * cam.height) as usize;
         let (luma, depth) = (vec![0.5; n], vec![10.0; n]);
-        let key = Keyframe {
+        let key = Reference {
             cam,
             luma: &luma,
             depth: &depth,
         };
-        let err = align(&key, &luma, 0.15, &AlignConfig::default()).unwrap_err();
+        let err = align(&key, &luma, &Se3::identity(), 0.15, &AlignConfig::default()).unwrap_err();
         assert!(matches!(err, AlignError::TooFewPixels { pixels: 0, .. }));
     }
 
@@ -704,7 +706,7 @@ mod tests {
         let cam = camera();
         let n = (cam.width * cam.height) as usize;
         let (luma, depth) = render(&Se3::identity(), &cam);
-        let key = Keyframe {
+        let key = Reference {
             cam,
             luma: &luma,
             depth: &depth,

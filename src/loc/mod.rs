@@ -2,6 +2,7 @@
 //! render, and the relocalizer that joins them.
 
 pub mod align;
+pub mod keyframe;
 pub mod ncc;
 #[cfg(feature = "opencv")]
 pub mod refine;

@@ -219,14 +219,44 @@ pub fn pnp_step(
     cfg: &RefineConfig,
     evidence: &mut Evidence,
 ) -> Result<PnpStep, RefineError> {
+    let lifted = Lifted {
+        pose: render_pose,
+        depth,
+        alpha,
+        features: render,
+    };
+    pnp_step_from(cam, &lifted, render_pose, query, matches, cfg, evidence)
+}
+
+/// A render whose keypoints PnP lifts by its depth: a keyframe, or the render of a
+/// refinement step.
+pub struct Lifted<'a> {
+    pub pose: &'a CameraToWorld,
+    pub depth: &'a [f32],
+    pub alpha: &'a [f32],
+    pub features: &'a Features,
+}
+
+/// [`pnp_step`] against a render at another pose than PnP's start: the lifted points are
+/// moved into the camera at `start` (a keyframe's points into the frame's predicted camera),
+/// so that the motion PnP solves from the identity stays small.
+pub fn pnp_step_from(
+    cam: &PinholeCamera,
+    render: &Lifted,
+    start: &CameraToWorld,
+    query: &Features,
+    matches: &[Match],
+    cfg: &RefineConfig,
+    evidence: &mut Evidence,
+) -> Result<PnpStep, RefineError> {
+    let start_from_render = start.inverse().0.compose(&render.pose.0);
     let mut object = Vector::<Point3d>::new();
     let mut image = Vector::<Point2d>::new();
     for m in matches {
-        let r = render.keypoints[m.b as usize];
-        let Some(z) = depth_at(depth, alpha, cam.width, cam.height, r.x, r.y, cfg) else {
+        let Some(p) = lift(cam, render, m.b as usize, cfg) else {
             continue;
         };
-        let p = cam.unproject(&nalgebra::Vector2::new(r.x as f64, r.y as f64), z as f64);
+        let p = start_from_render.transform_point(&p);
         object.push(Point3d::new(p.x, p.y, p.z));
         let q = query.keypoints[m.a as usize];
         // OpenCV's pixel centres are at integers.
@@ -244,10 +274,10 @@ pub fn pnp_step(
     for (o, i) in solved.object.iter().zip(solved.image.iter()) {
         evidence
             .world
-            .push(render_pose.camera_to_world_point(&Vector3::new(o.x, o.y, o.z)));
+            .push(start.camera_to_world_point(&Vector3::new(o.x, o.y, o.z)));
         evidence.image.push(i);
     }
-    let pose = render_motion(render_pose, solved.r, solved.t);
+    let pose = render_motion(start, solved.r, solved.t);
     evidence.centres.push(pose.centre());
     Ok(PnpStep {
         pose,
@@ -256,6 +286,26 @@ pub fn pnp_step(
         inliers: solved.object.len(),
         spread: position_spread(cam, &solved.object, &solved.image, &solved.r, &solved.t),
     })
+}
+
+/// Keypoint `k` of the render in the render's camera, where its depth can be trusted.
+pub fn lift(
+    cam: &PinholeCamera,
+    render: &Lifted,
+    k: usize,
+    cfg: &RefineConfig,
+) -> Option<Vector3<f64>> {
+    let r = render.features.keypoints[k];
+    let z = depth_at(
+        render.depth,
+        render.alpha,
+        cam.width,
+        cam.height,
+        r.x,
+        r.y,
+        cfg,
+    )?;
+    Some(cam.unproject(&nalgebra::Vector2::new(r.x as f64, r.y as f64), z as f64))
 }
 
 /// A motion from the camera the points are expressed in to the query's, and the

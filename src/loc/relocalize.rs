@@ -12,13 +12,17 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use serde::Serialize;
 
-use super::align::{align, leave_out_low, AlignConfig, Keyframe};
+use super::align::{align, leave_out_low, AlignConfig, Reference};
+use super::keyframe::Keyframe;
 use super::ncc::ShiftedNcc;
-use super::refine::{depth_at, pnp_joint, pnp_step, Evidence, RefineConfig};
-pub use super::search::{yaw_shift_px, SearchConfig};
+use super::refine::{
+    depth_at, lift, pnp_joint, pnp_step, pnp_step_from, Evidence, Lifted, RefineConfig,
+};
+pub use super::search::{yaw_shift_px, SearchArea, SearchConfig};
 pub use super::RefineLevel;
 use crate::data::image::{GrayImage, RgbImage};
 use crate::features::matching::GpuMatcher;
+use crate::features::matching::Match;
 use crate::features::{FeatureExtractor, Features};
 use crate::geom::kitti360::{perturb, yaw};
 use crate::geom::pose::pose_delta;
@@ -531,7 +535,7 @@ impl Relocalizer {
             downsample: self.cfg.refine_downsample,
             iterations: self.cfg.refine.max_iterations,
         };
-        let Some(first) = self.refine_at(query, start, report, level, None)?.0 else {
+        let Some(first) = self.refine_at(query, start, report, level)?.0 else {
             return Ok(None);
         };
         if pose_delta(&start, &first).0 <= self.cfg.refine.repeat_beyond {
@@ -539,7 +543,7 @@ impl Relocalizer {
         }
         tracing::debug!("refining again from where the first refinement ended");
         let kept = report.clone();
-        match self.refine_at(query, first, report, level, None)?.0 {
+        match self.refine_at(query, first, report, level)?.0 {
             Some(again) => Ok(Some(again)),
             None => {
                 *report = kept;
@@ -556,7 +560,6 @@ impl Relocalizer {
         start: CameraToWorld,
         report: &mut Report,
         level: RefineLevel,
-        max_shift_px: Option<f32>,
     ) -> Result<(Option<CameraToWorld>, f32), RelocError> {
         let query = &query_at.features;
         report.position_spread_m = None;
@@ -573,15 +576,9 @@ impl Relocalizer {
             ncc = super::ncc::ncc_one(&query_at.luma, &img.luma_over(self.cfg.background));
             debug_dump(&format!("refine_{it}.png"), &gray);
             let rf = self.features.extract(&gray)?;
-            let mut m = self
+            let m = self
                 .matcher
                 .match_mutual(query, &rf, self.features.min_similarity())?;
-            if let Some(gate) = max_shift_px {
-                m.retain(|m| {
-                    let (q, r) = (query.keypoints[m.a as usize], rf.keypoints[m.b as usize]);
-                    (q.x - r.x).hypot(q.y - r.y) <= gate
-                });
-            }
             report.matches = m.len();
             report.iterations = it;
             match pnp_step(
@@ -669,37 +666,60 @@ impl Relocalizer {
         self.splat.render(cam, &[pose.inverse()])?;
         self.renders += 1;
         let img = self.splat.read_view(0)?;
-        let refine = &self.cfg.refine;
-        let (w, h) = (cam.width, cam.height);
-        let mut depth: Vec<f32> = (0..w * h)
-            .map(|k| {
-                let (x, y) = ((k % w) as f32 + 0.5, (k / w) as f32 + 0.5);
-                depth_at(&img.depth, &img.alpha, w, h, x, y, refine).unwrap_or(0.0)
-            })
-            .collect();
-        leave_out_low(
-            &mut depth,
-            cam,
-            &pose.0.rotation(),
-            self.cfg.align.max_drop_m,
-        );
-        let key = Keyframe {
+        let depth = self.align_depth(cam, pose, &img.depth, &img.alpha);
+        let reference = Reference {
             cam: *cam,
             luma: &img.luma_over(self.cfg.background),
             depth: &depth,
         };
-        let found = align(&key, luma, refine.max_depth_jump, &self.cfg.align);
+        let aligned = self.align_to(&reference, pose, pose, luma, report);
         report.seconds.align += t.elapsed().as_secs_f64();
-        let found = match found {
+        Ok(aligned)
+    }
+
+    /// The per-pixel depth the alignment trusts in a render at `pose`: 0 at low alpha, at
+    /// depth edges and (with `max_drop_m`) on the road.
+    fn align_depth(
+        &self,
+        cam: &PinholeCamera,
+        pose: &CameraToWorld,
+        depth: &[f32],
+        alpha: &[f32],
+    ) -> Vec<f32> {
+        let refine = &self.cfg.refine;
+        let (w, h) = (cam.width, cam.height);
+        let mut out: Vec<f32> = (0..w * h)
+            .map(|k| {
+                let (x, y) = ((k % w) as f32 + 0.5, (k / w) as f32 + 0.5);
+                depth_at(depth, alpha, w, h, x, y, refine).unwrap_or(0.0)
+            })
+            .collect();
+        leave_out_low(&mut out, cam, &pose.0.rotation(), self.cfg.align.max_drop_m);
+        out
+    }
+
+    /// Aligns the query's `luma` to `reference` (a render at `reference_pose`), starting
+    /// from the PnP pose `start`: the aligned pose, or `None` where the PnP pose stands.
+    fn align_to(
+        &self,
+        reference: &Reference,
+        reference_pose: &CameraToWorld,
+        start: &CameraToWorld,
+        luma: &[f32],
+        report: &mut Report,
+    ) -> Option<CameraToWorld> {
+        // Points in the reference's camera into the query's: reference -> world -> query.
+        let motion = start.inverse().0.compose(&reference_pose.0);
+        let max_jump = self.cfg.refine.max_depth_jump;
+        let found = match align(reference, luma, &motion, max_jump, &self.cfg.align) {
             Ok(a) => a,
             Err(e) => {
                 tracing::debug!("photometric alignment skipped: {e}");
-                return Ok(None);
+                return None;
             }
         };
-        // Points in the render's camera into the query's: world -> render -> query.
-        let aligned = WorldToCamera(found.motion.compose(&pose.inverse().0)).inverse();
-        let (dt, dr) = pose_delta(pose, &aligned);
+        let aligned = WorldToCamera(found.motion.compose(&reference_pose.inverse().0)).inverse();
+        let (dt, dr) = pose_delta(start, &aligned);
         tracing::debug!(
             "align: {} px, cost {:.5} -> {:.5}, gain {:.3} offset {:.3}, moved {dt:.4} m {dr:.3} deg",
             found.pixels,
@@ -710,32 +730,132 @@ impl Relocalizer {
         );
         if dt > self.cfg.align.max_shift || dr > self.cfg.align.max_turn_deg {
             tracing::debug!("photometric alignment moved too far; the PnP pose stands");
-            return Ok(None);
+            return None;
         }
         report.align_pixels = found.pixels;
-        Ok(Some(aligned))
+        Some(aligned)
     }
 
-    /// Tracking: refinement only, from a predicted pose, at a level the frame's budget
-    /// allows; `guided` drops matches that move more than [`TRACK_MAX_SHIFT`] (for a good
-    /// prediction). The query must have the map camera's size.
-    pub fn track(
+    /// A keyframe at `pose` at 1/`downsample` of the map camera: one render, its features,
+    /// and the depth the alignment trusts in it.
+    pub fn make_keyframe(
+        &mut self,
+        id: u64,
+        pose: &CameraToWorld,
+        downsample: u32,
+    ) -> Result<Keyframe, RelocError> {
+        let cam = self.cam.box_filtered(downsample.max(1));
+        self.splat.render(&cam, &[pose.inverse()])?;
+        self.renders += 1;
+        let img = self.splat.read_view(0)?;
+        let features = self.features.extract(&img.gray_over(self.cfg.background))?;
+        let align_depth = self.align_depth(&cam, pose, &img.depth, &img.alpha);
+        Ok(Keyframe {
+            id,
+            pose: *pose,
+            downsample: downsample.max(1),
+            cam,
+            luma: img.luma_over(self.cfg.background),
+            depth: img.depth,
+            alpha: img.alpha,
+            align_depth,
+            features,
+            first_inliers: None,
+        })
+    }
+
+    /// Tracking against a keyframe, rendering nothing: the query's features matched to the
+    /// keyframe's (with `guided`, only those within [`TRACK_MAX_SHIFT`] of where the
+    /// prediction puts the keyframe's point), one PnP from the prediction, and the
+    /// photometric alignment to the keyframe's image when it is on. The query must have the
+    /// map camera's size.
+    pub fn track_keyframe(
         &mut self,
         query: &RgbImage,
         predicted: &CameraToWorld,
-        level: RefineLevel,
+        kf: &Keyframe,
         guided: bool,
     ) -> Result<TrackStep, RelocError> {
         self.check_size(query)?;
-        let f = level.downsample.max(1);
-        let small = box_gray(query, f);
-        let at = QueryAtLevel {
-            luma: to_f32(&small),
-            features: self.features.extract(&small)?,
+        let t0 = Instant::now();
+        let small = box_gray(query, kf.downsample);
+        let luma = to_f32(&small);
+        let features = self.features.extract(&small)?;
+        let t_features = t0.elapsed().as_secs_f64();
+        let all =
+            self.matcher
+                .match_mutual(&features, &kf.features, self.features.min_similarity())?;
+        let t_match = t0.elapsed().as_secs_f64();
+        let lifted = Lifted {
+            pose: &kf.pose,
+            depth: &kf.depth,
+            alpha: &kf.alpha,
+            features: &kf.features,
         };
+        let ncc = super::ncc::ncc_one(&luma, &kf.luma);
         let mut report = Report::failed();
-        let gate = guided.then_some(TRACK_MAX_SHIFT * small.width as f32);
-        let (pose, ncc) = self.refine_at(&at, *predicted, &mut report, level, gate)?;
+        // Guided, only the matches near where the prediction puts the keyframe's points.
+        let m = match guided {
+            true => {
+                let gate = (TRACK_MAX_SHIFT * small.width as f32) as f64;
+                self.gated(&all, &features, &lifted, &kf.cam, predicted, gate)
+            }
+            false => all,
+        };
+        report.matches = m.len();
+        report.iterations = 1;
+        self.evidence.clear();
+        let cfg = &self.cfg.refine;
+        let step = pnp_step_from(
+            &kf.cam,
+            &lifted,
+            predicted,
+            &features,
+            &m,
+            cfg,
+            &mut self.evidence,
+        );
+        let t_pnp = t0.elapsed().as_secs_f64();
+        let pose = match step {
+            Ok(step) => {
+                report.inliers = step.inliers;
+                report.position_spread_m = step.spread.map(|s| s.into());
+                let (st, sr) = pose_delta(predicted, &step.pose);
+                if st > self.cfg.refine.max_shift || sr > self.cfg.refine.max_turn_deg {
+                    report.reason =
+                        format!("PnP diverged: {st:.2} m and {sr:.1} degrees from the prediction");
+                    None
+                } else {
+                    let mut pose = step.pose;
+                    if self.cfg.align.renders > 0 {
+                        let reference = Reference {
+                            cam: kf.cam,
+                            luma: &kf.luma,
+                            depth: &kf.align_depth,
+                        };
+                        if let Some(a) =
+                            self.align_to(&reference, &kf.pose, &pose, &luma, &mut report)
+                        {
+                            pose = a;
+                        }
+                    }
+                    Some(pose)
+                }
+            }
+            Err(e) => {
+                report.reason = e.to_string();
+                None
+            }
+        };
+        // Where the live path's time goes (GSRELOC_LOG=gsreloc::loc=debug).
+        let ms = |a: f64, b: f64| (b - a) * 1e3;
+        tracing::debug!(
+            "live path: features {:.0} ms, match {:.0} ms, PnP {:.0} ms, alignment {:.0} ms",
+            ms(0.0, t_features),
+            ms(t_features, t_match),
+            ms(t_match, t_pnp),
+            ms(t_pnp, t0.elapsed().as_secs_f64())
+        );
         Ok(TrackStep {
             pose,
             ncc,
@@ -743,9 +863,33 @@ impl Relocalizer {
             inliers: report.inliers,
             iterations: report.iterations,
             position_spread_m: report.position_spread_m,
-            step_scatter_m: report.step_scatter_m,
+            step_scatter_m: None,
             reason: report.reason,
         })
+    }
+
+    /// The matches whose keyframe point, lifted by its depth and seen from `estimate` (the
+    /// prediction), lands within `gate` pixels of its query keypoint.
+    fn gated(
+        &self,
+        all: &[Match],
+        query: &Features,
+        kf: &Lifted,
+        cam: &PinholeCamera,
+        estimate: &CameraToWorld,
+        gate: f64,
+    ) -> Vec<Match> {
+        let to_estimate = estimate.inverse().0.compose(&kf.pose.0);
+        let cfg = &self.cfg.refine;
+        all.iter()
+            .filter(|m| {
+                let q = query.keypoints[m.a as usize];
+                lift(cam, kf, m.b as usize, cfg)
+                    .and_then(|p| cam.project(&to_estimate.transform_point(&p)))
+                    .is_some_and(|uv| (uv.x - q.x as f64).hypot(uv.y - q.y as f64) <= gate)
+            })
+            .copied()
+            .collect()
     }
 
     pub fn camera(&self) -> PinholeCamera {
@@ -754,16 +898,6 @@ impl Relocalizer {
 
     pub fn config(&self) -> &RelocConfig {
         &self.cfg
-    }
-
-    /// The refinement's settings (a tracker sets its own inlier threshold).
-    pub fn refine_config_mut(&mut self) -> &mut RefineConfig {
-        &mut self.cfg.refine
-    }
-
-    /// The search's settings, which a tracker narrows when it recovers near its last pose.
-    pub fn search_config_mut(&mut self) -> &mut SearchConfig {
-        &mut self.cfg.search
     }
 
     /// Stages a submap selected elsewhere (off the tracking thread) in the GPU half not
@@ -791,13 +925,24 @@ impl Relocalizer {
         Ok(())
     }
 
-    /// Localizes `query` from `prior`. Bad input is an error; a search that finds nothing
-    /// is a report with status failed.
+    /// Localizes `query` from `prior` over the configured search area. Bad input is an
+    /// error; a search that finds nothing is a report with status failed.
     pub fn localize(
         &mut self,
         set: &TileSet,
         query: &RgbImage,
         prior: &CameraToWorld,
+    ) -> Result<Report, RelocError> {
+        self.localize_in(set, query, prior, self.cfg.search.area())
+    }
+
+    /// [`Relocalizer::localize`] over `area` around the prior.
+    pub fn localize_in(
+        &mut self,
+        set: &TileSet,
+        query: &RgbImage,
+        prior: &CameraToWorld,
+        area: SearchArea,
     ) -> Result<Report, RelocError> {
         let t0 = Instant::now();
         self.check_size(query)?;
@@ -822,7 +967,8 @@ impl Relocalizer {
             features: self.features.extract(&query_refine)?,
         };
         let renders_before = self.renders;
-        let ranked = self.search(&small, prior, &query_at, &mut report)?;
+        let search = self.cfg.search.over(area);
+        let ranked = self.search(&search, &small, prior, &query_at, &mut report)?;
         report.renders = self.renders - renders_before;
         report.seconds.search = t1.elapsed().as_secs_f64() - report.seconds.refine;
         if let Some(pose) = ranked {
@@ -844,14 +990,14 @@ impl Relocalizer {
     /// Scores candidates and refines the best until one succeeds.
     fn search(
         &mut self,
+        s: &SearchConfig,
         small: &[f32],
         prior: &CameraToWorld,
         query: &QueryAtLevel,
         report: &mut Report,
     ) -> Result<Option<CameraToWorld>, RelocError> {
-        let s = self.cfg.search.clone();
         if s.coarse_to_fine {
-            return self.search_coarse_to_fine(small, prior, query, report);
+            return self.search_coarse_to_fine(s, small, prior, query, report);
         }
         let mut all = grid_within(
             prior,
@@ -885,12 +1031,12 @@ impl Relocalizer {
     /// query costs more only where the coarse grid ranked a look-alike over the truth.
     fn search_coarse_to_fine(
         &mut self,
+        s: &SearchConfig,
         small: &[f32],
         prior: &CameraToWorld,
         query: &QueryAtLevel,
         report: &mut Report,
     ) -> Result<Option<CameraToWorld>, RelocError> {
-        let s = self.cfg.search.clone();
         let (coarse_xy, coarse_yaw) = (
             s.step_xy * s.coarse_factor,
             s.step_yaw_deg * s.coarse_factor,

@@ -48,6 +48,39 @@ pub struct SearchConfig {
     pub seed: u64,
 }
 
+/// Where a search looks around its prior: ±`range_xy` metres in steps of `step_xy`, and
+/// ±`yaw_range_deg` in steps of `step_yaw_deg` (what a tracker's first search and its
+/// recovery each choose; the rest of [`SearchConfig`] belongs to the relocalizer).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SearchArea {
+    pub range_xy: f64,
+    pub step_xy: f64,
+    pub yaw_range_deg: f64,
+    pub step_yaw_deg: f64,
+}
+
+impl SearchConfig {
+    pub fn area(&self) -> SearchArea {
+        SearchArea {
+            range_xy: self.range_xy,
+            step_xy: self.step_xy,
+            yaw_range_deg: self.yaw_range_deg,
+            step_yaw_deg: self.step_yaw_deg,
+        }
+    }
+
+    /// These settings over `area`.
+    pub fn over(&self, area: SearchArea) -> SearchConfig {
+        SearchConfig {
+            range_xy: area.range_xy,
+            step_xy: area.step_xy,
+            yaw_range_deg: area.yaw_range_deg,
+            step_yaw_deg: area.step_yaw_deg,
+            ..self.clone()
+        }
+    }
+}
+
 impl Default for SearchConfig {
     fn default() -> Self {
         SearchConfig {

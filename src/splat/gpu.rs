@@ -143,8 +143,8 @@ impl SplatCapacities {
         let t = self.tiles_per_view() as u64 * self.max_views as u64;
         let px = self.width as u64 * self.height as u64 * self.max_views as u64;
         self.max_gaussians as u64 * (2 * GAUSSIAN_BYTES)
-            + nv * (64 + 4 + 4 + 40)
-            + i * 24
+            + nv * (64 + 4 + 4 + 4 + 40)
+            + i.max(nv) * 24
             + i.div_ceil(1024) * 64
             + t * 12
             + px * (7 + 5) * 4
@@ -284,16 +284,28 @@ impl Scan {
     }
 }
 
-/// A stable LSD radix sort of (tile, depth code) keys with a slot value, 4 bits a pass:
-/// the 16 bits of the depth code, then as many tile bits as the capacity's tile count needs.
+/// A stable LSD radix sort of keys in two words (low: a depth code; high: a tile) with a
+/// value, 4 bits a pass. A render sorts twice with it: its (view, Gaussian) slots by their
+/// 16-bit depth code, and then the intersections, emitted in that order, by tile alone
+/// (as many bits as the render's tiles need); being stable, the second keeps each tile's
+/// intersections in depth order. Both sorts over all the intersections' 28 bits took 8
+/// passes; these take 4 over the slots and 3 or 4 over the intersections.
 struct RadixSort {
     /// Histogram of the keys in set A, of set B.
     hist: [BoundKernel; 2],
     /// Scatter A to B, B to A.
     scatter: [BoundKernel; 2],
     scan: Scan,
-    passes: Vec<(u32, u32)>,
+    /// The values of set A (where the sorted slots are read) and of set B.
+    values: [Buffer; 2],
 }
+
+/// The dispatch labels of the two sorts' histogram and scatter passes.
+pub const DEPTH_SORT: [&str; 2] = ["depth sort histogram", "depth sort scatter"];
+pub const TILE_SORT: [&str; 2] = ["tile sort histogram", "tile sort scatter"];
+
+/// The depth code's bits (`depth_code` in splat_math.glsl).
+const DEPTH_CODE_BITS: u32 = 16;
 
 impl RadixSort {
     #[allow(clippy::too_many_arguments)]
@@ -305,19 +317,12 @@ impl RadixSort {
         a: &[Buffer; 3],
         b: &[Buffer; 3],
         max_keys: u32,
-        max_tiles: u32,
     ) -> GpuResult<RadixSort> {
         let max_blocks = max_keys.div_ceil(1024).max(1);
         let hist_buf = arena.buffer(MemoryKind::DeviceLocal, 16 * max_blocks as u64 * 4)?;
         let push = std::mem::size_of::<RadixParams>() as u32;
         let hist = Kernel::embedded(gpu, "radix_hist", 3, push)?;
         let scatter = Kernel::embedded(gpu, "radix_scatter", 7, push)?;
-        let tile_bits = 32 - max_tiles.saturating_sub(1).leading_zeros();
-        let mut passes: Vec<(u32, u32)> = (0..4).map(|k| (4 * k, 0)).collect();
-        passes.extend((0..tile_bits.div_ceil(4)).map(|k| (4 * k, 1)));
-        if passes.len() % 2 == 1 {
-            passes.push((4 * (tile_bits.div_ceil(4)), 1)); // a no-op digit keeps the count even
-        }
         Ok(RadixSort {
             hist: [
                 hist.bind(&[&a[0], &a[1], &hist_buf])?,
@@ -328,16 +333,35 @@ impl RadixSort {
                 scatter.bind(&[&b[0], &b[1], &b[2], &hist_buf, &a[0], &a[1], &a[2]])?,
             ],
             scan: Scan::new(arena, blocks, add, &hist_buf, 16 * max_blocks)?,
-            passes,
+            values: [a[2].clone(), b[2].clone()],
         })
     }
 
-    fn record(&self, stream: &mut Stream, count: u32) -> GpuResult<()> {
+    /// The passes (bit shift, key word) of the depth code in the low key word.
+    fn depth_passes() -> Vec<(u32, u32)> {
+        (0..DEPTH_CODE_BITS / 4).map(|k| (4 * k, 0)).collect()
+    }
+
+    /// The passes of the tile in the high key word, for `tiles` tiles: a render at a
+    /// quarter of the capacity's size sorts one pass fewer.
+    fn tile_passes(tiles: u32) -> Vec<(u32, u32)> {
+        let tile_bits = 32 - tiles.saturating_sub(1).leading_zeros();
+        (0..tile_bits.div_ceil(4)).map(|k| (4 * k, 1)).collect()
+    }
+
+    /// Sorts `count` keys by `passes`; the sorted values end in set A.
+    fn record(
+        &self,
+        stream: &mut Stream,
+        count: u32,
+        passes: &[(u32, u32)],
+        labels: [&'static str; 2],
+    ) -> GpuResult<()> {
         if count < 2 {
             return Ok(());
         }
         let blocks = count.div_ceil(1024);
-        for (i, &(shift, word)) in self.passes.iter().enumerate() {
+        for (i, &(shift, word)) in passes.iter().enumerate() {
             let r = RadixParams {
                 count,
                 shift,
@@ -348,15 +372,20 @@ impl RadixSort {
                 &self.hist[i % 2],
                 bytemuck::bytes_of(&r),
                 [blocks, 1, 1],
-                "sort histogram",
+                labels[0],
             )?;
             self.scan.record(stream, 16 * blocks)?;
             stream.dispatch(
                 &self.scatter[i % 2],
                 bytemuck::bytes_of(&r),
                 [blocks, 1, 1],
-                "sort scatter",
+                labels[1],
             )?;
+        }
+        // After an odd number of passes the result is in set B: only its values are read
+        // (the rasteriser reads the sorted slots), and copying them is a small part of a pass.
+        if passes.len() % 2 == 1 {
+            stream.copy(&self.values[1], &self.values[0], count as u64 * 4)?;
         }
         Ok(())
     }
@@ -364,6 +393,10 @@ impl RadixSort {
 
 struct Kernels {
     project: BoundKernel,
+    gather: BoundKernel,
+    /// Where the sort leaves its values (set A's): the depth sort's slots, read into
+    /// `order` before the intersections are emitted over them.
+    sorted_slots: Buffer,
     hist: BoundKernel,
     emit: BoundKernel,
     sort: RadixSort,
@@ -380,6 +413,8 @@ struct Buffers {
     projected: Buffer,
     counts: Buffer,
     offsets: Buffer,
+    /// The (view, Gaussian) slots in depth order, nearest first.
+    order: Buffer,
     hist: Buffer,
     tile_counts: Buffer,
     tile_start: Buffer,
@@ -463,6 +498,7 @@ impl GpuSplatter {
             projected: dl(nv * 64)?,
             counts: dl(nv * 4)?,
             offsets: dl(nv * 4)?,
+            order: dl(nv * 4)?,
             hist: dl(HIST_BUCKETS as u64 * 4)?,
             tile_counts: dl(t * 4)?,
             tile_start: dl(t * 4)?,
@@ -487,42 +523,40 @@ impl GpuSplatter {
                 ),
             });
         }
-        // Keys (tile, depth bits) and values (projected slot), sorted back and forth between
-        // two sets; an even number of passes leaves the result in the first.
-        let keys_a = [dl(i * 4)?, dl(i * 4)?, dl(i * 4)?];
-        let keys_b = [dl(i * 4)?, dl(i * 4)?, dl(i * 4)?];
-        let [isect_tile, isect_depth, isect_slot] = keys_a.clone();
+        // Keys and values sorted back and forth between two sets (the result in the first):
+        // first the slots' depth codes and slots, then the intersections' tiles and slots.
+        let keys = i.max(nv);
+        let keys_a = [dl(keys * 4)?, dl(keys * 4)?, dl(keys * 4)?];
+        let keys_b = [dl(keys * 4)?, dl(keys * 4)?, dl(keys * 4)?];
+        let [isect_tile, depth_key, isect_slot] = keys_a.clone();
+        let slot_of = isect_slot.clone();
         let sorted_slot = isect_slot.clone();
         let out_t = dl(px * 4)?;
         let out_last = dl(px * 4)?;
         let (blocks, add) = (kernel(gpu, "scan_blocks", 2)?, kernel(gpu, "scan_add", 2)?);
         let k = Kernels {
-            project: kernel(gpu, "splat_project", 4)?.bind(&[
+            project: kernel(gpu, "splat_project", 6)?.bind(&[
                 &b.gaussians,
                 &b.views,
                 &b.projected,
                 &b.counts,
+                &depth_key,
+                &slot_of,
             ])?,
+            gather: kernel(gpu, "splat_gather_counts", 3)?
+                .bind(&[&b.order, &b.counts, &b.offsets])?,
             hist: kernel(gpu, "splat_depth_hist", 3)?.bind(&[&b.projected, &b.counts, &b.hist])?,
             emit: kernel(gpu, "splat_emit", 7)?.bind(&[
                 &b.projected,
                 &b.counts,
                 &b.offsets,
+                &b.order,
                 &isect_tile,
-                &isect_depth,
                 &isect_slot,
                 &b.tile_counts,
             ])?,
-            sort: RadixSort::new(
-                gpu,
-                arena,
-                &blocks,
-                &add,
-                &keys_a,
-                &keys_b,
-                caps.max_intersections,
-                t as u32,
-            )?,
+            sort: RadixSort::new(gpu, arena, &blocks, &add, &keys_a, &keys_b, keys as u32)?,
+            sorted_slots: isect_slot.clone(),
             raster: kernel(gpu, "splat_raster", 9)?.bind(&[
                 &b.projected,
                 &b.tile_start,
@@ -668,14 +702,28 @@ impl GpuSplatter {
             self.groups(p.view_count),
             "project",
         )?;
+        self.k
+            .sort
+            .record(&mut self.stream, n, &RadixSort::depth_passes(), DEPTH_SORT)?;
         self.stream
-            .copy(&self.b.counts, &self.b.offsets, n as u64 * 4)?;
-        self.k.scan_offsets.record(&mut self.stream, n)?;
+            .copy(&self.k.sorted_slots, &self.b.order, n as u64 * 4)?;
+        let gp = RenderParams {
+            pass_count: n,
+            ..*p
+        };
+        self.stream.dispatch(
+            &self.k.gather,
+            bytemuck::bytes_of(&gp),
+            [n.div_ceil(256), 1, 1],
+            "gather",
+        )?;
+        // The last slot's count, before the scan turns it into its offset.
         let last = (n as u64 - 1) * 4;
         self.stream
-            .copy_region(&self.b.offsets, last, &self.b.readback, 0, 4)?;
+            .copy_region(&self.b.offsets, last, &self.b.readback, 4, 4)?;
+        self.k.scan_offsets.record(&mut self.stream, n)?;
         self.stream
-            .copy_region(&self.b.counts, last, &self.b.readback, 4, 4)?;
+            .copy_region(&self.b.offsets, last, &self.b.readback, 0, 4)?;
         self.stream.submit_and_wait()?;
         let mut two = [0u32; 2];
         self.b.readback.read(&mut two)?;
@@ -780,7 +828,12 @@ impl GpuSplatter {
         self.stream
             .copy(&self.b.tile_counts, &self.b.tile_start, tiles as u64 * 4)?;
         self.k.scan_tiles.record(&mut self.stream, tiles)?;
-        self.k.sort.record(&mut self.stream, kept as u32)?;
+        self.k.sort.record(
+            &mut self.stream,
+            kept as u32,
+            &RadixSort::tile_passes(tiles),
+            TILE_SORT,
+        )?;
         self.stream.dispatch(
             &self.k.raster,
             bytemuck::bytes_of(&p),

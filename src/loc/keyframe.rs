@@ -1,0 +1,156 @@
+//! Keyframes: renders of the map that tracked frames are matched against, so that a tracked
+//! frame's own path renders nothing. A keyframe is made once, off the frame's path (between
+//! frames, at the pose predicted for the next one), and serves every frame until the
+//! trigger says the view has moved away from it.
+
+use crate::features::Features;
+use crate::geom::pose::pose_delta;
+use crate::geom::{CameraToWorld, PinholeCamera};
+
+/// A render of the map at `pose` through `cam` (the map camera at 1/`downsample`), with
+/// what tracking needs of it: its luma and depth for the photometric alignment, its depth
+/// and alpha to lift its keypoints, and its features.
+pub struct Keyframe {
+    pub id: u64,
+    pub pose: CameraToWorld,
+    pub downsample: u32,
+    pub cam: PinholeCamera,
+    pub luma: Vec<f32>,
+    /// The render's accumulated depth (sum of z alpha T) and alpha.
+    pub depth: Vec<f32>,
+    pub alpha: Vec<f32>,
+    /// Per-pixel depth for the photometric alignment: 0 where it is not to be trusted.
+    pub align_depth: Vec<f32>,
+    pub features: Features,
+    /// The inliers of the first frame tracked against it: the trigger's reference.
+    pub first_inliers: Option<usize>,
+}
+
+/// Where a frame stands from the keyframe it was tracked against.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct KeyframeUse {
+    pub id: u64,
+    pub distance_m: f64,
+    pub angle_deg: f64,
+}
+
+impl Keyframe {
+    pub fn used_from(&self, pose: &CameraToWorld) -> KeyframeUse {
+        let (distance_m, angle_deg) = pose_delta(&self.pose, pose);
+        KeyframeUse {
+            id: self.id,
+            distance_m,
+            angle_deg,
+        }
+    }
+}
+
+/// When a new keyframe is due: the pose predicted for the next frame is this far from the
+/// keyframe, or the last frame's PnP inliers have fallen to this fraction of the keyframe's
+/// first frame's.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct KeyframeTrigger {
+    pub max_distance_m: f64,
+    pub max_angle_deg: f64,
+    pub min_inlier_fraction: f64,
+}
+
+impl Default for KeyframeTrigger {
+    fn default() -> Self {
+        // Measured on the revisit drive (docs/tracker.md, "Keyframes"): against a keyframe
+        // 1.7 m behind, a frame keeps 70% of the inliers it has at the keyframe's pose, at
+        // 3.3 m 45%, and its error grows (0.054, 0.058, 0.068 m RMS at 0, 1.7, 3.3 m).
+        KeyframeTrigger {
+            max_distance_m: 2.5,
+            max_angle_deg: 10.0,
+            min_inlier_fraction: 0.5,
+        }
+    }
+}
+
+impl KeyframeTrigger {
+    /// Why a new keyframe is due for a frame predicted at `pose`, after one tracked with
+    /// `inliers` (None: the keyframe still serves).
+    pub fn due(&self, kf: &Keyframe, pose: &CameraToWorld, inliers: usize) -> Option<String> {
+        let u = kf.used_from(pose);
+        if u.distance_m > self.max_distance_m {
+            return Some(format!("{:.2} m from keyframe {}", u.distance_m, kf.id));
+        }
+        if u.angle_deg > self.max_angle_deg {
+            return Some(format!(
+                "{:.1} degrees from keyframe {}",
+                u.angle_deg, kf.id
+            ));
+        }
+        match kf.first_inliers {
+            Some(first) if (inliers as f64) < self.min_inlier_fraction * first as f64 => {
+                Some(format!(
+                    "{inliers} inliers against keyframe {}'s first {first}",
+                    kf.id
+                ))
+            }
+            _ => None,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geom::Se3;
+    use nalgebra::{Matrix3, Vector3};
+
+    fn keyframe_at(x: f64, first_inliers: Option<usize>) -> Keyframe {
+        let cam = PinholeCamera {
+            width: 4,
+            height: 4,
+            fx: 2.0,
+            fy: 2.0,
+            cx: 2.0,
+            cy: 2.0,
+        };
+        Keyframe {
+            id: 7,
+            pose: CameraToWorld(Se3::from_rt(Matrix3::identity(), Vector3::new(x, 0.0, 0.0))),
+            downsample: 1,
+            cam,
+            luma: vec![0.0; 16],
+            depth: vec![0.0; 16],
+            alpha: vec![0.0; 16],
+            align_depth: vec![0.0; 16],
+            features: Features {
+                keypoints: Vec::new(),
+                dim: 0,
+                descriptors: Vec::new(),
+            },
+            first_inliers,
+        }
+    }
+
+    fn at(x: f64, yaw_deg: f64) -> CameraToWorld {
+        let r = nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), yaw_deg.to_radians());
+        CameraToWorld(Se3::from_rt(*r.matrix(), Vector3::new(x, 0.0, 0.0)))
+    }
+
+    #[test]
+    fn a_keyframe_is_due_past_the_distance_the_angle_or_the_inlier_fraction() {
+        let t = KeyframeTrigger {
+            max_distance_m: 1.0,
+            max_angle_deg: 5.0,
+            min_inlier_fraction: 0.5,
+        };
+        let kf = keyframe_at(0.0, Some(100));
+        assert_eq!(t.due(&kf, &at(0.9, 4.0), 60), None);
+        assert!(t
+            .due(&kf, &at(1.1, 0.0), 100)
+            .unwrap()
+            .contains("m from keyframe 7"));
+        assert!(t.due(&kf, &at(0.0, 6.0), 100).unwrap().contains("degrees"));
+        assert!(t.due(&kf, &at(0.0, 0.0), 49).unwrap().contains("inliers"));
+        // Before its first frame a keyframe has no inlier reference.
+        assert_eq!(t.due(&keyframe_at(0.0, None), &at(0.0, 0.0), 1), None);
+        let u = kf.used_from(&at(0.5, 3.0));
+        assert!((u.distance_m - 0.5).abs() < 1e-12 && (u.angle_deg - 3.0).abs() < 1e-9);
+    }
+}
