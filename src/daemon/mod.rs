@@ -261,7 +261,9 @@ impl Ingest {
     }
 }
 
-/// What the publisher receives.
+/// What the publisher receives. The channel holds a fixed number of them, so an output's
+/// size costs nothing per frame; boxing it would allocate in the frame loop, which must not.
+#[allow(clippy::large_enum_variant)]
 pub enum Message {
     Output(TrackOutput),
     /// The loop is over: flush and report.

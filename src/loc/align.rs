@@ -714,6 +714,7 @@ mod tests {
         let err = align(
             &key,
             &vec![0.5; n - cam.height as usize],
+            &Se3::identity(),
             0.15,
             &AlignConfig::default(),
         );
