@@ -13,6 +13,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use gsreloc::daemon::budget::BudgetConfig;
+use gsreloc::daemon::budget::Level;
 use gsreloc::daemon::config::{SearchBox, TrackConfig};
 use gsreloc::daemon::metrics::Summary;
 use gsreloc::daemon::protocol::{encode_frame, FrameReader, PixelFormat};
@@ -24,7 +25,7 @@ use gsreloc::data::image::RgbImage;
 use gsreloc::features::{extractor, FeatureKind};
 use gsreloc::geom::PinholeCamera;
 use gsreloc::loc::refine::RefineConfig;
-use gsreloc::loc::relocalize::{RefineLevel, RelocConfig, Relocalizer, SearchConfig};
+use gsreloc::loc::relocalize::{RelocConfig, Relocalizer, SearchConfig};
 use gsreloc::map::TileSet;
 
 /// The tests measure time (overload, the CPU hog): they run one at a time.
@@ -79,10 +80,7 @@ impl Drop for Street {
 }
 
 fn track_config(deadline_ms: f64) -> TrackConfig {
-    let level = |downsample, iterations| RefineLevel {
-        downsample,
-        iterations,
-    };
+    let level = |downsample| Level { downsample };
     TrackConfig {
         deadline_ms,
         features: "sift".into(),
@@ -99,7 +97,7 @@ fn track_config(deadline_ms: f64) -> TrackConfig {
             step_yaw_deg: 5.0,
         },
         budget: BudgetConfig {
-            levels: vec![level(1, 4), level(1, 2), level(2, 1)],
+            levels: vec![level(1), level(2)],
             ..BudgetConfig::default()
         },
         submap_radius: 60.0,
@@ -339,13 +337,10 @@ fn a_sender_that_reconnects_is_tracked_again() {
     t.finish();
 }
 
-fn levels(cfg: &mut TrackConfig, levels: &[(u32, u32)]) {
+fn levels(cfg: &mut TrackConfig, levels: &[u32]) {
     cfg.budget.levels = levels
         .iter()
-        .map(|&(downsample, iterations)| RefineLevel {
-            downsample,
-            iterations,
-        })
+        .map(|&downsample| Level { downsample })
         .collect();
 }
 
@@ -365,7 +360,7 @@ fn overload_keeps_the_newest_frame_and_memory_flat() {
     let t = common::test_gpu(common::small_arena());
     let s = street_map_of(&t, "overload", 1, 200, camera_of(160, 96));
     let mut cfg = track_config(60_000.0);
-    levels(&mut cfg, &[(1, 1)]);
+    levels(&mut cfg, &[1]);
     let (ts0, _, img) = &s.frames[0];
     // The tracker's service time is the probe's wall time per frame. Its latency is not:
     // a frame of a stream pushed whole waits in the slot behind the one being tracked, so
@@ -483,22 +478,22 @@ fn the_budget_controller_degrades_under_a_cpu_hog() {
     let s = street_map_of(&t, "hog", 100, 600, camera());
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let hogs = cpu_hog(&stop);
-    let run = |lv: &[(u32, u32)], deadline_ms: f64, n: usize| {
+    let run = |lv: &[u32], deadline_ms: f64, n: usize| {
         let mut cfg = track_config(deadline_ms);
         levels(&mut cfg, lv);
         let mut tr = tracker(&t, &s, &cfg);
         run_stream(&mut tr, drive_bytes(&s, n), &loop_config(&cfg, true))
     };
-    let (best, _) = run(&[(1, 8)], 60_000.0, 20);
-    let (cheap, _) = run(&[(2, 1)], 60_000.0, 20);
+    let (best, _) = run(&[1], 60_000.0, 20);
+    let (cheap, _) = run(&[2], 60_000.0, 20);
     println!("under the hog: best level {best}\ncheapest level {cheap}");
     // Between the cheapest level's tail and the best level's median (each from 20 frames,
     // under the hog): the best level alone misses about half, the cheapest rarely. A
     // deadline at 1.25 times the cheapest p95 left its own tail on two shared cores missing
     // 2-5% with no help from the controller: the figure measured the machine.
     let deadline_ms = 0.5 * (cheap.latency_ms_p95 + best.latency_ms_p50);
-    let (fixed, _) = run(&[(1, 8)], deadline_ms, 40);
-    let (controlled, outs) = run(&[(1, 8), (1, 4), (2, 2), (2, 1)], deadline_ms, 100);
+    let (fixed, _) = run(&[1], deadline_ms, 40);
+    let (controlled, outs) = run(&[1, 2], deadline_ms, 100);
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     hogs.into_iter().for_each(|h| h.join().unwrap());
     println!("deadline {deadline_ms:.0} ms\nbest level only: {fixed}\ncontrolled: {controlled}");
@@ -531,7 +526,7 @@ fn the_track_command_exits_cleanly_on_sigterm() {
     std::fs::create_dir_all(&dir).unwrap();
     let cfg_path = dir.join("track.toml");
     let mut cfg = track_config(60_000.0);
-    levels(&mut cfg, &[(1, 2)]);
+    levels(&mut cfg, &[1]);
     std::fs::write(&cfg_path, cfg.to_toml()).unwrap();
     let tum_path = dir.join("est.tum");
     let mut child = Command::new(env!("CARGO_BIN_EXE_gsreloc"))

@@ -73,16 +73,13 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
         yaw_range_deg: 0.0,
         step_yaw_deg: 5.0,
     };
-    let level = |downsample, iterations| gsreloc::loc::relocalize::RefineLevel {
-        downsample,
-        iterations,
-    };
+    let level = |downsample| gsreloc::daemon::budget::Level { downsample };
     let cfg = TrackConfig {
         deadline_ms: a.deadline_ms,
         // Levels for frames a few hundred pixels wide: smaller renders than half size leave
         // too few features.
         budget: gsreloc::daemon::budget::BudgetConfig {
-            levels: vec![level(1, 4), level(1, 2), level(2, 2), level(2, 1)],
+            levels: vec![level(1), level(2)],
             ..Default::default()
         },
         features: a.features.clone(),

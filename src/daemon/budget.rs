@@ -1,5 +1,5 @@
-//! The budget controller: before a frame would miss its deadline, refinement gets cheaper
-//! (fewer iterations, smaller renders); when there is slack again it gets its quality back.
+//! The budget controller: before a frame would miss its deadline, tracking gets cheaper
+//! (smaller frames and keyframes); when there is slack again it gets its quality back.
 //! It steps along an ordered list of levels, best first, from the latency of the frames it
 //! has seen: one step down as soon as a frame uses more than `degrade_at` of its deadline
 //! (two when it missed it, so that a sudden load costs few misses), one step up after
@@ -7,13 +7,18 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::loc::RefineLevel;
+/// One level of the budget: frames and keyframes at 1/`downsample` of the camera's size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Level {
+    pub downsample: u32,
+}
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BudgetConfig {
-    /// Refinement levels, best first.
-    pub levels: Vec<RefineLevel>,
+    /// Levels, best first.
+    pub levels: Vec<Level>,
     /// Fraction of the deadline above which the next frame degrades.
     pub degrade_at: f64,
     /// Fraction of the deadline below which frames count as slack.
@@ -23,12 +28,9 @@ pub struct BudgetConfig {
 
 impl Default for BudgetConfig {
     fn default() -> Self {
-        let l = |downsample, iterations| RefineLevel {
-            downsample,
-            iterations,
-        };
+        let l = |downsample| Level { downsample };
         BudgetConfig {
-            levels: vec![l(2, 5), l(2, 3), l(4, 3), l(4, 2), l(8, 2), l(8, 1)],
+            levels: vec![l(2), l(4), l(8)],
             degrade_at: 0.8,
             restore_below: 0.45,
             restore_after: 10,
@@ -52,7 +54,7 @@ impl Budget {
         }
     }
 
-    pub fn level(&self) -> RefineLevel {
+    pub fn level(&self) -> Level {
         self.cfg.levels[self.level.min(self.cfg.levels.len() - 1)]
     }
 
@@ -85,7 +87,11 @@ mod tests {
 
     #[test]
     fn degrades_at_once_and_restores_after_sustained_slack() {
-        let mut b = Budget::new(BudgetConfig::default());
+        let cfg = BudgetConfig {
+            levels: (1..=6).map(|downsample| Level { downsample }).collect(),
+            ..BudgetConfig::default()
+        };
+        let mut b = Budget::new(cfg.clone());
         b.observe(0.9);
         assert_eq!(b.index(), 1);
         b.observe(1.2);
@@ -104,6 +110,6 @@ mod tests {
         for _ in 0..100 {
             b.observe(5.0);
         }
-        assert_eq!(b.level(), *BudgetConfig::default().levels.last().unwrap());
+        assert_eq!(b.level(), *cfg.levels.last().unwrap());
     }
 }

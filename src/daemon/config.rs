@@ -169,15 +169,8 @@ impl TrackConfig {
         if self.budget.levels.is_empty() {
             return Err("budget.levels is empty: expected at least one level".into());
         }
-        if let Some(l) = self
-            .budget
-            .levels
-            .iter()
-            .find(|l| l.downsample == 0 || l.iterations == 0)
-        {
-            return Err(format!(
-                "budget level {l:?}: downsample and iterations must be at least 1"
-            ));
+        if let Some(l) = self.budget.levels.iter().find(|l| l.downsample == 0) {
+            return Err(format!("budget level {l:?}: downsample must be at least 1"));
         }
         for (name, s) in [
             ("init_search", &self.init_search),

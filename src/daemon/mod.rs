@@ -26,7 +26,6 @@ use serde::Serialize;
 
 use crate::data::image::RgbImage;
 use crate::geom::CameraToWorld;
-use crate::loc::RefineLevel;
 use budget::{Budget, BudgetConfig};
 use metrics::{Metrics, Summary};
 use sink::Sink;
@@ -135,7 +134,7 @@ impl TrackOutput {
 pub trait FrameTracker {
     /// The frame size it accepts.
     fn frame_size(&self) -> (u32, u32);
-    fn track(&mut self, frame: &Frame, level: RefineLevel) -> TrackOutput;
+    fn track(&mut self, frame: &Frame, level: budget::Level) -> TrackOutput;
     /// Work between frames, off the frame's path: a submap that the streamer made ready,
     /// a keyframe that came due.
     fn between_frames(&mut self) -> BetweenFrames {

@@ -12,6 +12,7 @@ use crossbeam::channel::{Receiver, Sender};
 
 use nalgebra::Vector6;
 
+use super::budget::Level;
 use super::config::{SearchBox, TrackConfig};
 use super::motion::{Motion, MotionConfig};
 use super::{BetweenFrames, Frame, FrameTracker, TrackOutput, TrackStatus};
@@ -23,8 +24,9 @@ use crate::loc::align::AlignConfig;
 use crate::loc::keyframe::Keyframe;
 use crate::loc::refine::RefineConfig;
 use crate::loc::relocalize::{
-    RefineLevel, RelocConfig, RelocError, Relocalizer, SearchArea, SearchConfig, Status, TrackStep,
+    RelocConfig, RelocError, Relocalizer, SearchArea, SearchConfig, Status,
 };
+use crate::loc::track::TrackStep;
 use crate::map::road::RoadGrid;
 use crate::map::{submap, TileSet};
 use crate::splat::Gaussian;
@@ -314,11 +316,7 @@ impl Tracker {
     /// One tracked frame, as the algorithm reads: predict, pick the keyframe, match and
     /// solve against it, check the measurement, fuse it with the prediction, and schedule
     /// the next keyframe. Nothing here renders unless no keyframe is ready at all.
-    fn register_frame(
-        &mut self,
-        frame: &Frame,
-        level: RefineLevel,
-    ) -> Result<TrackOutput, RelocError> {
+    fn register_frame(&mut self, frame: &Frame, level: Level) -> Result<TrackOutput, RelocError> {
         let prior = self.predict(frame.timestamp);
         let downsample = level.downsample.max(1);
         let renders = self.ensure_keyframe(&prior.pose, downsample)?;
@@ -553,7 +551,7 @@ impl FrameTracker for Tracker {
         (c.width, c.height)
     }
 
-    fn track(&mut self, frame: &Frame, level: RefineLevel) -> TrackOutput {
+    fn track(&mut self, frame: &Frame, level: Level) -> TrackOutput {
         let result = match self.state {
             State::Searching {
                 around,

@@ -9,9 +9,10 @@ pub mod refine;
 #[cfg(feature = "opencv")]
 pub mod relocalize;
 pub mod search;
+#[cfg(feature = "opencv")]
+pub mod track;
 
-/// How much refinement a frame can afford: render size (1/`downsample`) and iterations.
-/// (Outside the OpenCV-gated modules: the daemon's budget speaks of it in any build.)
+/// How much the relocalizer's refinement does: render size (1/`downsample`) and iterations.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct RefineLevel {
     pub downsample: u32,

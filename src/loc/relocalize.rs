@@ -13,16 +13,12 @@ use rand::SeedableRng;
 use serde::Serialize;
 
 use super::align::{align, leave_out_low, AlignConfig, Reference};
-use super::keyframe::Keyframe;
 use super::ncc::ShiftedNcc;
-use super::refine::{
-    depth_at, lift, pnp_joint, pnp_step, pnp_step_from, Evidence, Lifted, RefineConfig,
-};
+use super::refine::{depth_at, pnp_joint, pnp_step, Evidence, RefineConfig};
 pub use super::search::{yaw_shift_px, SearchArea, SearchConfig};
 pub use super::RefineLevel;
 use crate::data::image::{GrayImage, RgbImage};
 use crate::features::matching::GpuMatcher;
-use crate::features::matching::Match;
 use crate::features::{FeatureExtractor, Features};
 use crate::geom::kitti360::{perturb, yaw};
 use crate::geom::pose::pose_delta;
@@ -115,7 +111,7 @@ impl Report {
         })
     }
 
-    fn failed() -> Report {
+    pub(super) fn failed() -> Report {
         Report {
             status: Status::Failed,
             reason: String::new(),
@@ -137,27 +133,6 @@ impl Report {
             seconds: StageTimes::default(),
         }
     }
-}
-
-/// Tracking starts close to the truth, so a true match barely moves between the query and
-/// the render: matches that move more than this fraction of the image width are dropped
-/// before PnP (guided matching; the search's refinement, from a coarse candidate, keeps all).
-pub const TRACK_MAX_SHIFT: f32 = 0.04;
-
-/// One tracking refinement: the pose when it converged, and what it saw.
-#[derive(Debug, Clone)]
-pub struct TrackStep {
-    pub pose: Option<CameraToWorld>,
-    /// NCC of the last render against the query at the refinement size.
-    pub ncc: f32,
-    pub matches: usize,
-    pub inliers: usize,
-    pub iterations: u32,
-    /// As in [`Report::position_spread_m`] and [`Report::step_scatter_m`].
-    pub position_spread_m: Option<[f64; 3]>,
-    pub step_scatter_m: Option<[f64; 3]>,
-    /// Why it failed (empty when it converged).
-    pub reason: String,
 }
 
 #[derive(Debug, Clone, Copy, Default, Serialize)]
@@ -196,7 +171,7 @@ struct QueryAtLevel {
 
 /// The luma of `img` at 1/`f` size by box filtering, as 8 bits (its camera:
 /// [`PinholeCamera::box_filtered`]).
-fn box_gray(img: &RgbImage, f: u32) -> GrayImage {
+pub(super) fn box_gray(img: &RgbImage, f: u32) -> GrayImage {
     let (w, h) = (img.width / f, img.height / f);
     let full = img.to_gray_f32();
     let mut out = GrayImage::new(w, h);
@@ -224,7 +199,7 @@ fn debug_dump(name: &str, img: &GrayImage) {
     }
 }
 
-fn to_f32(g: &GrayImage) -> Vec<f32> {
+pub(super) fn to_f32(g: &GrayImage) -> Vec<f32> {
     g.data.iter().map(|&v| v as f32 / 255.0).collect()
 }
 
@@ -344,19 +319,19 @@ fn distinct_best(
 }
 
 pub struct Relocalizer {
-    cam: PinholeCamera,
-    cfg: RelocConfig,
-    splat: GpuSplatter,
+    pub(super) cam: PinholeCamera,
+    pub(super) cfg: RelocConfig,
+    pub(super) splat: GpuSplatter,
     ncc: ShiftedNcc,
     /// The coarse grid's scoring, at the shifts of its wider yaw step (coarse-to-fine only).
     ncc_coarse: Option<ShiftedNcc>,
-    matcher: GpuMatcher,
-    features: Box<dyn FeatureExtractor>,
+    pub(super) matcher: GpuMatcher,
+    pub(super) features: Box<dyn FeatureExtractor>,
     /// The inliers of every step of the refinement under way.
-    evidence: Evidence,
+    pub(super) evidence: Evidence,
     gaussians: usize,
     /// Views rendered since this relocalizer was made: a report's cost in renders.
-    renders: usize,
+    pub(super) renders: usize,
     _arena: Arena,
 }
 
@@ -679,7 +654,7 @@ impl Relocalizer {
 
     /// The per-pixel depth the alignment trusts in a render at `pose`: 0 at low alpha, at
     /// depth edges and (with `max_drop_m`) on the road.
-    fn align_depth(
+    pub(super) fn align_depth(
         &self,
         cam: &PinholeCamera,
         pose: &CameraToWorld,
@@ -700,7 +675,7 @@ impl Relocalizer {
 
     /// Aligns the query's `luma` to `reference` (a render at `reference_pose`), starting
     /// from the PnP pose `start`: the aligned pose, or `None` where the PnP pose stands.
-    fn align_to(
+    pub(super) fn align_to(
         &self,
         reference: &Reference,
         reference_pose: &CameraToWorld,
@@ -736,162 +711,6 @@ impl Relocalizer {
         Some(aligned)
     }
 
-    /// A keyframe at `pose` at 1/`downsample` of the map camera: one render, its features,
-    /// and the depth the alignment trusts in it.
-    pub fn make_keyframe(
-        &mut self,
-        id: u64,
-        pose: &CameraToWorld,
-        downsample: u32,
-    ) -> Result<Keyframe, RelocError> {
-        let cam = self.cam.box_filtered(downsample.max(1));
-        self.splat.render(&cam, &[pose.inverse()])?;
-        self.renders += 1;
-        let img = self.splat.read_view(0)?;
-        let features = self.features.extract(&img.gray_over(self.cfg.background))?;
-        let align_depth = self.align_depth(&cam, pose, &img.depth, &img.alpha);
-        Ok(Keyframe {
-            id,
-            pose: *pose,
-            downsample: downsample.max(1),
-            cam,
-            luma: img.luma_over(self.cfg.background),
-            depth: img.depth,
-            alpha: img.alpha,
-            align_depth,
-            features,
-            first_inliers: None,
-        })
-    }
-
-    /// Tracking against a keyframe, rendering nothing: the query's features matched to the
-    /// keyframe's (with `guided`, only those within [`TRACK_MAX_SHIFT`] of where the
-    /// prediction puts the keyframe's point), one PnP from the prediction, and the
-    /// photometric alignment to the keyframe's image when it is on. The query must have the
-    /// map camera's size.
-    pub fn track_keyframe(
-        &mut self,
-        query: &RgbImage,
-        predicted: &CameraToWorld,
-        kf: &Keyframe,
-        guided: bool,
-    ) -> Result<TrackStep, RelocError> {
-        self.check_size(query)?;
-        let t0 = Instant::now();
-        let small = box_gray(query, kf.downsample);
-        let luma = to_f32(&small);
-        let features = self.features.extract(&small)?;
-        let t_features = t0.elapsed().as_secs_f64();
-        let all =
-            self.matcher
-                .match_mutual(&features, &kf.features, self.features.min_similarity())?;
-        let t_match = t0.elapsed().as_secs_f64();
-        let lifted = Lifted {
-            pose: &kf.pose,
-            depth: &kf.depth,
-            alpha: &kf.alpha,
-            features: &kf.features,
-        };
-        let ncc = super::ncc::ncc_one(&luma, &kf.luma);
-        let mut report = Report::failed();
-        // Guided, only the matches near where the prediction puts the keyframe's points.
-        let m = match guided {
-            true => {
-                let gate = (TRACK_MAX_SHIFT * small.width as f32) as f64;
-                self.gated(&all, &features, &lifted, &kf.cam, predicted, gate)
-            }
-            false => all,
-        };
-        report.matches = m.len();
-        report.iterations = 1;
-        self.evidence.clear();
-        let cfg = &self.cfg.refine;
-        let step = pnp_step_from(
-            &kf.cam,
-            &lifted,
-            predicted,
-            &features,
-            &m,
-            cfg,
-            &mut self.evidence,
-        );
-        let t_pnp = t0.elapsed().as_secs_f64();
-        let pose = match step {
-            Ok(step) => {
-                report.inliers = step.inliers;
-                report.position_spread_m = step.spread.map(|s| s.into());
-                let (st, sr) = pose_delta(predicted, &step.pose);
-                if st > self.cfg.refine.max_shift || sr > self.cfg.refine.max_turn_deg {
-                    report.reason =
-                        format!("PnP diverged: {st:.2} m and {sr:.1} degrees from the prediction");
-                    None
-                } else {
-                    let mut pose = step.pose;
-                    if self.cfg.align.renders > 0 {
-                        let reference = Reference {
-                            cam: kf.cam,
-                            luma: &kf.luma,
-                            depth: &kf.align_depth,
-                        };
-                        if let Some(a) =
-                            self.align_to(&reference, &kf.pose, &pose, &luma, &mut report)
-                        {
-                            pose = a;
-                        }
-                    }
-                    Some(pose)
-                }
-            }
-            Err(e) => {
-                report.reason = e.to_string();
-                None
-            }
-        };
-        // Where the live path's time goes (GSRELOC_LOG=gsreloc::loc=debug).
-        let ms = |a: f64, b: f64| (b - a) * 1e3;
-        tracing::debug!(
-            "live path: features {:.0} ms, match {:.0} ms, PnP {:.0} ms, alignment {:.0} ms",
-            ms(0.0, t_features),
-            ms(t_features, t_match),
-            ms(t_match, t_pnp),
-            ms(t_pnp, t0.elapsed().as_secs_f64())
-        );
-        Ok(TrackStep {
-            pose,
-            ncc,
-            matches: report.matches,
-            inliers: report.inliers,
-            iterations: report.iterations,
-            position_spread_m: report.position_spread_m,
-            step_scatter_m: None,
-            reason: report.reason,
-        })
-    }
-
-    /// The matches whose keyframe point, lifted by its depth and seen from `estimate` (the
-    /// prediction), lands within `gate` pixels of its query keypoint.
-    fn gated(
-        &self,
-        all: &[Match],
-        query: &Features,
-        kf: &Lifted,
-        cam: &PinholeCamera,
-        estimate: &CameraToWorld,
-        gate: f64,
-    ) -> Vec<Match> {
-        let to_estimate = estimate.inverse().0.compose(&kf.pose.0);
-        let cfg = &self.cfg.refine;
-        all.iter()
-            .filter(|m| {
-                let q = query.keypoints[m.a as usize];
-                lift(cam, kf, m.b as usize, cfg)
-                    .and_then(|p| cam.project(&to_estimate.transform_point(&p)))
-                    .is_some_and(|uv| (uv.x - q.x as f64).hypot(uv.y - q.y as f64) <= gate)
-            })
-            .copied()
-            .collect()
-    }
-
     pub fn camera(&self) -> PinholeCamera {
         self.cam
     }
@@ -913,7 +732,7 @@ impl Relocalizer {
         Ok(())
     }
 
-    fn check_size(&self, query: &RgbImage) -> Result<(), RelocError> {
+    pub(super) fn check_size(&self, query: &RgbImage) -> Result<(), RelocError> {
         if query.width != self.cam.width || query.height != self.cam.height {
             return Err(RelocError::WrongSize {
                 got_w: query.width,

@@ -1,0 +1,194 @@
+//! Tracking against a keyframe: a frame's features matched to a render made earlier, PnP
+//! once from the prediction and the photometric alignment to the keyframe's image. The
+//! keyframe is made here too (one render), on the relocalizer's renderer and submap.
+
+use std::time::Instant;
+
+use super::align::Reference;
+use super::keyframe::Keyframe;
+use super::refine::{lift, pnp_step_from, Lifted};
+use super::relocalize::{box_gray, to_f32, RelocError, Relocalizer, Report};
+use crate::data::image::RgbImage;
+use crate::features::matching::Match;
+use crate::features::Features;
+use crate::geom::pose::pose_delta;
+use crate::geom::{CameraToWorld, PinholeCamera};
+
+/// Tracking starts close to the truth, so a true match lands near where the prediction puts
+/// the keyframe's point: matches further than this fraction of the image width from it are
+/// dropped before PnP (guided matching; the relocalizer's refinement keeps all).
+pub const TRACK_MAX_SHIFT: f32 = 0.04;
+
+/// One frame tracked against a keyframe: its pose, and what it saw.
+#[derive(Debug, Clone)]
+pub struct TrackStep {
+    pub pose: Option<CameraToWorld>,
+    /// NCC of the keyframe's image against the frame at the keyframe's size.
+    pub ncc: f32,
+    pub matches: usize,
+    pub inliers: usize,
+    pub iterations: u32,
+    /// As in [`Report::position_spread_m`] and [`Report::step_scatter_m`].
+    pub position_spread_m: Option<[f64; 3]>,
+    pub step_scatter_m: Option<[f64; 3]>,
+    /// Why it failed (empty when it converged).
+    pub reason: String,
+}
+
+impl Relocalizer {
+    /// A keyframe at `pose` at 1/`downsample` of the map camera: one render, its features,
+    /// and the depth the alignment trusts in it.
+    pub fn make_keyframe(
+        &mut self,
+        id: u64,
+        pose: &CameraToWorld,
+        downsample: u32,
+    ) -> Result<Keyframe, RelocError> {
+        let cam = self.cam.box_filtered(downsample.max(1));
+        self.splat.render(&cam, &[pose.inverse()])?;
+        self.renders += 1;
+        let img = self.splat.read_view(0)?;
+        let features = self.features.extract(&img.gray_over(self.cfg.background))?;
+        let align_depth = self.align_depth(&cam, pose, &img.depth, &img.alpha);
+        Ok(Keyframe {
+            id,
+            pose: *pose,
+            downsample: downsample.max(1),
+            cam,
+            luma: img.luma_over(self.cfg.background),
+            depth: img.depth,
+            alpha: img.alpha,
+            align_depth,
+            features,
+            first_inliers: None,
+        })
+    }
+
+    /// Tracking against a keyframe, rendering nothing: the query's features matched to the
+    /// keyframe's (with `guided`, only those within [`TRACK_MAX_SHIFT`] of where the
+    /// prediction puts the keyframe's point), one PnP from the prediction, and the
+    /// photometric alignment to the keyframe's image when it is on. The query must have the
+    /// map camera's size.
+    pub fn track_keyframe(
+        &mut self,
+        query: &RgbImage,
+        predicted: &CameraToWorld,
+        kf: &Keyframe,
+        guided: bool,
+    ) -> Result<TrackStep, RelocError> {
+        self.check_size(query)?;
+        let t0 = Instant::now();
+        let small = box_gray(query, kf.downsample);
+        let luma = to_f32(&small);
+        let features = self.features.extract(&small)?;
+        let t_features = t0.elapsed().as_secs_f64();
+        let all =
+            self.matcher
+                .match_mutual(&features, &kf.features, self.features.min_similarity())?;
+        let t_match = t0.elapsed().as_secs_f64();
+        let lifted = Lifted {
+            pose: &kf.pose,
+            depth: &kf.depth,
+            alpha: &kf.alpha,
+            features: &kf.features,
+        };
+        let ncc = super::ncc::ncc_one(&luma, &kf.luma);
+        let mut report = Report::failed();
+        // Guided, only the matches near where the prediction puts the keyframe's points.
+        let m = match guided {
+            true => {
+                let gate = (TRACK_MAX_SHIFT * small.width as f32) as f64;
+                self.gated(&all, &features, &lifted, &kf.cam, predicted, gate)
+            }
+            false => all,
+        };
+        report.matches = m.len();
+        report.iterations = 1;
+        self.evidence.clear();
+        let cfg = &self.cfg.refine;
+        let step = pnp_step_from(
+            &kf.cam,
+            &lifted,
+            predicted,
+            &features,
+            &m,
+            cfg,
+            &mut self.evidence,
+        );
+        let t_pnp = t0.elapsed().as_secs_f64();
+        let pose = match step {
+            Ok(step) => {
+                report.inliers = step.inliers;
+                report.position_spread_m = step.spread.map(|s| s.into());
+                let (st, sr) = pose_delta(predicted, &step.pose);
+                if st > self.cfg.refine.max_shift || sr > self.cfg.refine.max_turn_deg {
+                    report.reason =
+                        format!("PnP diverged: {st:.2} m and {sr:.1} degrees from the prediction");
+                    None
+                } else {
+                    let mut pose = step.pose;
+                    if self.cfg.align.renders > 0 {
+                        let reference = Reference {
+                            cam: kf.cam,
+                            luma: &kf.luma,
+                            depth: &kf.align_depth,
+                        };
+                        if let Some(a) =
+                            self.align_to(&reference, &kf.pose, &pose, &luma, &mut report)
+                        {
+                            pose = a;
+                        }
+                    }
+                    Some(pose)
+                }
+            }
+            Err(e) => {
+                report.reason = e.to_string();
+                None
+            }
+        };
+        // Where the live path's time goes (GSRELOC_LOG=gsreloc::loc=debug).
+        let ms = |a: f64, b: f64| (b - a) * 1e3;
+        tracing::debug!(
+            "live path: features {:.0} ms, match {:.0} ms, PnP {:.0} ms, alignment {:.0} ms",
+            ms(0.0, t_features),
+            ms(t_features, t_match),
+            ms(t_match, t_pnp),
+            ms(t_pnp, t0.elapsed().as_secs_f64())
+        );
+        Ok(TrackStep {
+            pose,
+            ncc,
+            matches: report.matches,
+            inliers: report.inliers,
+            iterations: report.iterations,
+            position_spread_m: report.position_spread_m,
+            step_scatter_m: None,
+            reason: report.reason,
+        })
+    }
+
+    /// The matches whose keyframe point, lifted by its depth and seen from `estimate` (the
+    /// prediction), lands within `gate` pixels of its query keypoint.
+    fn gated(
+        &self,
+        all: &[Match],
+        query: &Features,
+        kf: &Lifted,
+        cam: &PinholeCamera,
+        estimate: &CameraToWorld,
+        gate: f64,
+    ) -> Vec<Match> {
+        let to_estimate = estimate.inverse().0.compose(&kf.pose.0);
+        let cfg = &self.cfg.refine;
+        all.iter()
+            .filter(|m| {
+                let q = query.keypoints[m.a as usize];
+                lift(cam, kf, m.b as usize, cfg)
+                    .and_then(|p| cam.project(&to_estimate.transform_point(&p)))
+                    .is_some_and(|uv| (uv.x - q.x as f64).hypot(uv.y - q.y as f64) <= gate)
+            })
+            .copied()
+            .collect()
+    }
+}
