@@ -1,10 +1,16 @@
 // Mirrors `MatchParams` in src/features/matching.rs, field for field (#[repr(C)], 16 bytes).
 struct MatchParams {
-    uint count_a;  // rows of A (one invocation each)
+    uint count_a;  // rows of A
     uint count_b;  // rows of B
-    uint dim;      // floats per descriptor row, a multiple of 4
+    uint dim;      // floats per descriptor row, a multiple of 4 (MATCH_QUADS * 4 where fixed)
     uint pad0;
 };
 
 // Rows of B one invocation scores (mirrors CHUNK_ROWS in matching.rs).
 #define MATCH_CHUNK_ROWS 256u
+
+// Rows of B a subgroup shares per step, one a lane: subgroups must have at least this many
+// lanes (mirrors TILE in matching.rs).
+#define MATCH_TILE 8u
+// Invocations a workgroup (mirrors GROUP in matching.rs).
+#define MATCH_GROUP 64

@@ -6,6 +6,9 @@ use gsreloc::loc::ncc::{
     ncc_cpu, ncc_shifted, search_image, structured_images, GpuNcc, ShiftedNcc,
 };
 
+use gsreloc::features::matching::{nearest_cpu, GpuMatcher};
+use gsreloc::features::{Features, Keypoint};
+
 use super::{open_gpu, ArenaArgs};
 
 #[derive(clap::Subcommand, Debug)]
@@ -19,6 +22,9 @@ pub enum BenchCommand {
     /// The pose search: candidates rendered at reduced size and scored by NCC, per second,
     /// GPU kernels against the CPU reference.
     Search(SearchBenchArgs),
+    /// Mutual-nearest-neighbour descriptor matching (the live path's match): GPU kernel and
+    /// CPU reference.
+    Match(MatchBenchArgs),
     /// The tracking daemon's frame loop: latency percentiles, drops and deadline misses.
     Track(super::bench_track::TrackBenchArgs),
 }
@@ -290,12 +296,29 @@ pub struct NccBenchArgs {
     pub arena: ArenaArgs,
 }
 
+#[derive(clap::Args, Debug)]
+pub struct MatchBenchArgs {
+    /// Descriptors in each of the two sets (the tracker's `max_keypoints`).
+    #[arg(long, default_value_t = 1024)]
+    pub keypoints: u32,
+    /// Floats a descriptor (XFeat's 64).
+    #[arg(long, default_value_t = 64)]
+    pub dim: u32,
+    #[arg(long, default_value_t = 10)]
+    pub repeats: u32,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub arena: ArenaArgs,
+}
+
 pub fn run(cmd: &BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Ncc(args) => bench_ncc(args),
         BenchCommand::Render(args) => bench_render(args),
         BenchCommand::Map(args) => bench_map(args),
         BenchCommand::Search(args) => bench_search(args),
+        BenchCommand::Match(args) => bench_match(args),
         BenchCommand::Track(args) => super::bench_track::bench_track(args),
     }
 }
@@ -480,5 +503,99 @@ fn bench_render(a: &RenderBenchArgs) -> anyhow::Result<()> {
         "ratio cpu/gpu (forward+backward, all configurations): {:.2}",
         cpu_total / gpu_total
     );
+    Ok(())
+}
+
+/// `n` random unit rows of `dim` floats.
+fn random_features(rng: &mut impl rand::Rng, n: u32, dim: u32) -> Features {
+    let dim = dim as usize;
+    let mut descriptors = Vec::with_capacity(n as usize * dim);
+    for _ in 0..n {
+        let row: Vec<f32> = (0..dim).map(|_| rng.random::<f32>() - 0.5).collect();
+        let norm = row.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+        descriptors.extend(row.iter().map(|x| x / norm));
+    }
+    let keypoints = (0..n)
+        .map(|i| Keypoint {
+            x: i as f32,
+            y: 0.0,
+            score: 1.0,
+        })
+        .collect();
+    Features {
+        keypoints,
+        dim,
+        descriptors,
+    }
+}
+
+fn bench_match(a: &MatchBenchArgs) -> anyhow::Result<()> {
+    use rand::SeedableRng;
+    let (gpu, arena) = open_gpu(&a.arena)?;
+    println!("device: {} ({})", gpu.info().name, gpu.info().kind);
+    println!(
+        "workload: {} against {} descriptors of {} floats, both directions",
+        a.keypoints, a.keypoints, a.dim
+    );
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(a.seed);
+    let fa = random_features(&mut rng, a.keypoints, a.dim);
+    let fb = random_features(&mut rng, a.keypoints, a.dim);
+    let mut matcher = GpuMatcher::new(&gpu, &arena, a.keypoints, a.dim)?;
+    // Warm-up: compiles anything the driver defers.
+    let gpu_pairs = matcher.nearest_both(&fa, &fb)?;
+    let start = Instant::now();
+    let mut kernel_ns = 0.0;
+    for _ in 0..a.repeats {
+        matcher.nearest_both(&fa, &fb)?;
+        kernel_ns += matcher
+            .last_timings()
+            .iter()
+            .map(|t| t.nanoseconds)
+            .sum::<f64>();
+    }
+    let gpu_s = start.elapsed().as_secs_f64() / a.repeats as f64;
+    let start = Instant::now();
+    let dim = a.dim as usize;
+    let cpu_pairs = (
+        nearest_cpu(&fa.descriptors, &fb.descriptors, dim),
+        nearest_cpu(&fb.descriptors, &fa.descriptors, dim),
+    );
+    let cpu_s = start.elapsed().as_secs_f64();
+    let same = gpu_pairs
+        .0
+        .iter()
+        .zip(&cpu_pairs.0)
+        .all(|(g, c)| g.0 == c.0)
+        && gpu_pairs
+            .1
+            .iter()
+            .zip(&cpu_pairs.1)
+            .all(|(g, c)| g.0 == c.0);
+    println!("gpu nearest neighbours equal the cpu reference's: {same}");
+    // Both directions score every pair: 2 n^2 dim multiply-adds.
+    let fma = 2.0 * (a.keypoints as f64).powi(2) * a.dim as f64;
+    let rate = |s: f64| fma / s.max(1e-12) * 1e-9;
+    if kernel_ns > 0.0 {
+        let k = kernel_ns * 1e-9 / a.repeats as f64;
+        println!(
+            "gpu kernels alone (timestamps): {:.1} ms, {:.2} G multiply-adds/s",
+            k * 1e3,
+            rate(k)
+        );
+    }
+    println!(
+        "gpu with upload and readback: {:.1} ms, {:.2} G multiply-adds/s",
+        gpu_s * 1e3,
+        rate(gpu_s)
+    );
+    println!(
+        "cpu reference: {:.1} ms, {:.2} G multiply-adds/s",
+        cpu_s * 1e3,
+        rate(cpu_s)
+    );
+    println!("ratio cpu/gpu (time): {:.2}", cpu_s / gpu_s);
+    drop(matcher);
+    super::save_pipeline_cache(&gpu);
+    anyhow::ensure!(same, "the GPU matcher disagrees with the CPU reference");
     Ok(())
 }

@@ -16,8 +16,19 @@ pub struct Match {
     pub similarity: f32,
 }
 
-/// Rows of B one invocation scores (`MATCH_CHUNK_ROWS` in `shaders-glsl/match_types.glsl`).
+/// Rows of B one workgroup scores (`MATCH_CHUNK_ROWS` in `shaders-glsl/match_types.glsl`).
 pub const CHUNK_ROWS: u32 = 256;
+/// Rows of B a subgroup shares per step, one a lane (`MATCH_TILE`): the unrolled kernels
+/// need subgroups of at least this many lanes (on smaller ones [`ANY_DIM`] serves).
+pub const TILE: u32 = 8;
+/// Invocations a workgroup (`MATCH_GROUP`).
+pub const GROUP: u32 = 64;
+/// The descriptor lengths with an unrolled kernel (`shaders-glsl/match_nn_d*.comp`): XFeat's
+/// 64 and SIFT's 128 floats, each with the rows of A an invocation holds (`MATCH_ROWS`).
+/// Other lengths (ORB's 256 bits as floats) take [`ANY_DIM`].
+pub const DIMS: [(usize, &str, u32); 2] = [(64, "match_nn_d64", 8), (128, "match_nn_d128", 4)];
+/// The kernel for any length that is a multiple of 4, one row of A an invocation.
+pub const ANY_DIM: (&str, u32) = ("match_nn_any", 1);
 
 /// Mirrors `MatchParams` in `shaders-glsl/match_types.glsl`.
 #[repr(C)]
@@ -71,10 +82,12 @@ pub fn match_mutual_cpu(a: &Features, b: &Features, min_similarity: f32) -> Vec<
 
 /// The matcher on the GPU, sized for `max_keypoints` rows of up to `max_dim` floats.
 pub struct GpuMatcher {
+    gpu: Gpu,
     max_keypoints: u32,
     max_dim: u32,
-    ab: BoundKernel,
-    ba: BoundKernel,
+    /// The kernel of each descriptor length met so far, bound both ways (built on first use:
+    /// a kernel for 256 floats takes llvmpipe seconds to compile).
+    kernels: Vec<(usize, u32, BoundKernel, BoundKernel)>,
     a: Buffer,
     b: Buffer,
     best_ab: Buffer,
@@ -88,29 +101,39 @@ impl GpuMatcher {
     pub fn new(gpu: &Gpu, arena: &Arena, max_keypoints: u32, max_dim: u32) -> GpuResult<Self> {
         let rows = max_keypoints as u64 * max_dim as u64 * 4;
         let best = max_keypoints as u64 * max_keypoints.div_ceil(CHUNK_ROWS) as u64 * 8;
-        let kernel = Kernel::embedded(
-            gpu,
-            "match_nn",
-            3,
-            std::mem::size_of::<MatchParams>() as u32,
-        )?;
-        let a = arena.buffer(MemoryKind::DeviceLocal, rows)?;
-        let b = arena.buffer(MemoryKind::DeviceLocal, rows)?;
-        let best_ab = arena.buffer(MemoryKind::DeviceLocal, best)?;
-        let best_ba = arena.buffer(MemoryKind::DeviceLocal, best)?;
         Ok(GpuMatcher {
+            gpu: gpu.clone(),
             max_keypoints,
             max_dim,
-            ab: kernel.bind(&[&a, &b, &best_ab])?,
-            ba: kernel.bind(&[&b, &a, &best_ba])?,
-            a,
-            b,
-            best_ab,
-            best_ba,
+            kernels: Vec::new(),
+            a: arena.buffer(MemoryKind::DeviceLocal, rows)?,
+            b: arena.buffer(MemoryKind::DeviceLocal, rows)?,
+            best_ab: arena.buffer(MemoryKind::DeviceLocal, best)?,
+            best_ba: arena.buffer(MemoryKind::DeviceLocal, best)?,
             upload: arena.buffer(MemoryKind::HostVisible, 2 * rows)?,
             readback: arena.buffer(MemoryKind::HostVisible, 2 * best)?,
             stream: Stream::new(gpu, 2)?,
         })
+    }
+
+    /// The index in `kernels` of the kernel for `dim`-float rows, built if it is new.
+    fn kernel_for(&mut self, dim: usize) -> GpuResult<Option<usize>> {
+        if let Some(k) = self.kernels.iter().position(|(d, ..)| *d == dim) {
+            return Ok(Some(k));
+        }
+        // The unrolled kernels share rows of B across TILE lanes of a subgroup.
+        let shares = self.gpu.info().subgroup_size >= TILE;
+        let (name, rows) = match DIMS.iter().find(|(d, ..)| *d == dim && shares) {
+            Some(&(_, name, rows)) => (name, rows),
+            None if dim % 4 == 0 => ANY_DIM,
+            None => return Ok(None),
+        };
+        let push = std::mem::size_of::<MatchParams>() as u32;
+        let kernel = Kernel::embedded(&self.gpu, name, 3, push)?;
+        let ab = kernel.bind(&[&self.a, &self.b, &self.best_ab])?;
+        let ba = kernel.bind(&[&self.b, &self.a, &self.best_ba])?;
+        self.kernels.push((dim, rows, ab, ba));
+        Ok(Some(self.kernels.len() - 1))
     }
 
     /// Device bytes and host bytes the matcher takes (for sizing the arena).
@@ -141,21 +164,21 @@ impl GpuMatcher {
         fb: &Features,
     ) -> GpuResult<(Vec<(u32, f32)>, Vec<(u32, f32)>)> {
         let (na, nb) = (fa.len() as u32, fb.len() as u32);
-        if fa.dim != fb.dim
-            || fa.dim % 4 != 0
-            || fa.dim as u32 > self.max_dim
-            || na > self.max_keypoints
-            || nb > self.max_keypoints
-        {
+        let kernel = match fa.dim == fb.dim && fa.dim as u32 <= self.max_dim {
+            true => self.kernel_for(fa.dim)?,
+            false => None,
+        };
+        let Some(kernel) = kernel.filter(|_| na <= self.max_keypoints && nb <= self.max_keypoints)
+        else {
             return Err(GpuError::InvalidUse {
                 what: "GpuMatcher::match_mutual",
                 detail: format!(
-                    "{na} and {nb} descriptors of {} and {} floats against a capacity of {} of {} \
-                     (a multiple of 4)",
+                    "{na} and {nb} descriptors of {} and {} floats against a capacity of {} of \
+                     {} (a multiple of 4)",
                     fa.dim, fb.dim, self.max_keypoints, self.max_dim
                 ),
             });
-        }
+        };
         let (bytes_a, bytes_b) = (
             fa.descriptors.len() as u64 * 4,
             fb.descriptors.len() as u64 * 4,
@@ -168,17 +191,21 @@ impl GpuMatcher {
         self.stream
             .copy_region(&self.upload, bytes_a, &self.b, 0, bytes_b)?;
         let dim = fa.dim as u32;
-        for (bound, count_a, count_b, label) in [
-            (&self.ab, na, nb, "match a->b"),
-            (&self.ba, nb, na, "match b->a"),
-        ] {
+        let (_, rows, ab, ba) = &self.kernels[kernel];
+        for (bound, count_a, count_b, label) in
+            [(ab, na, nb, "match a->b"), (ba, nb, na, "match b->a")]
+        {
             let p = MatchParams {
                 count_a,
                 count_b,
                 dim,
                 pad0: 0,
             };
-            let groups = [count_a.div_ceil(64), count_b.div_ceil(CHUNK_ROWS), 1];
+            let groups = [
+                count_a.div_ceil(GROUP * rows),
+                count_b.div_ceil(CHUNK_ROWS),
+                1,
+            ];
             self.stream
                 .dispatch(bound, bytemuck::bytes_of(&p), groups, label)?;
         }
@@ -193,6 +220,14 @@ impl GpuMatcher {
         self.readback.read(&mut raw)?;
         let (rab, rba) = raw.split_at((na * ca) as usize);
         Ok((best_over_chunks(rab, na, ca), best_over_chunks(rba, nb, cb)))
+    }
+}
+
+impl GpuMatcher {
+    /// The device time of the last call's dispatches (empty where the device has no
+    /// timestamps).
+    pub fn last_timings(&self) -> &[crate::gpu::DispatchTiming] {
+        self.stream.last_timings()
     }
 }
 

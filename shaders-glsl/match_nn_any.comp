@@ -1,13 +1,12 @@
 #version 450
-// For each descriptor row of A, the row of B with the largest dot product (cosine similarity
-// of unit rows) within one chunk of B: its index and score, at best[chunk * count_a + i].
-// The host takes the best over chunks (ties to the lower index, as the CPU reference).
-// B is cut into chunks because llvmpipe stops a loop after 65535 iterations: a chunk keeps
-// every loop of an invocation well under that.
+// Nearest neighbours of descriptors of any length that is a multiple of 4 floats (ORB's 256
+// bits as floats), one row of A an invocation, every row of B loaded by every invocation:
+// slow on llvmpipe (about 1.4 s for 1024 x 1024 rows of 64 floats), where the unrolled
+// kernels of match_nn.glsl are 50 times faster but take a minute to compile for 256 floats.
 #extension GL_GOOGLE_include_directive : require
 #include "match_types.glsl"
 
-layout(local_size_x = 64) in;
+layout(local_size_x = MATCH_GROUP) in;
 layout(push_constant) uniform Push { MatchParams P; };
 layout(std430, binding = 0) readonly buffer A { vec4 a[]; };
 layout(std430, binding = 1) readonly buffer B { vec4 b[]; };
