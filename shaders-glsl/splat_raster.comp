@@ -6,10 +6,13 @@
 // barrier. On llvmpipe a workgroup's 8 columns are one 8-lane vector; the rasterise of
 // `bench render --map` went from 2902 to 836 ms (docs/results.md). On a GPU a workgroup of
 // 8 fills a quarter of a 32-lane subgroup: a shape to revisit when one is measured.
-// A pixel stops where T would fall below 1e-4, a column once all its pixels have stopped
-// (trained maps are opaque long before the end of a tile's list); it keeps the final T and
-// how far it got for the backward pass.
+// A pixel stops where T would fall below 1e-4, the tile once all its pixels have stopped
+// (trained maps are opaque long before the end of a tile's list); a pixel keeps the final T
+// and how far it got for the backward pass.
 #extension GL_GOOGLE_include_directive : require
+#extension GL_KHR_shader_subgroup_ballot : require
+#extension GL_KHR_shader_subgroup_vote : require
+#extension GL_EXT_control_flow_attributes : require
 #include "splat_types.glsl"
 
 layout(local_size_x = TILE_SIDE) in;
@@ -45,24 +48,37 @@ void main() {
         live[r] = pix0.x < P.width && pix0.y + r < P.height;
         alive += live[r] ? 1u : 0u;
     }
-    for (uint k = 0u; k < n && alive > 0u; k++) {
-        Projected p = projected[sorted_slot[start + k]];
-        float dx = px - p.mean2d.x;
-        vec4 co = vec4(p.conic_radius.xyz, p.opacity);
-        vec4 cd = vec4(p.colour.rgb, p.depth);
-        for (uint r = 0u; r < TILE; r++) {
-            float dy = float(pix0.y + r) + 0.5 - p.mean2d.y;
-            float power = -0.5 * (co.x * dx * dx + 2.0 * co.y * dx * dy + co.z * dy * dy);
-            float alpha = min(ALPHA_MAX, co.w * exp(power));
-            if (live[r] && power <= 0.0 && alpha >= ALPHA_MIN) {
-                float next = T[r] * (1.0 - alpha);
-                if (next < T_MIN) {
-                    live[r] = false;
-                    alive -= 1u;
-                } else {
-                    acc[r] += cd * (alpha * T[r]);
-                    T[r] = next;
-                    last[r] = k + 1u;
+    // The tile's list in batches of TILE_SIDE: lane j loads entry k0 + j, and each entry
+    // reaches every lane by subgroupBroadcast (the workgroup is one subgroup). On llvmpipe a
+    // load whose address differs between lanes is one scalar load per lane, so the 8 lanes
+    // loading 8 entries cost what all 8 loading the same entry did. The loop runs while any
+    // column of the tile is live, so that every lane is there to broadcast.
+    uint lane = gl_LocalInvocationID.x;
+    for (uint k0 = 0u; k0 < n && subgroupAny(alive > 0u); k0 += TILE) {
+        Projected mine = projected[sorted_slot[start + min(k0 + lane, n - 1u)]];
+        [[unroll]] for (uint j = 0u; j < TILE; j++) {
+            uint k = k0 + j;
+            if (k >= n) {
+                break;
+            }
+            vec2 mean = subgroupBroadcast(mine.mean2d, j);
+            vec4 co = subgroupBroadcast(vec4(mine.conic_radius.xyz, mine.opacity), j);
+            vec4 cd = subgroupBroadcast(vec4(mine.colour.rgb, mine.depth), j);
+            float dx = px - mean.x;
+            for (uint r = 0u; r < TILE; r++) {
+                float dy = float(pix0.y + r) + 0.5 - mean.y;
+                float power = -0.5 * (co.x * dx * dx + 2.0 * co.y * dx * dy + co.z * dy * dy);
+                float alpha = min(ALPHA_MAX, co.w * exp(power));
+                if (live[r] && power <= 0.0 && alpha >= ALPHA_MIN) {
+                    float next = T[r] * (1.0 - alpha);
+                    if (next < T_MIN) {
+                        live[r] = false;
+                        alive -= 1u;
+                    } else {
+                        acc[r] += cd * (alpha * T[r]);
+                        T[r] = next;
+                        last[r] = k + 1u;
+                    }
                 }
             }
         }

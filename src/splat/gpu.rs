@@ -476,6 +476,17 @@ impl GpuSplatter {
         caps: SplatCapacities,
         halves: u32,
     ) -> GpuResult<GpuSplatter> {
+        // The rasteriser broadcasts a tile's entries across its workgroup of TILE lanes,
+        // which must be one subgroup.
+        if gpu.info().subgroup_size < TILE {
+            return Err(GpuError::InvalidUse {
+                what: "GpuSplatter::new",
+                detail: format!(
+                    "subgroups of {} lanes; the rasteriser needs at least {TILE}",
+                    gpu.info().subgroup_size
+                ),
+            });
+        }
         if caps.max_gaussians == 0
             || caps.max_views == 0
             || caps.width == 0
