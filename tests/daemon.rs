@@ -20,6 +20,7 @@ use gsreloc::daemon::protocol::{encode_frame, FrameReader, PixelFormat};
 use gsreloc::daemon::sink::Sink;
 use gsreloc::daemon::source::{read_stream, serve_socket};
 use gsreloc::daemon::tracker::Tracker;
+use gsreloc::daemon::unix::SocketAccess;
 use gsreloc::daemon::{run_loop, LoopConfig, Source, TrackOutput, TrackStatus};
 use gsreloc::data::image::RgbImage;
 use gsreloc::features::{extractor, FeatureKind};
@@ -301,7 +302,8 @@ fn a_sender_that_reconnects_is_tracked_again() {
     });
     let done = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let src_path = path.clone();
-    let source: Source = Box::new(move |ing| serve_socket(&src_path, ing));
+    let source: Source =
+        Box::new(move |ing| serve_socket(&src_path, &SocketAccess::default(), ing));
     // The socket source serves until told to stop: once the sender is done and every frame
     // it sent has come out, or a minute after it is done (a loaded machine tracks slowly,
     // and a fixed wait stopped the loop with frames still queued).
@@ -412,7 +414,8 @@ fn overload_keeps_the_newest_frame_and_memory_flat() {
         })
     };
     let src_path = path.clone();
-    let source: Source = Box::new(move |ing| serve_socket(&src_path, ing));
+    let source: Source =
+        Box::new(move |ing| serve_socket(&src_path, &SocketAccess::default(), ing));
     let summary =
         gsreloc::daemon::run_loop_until(&mut tr, source, vec![], &loop_config(&cfg, false), &done)
             .unwrap();
@@ -578,4 +581,32 @@ fn the_track_command_exits_cleanly_on_sigterm() {
     drop(stdin);
     std::fs::remove_dir_all(&dir).ok();
     t.finish();
+}
+
+/// The victim command: a sink path naming a user's file is an error that names it,
+/// and the file is left as it was.
+#[test]
+fn a_sink_path_naming_a_file_leaves_the_file_as_it_was() {
+    let dir = std::env::temp_dir().join(format!("gsreloc-victim-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let victim = dir.join("victim.txt");
+    std::fs::write(&victim, "precious data\n").unwrap();
+    let map = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("maptiles/town");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_gsreloc"))
+        .arg("track")
+        .arg("--map")
+        .arg(&map)
+        .args(["--source", "stdin", "--prior", "10,0,0", "--sink"])
+        .arg(format!("jsonl:{}", victim.display()))
+        .stdin(std::process::Stdio::null())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "exited 0: {stderr}");
+    assert!(
+        stderr.contains("victim.txt") && stderr.contains("not a socket"),
+        "{stderr}"
+    );
+    assert_eq!(std::fs::read_to_string(&victim).unwrap(), "precious data\n");
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -243,6 +243,38 @@ fn ply_round_trips_and_bad_files_are_errors() {
 }
 
 #[test]
+fn ply_colours_clamp_at_zero_as_in_3dgs_and_a_huge_count_is_refused() {
+    use gsreloc::splat::ply::{read_ply, write_ply};
+    let dir = std::env::temp_dir().join(format!("gsreloc-ply-neg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut scene = random_scene(50, (2.0, 6.0), 0.45, 8);
+    for (i, g) in scene.iter_mut().enumerate() {
+        g.colour = [-0.4, 0.3, if i % 2 == 0 { -0.05 } else { 1.2 }];
+    }
+    let path = dir.join("negative.ply");
+    write_ply(&path, &scene).unwrap();
+    let back = read_ply(&path).unwrap();
+    for (i, g) in back.iter().enumerate() {
+        assert_eq!(g.colour[0], 0.0, "a negative colour clamps at 0");
+        assert!((g.colour[1] - 0.3).abs() < 1e-6);
+        let want = if i % 2 == 0 { 0.0 } else { 1.2 };
+        assert!((g.colour[2] - want).abs() < 1e-6, "{:?}", g.colour);
+    }
+    // The CPU reference renders the clamped scene with no negative colour anywhere.
+    let r = render(&back, &camera(), &pose());
+    assert!(r.colour.iter().flatten().all(|&c| c >= 0.0));
+    let bytes = std::fs::read(&path).unwrap();
+    let text = String::from_utf8_lossy(&bytes[..200]).to_string();
+    let huge = text.replacen("element vertex 50", "element vertex 4000000000", 1);
+    let mut forged = huge.into_bytes();
+    forged.extend_from_slice(&bytes[200..]);
+    std::fs::write(&path, &forged).unwrap();
+    let err = read_ply(&path).unwrap_err().to_string();
+    assert!(err.contains("4000000000 vertices"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn the_render_command_writes_colour_depth_and_alpha() {
     let dir = std::env::temp_dir().join(format!("gsreloc-render-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();

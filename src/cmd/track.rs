@@ -122,14 +122,17 @@ mod imp {
                 let speed = cfg.replay.speed;
                 Box::new(move |ing| source::replay(&drive, &frames, speed, ing))
             }
-            SourceSpec::Socket(path) => Box::new(move |ing| source::serve_socket(&path, ing)),
+            SourceSpec::Socket(path) => {
+                let access = cfg.socket.clone();
+                Box::new(move |ing| source::serve_socket(&path, &access, ing))
+            }
             SourceSpec::Stdin => Box::new(source::read_stdin),
         };
         let prior = prior.context("--prior x,y,yaw is needed for a socket or stdin source")?;
         let sinks = a
             .sink
             .iter()
-            .map(Sink::open)
+            .map(|s| Sink::open(s, &cfg.socket))
             .collect::<Result<Vec<_>, _>>()
             .map_err(anyhow::Error::msg)?;
         let loop_cfg = LoopConfig {

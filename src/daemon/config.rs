@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use super::budget::BudgetConfig;
 use super::motion::MotionConfig;
+use super::unix::SocketAccess;
 use crate::loc::keyframe::KeyframeTrigger;
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -57,6 +58,8 @@ pub struct TrackConfig {
     /// Seconds between metric log lines (0: only at exit).
     pub metrics_every_s: f64,
     pub replay: ReplayConfig,
+    /// The frame and pose sockets' mode and the uids allowed to connect.
+    pub socket: SocketAccess,
 }
 
 /// A search grid: ±`range_m` in x and y in steps of `step_m`, ±`yaw_range_deg` in steps.
@@ -128,6 +131,7 @@ impl Default for TrackConfig {
             publish_queue: 256,
             metrics_every_s: 10.0,
             replay: ReplayConfig::default(),
+            socket: SocketAccess::default(),
         }
     }
 }

@@ -15,6 +15,7 @@ pub mod source;
 pub mod street;
 #[cfg(feature = "opencv")]
 pub mod tracker;
+pub mod unix;
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -201,6 +202,11 @@ impl Ingest {
 
     pub fn recycle(&self, f: Frame) {
         let _ = self.pool.push(f);
+    }
+
+    /// The map camera's frame size, the only one taken.
+    pub fn expected_size(&self) -> (u32, u32) {
+        self.expected
     }
 
     /// Whether a `width` x `height` frame fits the map's camera; one that does not is

@@ -82,6 +82,13 @@ pub enum ProtocolError {
         length: u32,
         expected: u64,
     },
+    #[error("frame header: {width}x{height}; the map's camera expects {expected_width}x{expected_height} (its payload was skipped unread)")]
+    Size {
+        width: u32,
+        height: u32,
+        expected_width: u32,
+        expected_height: u32,
+    },
     #[error("frame header: timestamp {0} is not a finite number")]
     Timestamp(f64),
     #[error("the stream ended inside a frame ({got} of {want} bytes)")]
@@ -172,14 +179,41 @@ pub struct FrameReader<R> {
     inner: R,
     /// A resync stopped right after a magic: the next header starts there.
     pending_magic: bool,
+    /// The only frame size taken: another is skipped before any of its payload is kept.
+    expect: Option<(u32, u32)>,
 }
+
+/// Bytes skipped per read when a payload is thrown away: memory per connection stays
+/// bounded whatever a header claims.
+const SKIP_CHUNK: usize = 64 << 10;
 
 impl<R: Read> FrameReader<R> {
     pub fn new(inner: R) -> Self {
         FrameReader {
             inner,
             pending_magic: false,
+            expect: None,
         }
+    }
+
+    /// Takes only `width` x `height` frames from now on.
+    pub fn expect_size(&mut self, width: u32, height: u32) {
+        self.expect = Some((width, height));
+    }
+
+    /// Reads and drops `n` bytes, a bounded chunk at a time; returns how many there were.
+    fn skip(&mut self, n: usize) -> std::io::Result<usize> {
+        let mut chunk = vec![0u8; SKIP_CHUNK.min(n)];
+        let mut done = 0;
+        while done < n {
+            let want = (n - done).min(chunk.len());
+            let got = read_full(&mut self.inner, &mut chunk[..want])?;
+            done += got;
+            if got < want {
+                break;
+            }
+        }
+        Ok(done)
     }
 
     pub fn into_inner(self) -> R {
@@ -229,14 +263,23 @@ impl<R: Read> FrameReader<R> {
         let timestamp = f64::from_le_bytes(head[8..16].try_into().unwrap_or([0; 8]));
         let (width, height, length) = (u32_at(16), u32_at(20), u32_at(24));
         let checked = check_header(version, format_code, width, height, length);
+        let checked = checked.and_then(|format| match self.expect {
+            Some((w, h)) if (w, h) != (width, height) => Err(ProtocolError::Size {
+                width,
+                height,
+                expected_width: w,
+                expected_height: h,
+            }),
+            _ => Ok(format),
+        });
         let format = match checked {
             Ok(f) => f,
             Err(e) => {
-                // The header's length is believable: skip that payload so that the next call
-                // starts at the next frame instead of resyncing through pixels.
+                // The header's length is believable: skip that payload (never holding it) so
+                // that the next call starts at the next frame instead of resyncing through
+                // pixels.
                 if length <= MAX_PAYLOAD {
-                    payload.resize(length as usize, 0);
-                    read_full(&mut self.inner, payload)?;
+                    self.skip(length as usize)?;
                 }
                 return Err(e);
             }
@@ -320,6 +363,67 @@ mod tests {
         );
         assert!(e.recoverable());
         assert_eq!(r.next(&mut px).unwrap().unwrap().timestamp, 2.0);
+    }
+
+    /// Reads a header, then counts the bytes it is given without keeping them.
+    struct Counting {
+        head: Vec<u8>,
+        left: usize,
+        served: usize,
+    }
+
+    impl Read for Counting {
+        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+            if !self.head.is_empty() {
+                let n = buf.len().min(self.head.len());
+                buf[..n].copy_from_slice(&self.head[..n]);
+                self.head.drain(..n);
+                return Ok(n);
+            }
+            let n = buf.len().min(self.left);
+            buf[..n].fill(7);
+            self.left -= n;
+            self.served += n;
+            Ok(n)
+        }
+    }
+
+    #[test]
+    fn a_frame_of_another_size_is_skipped_without_holding_its_payload() {
+        let (w, h) = (16384u32, 8192u32);
+        let header = encode_header(&Header {
+            timestamp: 1.0,
+            width: w,
+            height: h,
+            format: PixelFormat::Rgb8,
+            length: w * h * 3,
+        });
+        let mut src = Counting {
+            head: header.to_vec(),
+            left: (w * h * 3) as usize,
+            served: 0,
+        };
+        let mut r = FrameReader::new(&mut src);
+        r.expect_size(1408, 376);
+        let mut px = Vec::new();
+        let e = r.next(&mut px).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("16384x8192; the map's camera expects 1408x376"),
+            "{e}"
+        );
+        assert!(e.recoverable());
+        assert!(
+            px.capacity() == 0,
+            "the payload buffer grew to {}",
+            px.capacity()
+        );
+        assert!(
+            r.next(&mut px).unwrap().is_none(),
+            "the whole payload was skipped"
+        );
+        let _ = r.into_inner();
+        assert_eq!(src.served, (w * h * 3) as usize);
     }
 
     #[test]

@@ -3,11 +3,12 @@
 //! or on a UNIX socket that clients connect to.
 
 use std::io::{BufWriter, Write};
-use std::os::unix::net::{UnixListener, UnixStream};
+use std::os::unix::net::UnixStream;
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
+use super::unix::{Listener, SocketAccess};
 use super::{TrackOutput, TrackStatus};
 
 #[derive(Debug, Clone, PartialEq)]
@@ -38,8 +39,8 @@ pub enum Sink {
     },
     JsonlStdout(std::io::Stdout),
     JsonlSocket {
-        path: PathBuf,
-        listener: UnixListener,
+        /// Removes its socket file when the sink is dropped.
+        listener: Listener,
         clients: Vec<UnixStream>,
     },
     /// Every output to a channel: for a process that embeds the daemon.
@@ -81,7 +82,8 @@ fn io_error(path: &Path, e: std::io::Error) -> String {
 }
 
 impl Sink {
-    pub fn open(spec: &SinkSpec) -> Result<Sink, String> {
+    /// Opens a sink; a socket sink is made with `access` (see [`Listener::bind`]).
+    pub fn open(spec: &SinkSpec, access: &SocketAccess) -> Result<Sink, String> {
         Ok(match spec {
             SinkSpec::Tum(path) => {
                 let f = std::fs::File::create(path).map_err(|e| io_error(path, e))?;
@@ -97,21 +99,10 @@ impl Sink {
                 }
             }
             SinkSpec::JsonlStdout => Sink::JsonlStdout(std::io::stdout()),
-            SinkSpec::JsonlSocket(path) => {
-                // A socket file left by an earlier run would make bind fail.
-                if path.exists() {
-                    std::fs::remove_file(path).map_err(|e| io_error(path, e))?;
-                }
-                let listener = UnixListener::bind(path).map_err(|e| io_error(path, e))?;
-                listener
-                    .set_nonblocking(true)
-                    .map_err(|e| io_error(path, e))?;
-                Sink::JsonlSocket {
-                    path: path.clone(),
-                    listener,
-                    clients: Vec::new(),
-                }
-            }
+            SinkSpec::JsonlSocket(path) => Sink::JsonlSocket {
+                listener: Listener::bind(path, access)?,
+                clients: Vec::new(),
+            },
         })
     }
 
@@ -138,7 +129,7 @@ impl Sink {
             Sink::JsonlSocket {
                 listener, clients, ..
             } => {
-                while let Ok((c, _)) = listener.accept() {
+                while let Ok(Some(c)) = listener.accept() {
                     clients.push(c);
                 }
                 let line = json_line(o) + "\n";
@@ -159,13 +150,12 @@ impl Sink {
         }
     }
 
-    /// The last flush; a socket sink also removes its socket file.
+    /// The last flush; a socket sink's clients see the end of the stream (its socket file
+    /// goes when the sink is dropped).
     pub fn close(&mut self) -> Result<(), String> {
         self.flush()?;
-        if let Sink::JsonlSocket { path, clients, .. } = self {
-            // Clients see the end of the stream.
+        if let Sink::JsonlSocket { clients, .. } = self {
             clients.clear();
-            let _ = std::fs::remove_file(&*path);
         }
         Ok(())
     }
@@ -219,8 +209,9 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("gsreloc-sinks-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let (tum_path, sock) = (dir.join("est.tum"), dir.join("poses.sock"));
-        let mut tum = Sink::open(&SinkSpec::Tum(tum_path.clone())).unwrap();
-        let mut socket = Sink::open(&SinkSpec::JsonlSocket(sock.clone())).unwrap();
+        let access = SocketAccess::default();
+        let mut tum = Sink::open(&SinkSpec::Tum(tum_path.clone()), &access).unwrap();
+        let mut socket = Sink::open(&SinkSpec::JsonlSocket(sock.clone()), &access).unwrap();
         let client = UnixStream::connect(&sock).unwrap();
         let statuses = [
             TrackStatus::Relocalizing,
@@ -244,7 +235,8 @@ mod tests {
         }
         tum.close().unwrap();
         socket.close().unwrap();
-        assert!(!sock.exists(), "closing removes the socket file");
+        drop(socket);
+        assert!(!sock.exists(), "dropping the sink removes its socket file");
         let poses = crate::data::tum::read(&tum_path).unwrap();
         assert_eq!(
             poses.len(),

@@ -5,11 +5,12 @@
 //! `stdin` reads the same protocol from standard input.
 
 use std::io::Read;
-use std::os::unix::net::{UnixListener, UnixStream};
+use std::os::unix::net::UnixStream;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use super::protocol::{FrameReader, Header, PixelFormat, ProtocolError};
+use super::unix::{Listener, SocketAccess};
 use super::Ingest;
 use crate::data::drive::Drive;
 
@@ -65,6 +66,8 @@ pub fn read_stream<R: Read>(reader: &mut FrameReader<R>, ing: &Ingest) {
 
 fn read_frames<R: Read>(reader: &mut FrameReader<R>, ing: &Ingest) -> Result<(), ProtocolError> {
     let mut payload = Vec::new();
+    let (w, h) = ing.expected_size();
+    reader.expect_size(w, h);
     while !ing.should_stop() {
         match reader.next(&mut payload) {
             Ok(None) => return Ok(()),
@@ -94,7 +97,14 @@ fn read_frames<R: Read>(reader: &mut FrameReader<R>, ing: &Ingest) -> Result<(),
     Ok(())
 }
 
-/// A connection whose reads wake up now and then to see whether the loop is stopping.
+/// A sender that sends no byte for this long is dropped, inside a frame or between frames:
+/// the socket serves one sender at a time, and a stalled one would hold it (a camera sends
+/// many frames a second).
+pub const SENDER_STALL: Duration = Duration::from_secs(5);
+
+/// A connection whose reads wake up now and then to see whether the loop is stopping, and
+/// that ends a sender that leaves a read waiting for [`SENDER_STALL`] (time the reader
+/// spends handing frames over does not count).
 struct Connection<'a> {
     stream: UnixStream,
     ing: &'a Ingest,
@@ -102,6 +112,7 @@ struct Connection<'a> {
 
 impl Read for Connection<'_> {
     fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let waiting = Instant::now();
         loop {
             match self.stream.read(buf) {
                 Err(e)
@@ -113,6 +124,15 @@ impl Read for Connection<'_> {
                     if self.ing.should_stop() {
                         return Ok(0);
                     }
+                    if waiting.elapsed() > SENDER_STALL {
+                        return Err(std::io::Error::new(
+                            std::io::ErrorKind::TimedOut,
+                            format!(
+                                "no byte from the sender for {} s: it is dropped",
+                                SENDER_STALL.as_secs()
+                            ),
+                        ));
+                    }
                 }
                 other => return other,
             }
@@ -120,19 +140,14 @@ impl Read for Connection<'_> {
     }
 }
 
-/// Listens at `path`; serves one sender at a time until a stop.
-pub fn serve_socket(path: &Path, ing: &Ingest) -> Result<(), String> {
-    if path.exists() {
-        std::fs::remove_file(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    }
-    let listener = UnixListener::bind(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    listener
-        .set_nonblocking(true)
-        .map_err(|e| format!("{}: {e}", path.display()))?;
+/// Listens at `path` (made with `access`, see [`Listener::bind`]); serves one sender at a
+/// time until a stop.
+pub fn serve_socket(path: &Path, access: &SocketAccess, ing: &Ingest) -> Result<(), String> {
+    let mut listener = Listener::bind(path, access)?;
     while !ing.should_stop() {
         let stream = match listener.accept() {
-            Ok((s, _)) => s,
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+            Ok(Some(s)) => s,
+            Ok(None) => {
                 std::thread::sleep(Duration::from_millis(10));
                 continue;
             }
@@ -150,7 +165,6 @@ pub fn serve_socket(path: &Path, ing: &Ingest) -> Result<(), String> {
         read_stream(&mut reader, ing);
         tracing::info!("{}: the sender disconnected", path.display());
     }
-    let _ = std::fs::remove_file(path);
     Ok(())
 }
 

@@ -1,7 +1,9 @@
 //! The standard 3DGS PLY (binary little-endian): x y z nx ny nz f_dc_0..2 opacity
-//! scale_0..2 rot_0..3. Colour is spherical-harmonics band 0, `rgb = 0.5 + C0 · f_dc`;
-//! opacity is the logit, scale the log, rot is w x y z. Extra float properties (f_rest_*,
-//! ...) are read past, so maps from other trainers open too.
+//! scale_0..2 rot_0..3. Colour is spherical-harmonics band 0, `rgb = max(0, 0.5 + C0 · f_dc)`
+//! (3DGS clamps a Gaussian's colour at 0 before blending); opacity is the logit, scale the
+//! log, rot is w x y z. Extra float properties are read past, so maps from other trainers
+//! open too; higher SH bands (f_rest_*) are dropped with a warning: this renderer draws
+//! band 0 only.
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::path::Path;
@@ -123,8 +125,26 @@ pub fn read_ply(path: &Path) -> DataResult<Vec<Gaussian>> {
         "rot_0", "rot_1", "rot_2", "rot_3",
     ];
     let idx: Vec<usize> = want.iter().map(|n| index(n)).collect::<DataResult<_>>()?;
+    let rest = props.iter().filter(|p| p.starts_with("f_rest_")).count();
+    if rest > 0 {
+        tracing::warn!(
+            "{}: {rest} f_rest_* properties (view-dependent colour) are ignored: this \
+             renderer draws spherical-harmonics band 0 only",
+            path.display()
+        );
+    }
     let stride = props.len() * 4;
-    let mut bytes = vec![0u8; stride * count];
+    // The header's count is believed only as far as the file's size bears it out.
+    let len = std::fs::metadata(path)
+        .map_err(|e| DataError::io(path, e))?
+        .len();
+    let body = (count as u64).saturating_mul(stride as u64);
+    if body > len {
+        return Err(bad(format!(
+            "the header declares {count} vertices of {stride} bytes; the file has {len} bytes"
+        )));
+    }
+    let mut bytes = vec![0u8; body as usize];
     r.read_exact(&mut bytes).map_err(|_| {
         bad(format!(
             "the file holds fewer than the {count} vertices its header declares"
@@ -136,7 +156,7 @@ pub fn read_ply(path: &Path) -> DataResult<Vec<Gaussian>> {
         let g = |k: usize| f(idx[k]);
         out.push(Gaussian {
             mean: [g(0), g(1), g(2)],
-            colour: [0.5 + SH_C0 * g(3), 0.5 + SH_C0 * g(4), 0.5 + SH_C0 * g(5)],
+            colour: [3, 4, 5].map(|k| (0.5 + SH_C0 * g(k)).max(0.0)),
             opacity_logit: g(6),
             log_scale: [g(7), g(8), g(9)],
             rotation: [g(10), g(11), g(12), g(13)],
