@@ -189,7 +189,7 @@ fn a_malformed_pose_line_names_its_line() {
     );
     let err = Kitti360::open(&r, SEQ, None).err().unwrap().to_string();
     assert!(
-        err.contains("poses.txt:2:") && err.contains("`x` is not a number"),
+        err.contains("poses.txt:2:") && err.contains("`x` is not a finite number"),
         "{err}"
     );
     lines[1] = "5 2 0 0 0 0 1 0 0 0 0 1 0";

@@ -105,6 +105,32 @@ fn a_tile_set_round_trips_through_the_mapped_reader() {
     assert!(leftovers.is_empty());
 }
 
+/// A tracker's open set keeps serving the map it opened while a rebake is renamed over its
+/// folder: the bake writes a new folder and renames it, never a file of the old set in place,
+/// so the old files live on under the mapping.
+#[test]
+fn a_rebake_renamed_over_an_open_set_leaves_it_serving_the_old_map() {
+    let dir = folder("rebake");
+    let old = street(3000, 6);
+    write_tileset(&dir, &old, 1.0, source()).unwrap();
+    let open = TileSet::open(&dir).unwrap();
+    let before: Vec<Gaussian> = open.read_all().unwrap();
+    let inode =
+        |p: &std::path::Path| std::os::unix::fs::MetadataExt::ino(&std::fs::metadata(p).unwrap());
+    let file_before = inode(&dir.join("gaussians.bin"));
+    write_tileset(&dir, &street(2000, 7), 1.0, source()).unwrap();
+    assert_ne!(
+        inode(&dir.join("gaussians.bin")),
+        file_before,
+        "the rebake wrote a new file, not into the old one"
+    );
+    open.verify_all().unwrap();
+    let after = open.read_all().unwrap();
+    assert_eq!(after.len(), 3000);
+    assert!(before.iter().zip(&after).all(|(a, b)| a.mean == b.mean));
+    assert_eq!(TileSet::open(&dir).unwrap().manifest.gaussians, 2000);
+}
+
 fn flip_byte(path: &std::path::Path, offset: usize) {
     let mut bytes = std::fs::read(path).unwrap();
     bytes[offset] ^= 0x40;

@@ -161,7 +161,9 @@ fn check_header(
         return Err(ProtocolError::Version(version));
     }
     let format = PixelFormat::from_code(format_code).ok_or(ProtocolError::Format(format_code))?;
-    let expected = width as u64 * height as u64 * format.channels() as u64;
+    // u32 x u32 x 3 can overflow u64 (found by tests/fuzz.rs): saturate, which no length
+    // matches.
+    let expected = (width as u64 * height as u64).saturating_mul(format.channels() as u64);
     if expected != length as u64 || length > MAX_PAYLOAD || length == 0 {
         return Err(ProtocolError::Length {
             width,

@@ -326,7 +326,10 @@ impl Kitti360 {
             check_rotation(&poses_path, *line, &rotation_of_3x4(v))?;
             let imu_to_world = se3_from_3x4(v);
             let cam_to_world = match cam_poses.get(&index) {
-                Some((_, m)) => CameraToWorld(se3_from_4x4(m)),
+                Some((line, m)) => {
+                    check_rotation(&cam_path, *line, &rotation_of_3x4(m))?;
+                    CameraToWorld(se3_from_4x4(m))
+                }
                 None => cam0_to_world(
                     &imu_to_world,
                     &calibration.cam_to_pose,

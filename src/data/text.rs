@@ -8,16 +8,20 @@ use nalgebra::{Matrix3, Matrix4, Vector3};
 use super::{DataError, DataResult};
 use crate::geom::Se3;
 
-/// Parses every whitespace-separated field of `fields` as f64.
+/// Parses every whitespace-separated field of `fields` as a finite f64 (`nan` and `inf`
+/// parse as f64 but are no pose, calibration or time).
 pub fn numbers(path: &Path, line: usize, fields: &str) -> DataResult<Vec<f64>> {
     fields
         .split_whitespace()
         .map(|f| {
-            f.parse::<f64>().map_err(|_| DataError::Parse {
-                path: path.display().to_string(),
-                line,
-                message: format!("`{f}` is not a number"),
-            })
+            f.parse::<f64>()
+                .ok()
+                .filter(|v| v.is_finite())
+                .ok_or_else(|| DataError::Parse {
+                    path: path.display().to_string(),
+                    line,
+                    message: format!("`{f}` is not a finite number"),
+                })
         })
         .collect()
 }
@@ -87,7 +91,8 @@ pub fn format_4x4(t: &Se3) -> String {
 pub fn check_rotation(path: &Path, line: usize, r: &Matrix3<f64>) -> DataResult<()> {
     let err = (r.transpose() * r - Matrix3::identity()).abs().max();
     let det = r.determinant();
-    if err > 1e-3 || (det - 1.0).abs() > 1e-3 {
+    // Written so that NaN fails too.
+    if !(err <= 1e-3 && (det - 1.0).abs() <= 1e-3) {
         return Err(DataError::Parse {
             path: path.display().to_string(),
             line,

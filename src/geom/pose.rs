@@ -32,7 +32,15 @@ impl Se3 {
     }
 
     pub fn from_rt(rotation: Matrix3<f64>, translation: Vector3<f64>) -> Self {
-        let r = nalgebra::Rotation3::from_matrix(&rotation);
+        // A bounded number of iterations: `from_matrix` iterates until it converges, which a
+        // matrix with NaN never does (a garbled pose file hung the reader; tests/fuzz.rs). A
+        // near-rotation read from text converges in a few.
+        let r = nalgebra::Rotation3::from_matrix_eps(
+            &rotation,
+            f64::EPSILON,
+            100,
+            nalgebra::Rotation3::identity(),
+        );
         Se3(Isometry3::from_parts(
             Translation3::from(translation),
             UnitQuaternion::from_rotation_matrix(&r),
