@@ -34,6 +34,10 @@ enum Command {
     /// Benchmarks: GPU kernels against their CPU reference, measured in one run.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
+    /// A key pair for signing maps (PREFIX.key, PREFIX.pub).
+    Keygen(cmd::keys::KeygenArgs),
+    /// Signs a tile set: an ed25519 signature over the SHA-256 of every file in it.
+    Sign(cmd::keys::SignArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -54,6 +58,8 @@ fn main() -> std::process::ExitCode {
         Command::Localize(args) => cmd::localize::run(&args),
         Command::Track(args) => cmd::track::run(&args),
         Command::Eval(c) => cmd::eval::run(&c),
+        Command::Keygen(args) => cmd::keys::keygen(&args),
+        Command::Sign(args) => cmd::keys::sign(&args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -286,3 +286,52 @@ fn info_checks_and_summarises_a_map() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("gaussians.bin"));
 }
+
+#[test]
+fn a_signed_set_verifies_and_any_flipped_byte_or_missing_signature_is_refused_by_name() {
+    use gsreloc::map::signature::{generate, read_signing_key, sign, verify, SIGNATURE_FILE};
+    let dir = folder("signed");
+    write_tileset(&dir, &street(2000, 8), 1.0, source()).unwrap();
+    write_road(&dir, &RoadGrid::from_points(&road_points(), 2.0)).unwrap();
+    let keys = dir.parent().unwrap();
+    let public = generate(&keys.join("k.key"), &keys.join("k.pub")).unwrap();
+    assert!(
+        generate(&keys.join("k.key"), &keys.join("other.pub")).is_err(),
+        "an existing key file is never overwritten"
+    );
+    let secret = read_signing_key(&keys.join("k.key")).unwrap();
+    let mode = std::os::unix::fs::PermissionsExt::mode(
+        &std::fs::metadata(keys.join("k.key")).unwrap().permissions(),
+    );
+    assert_eq!(mode & 0o777, 0o600);
+    let e = verify(&dir, &public).unwrap_err();
+    assert!(
+        e.contains(SIGNATURE_FILE) && e.contains("not signed"),
+        "{e}"
+    );
+    sign(&dir, &secret).unwrap();
+    verify(&dir, &public).unwrap();
+    for file in ["manifest.toml", "voxels.bin", "gaussians.bin", "road.bin"] {
+        let p = dir.join(file);
+        let original = std::fs::read(&p).unwrap();
+        flip_byte(&p, original.len() / 2);
+        let e = verify(&dir, &public).unwrap_err();
+        assert!(e.contains(file) && e.contains("changed"), "{file}: {e}");
+        std::fs::write(&p, &original).unwrap();
+    }
+    verify(&dir, &public).unwrap();
+    std::fs::write(dir.join("extra.bin"), b"x").unwrap();
+    let e = verify(&dir, &public).unwrap_err();
+    assert!(e.contains("extra.bin") && e.contains("not covered"), "{e}");
+    std::fs::remove_file(dir.join("extra.bin")).unwrap();
+    let other = generate(&keys.join("o.key"), &keys.join("o.pub")).unwrap();
+    let e = verify(&dir, &other).unwrap_err();
+    assert!(
+        e.contains(SIGNATURE_FILE) && e.contains("does not verify"),
+        "{e}"
+    );
+    let sig = dir.join(SIGNATURE_FILE);
+    let text = std::fs::read_to_string(&sig).unwrap();
+    std::fs::write(&sig, text.replacen("signature = \"", "signature = \"0", 1)).unwrap();
+    assert!(verify(&dir, &public).unwrap_err().contains(SIGNATURE_FILE));
+}

@@ -7,6 +7,7 @@ pub mod demo;
 pub mod eval;
 pub mod eval_live;
 pub mod info;
+pub mod keys;
 pub mod localize;
 pub mod render;
 pub mod track;

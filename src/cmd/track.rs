@@ -24,6 +24,9 @@ pub struct TrackArgs {
     /// Print the default configuration as TOML and exit.
     #[arg(long)]
     pub print_config: bool,
+    /// Open the map only if this public key (from `gsreloc keygen`) signed it as it is.
+    #[arg(long)]
+    pub trusted_key: Option<PathBuf>,
     /// The first frame's prior, x,y,yaw[,z] (metres, degrees). A replay without it starts
     /// from its first frame's ground truth moved by the configured noise.
     #[arg(long, allow_hyphen_values = true)]
@@ -87,6 +90,7 @@ mod imp {
         let (Some(map), Some(spec)) = (&a.map, &a.source) else {
             anyhow::bail!("--map and --source are needed");
         };
+        crate::cmd::keys::check_trusted(map, a.trusted_key.as_ref())?;
         let set = Arc::new(TileSet::open(map)?);
         let gpu = crate::cmd::open_device()?;
         let cam = set.camera()?;

@@ -6,6 +6,7 @@ pub mod cloud;
 pub mod grid;
 pub mod init;
 pub mod road;
+pub mod signature;
 pub mod submap;
 pub mod tileset;
 

@@ -23,6 +23,7 @@ use gsreloc::gpu::{Arena, Gpu, GpuConfig};
 use gsreloc::map::cloud::{kitti360_cloud, rgbd_cloud, CloudConfig};
 use gsreloc::map::init::{gaussians_from_points, InitConfig};
 use gsreloc::map::road::{kitti360_road, RoadGrid};
+use gsreloc::map::signature;
 use gsreloc::map::tileset::{write_road, write_tileset, Source, TileSet};
 use gsreloc::progress::Progress;
 use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
@@ -55,6 +56,10 @@ struct Args {
     /// Also export the Gaussians as a 3DGS PLY.
     #[arg(long)]
     ply: Option<PathBuf>,
+    /// Sign the baked set with this secret key (`gsreloc keygen`): an ed25519 signature
+    /// over the SHA-256 of every file, checked by `gsreloc track --trusted-key`.
+    #[arg(long)]
+    sign: Option<PathBuf>,
     /// Voxel edge of the point cloud, metres.
     #[arg(long, default_value_t = 0.05)]
     voxel: f64,
@@ -427,6 +432,13 @@ fn main() -> anyhow::Result<()> {
         facade_voxel: a.facade_voxel,
         ..CloudConfig::default()
     };
+    // The key is read first: a bad key file fails now, not after the training.
+    let signing_key = a
+        .sign
+        .as_deref()
+        .map(signature::read_signing_key)
+        .transpose()
+        .map_err(anyhow::Error::msg)?;
     let t0 = Instant::now();
     let progress_bar = bar("point cloud");
     let progress = |stage: &str, pos: u64, len: u64| progress_bar.report(stage, pos, len);
@@ -643,6 +655,9 @@ fn main() -> anyhow::Result<()> {
     let mut manifest = write_tileset(&a.out, &gaussians, 1.0, source)?;
     if let Some(road) = &road {
         manifest = write_road(&a.out, road)?;
+    }
+    if let Some(key) = &signing_key {
+        signature::sign(&a.out, key).map_err(anyhow::Error::msg)?;
     }
     if let Some(p) = &a.ply {
         ply::write_ply(p, &gaussians)?;
