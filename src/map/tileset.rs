@@ -263,17 +263,60 @@ pub fn write_tileset(
     if let Ok(d) = std::fs::File::open(&tmp) {
         let _ = d.sync_all();
     }
-    // Swap in: the old set (if any) moves aside first and is removed last.
-    let old = dir.with_file_name(format!(".{name}.old-{}", std::process::id()));
-    let had_old = dir.exists();
-    if had_old {
-        std::fs::rename(dir, &old).map_err(|e| io_err(dir, e))?;
-    }
-    std::fs::rename(&tmp, dir).map_err(|e| io_err(dir, e))?;
-    if had_old {
-        let _ = std::fs::remove_dir_all(&old);
-    }
+    swap_in(&tmp, dir)?;
     Ok(manifest)
+}
+
+/// Puts the complete set at `tmp` in place of `dir`. Where an old set is there, the two are
+/// exchanged in one atomic rename (Linux's RENAME_EXCHANGE), so a process killed at any
+/// instant leaves the old set or the new one at `dir`, never neither; the old set, now at
+/// `tmp`, is removed last. Where the file system cannot exchange, the old set moves aside
+/// first (a kill between the two renames leaves it there, named `.NAME.old-PID`).
+fn swap_in(tmp: &Path, dir: &Path) -> Result<(), TileSetError> {
+    if !dir.exists() {
+        return std::fs::rename(tmp, dir).map_err(|e| io_err(dir, e));
+    }
+    match exchange(tmp, dir) {
+        Ok(()) => {
+            let _ = std::fs::remove_dir_all(tmp);
+            Ok(())
+        }
+        Err(e) if matches!(e.raw_os_error(), Some(libc::EINVAL | libc::ENOSYS)) => {
+            let name = dir.file_name().map(|n| n.to_string_lossy().into_owned());
+            let name = name.unwrap_or_else(|| "tiles".into());
+            let old = dir.with_file_name(format!(".{name}.old-{}", std::process::id()));
+            std::fs::rename(dir, &old).map_err(|e| io_err(dir, e))?;
+            std::fs::rename(tmp, dir).map_err(|e| io_err(dir, e))?;
+            let _ = std::fs::remove_dir_all(&old);
+            Ok(())
+        }
+        Err(e) => Err(io_err(dir, e)),
+    }
+}
+
+/// Exchanges two paths atomically (renameat2 with RENAME_EXCHANGE).
+fn exchange(a: &Path, b: &Path) -> std::io::Result<()> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = |p: &Path| {
+        std::ffi::CString::new(p.as_os_str().as_bytes())
+            .map_err(|_| std::io::Error::from(std::io::ErrorKind::InvalidInput))
+    };
+    let (ca, cb) = (c(a)?, c(b)?);
+    // SAFETY: both are NUL-terminated paths that live across the call; AT_FDCWD resolves
+    // them relative to the working directory, as std's rename does.
+    let rc = unsafe {
+        libc::renameat2(
+            libc::AT_FDCWD,
+            ca.as_ptr(),
+            libc::AT_FDCWD,
+            cb.as_ptr(),
+            libc::RENAME_EXCHANGE,
+        )
+    };
+    match rc {
+        0 => Ok(()),
+        _ => Err(std::io::Error::last_os_error()),
+    }
 }
 
 /// Adds `road` to the tile set at `dir` (replacing any road it had): `road.bin` is synced
