@@ -7,16 +7,16 @@
 
 mod common;
 
-use std::io::{Cursor, Write};
+use std::io::{Cursor, Read, Write};
 use std::os::unix::net::UnixStream;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use gsreloc::daemon::budget::BudgetConfig;
 use gsreloc::daemon::budget::Level;
 use gsreloc::daemon::config::{SearchBox, TrackConfig};
 use gsreloc::daemon::metrics::Summary;
-use gsreloc::daemon::protocol::{encode_frame, FrameReader, PixelFormat};
+use gsreloc::daemon::protocol::{encode_frame, encode_header, FrameReader, Header, PixelFormat};
 use gsreloc::daemon::sink::Sink;
 use gsreloc::daemon::source::{read_stream, serve_socket};
 use gsreloc::daemon::tracker::Tracker;
@@ -624,4 +624,102 @@ fn a_sink_path_naming_a_file_leaves_the_file_as_it_was() {
     );
     assert_eq!(std::fs::read_to_string(&victim).unwrap(), "precious data\n");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A header promising 16384x8192 RGB (384 MiB) between good frames, its whole payload sent:
+/// the frame is rejected from its header, resident memory grows by under 10 MB, and the good
+/// frames after it are tracked.
+#[test]
+fn an_oversized_frame_is_rejected_without_buffering_and_the_loop_goes_on() {
+    /// The good frames' bytes, then the huge frame's payload made up as it is read (resident
+    /// memory noted as it starts and once it is all read), then more good frames.
+    struct Stream {
+        head: Cursor<Vec<u8>>,
+        huge_left: u64,
+        tail: Cursor<Vec<u8>>,
+        rss: Arc<Mutex<Vec<u64>>>,
+    }
+    impl Read for Stream {
+        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+            let n = self.head.read(buf)?;
+            if n > 0 {
+                return Ok(n);
+            }
+            if self.huge_left > 0 {
+                if self.rss.lock().unwrap().is_empty() {
+                    self.rss.lock().unwrap().push(rss_kib());
+                }
+                let n = (buf.len() as u64).min(self.huge_left) as usize;
+                buf[..n].fill(0x55);
+                self.huge_left -= n as u64;
+                if self.huge_left == 0 {
+                    self.rss.lock().unwrap().push(rss_kib());
+                }
+                return Ok(n);
+            }
+            self.tail.read(buf)
+        }
+    }
+    let _serial = serial();
+    let t = common::test_gpu(common::small_arena());
+    let s = street_map(&t, "huge", 6);
+    let cfg = track_config(60_000.0);
+    let mut tr = tracker(&t, &s, &cfg);
+    let (w, h) = (16384u32, 8192u32);
+    let mut head = drive_bytes(&s, 3);
+    head.extend(encode_header(&Header {
+        timestamp: 99.0,
+        width: w,
+        height: h,
+        format: PixelFormat::Rgb8,
+        length: w * h * 3,
+    }));
+    let tail: Vec<u8> = s.frames[3..]
+        .iter()
+        .flat_map(|(ts, _, img)| wire(*ts, img))
+        .collect();
+    let rss = Arc::new(Mutex::new(Vec::new()));
+    let stream = Stream {
+        head: Cursor::new(head),
+        huge_left: (w * h * 3) as u64,
+        tail: Cursor::new(tail),
+        rss: Arc::clone(&rss),
+    };
+    let (tx, rx) = crossbeam::channel::unbounded();
+    let source: Source = Box::new(move |ing| {
+        read_stream(&mut FrameReader::new(stream), ing);
+        Ok(())
+    });
+    let summary = run_loop(
+        &mut tr,
+        source,
+        vec![Sink::Channel(tx)],
+        &loop_config(&cfg, true),
+    )
+    .unwrap();
+    let outs: Vec<TrackOutput> = rx.try_iter().collect();
+    println!("{summary}");
+    let rss = rss.lock().unwrap().clone();
+    println!(
+        "resident memory around the huge frame: {} -> {} KiB",
+        rss[0], rss[1]
+    );
+    assert!(rss[1] < rss[0] + 10 * 1024, "grew {} KiB", rss[1] - rss[0]);
+    let rejected: Vec<&TrackOutput> = outs
+        .iter()
+        .filter(|o| o.status == TrackStatus::Rejected)
+        .collect();
+    assert_eq!(rejected.len(), 1);
+    assert!(
+        rejected[0].reason.contains("16384x8192"),
+        "{}",
+        rejected[0].reason
+    );
+    let tracked = outs
+        .iter()
+        .filter(|o| matches!(o.status, TrackStatus::Tracking | TrackStatus::Relocalizing))
+        .count();
+    assert_eq!(tracked, 6, "the frames on both sides of it were tracked");
+    drop(tr);
+    t.finish();
 }
