@@ -131,6 +131,28 @@ fn a_rebake_renamed_over_an_open_set_leaves_it_serving_the_old_map() {
     assert_eq!(TileSet::open(&dir).unwrap().manifest.gaussians, 2000);
 }
 
+/// A Gaussian file truncated in place under an open set (what a bake must never do) is an
+/// error naming it at the next gather, not a SIGBUS.
+#[test]
+fn a_file_truncated_under_an_open_set_is_reported_not_a_crash() {
+    let dir = folder("truncated");
+    write_tileset(&dir, &street(3000, 9), 1.0, source()).unwrap();
+    let open = TileSet::open(&dir).unwrap();
+    assert!(open.gaussians_of(0).is_ok());
+    let last = open.voxels().len() - 1;
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(dir.join("gaussians.bin"))
+        .unwrap()
+        .set_len(1000)
+        .unwrap();
+    let e = open.gaussians_of(last).unwrap_err().to_string();
+    assert!(
+        e.contains("gaussians.bin") && e.contains("truncated"),
+        "{e}"
+    );
+}
+
 fn flip_byte(path: &std::path::Path, offset: usize) {
     let mut bytes = std::fs::read(path).unwrap();
     bytes[offset] ^= 0x40;

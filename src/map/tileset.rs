@@ -432,14 +432,25 @@ pub struct TileSet {
     pub manifest: Manifest,
     voxels: memmap2::Mmap,
     gaussians: memmap2::Mmap,
+    /// The Gaussian file as opened: a read past the end of a mapping of a file truncated
+    /// since is SIGBUS, so each gather first checks the file still holds what is mapped.
+    gaussian_handle: std::fs::File,
     grid: VoxelGrid,
     road: Option<RoadGrid>,
 }
 
 fn map_file(path: &Path) -> Result<memmap2::Mmap, TileSetError> {
+    map_file_kept(path).map(|(_, m)| m)
+}
+
+/// The mapping and the open file under it (to see whether it shrinks).
+fn map_file_kept(path: &Path) -> Result<(std::fs::File, memmap2::Mmap), TileSetError> {
     let f = std::fs::File::open(path).map_err(|e| io_err(path, e))?;
-    // SAFETY: the map is read-only and tile sets are replaced by rename, never rewritten in place.
-    unsafe { memmap2::Mmap::map(&f) }.map_err(|e| io_err(path, e))
+    // SAFETY: the map is read-only and tile sets are replaced by rename, never rewritten in
+    // place; a file truncated in place anyway is caught before each gather
+    // (`TileSet::gaussians_of`) rather than read past its end.
+    let m = unsafe { memmap2::Mmap::map(&f) }.map_err(|e| io_err(path, e))?;
+    Ok((f, m))
 }
 
 fn check_header(
@@ -500,7 +511,7 @@ impl TileSet {
         check_header(&vpath, &voxels, VOXEL_MAGIC, 32, manifest.voxels)?;
         check_whole_file(&vpath, &voxels, manifest.voxel_file.crc32)?;
         let gpath = dir.join(&manifest.gaussian_file.name);
-        let gaussians = map_file(&gpath)?;
+        let (gaussian_handle, gaussians) = map_file_kept(&gpath)?;
         check_header(
             &gpath,
             &gaussians,
@@ -547,6 +558,7 @@ impl TileSet {
             manifest,
             voxels,
             gaussians,
+            gaussian_handle,
             grid,
             road,
         })
@@ -592,6 +604,21 @@ impl TileSet {
                 path: path(),
                 message: format!("no voxel {index}"),
             })?;
+        let now = self.gaussian_handle.metadata().map(|m| m.len());
+        if now
+            .as_ref()
+            .map_or(true, |&len| len < self.gaussians.len() as u64)
+        {
+            return Err(TileSetError::Format {
+                path: path(),
+                message: format!(
+                    "the file was truncated under the reader ({} of the {} bytes mapped): \
+                     it was rewritten in place instead of replaced by a rename",
+                    now.map_or_else(|e| e.to_string(), |l| l.to_string()),
+                    self.gaussians.len()
+                ),
+            });
+        }
         let range = &self.all_gaussians()[r.first as usize..(r.first + r.count) as usize];
         let found = crc32fast::hash(bytemuck::cast_slice(range));
         if found != r.crc32 {
