@@ -70,6 +70,8 @@ struct ReadySubmap {
     y: f64,
     gaussians: Vec<Gaussian>,
     road: RoadGrid,
+    /// Why the gather failed (a voxel's CRC, a truncated file), if it did.
+    error: Option<String>,
 }
 
 /// The road under a submap, where the tracker holds its height to the road (else empty).
@@ -188,19 +190,18 @@ impl Tracker {
                 // Every request is answered (empty when nothing was found), so the tracker
                 // can ask again.
                 for (x, y) in req_rx {
-                    let gaussians = match submap::select(&streamer_set, x, y, radius, capacity) {
-                        Ok(s) => s.gaussians,
-                        Err(e) => {
-                            tracing::warn!("submap around ({x:.1}, {y:.1}): {e}");
-                            Vec::new()
-                        }
-                    };
+                    let (gaussians, error) =
+                        match submap::select(&streamer_set, x, y, radius, capacity) {
+                            Ok(s) => (s.gaussians, None),
+                            Err(e) => (Vec::new(), Some(e.to_string())),
+                        };
                     let road = road_of(&gaussians, per_submap);
                     let ready = ReadySubmap {
                         x,
                         y,
                         gaussians,
                         road,
+                        error,
                     };
                     if ready_tx.send(ready).is_err() {
                         break;
@@ -608,6 +609,15 @@ impl Tracker {
             return false;
         };
         self.in_flight = false;
+        if let Some(e) = &s.error {
+            tracing::warn!(
+                "the submap around ({:.1}, {:.1}) was not swapped in, the tracker stays on its \
+                 current submap: {e}",
+                s.x,
+                s.y
+            );
+            return false;
+        }
         if s.gaussians.is_empty() {
             tracing::warn!(
                 "no map within {} m of ({:.1}, {:.1})",
