@@ -151,6 +151,9 @@ fn a_file_truncated_under_an_open_set_is_reported_not_a_crash() {
         e.contains("gaussians.bin") && e.contains("truncated"),
         "{e}"
     );
+    let e = open.verify_all().unwrap_err().to_string();
+    assert!(e.contains("truncated"), "the whole-file check too: {e}");
+    assert!(open.gaussians_of_each(&[0, last]).is_err());
 }
 
 fn flip_byte(path: &std::path::Path, offset: usize) {

@@ -208,10 +208,16 @@ fn bench_map(a: &MapBenchArgs) -> anyhow::Result<()> {
     let mut gathered = 0usize;
     for _ in 0..a.repeats {
         let set = TileSet::open(&a.map)?;
-        gathered = 0;
-        for (v, _) in set.within(centre[0], centre[1], a.radius) {
-            gathered += set.gaussians_of(v)?.len();
-        }
+        let voxels: Vec<usize> = set
+            .within(centre[0], centre[1], a.radius)
+            .into_iter()
+            .map(|(v, _)| v)
+            .collect();
+        gathered = set
+            .gaussians_of_each(&voxels)?
+            .iter()
+            .map(|g| g.len())
+            .sum();
     }
     let mmap_s = start.elapsed().as_secs_f64() / a.repeats as f64;
     let start = Instant::now();

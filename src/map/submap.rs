@@ -26,18 +26,22 @@ pub fn select(
     capacity: usize,
 ) -> Result<Submap, TileSetError> {
     let mut out = Submap::default();
-    let mut full = false;
+    let (mut full, mut taken, mut total) = (false, Vec::new(), 0usize);
     for (index, distance) in set.within(x, y, radius) {
         let count = set.voxels()[index].count as usize;
-        full |= out.gaussians.len() + count > capacity;
+        full |= total + count > capacity;
         if full {
             out.voxels_left_out += 1;
             continue;
         }
-        let g = set.gaussians_of(index)?;
-        out.gaussians.extend_from_slice(g);
+        taken.push(index);
+        total += count;
         out.voxels += 1;
         out.reach = distance;
+    }
+    out.gaussians.reserve(total);
+    for g in set.gaussians_of_each(&taken)? {
+        out.gaussians.extend_from_slice(g);
     }
     Ok(out)
 }

@@ -263,7 +263,7 @@ pub fn write_tileset(
     if let Ok(d) = std::fs::File::open(&tmp) {
         let _ = d.sync_all();
     }
-    swap_in(&tmp, dir)?;
+    swap_in(&tmp, dir, &name)?;
     Ok(manifest)
 }
 
@@ -272,7 +272,7 @@ pub fn write_tileset(
 /// instant leaves the old set or the new one at `dir`, never neither; the old set, now at
 /// `tmp`, is removed last. Where the file system cannot exchange, the old set moves aside
 /// first (a kill between the two renames leaves it there, named `.NAME.old-PID`).
-fn swap_in(tmp: &Path, dir: &Path) -> Result<(), TileSetError> {
+fn swap_in(tmp: &Path, dir: &Path, name: &str) -> Result<(), TileSetError> {
     if !dir.exists() {
         return std::fs::rename(tmp, dir).map_err(|e| io_err(dir, e));
     }
@@ -282,8 +282,6 @@ fn swap_in(tmp: &Path, dir: &Path) -> Result<(), TileSetError> {
             Ok(())
         }
         Err(e) if matches!(e.raw_os_error(), Some(libc::EINVAL | libc::ENOSYS)) => {
-            let name = dir.file_name().map(|n| n.to_string_lossy().into_owned());
-            let name = name.unwrap_or_else(|| "tiles".into());
             let old = dir.with_file_name(format!(".{name}.old-{}", std::process::id()));
             std::fs::rename(dir, &old).map_err(|e| io_err(dir, e))?;
             std::fs::rename(tmp, dir).map_err(|e| io_err(dir, e))?;
@@ -447,8 +445,8 @@ fn map_file(path: &Path) -> Result<memmap2::Mmap, TileSetError> {
 fn map_file_kept(path: &Path) -> Result<(std::fs::File, memmap2::Mmap), TileSetError> {
     let f = std::fs::File::open(path).map_err(|e| io_err(path, e))?;
     // SAFETY: the map is read-only and tile sets are replaced by rename, never rewritten in
-    // place; a file truncated in place anyway is caught before each gather
-    // (`TileSet::gaussians_of`) rather than read past its end.
+    // place; a file truncated in place anyway is caught before each read of the Gaussians
+    // (`TileSet::check_intact`) rather than read past its end.
     let m = unsafe { memmap2::Mmap::map(&f) }.map_err(|e| io_err(path, e))?;
     Ok((f, m))
 }
@@ -588,42 +586,63 @@ impl TileSet {
         bytemuck::cast_slice(&self.gaussians[HEADER..])
     }
 
+    fn gaussian_path(&self) -> String {
+        self.dir
+            .join(&self.manifest.gaussian_file.name)
+            .display()
+            .to_string()
+    }
+
+    /// Whether the Gaussian file still holds what is mapped: a read past the end of a mapping
+    /// of a file truncated since is SIGBUS. A check, not a lock (a truncation right after it
+    /// still is one); every reader of the Gaussians makes it once before it reads.
+    pub fn check_intact(&self) -> Result<(), TileSetError> {
+        let now = self.gaussian_handle.metadata().map(|m| m.len());
+        if now
+            .as_ref()
+            .is_ok_and(|&len| len >= self.gaussians.len() as u64)
+        {
+            return Ok(());
+        }
+        Err(TileSetError::Format {
+            path: self.gaussian_path(),
+            message: format!(
+                "the file was truncated under the reader ({} of the {} bytes mapped): it was \
+                 rewritten in place instead of replaced by a rename",
+                now.map_or_else(|e| e.to_string(), |l| l.to_string()),
+                self.gaussians.len()
+            ),
+        })
+    }
+
     /// The Gaussians of voxel `index`, straight from the mapped file, checked against the
-    /// voxel's CRC.
+    /// voxel's CRC (and the file against truncation).
     pub fn gaussians_of(&self, index: usize) -> Result<&[Gaussian], TileSetError> {
-        let path = || {
-            self.dir
-                .join(&self.manifest.gaussian_file.name)
-                .display()
-                .to_string()
-        };
+        self.check_intact()?;
+        self.voxel_gaussians(index)
+    }
+
+    /// The Gaussians of each voxel of `indices`, in order, straight from the mapped file: the
+    /// file checked against truncation once, each voxel against its CRC.
+    pub fn gaussians_of_each(&self, indices: &[usize]) -> Result<Vec<&[Gaussian]>, TileSetError> {
+        self.check_intact()?;
+        indices.iter().map(|&i| self.voxel_gaussians(i)).collect()
+    }
+
+    /// One voxel's Gaussians, CRC-checked; the caller has checked the file is intact.
+    fn voxel_gaussians(&self, index: usize) -> Result<&[Gaussian], TileSetError> {
         let r = self
             .voxels()
             .get(index)
             .ok_or_else(|| TileSetError::Format {
-                path: path(),
+                path: self.gaussian_path(),
                 message: format!("no voxel {index}"),
             })?;
-        let now = self.gaussian_handle.metadata().map(|m| m.len());
-        if now
-            .as_ref()
-            .map_or(true, |&len| len < self.gaussians.len() as u64)
-        {
-            return Err(TileSetError::Format {
-                path: path(),
-                message: format!(
-                    "the file was truncated under the reader ({} of the {} bytes mapped): \
-                     it was rewritten in place instead of replaced by a rename",
-                    now.map_or_else(|e| e.to_string(), |l| l.to_string()),
-                    self.gaussians.len()
-                ),
-            });
-        }
         let range = &self.all_gaussians()[r.first as usize..(r.first + r.count) as usize];
         let found = crc32fast::hash(bytemuck::cast_slice(range));
         if found != r.crc32 {
             return Err(TileSetError::Checksum {
-                path: path(),
+                path: self.gaussian_path(),
                 what: format!("voxel {index}"),
                 expected: r.crc32,
                 found,
@@ -646,6 +665,7 @@ impl TileSet {
 
     /// Reads and checks everything: the Gaussian file's CRC and every voxel's.
     pub fn verify_all(&self) -> Result<(), TileSetError> {
+        self.check_intact()?;
         let gpath = self.dir.join(&self.manifest.gaussian_file.name);
         let found = crc32fast::hash(&self.gaussians);
         if found != self.manifest.gaussian_file.crc32 {
@@ -657,7 +677,7 @@ impl TileSet {
             });
         }
         for i in 0..self.voxels().len() {
-            self.gaussians_of(i)?;
+            self.voxel_gaussians(i)?;
         }
         Ok(())
     }

@@ -135,7 +135,9 @@ pub fn read_ply(path: &Path) -> DataResult<Vec<Gaussian>> {
     }
     let stride = props.len() * 4;
     // The header's count is believed only as far as the file's size bears it out.
-    let len = std::fs::metadata(path)
+    let len = r
+        .get_ref()
+        .metadata()
         .map_err(|e| DataError::io(path, e))?
         .len();
     let body = (count as u64).saturating_mul(stride as u64);
