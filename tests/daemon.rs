@@ -18,7 +18,7 @@ use gsreloc::daemon::config::{SearchBox, TrackConfig};
 use gsreloc::daemon::metrics::Summary;
 use gsreloc::daemon::protocol::{encode_frame, encode_header, FrameReader, Header, PixelFormat};
 use gsreloc::daemon::sink::Sink;
-use gsreloc::daemon::source::{read_stream, serve_socket};
+use gsreloc::daemon::source::{read_stream, serve_socket, SENDER_STALL};
 use gsreloc::daemon::tracker::Tracker;
 use gsreloc::daemon::unix::SocketAccess;
 use gsreloc::daemon::{run_loop, LoopConfig, Source, TrackOutput, TrackStatus};
@@ -269,8 +269,11 @@ fn bad_frames_are_rejected_with_a_status_line_and_the_loop_goes_on() {
     t.finish();
 }
 
+/// Three senders in turn: one that disconnects cleanly, one that stalls half way into a
+/// frame header (dropped after [`SENDER_STALL`], its frame rejected), and one after it. Each
+/// one's frames are tracked, the track kept across them.
 #[test]
-fn a_sender_that_reconnects_is_tracked_again() {
+fn a_sender_that_reconnects_or_stalls_is_dropped_and_the_next_is_tracked() {
     let _serial = serial();
     let t = common::test_gpu(common::small_arena());
     let s = street_map(&t, "reconnect", 12);
@@ -281,7 +284,7 @@ fn a_sender_that_reconnects_is_tracked_again() {
     let (tx, rx) = crossbeam::channel::unbounded();
     let sender_path = path.clone();
     let sender = std::thread::spawn(move || {
-        for half in frames.chunks(6) {
+        for (k, part) in frames.chunks(4).enumerate() {
             let start = Instant::now();
             let mut c = loop {
                 match UnixStream::connect(&sender_path) {
@@ -292,9 +295,14 @@ fn a_sender_that_reconnects_is_tracked_again() {
                     Err(e) => panic!("cannot connect: {e}"),
                 }
             };
-            for f in half {
+            for f in part {
                 c.write_all(f).unwrap();
                 std::thread::sleep(Duration::from_millis(400));
+            }
+            if k == 1 {
+                // Half a header, then nothing, the connection held open past the stall.
+                c.write_all(&part[0][..10]).unwrap();
+                std::thread::sleep(SENDER_STALL + Duration::from_secs(2));
             }
             drop(c);
             std::thread::sleep(Duration::from_millis(500));
@@ -313,7 +321,7 @@ fn a_sender_that_reconnects_is_tracked_again() {
             sender.join().unwrap();
             let until = Instant::now() + Duration::from_secs(60);
             let mut outs = Vec::new();
-            while outs.len() < 12 && Instant::now() < until {
+            while outs.len() < 13 && Instant::now() < until {
                 if let Ok(o) = rx.recv_timeout(Duration::from_millis(200)) {
                     outs.push(o);
                 }
@@ -330,10 +338,85 @@ fn a_sender_that_reconnects_is_tracked_again() {
             .unwrap();
     let outs: Vec<TrackOutput> = stopper.join().unwrap();
     println!("{summary}");
-    assert_eq!(outs.len(), 12, "both connections' frames were tracked");
+    let rejected: Vec<&TrackOutput> = outs
+        .iter()
+        .filter(|o| o.status == TrackStatus::Rejected)
+        .collect();
+    assert_eq!(rejected.len(), 1, "the stalled frame alone is rejected");
     assert!(
-        outs[6..].iter().all(|o| o.status == TrackStatus::Tracking),
-        "tracking resumed after the reconnect"
+        rejected[0].reason.contains("no byte from the sender"),
+        "{}",
+        rejected[0].reason
+    );
+    let posed: Vec<&TrackOutput> = outs
+        .iter()
+        .filter(|o| o.status != TrackStatus::Rejected)
+        .collect();
+    assert_eq!(posed.len(), 12, "every sender's frames were tracked");
+    assert!(
+        posed[4..].iter().all(|o| o.status == TrackStatus::Tracking),
+        "tracking went on across the reconnect and the stall"
+    );
+    drop(tr);
+    t.finish();
+}
+
+/// A voxel of the map's file garbled under a running tracker (written in place, as nothing
+/// of ours does): the submap gathers that read it fail their CRC and are counted, the
+/// tracker stays on the submap it has, and every frame is still tracked.
+#[test]
+fn a_voxel_whose_crc_fails_under_the_tracker_leaves_it_on_its_submap() {
+    let _serial = serial();
+    let t = common::test_gpu(common::small_arena());
+    let s = street_map(&t, "crc", 10);
+    let mut cfg = track_config(60_000.0);
+    // Ask for a new submap after every metre (two frames), so that gathers come while the
+    // file is garbled.
+    cfg.reselect_distance = 1.0;
+    let mut tr = tracker(&t, &s, &cfg);
+    let gaussians = s.set.dir.join(&s.set.manifest.gaussian_file.name);
+    let (head, tail) = (drive_bytes(&s, 2), s.frames[2..].to_vec());
+    let (tx, rx) = crossbeam::channel::unbounded();
+    let source: Source = Box::new(move |ing| {
+        read_stream(&mut FrameReader::new(Cursor::new(head)), ing);
+        // One byte of each 4 KiB flipped, in place, so every voxel near the drive is hit.
+        let mut bytes = std::fs::read(&gaussians).unwrap();
+        for b in bytes.iter_mut().skip(100).step_by(4096) {
+            *b ^= 0x5a;
+        }
+        let mut f = std::fs::OpenOptions::new()
+            .write(true)
+            .open(&gaussians)
+            .unwrap();
+        f.write_all(&bytes).unwrap();
+        f.sync_all().unwrap();
+        let rest: Vec<u8> = tail
+            .iter()
+            .flat_map(|(ts, _, img)| wire(*ts, img))
+            .collect();
+        read_stream(&mut FrameReader::new(Cursor::new(rest)), ing);
+        Ok(())
+    });
+    let summary = run_loop(
+        &mut tr,
+        source,
+        vec![Sink::Channel(tx)],
+        &loop_config(&cfg, true),
+    )
+    .unwrap();
+    let outs: Vec<TrackOutput> = rx.try_iter().collect();
+    println!("{summary}");
+    assert!(
+        summary.counts.submap_failures >= 1,
+        "no gather failed: {summary}"
+    );
+    assert_eq!(outs.len(), 10);
+    assert!(
+        outs[1..].iter().all(|o| o.status == TrackStatus::Tracking),
+        "{:?}",
+        outs.iter()
+            .map(|o| (o.status, &o.reason))
+            .collect::<Vec<_>>()
     );
     drop(tr);
     t.finish();
@@ -595,6 +678,113 @@ fn the_track_command_exits_cleanly_on_sigterm() {
     let est = gsreloc::data::tum::read(&tum_path).unwrap();
     assert_eq!(est.len(), 8, "the TUM sink was flushed");
     drop(stdin);
+    std::fs::remove_dir_all(&dir).ok();
+    t.finish();
+}
+
+/// `gsreloc track` on stdin; after four frames the map is rebaked (at another voxel size)
+/// and renamed over its folder, and SIGHUP makes the tracker open it between frames. Every
+/// frame after the reload is tracked, to the millimetre as before, on the new map; a second
+/// SIGHUP onto a map of another camera is refused and the track goes on.
+#[test]
+fn sighup_reloads_a_map_rebaked_under_the_tracker_and_keeps_the_track() {
+    use std::io::BufRead;
+    use std::process::{Command, Stdio};
+    let _serial = serial();
+    let t = common::test_gpu(common::small_arena());
+    let cam = camera_of(160, 96);
+    let s = street_map_of(&t, "reload", 12, 200, cam);
+    let dir = std::env::temp_dir().join(format!("gsreloc-reload-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg_path = dir.join("track.toml");
+    let mut cfg = track_config(60_000.0);
+    levels(&mut cfg, &[1]);
+    std::fs::write(&cfg_path, cfg.to_toml()).unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_gsreloc"))
+        .arg("track")
+        .arg("--map")
+        .arg(&s.set.dir)
+        .args([
+            "--source",
+            "stdin",
+            "--prior",
+            "0,0,0,1.5",
+            "--sink",
+            "jsonl:-",
+        ])
+        .arg("--config")
+        .arg(&cfg_path)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdin = child.stdin.take().unwrap();
+    let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
+    let rebake = |voxel: f64, cam: PinholeCamera| {
+        let source = gsreloc::map::tileset::Source {
+            camera: Some(cam),
+            background: Some(SKY),
+            ..Default::default()
+        };
+        let m = gsreloc::map::tileset::write_tileset(
+            &s.set.dir,
+            &street::gaussians(200),
+            voxel,
+            source,
+        )
+        .unwrap();
+        m.voxels
+    };
+    let hup = |pid: u32| {
+        // SAFETY: kill(2) on our own child's pid.
+        unsafe { libc::kill(pid as i32, libc::SIGHUP) };
+        // The reload runs between frames, before the next frame is read off the slot.
+        std::thread::sleep(Duration::from_millis(500));
+    };
+    let mut outs = Vec::new();
+    let mut new_voxels = 0;
+    for (i, (ts, _, img)) in s.frames.iter().enumerate() {
+        if i == 4 {
+            new_voxels = rebake(0.5, cam);
+            hup(child.id());
+        }
+        if i == 8 {
+            rebake(1.0, camera_of(320, 192));
+            hup(child.id());
+        }
+        stdin.write_all(&wire(*ts, img)).unwrap();
+        stdin.flush().unwrap();
+        let line = lines.next().expect("a status line per frame").unwrap();
+        let v: serde_json::Value = serde_json::from_str(&line).unwrap();
+        outs.push(v);
+    }
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    drop(stdin);
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "exit {:?}: {stderr}", out.status);
+    assert!(
+        stderr.contains(&format!("reloaded: {new_voxels} voxels")),
+        "{stderr}"
+    );
+    assert!(stderr.contains("map reloads 1, 1 refused"), "{stderr}");
+    assert!(stderr.contains("its camera is 320x192"), "{stderr}");
+    let statuses: Vec<&str> = outs.iter().map(|v| v["status"].as_str().unwrap()).collect();
+    assert_eq!(statuses[0], "relocalizing");
+    assert!(
+        statuses[1..].iter().all(|&s| s == "tracking"),
+        "{statuses:?}"
+    );
+    // The poses across both reloads, against the truth.
+    for (v, (_, truth, _)) in outs.iter().zip(&s.frames) {
+        let p = &v["t"];
+        let xyz: Vec<f64> = (0..3).map(|k| p[k].as_f64().unwrap()).collect();
+        let c = truth.centre();
+        let err = ((xyz[0] - c.x).powi(2) + (xyz[1] - c.y).powi(2) + (xyz[2] - c.z).powi(2)).sqrt();
+        assert!(err < 0.02, "frame {}: {err:.3} m off", v["seq"]);
+    }
     std::fs::remove_dir_all(&dir).ok();
     t.finish();
 }

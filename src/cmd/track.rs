@@ -1,5 +1,6 @@
 //! `gsreloc track`: the tracking daemon. Frames from a source, poses to the sinks, metrics
-//! at intervals and at exit; SIGINT or SIGTERM finishes the frame, flushes and exits 0.
+//! at intervals and at exit; SIGINT or SIGTERM finishes the frame, flushes and exits 0;
+//! SIGHUP opens the map again between frames (a new bake renamed over its folder).
 
 use std::path::PathBuf;
 
@@ -153,8 +154,16 @@ mod imp {
             cam.height,
             gpu.info().name
         );
-        let mut tracker = Tracker::open(&gpu, Arc::clone(&set), cfg, prior)?;
-        install_signal_handlers().context("installing the SIGINT and SIGTERM handlers")?;
+        // SIGHUP opens the map's folder again (a map renamed over it by `gsreloc-pack`),
+        // checked as it was at the start.
+        let (dir, key) = (map.clone(), a.trusted_key.clone());
+        let reopen = move || {
+            crate::cmd::keys::check_trusted(&dir, key.as_ref()).map_err(|e| format!("{e:#}"))?;
+            TileSet::open(&dir).map_err(|e| e.to_string())
+        };
+        let mut tracker =
+            Tracker::open(&gpu, Arc::clone(&set), cfg, prior)?.with_reopen(Box::new(reopen));
+        install_signal_handlers().context("installing the SIGINT, SIGTERM and SIGHUP handlers")?;
         let allocations = gpu.memory_allocations();
         let summary =
             run_loop(&mut tracker, source, sinks, &loop_cfg).map_err(anyhow::Error::msg)?;

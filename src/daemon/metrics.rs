@@ -78,6 +78,12 @@ pub struct Counts {
     /// Outputs the publisher could not take in time (its queue was full).
     pub unpublished: u64,
     pub submap_swaps: u64,
+    /// Submaps made ready but not swapped in (a voxel's CRC, a truncated file): the tracker
+    /// stayed on its current one.
+    pub submap_failures: u64,
+    /// SIGHUP reloads of the map, and those refused (the old map kept).
+    pub map_reloads: u64,
+    pub map_reloads_refused: u64,
     /// Keyframes made between frames, and renders on the frames' own paths.
     pub keyframes: u64,
     pub live_renders: u64,
@@ -155,7 +161,8 @@ impl std::fmt::Display for Summary {
             "frames {} received, {} processed, {} dropped, {} rejected; {} deadline misses; \
              tracking {}, relocalizing {}, lost {}; latency p50 {:.1} ms, p95 {:.1} ms, p99 {:.1} ms, max {:.1} ms; \
              live path p50 {:.1} ms, p95 {:.1} ms; {} keyframes, {:.1} s ({:.0} ms each); \
-             renders a frame {:.2} live, {:.2} with the keyframes",
+             renders a frame {:.2} live, {:.2} with the keyframes; submaps {} swapped in, {} \
+             refused; map reloads {}, {} refused",
             self.counts.frames_received,
             self.frames_processed,
             self.counts.dropped,
@@ -174,7 +181,11 @@ impl std::fmt::Display for Summary {
             self.keyframe_s_total,
             self.keyframe_ms_mean,
             self.live_renders_per_frame,
-            self.renders_per_frame
+            self.renders_per_frame,
+            self.counts.submap_swaps,
+            self.counts.submap_failures,
+            self.counts.map_reloads,
+            self.counts.map_reloads_refused
         )
     }
 }

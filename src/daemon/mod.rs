@@ -141,12 +141,19 @@ pub trait FrameTracker {
     fn between_frames(&mut self) -> BetweenFrames {
         BetweenFrames::default()
     }
+    /// Opens the map again and moves onto it, keeping the track (SIGHUP); an error leaves
+    /// the map in use as it was. Returns what was loaded.
+    fn reload(&mut self) -> Result<String, String> {
+        Err("this tracker cannot reload its map".into())
+    }
 }
 
 /// What the tracker did between two frames.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct BetweenFrames {
     pub swapped: bool,
+    /// A submap was made ready but not swapped in (a voxel's CRC, a truncated file).
+    pub submap_failed: bool,
     /// Seconds spent making a keyframe (None: none was made).
     pub keyframe_s: Option<f64>,
 }
@@ -155,13 +162,24 @@ pub struct BetweenFrames {
 static STOP: std::sync::LazyLock<Arc<AtomicBool>> =
     std::sync::LazyLock::new(|| Arc::new(AtomicBool::new(false)));
 
-/// SIGINT and SIGTERM finish the current frame, flush the sinks and end the loop
-/// (signal-hook's flag: the handler only stores to the atomic).
+/// Set by SIGHUP (or [`request_reload`]); the tracking thread takes it between frames.
+static RELOAD: std::sync::LazyLock<Arc<AtomicBool>> =
+    std::sync::LazyLock::new(|| Arc::new(AtomicBool::new(false)));
+
+/// SIGINT and SIGTERM finish the current frame, flush the sinks and end the loop; SIGHUP
+/// reopens the map between two frames (signal-hook's flag: the handler only stores to the
+/// atomic).
 pub fn install_signal_handlers() -> std::io::Result<()> {
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(signal, STOP.clone())?;
     }
+    signal_hook::flag::register(signal_hook::consts::SIGHUP, RELOAD.clone())?;
     Ok(())
+}
+
+/// Asks the running loop to reopen its map between frames, as SIGHUP does.
+pub fn request_reload() {
+    RELOAD.store(true, Ordering::SeqCst);
 }
 
 pub fn stop_requested() -> bool {
@@ -179,6 +197,9 @@ pub struct Ingest {
     finished: AtomicU64,
     unpublished: AtomicU64,
     swaps: AtomicU64,
+    submap_failures: AtomicU64,
+    reloads: AtomicU64,
+    reloads_refused: AtomicU64,
     /// Keyframes made between frames, and the time they took (microseconds).
     keyframes: AtomicU64,
     keyframe_us: AtomicU64,
@@ -329,6 +350,9 @@ pub fn run_loop_until(
         finished: AtomicU64::new(0),
         unpublished: AtomicU64::new(0),
         swaps: AtomicU64::new(0),
+        submap_failures: AtomicU64::new(0),
+        reloads: AtomicU64::new(0),
+        reloads_refused: AtomicU64::new(0),
         keyframes: AtomicU64::new(0),
         keyframe_us: AtomicU64::new(0),
         source_done: AtomicBool::new(false),
@@ -386,6 +410,10 @@ fn track_frames(
     let mut budget = Budget::new(cfg.budget.clone());
     let deadline = cfg.deadline.as_secs_f64();
     while !stop_requested() {
+        // Between frames, never inside one: a reload asked for while idle runs at once.
+        if RELOAD.swap(false, Ordering::SeqCst) {
+            reload(tracker, ingest);
+        }
         let Some(frame) = ingest.slot.pop() else {
             if ingest.source_done.load(Ordering::SeqCst) && ingest.slot.is_empty() {
                 break;
@@ -416,11 +444,30 @@ fn track_frames(
         if between.swapped {
             ingest.swaps.fetch_add(1, Ordering::SeqCst);
         }
+        if between.submap_failed {
+            ingest.submap_failures.fetch_add(1, Ordering::SeqCst);
+        }
         if let Some(s) = between.keyframe_s {
             ingest.keyframes.fetch_add(1, Ordering::SeqCst);
             ingest
                 .keyframe_us
                 .fetch_add((s * 1e6) as u64, Ordering::SeqCst);
+        }
+    }
+}
+
+/// The tracker opens its map again; a refusal (a map that does not open, verify or fit) is
+/// logged and counted, and the tracker goes on with the map it has.
+fn reload(tracker: &mut dyn FrameTracker, ingest: &Ingest) {
+    let t = Instant::now();
+    match tracker.reload() {
+        Ok(what) => {
+            ingest.reloads.fetch_add(1, Ordering::SeqCst);
+            tracing::info!("{what} ({:.0} ms)", t.elapsed().as_secs_f64() * 1e3);
+        }
+        Err(e) => {
+            ingest.reloads_refused.fetch_add(1, Ordering::SeqCst);
+            tracing::warn!("map reload refused, the tracker keeps the map it has: {e}");
         }
     }
 }
@@ -439,6 +486,9 @@ fn publish(
         m.counts.dropped = ingest.dropped.load(Ordering::SeqCst);
         m.counts.unpublished = ingest.unpublished.load(Ordering::SeqCst);
         m.counts.submap_swaps = ingest.swaps.load(Ordering::SeqCst);
+        m.counts.submap_failures = ingest.submap_failures.load(Ordering::SeqCst);
+        m.counts.map_reloads = ingest.reloads.load(Ordering::SeqCst);
+        m.counts.map_reloads_refused = ingest.reloads_refused.load(Ordering::SeqCst);
         m.counts.keyframes = ingest.keyframes.load(Ordering::SeqCst);
         m.keyframe_s = ingest.keyframe_us.load(Ordering::SeqCst) as f64 * 1e-6;
         m.summary()

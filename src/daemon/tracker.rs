@@ -100,6 +100,85 @@ pub struct Tracker {
     keyframe: Option<Keyframe>,
     keyframe_due: Option<(CameraToWorld, u32)>,
     keyframes_made: u64,
+    reopen: Option<MapOpener>,
+}
+
+/// Opens the tracker's map again for a reload: the same folder, checked as at the start.
+pub type MapOpener = Box<dyn Fn() -> Result<TileSet, String> + Send>;
+
+/// Where the tracker holds its height to the road: the map's own grid, or the road under
+/// each submap's Gaussians for a map baked without one (none when the height is free).
+struct Roads {
+    road: RoadGrid,
+    from_map: bool,
+    per_submap: bool,
+}
+
+impl Roads {
+    /// The roads of `set`, the first one under the submap around (`x`, `y`).
+    fn of(set: &TileSet, held: bool, x: f64, y: f64, radius: f64, capacity: usize) -> Roads {
+        // A map baked with its road (from the range sensor) holds to that; an older map to
+        // the road under each submap's Gaussians.
+        let map_road = set.road().filter(|_| held).cloned();
+        let from_map = map_road.is_some();
+        let per_submap = held && !from_map;
+        if from_map {
+            tracing::info!("the camera's height is held to the map's road grid (road.bin)");
+        } else if held {
+            tracing::info!(
+                "the map has no road grid: the camera's height is held to the road under each submap's Gaussians"
+            );
+        }
+        let road = map_road.unwrap_or_else(|| {
+            per_submap
+                .then(|| submap::select(set, x, y, radius, capacity).ok())
+                .flatten()
+                .map(|s| road_of(&s.gaussians, per_submap))
+                .unwrap_or_default()
+        });
+        Roads {
+            road,
+            from_map,
+            per_submap,
+        }
+    }
+}
+
+/// The streamer thread: selects the submap around each requested position from `set` and
+/// sends it back, until the request channel closes (the tracker dropped it, or reloaded).
+fn spawn_streamer(
+    set: Arc<TileSet>,
+    radius: f64,
+    capacity: usize,
+    per_submap: bool,
+) -> (Sender<(f64, f64)>, Receiver<ReadySubmap>) {
+    let (req_tx, req_rx) = crossbeam::channel::bounded::<(f64, f64)>(1);
+    let (ready_tx, ready_rx) = crossbeam::channel::bounded::<ReadySubmap>(1);
+    std::thread::Builder::new()
+        .name("gsreloc-submaps".into())
+        .spawn(move || {
+            // Every request is answered (empty when nothing was found), so the tracker can
+            // ask again.
+            for (x, y) in req_rx {
+                let (gaussians, error) = match submap::select(&set, x, y, radius, capacity) {
+                    Ok(s) => (s.gaussians, None),
+                    Err(e) => (Vec::new(), Some(e.to_string())),
+                };
+                let road = road_of(&gaussians, per_submap);
+                let ready = ReadySubmap {
+                    x,
+                    y,
+                    gaussians,
+                    road,
+                    error,
+                };
+                if ready_tx.send(ready).is_err() {
+                    break;
+                }
+            }
+        })
+        .ok();
+    (req_tx, ready_rx)
 }
 
 impl SearchBox {
@@ -157,58 +236,16 @@ impl Tracker {
         cfg: TrackConfig,
         prior: CameraToWorld,
     ) -> Tracker {
-        let (req_tx, req_rx) = crossbeam::channel::bounded::<(f64, f64)>(1);
-        let (ready_tx, ready_rx) = crossbeam::channel::bounded::<ReadySubmap>(1);
-        let streamer_set = Arc::clone(&set);
-        let radius = cfg.submap_radius;
         let capacity = reloc.config().max_gaussians;
         let held = cfg.motion.camera_height_m > 0.0;
-        // A map baked with its road (from the range sensor) holds to that; an older map to
-        // the road under each submap's Gaussians.
-        let map_road = set.road().filter(|_| held).cloned();
-        let road_from_map = map_road.is_some();
-        let per_submap = held && !road_from_map;
-        if road_from_map {
-            tracing::info!("the camera's height is held to the map's road grid (road.bin)");
-        } else if held {
-            tracing::info!(
-                "the map has no road grid: the camera's height is held to the road under each submap's Gaussians"
-            );
-        }
-        // The first submap is the one the first search loads, around the prior.
         let c = prior.centre();
-        let road = map_road.unwrap_or_else(|| {
-            per_submap
-                .then(|| submap::select(&set, c.x, c.y, radius, capacity).ok())
-                .flatten()
-                .map(|s| road_of(&s.gaussians, per_submap))
-                .unwrap_or_default()
-        });
-        std::thread::Builder::new()
-            .name("gsreloc-submaps".into())
-            .spawn(move || {
-                // Every request is answered (empty when nothing was found), so the tracker
-                // can ask again.
-                for (x, y) in req_rx {
-                    let (gaussians, error) =
-                        match submap::select(&streamer_set, x, y, radius, capacity) {
-                            Ok(s) => (s.gaussians, None),
-                            Err(e) => (Vec::new(), Some(e.to_string())),
-                        };
-                    let road = road_of(&gaussians, per_submap);
-                    let ready = ReadySubmap {
-                        x,
-                        y,
-                        gaussians,
-                        road,
-                        error,
-                    };
-                    if ready_tx.send(ready).is_err() {
-                        break;
-                    }
-                }
-            })
-            .ok();
+        let roads = Roads::of(&set, held, c.x, c.y, cfg.submap_radius, capacity);
+        let (req_tx, ready_rx) = spawn_streamer(
+            Arc::clone(&set),
+            cfg.submap_radius,
+            capacity,
+            roads.per_submap,
+        );
         Tracker {
             reloc,
             set,
@@ -223,12 +260,20 @@ impl Tracker {
             requests: req_tx,
             ready: ready_rx,
             in_flight: false,
-            road,
-            road_from_map,
+            road: roads.road,
+            road_from_map: roads.from_map,
             keyframe: None,
             keyframe_due: None,
             keyframes_made: 0,
+            reopen: None,
         }
+    }
+
+    /// How [`FrameTracker::reload`] opens the map again (after checking its signature, say);
+    /// without one it opens the set's folder as it is.
+    pub fn with_reopen(mut self, reopen: MapOpener) -> Tracker {
+        self.reopen = Some(reopen);
+        self
     }
 
     /// The tracker of `cfg` on `set`, from `prior`: its feature extractor and its
@@ -583,8 +628,16 @@ impl FrameTracker for Tracker {
         }
     }
 
+    fn reload(&mut self) -> Result<String, String> {
+        self.reload_map()
+    }
+
     fn between_frames(&mut self) -> BetweenFrames {
-        let swapped = self.swap_in_ready_submap();
+        let (swapped, submap_failed) = match self.swap_in_ready_submap() {
+            Some(Ok(())) => (true, false),
+            Some(Err(())) => (false, true),
+            None => (false, false),
+        };
         let keyframe_s = self.keyframe_due.take().and_then(|(pose, downsample)| {
             let t = std::time::Instant::now();
             match self.make_keyframe(&pose, downsample) {
@@ -597,17 +650,91 @@ impl FrameTracker for Tracker {
         });
         BetweenFrames {
             swapped,
+            submap_failed,
             keyframe_s,
         }
     }
 }
 
 impl Tracker {
-    /// Swaps in the submap the streamer made ready, if there is one; true when it did.
-    fn swap_in_ready_submap(&mut self) -> bool {
-        let Ok(s) = self.ready.try_recv() else {
-            return false;
+    /// Opens the map again (a new one renamed over its folder) and moves onto it between
+    /// frames, keeping the track: the submap around the current pose is selected from the
+    /// new set and swapped in, the streamer serves the new set, and the keyframe (a render
+    /// of the old map) is made again. Anything wrong with the new map leaves the old one in
+    /// use.
+    fn reload_map(&mut self) -> Result<String, String> {
+        let set = match &self.reopen {
+            Some(open) => open()?,
+            None => TileSet::open(&self.set.dir).map_err(|e| e.to_string())?,
         };
+        let (cam, running) = (
+            set.camera().map_err(|e| e.to_string())?,
+            self.reloc.camera(),
+        );
+        if (cam.width, cam.height) != (running.width, running.height) {
+            return Err(format!(
+                "{}: its camera is {}x{}, the running map's {}x{}",
+                set.dir.display(),
+                cam.width,
+                cam.height,
+                running.width,
+                running.height
+            ));
+        }
+        let here = match &self.state {
+            State::Tracking { last, .. } => *last,
+            State::Searching { around, .. } => *around,
+        }
+        .centre();
+        let (radius, capacity) = (self.cfg.submap_radius, self.reloc.config().max_gaussians);
+        let s =
+            submap::select(&set, here.x, here.y, radius, capacity).map_err(|e| e.to_string())?;
+        if s.gaussians.is_empty() {
+            return Err(format!(
+                "{}: no map within {radius} m of ({:.1}, {:.1})",
+                set.dir.display(),
+                here.x,
+                here.y
+            ));
+        }
+        self.reloc
+            .swap_in_submap(&s.gaussians)
+            .map_err(|e| e.to_string())?;
+        let set = Arc::new(set);
+        let held = self.cfg.motion.camera_height_m > 0.0;
+        let roads = Roads::of(&set, held, here.x, here.y, radius, capacity);
+        // Dropping the old request channel ends the old streamer.
+        (self.requests, self.ready) =
+            spawn_streamer(Arc::clone(&set), radius, capacity, roads.per_submap);
+        self.in_flight = false;
+        self.road = roads.road;
+        self.road_from_map = roads.from_map;
+        self.submap_centre = Some((here.x, here.y));
+        self.set = set;
+        // Without a keyframe the next frame renders one on its own path.
+        if let Some(kf) = self.keyframe.take() {
+            if let Err(e) = self.make_keyframe(&kf.pose, kf.downsample) {
+                tracing::warn!("the new map's keyframe failed, the next frame makes one: {e}");
+            }
+        }
+        Ok(format!(
+            "map {} reloaded: {} voxels, {} Gaussians around ({:.1}, {:.1})",
+            self.set.dir.display(),
+            self.set.voxels().len(),
+            s.gaussians.len(),
+            here.x,
+            here.y
+        ))
+    }
+
+    /// Swaps in the submap the streamer made ready, if there is one (None: none was); an
+    /// error when it could not be, the tracker staying on its current submap.
+    fn swap_in_ready_submap(&mut self) -> Option<Result<(), ()>> {
+        let s = self.ready.try_recv().ok()?;
+        Some(self.swap_in(s))
+    }
+
+    fn swap_in(&mut self, s: ReadySubmap) -> Result<(), ()> {
         self.in_flight = false;
         if let Some(e) = &s.error {
             tracing::warn!(
@@ -616,7 +743,7 @@ impl Tracker {
                 s.x,
                 s.y
             );
-            return false;
+            return Err(());
         }
         if s.gaussians.is_empty() {
             tracing::warn!(
@@ -625,7 +752,7 @@ impl Tracker {
                 s.x,
                 s.y
             );
-            return false;
+            return Err(());
         }
         let t = std::time::Instant::now();
         match self.reloc.swap_in_submap(&s.gaussians) {
@@ -641,11 +768,11 @@ impl Tracker {
                     s.gaussians.len(),
                     t.elapsed().as_secs_f64() * 1e3
                 );
-                true
+                Ok(())
             }
             Err(e) => {
                 tracing::warn!("submap swap failed: {e}");
-                false
+                Err(())
             }
         }
     }

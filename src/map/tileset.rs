@@ -162,6 +162,120 @@ pub fn write_tileset(
     voxel_size: f64,
     source: Source,
 ) -> Result<Manifest, TileSetError> {
+    stage_tileset(dir, gaussians, voxel_size, source)?.commit()
+}
+
+/// A tile set written in full to a hidden folder beside its destination, not yet in place:
+/// what else belongs to it (its road, its signature) is added to [`Staged::path`] before
+/// [`Staged::commit`] puts it all in place in one rename. Dropped uncommitted (an error on
+/// the way), the folder is removed and the destination is as it was.
+pub struct Staged {
+    tmp: PathBuf,
+    dir: PathBuf,
+    name: String,
+    committed: bool,
+}
+
+impl Staged {
+    /// A staged copy of the set at `dir`, to add a file to before it replaces the set: its
+    /// files hard-linked (copied where links cannot be made). Every writer here writes a new
+    /// file and renames it, so nothing written to the copy reaches the set in place.
+    pub fn copy_of(dir: &Path) -> Result<Staged, TileSetError> {
+        let staged = Staged::empty_beside(dir)?;
+        for e in std::fs::read_dir(dir).map_err(|e| io_err(dir, e))? {
+            let e = e.map_err(|e| io_err(dir, e))?;
+            let to = staged.tmp.join(e.file_name());
+            if std::fs::hard_link(e.path(), &to).is_err() {
+                std::fs::copy(e.path(), &to).map_err(|err| io_err(&e.path(), err))?;
+            }
+        }
+        Ok(staged)
+    }
+
+    /// A new hidden folder beside `dir` (`.NAME.tmp-PID`), after removing those that killed
+    /// bakes left.
+    fn empty_beside(dir: &Path) -> Result<Staged, TileSetError> {
+        let name = dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "tiles".into());
+        let tmp = dir.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
+        let parent = tmp.parent().filter(|p| !p.as_os_str().is_empty());
+        remove_stale_stages(parent.unwrap_or(Path::new(".")), &name);
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(&tmp).map_err(|e| io_err(&tmp, e))?;
+        // From here an error removes the folder (the drop).
+        Ok(Staged {
+            tmp,
+            dir: dir.to_path_buf(),
+            name,
+            committed: false,
+        })
+    }
+
+    /// The staged set's folder, to add files to.
+    pub fn path(&self) -> &Path {
+        &self.tmp
+    }
+
+    /// Puts the staged set in place of the destination (atomically where the file system
+    /// can exchange two folders), and returns its manifest as it is now.
+    pub fn commit(mut self) -> Result<Manifest, TileSetError> {
+        let manifest = read_manifest(&self.tmp.join("manifest.toml"))?;
+        if let Ok(d) = std::fs::File::open(&self.tmp) {
+            let _ = d.sync_all();
+        }
+        swap_in(&self.tmp, &self.dir, &self.name)?;
+        self.committed = true;
+        Ok(manifest)
+    }
+}
+
+impl Drop for Staged {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = std::fs::remove_dir_all(&self.tmp);
+        }
+    }
+}
+
+/// The hidden folders that bakes of `name` killed before they finished left beside it
+/// (`.NAME.tmp-PID`, or `.NAME.old-PID` where the set could not be exchanged, of a process
+/// that is gone): removed, as no one will finish them.
+fn remove_stale_stages(parent: &Path, name: &str) {
+    let Ok(entries) = std::fs::read_dir(parent) else {
+        return;
+    };
+    let pid_of = |n: &str| {
+        ["tmp", "old"].iter().find_map(|kind| {
+            n.strip_prefix(&format!(".{name}.{kind}-"))
+                .and_then(|p| p.parse::<i32>().ok())
+        })
+    };
+    for e in entries.flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(pid_of) else {
+            continue;
+        };
+        // SAFETY: kill(2) with signal 0 sends nothing; it only asks whether `pid` exists.
+        let gone = unsafe { libc::kill(pid, 0) } != 0
+            && std::io::Error::last_os_error().raw_os_error() == Some(libc::ESRCH);
+        if gone {
+            tracing::info!(
+                "removing {}, left by a bake that was killed",
+                e.path().display()
+            );
+            let _ = std::fs::remove_dir_all(e.path());
+        }
+    }
+}
+
+/// Writes `gaussians` as a tile set into a hidden folder beside `dir` (see [`Staged`]).
+pub fn stage_tileset(
+    dir: &Path,
+    gaussians: &[Gaussian],
+    voxel_size: f64,
+    source: Source,
+) -> Result<Staged, TileSetError> {
     if !voxel_size.is_finite() || voxel_size <= 0.0 {
         return Err(format_err(
             dir,
@@ -215,13 +329,8 @@ pub fn write_tileset(
     if gaussians.is_empty() {
         (lo, hi) = ([0.0; 3], [0.0; 3]);
     }
-    let name = dir
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "tiles".into());
-    let tmp = dir.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).map_err(|e| io_err(&tmp, e))?;
+    let staged = Staged::empty_beside(dir)?;
+    let tmp = staged.tmp.clone();
     let vh = header(
         VOXEL_MAGIC,
         records.len() as u32,
@@ -260,11 +369,7 @@ pub fn write_tileset(
     };
     let text = toml::to_string_pretty(&manifest).map_err(|e| format_err(&tmp, e.to_string()))?;
     write_synced(&tmp.join("manifest.toml"), &[text.as_bytes()])?;
-    if let Ok(d) = std::fs::File::open(&tmp) {
-        let _ = d.sync_all();
-    }
-    swap_in(&tmp, dir, &name)?;
-    Ok(manifest)
+    Ok(staged)
 }
 
 /// Puts the complete set at `tmp` in place of `dir`. Where an old set is there, the two are

@@ -24,7 +24,7 @@ use gsreloc::map::cloud::{kitti360_cloud, rgbd_cloud, CloudConfig};
 use gsreloc::map::init::{gaussians_from_points, InitConfig};
 use gsreloc::map::road::{kitti360_road, RoadGrid};
 use gsreloc::map::signature;
-use gsreloc::map::tileset::{write_road, write_tileset, Source, TileSet};
+use gsreloc::map::tileset::{stage_tileset, write_road, Source, Staged, TileSet};
 use gsreloc::progress::Progress;
 use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
 use gsreloc::splat::{ply, Gaussian};
@@ -529,7 +529,23 @@ fn main() -> anyhow::Result<()> {
     };
     if let (true, Some(road)) = (a.road_only, &road) {
         progress_bar.finish();
-        write_road(&a.out, road)?;
+        // The road goes into a staged copy of the set, put in place in one rename. A
+        // signature over the old files no longer holds: signed again, or removed.
+        let staged = Staged::copy_of(&a.out)?;
+        write_road(staged.path(), road)?;
+        let old_signature = staged.path().join(signature::SIGNATURE_FILE);
+        match &signing_key {
+            Some(key) => signature::sign(staged.path(), key).map_err(anyhow::Error::msg)?,
+            None if old_signature.exists() => {
+                std::fs::remove_file(&old_signature)?;
+                eprintln!(
+                    "warning: the road changes {}: its signature was removed (sign it again with --sign)",
+                    a.out.display()
+                );
+            }
+            None => {}
+        }
+        staged.commit()?;
         println!("{}", road_summary(&a.out, road));
         return Ok(());
     }
@@ -652,13 +668,17 @@ fn main() -> anyhow::Result<()> {
     let mut r = Renderer::new(&gpu, &gaussians, &cam_full)?;
 
     let t2 = Instant::now();
-    let mut manifest = write_tileset(&a.out, &gaussians, 1.0, source)?;
+    // The whole set (tiles, road, signature) is written beside --out and put in place in
+    // one rename: a bake killed or out of disk leaves the old map as it was.
+    eprintln!("writing the tile set {}", a.out.display());
+    let staged = stage_tileset(&a.out, &gaussians, 1.0, source)?;
     if let Some(road) = &road {
-        manifest = write_road(&a.out, road)?;
+        write_road(staged.path(), road)?;
     }
     if let Some(key) = &signing_key {
-        signature::sign(&a.out, key).map_err(anyhow::Error::msg)?;
+        signature::sign(staged.path(), key).map_err(anyhow::Error::msg)?;
     }
+    let manifest = staged.commit()?;
     if let Some(p) = &a.ply {
         ply::write_ply(p, &gaussians)?;
     }

@@ -60,15 +60,22 @@ fn pack_writes_a_map_that_opens_and_reports_held_out_quality() {
 
 /// gsreloc-pack on the small town into `out`, with the voxel and size of the tests below.
 fn run_pack(out: &std::path::Path, extra: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_gsreloc-pack"))
-        .arg("--dataset")
+    run_pack_voxel(out, "0.15", extra)
+}
+
+/// The same with the cloud's voxel edge `voxel` (metres): the smaller, the larger the map.
+fn run_pack_voxel(out: &std::path::Path, voxel: &str, extra: &[&str]) -> std::process::Output {
+    pack_command(out, voxel).args(extra).output().unwrap()
+}
+
+fn pack_command(out: &std::path::Path, voxel: &str) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_gsreloc-pack"));
+    c.arg("--dataset")
         .arg(dataset())
         .arg("--out")
         .arg(out)
-        .args(["--voxel", "0.15", "--train-downsample", "4"])
-        .args(extra)
-        .output()
-        .unwrap()
+        .args(["--voxel", voxel, "--train-downsample", "4"]);
+    c
 }
 
 /// The run's standard output; a failed run fails the test with its standard error.
@@ -236,4 +243,127 @@ fn the_road_grid_comes_from_the_lidar_and_can_be_added_to_a_baked_map() {
         "{err}"
     );
     let _ = std::fs::remove_dir_all(&map);
+}
+
+/// The hidden folders beside `out` that bakes stage their sets in (`.NAME.tmp-PID`).
+fn staged_beside(out: &std::path::Path) -> Vec<PathBuf> {
+    let prefix = format!(".{}.tmp-", out.file_name().unwrap().to_string_lossy());
+    std::fs::read_dir(out.parent().unwrap())
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        .map(|e| e.path())
+        .collect()
+}
+
+/// The set at `out` opens, every checksum holds and it has its road: a whole map, the
+/// Gaussian count says which.
+fn whole_map(out: &std::path::Path) -> u64 {
+    let set = gsreloc::map::TileSet::open(out).unwrap();
+    set.verify_all().unwrap();
+    assert!(set.road().is_some(), "{} lost its road", out.display());
+    set.manifest.gaussians
+}
+
+/// SIGKILL at four points of a bake's write over an older map: as soon as its staged folder
+/// appears, and as soon as the Gaussians, the manifest and the road appear in it (the
+/// parent polls the folder and kills the moment it sees the file). Each time the folder
+/// holds the old map or the new one, whole, never a mix; the staged half a kill leaves is
+/// removed by the next bake.
+#[test]
+fn a_pack_killed_while_it_writes_leaves_the_old_map_or_the_new() {
+    use std::io::BufRead;
+    let out = std::env::temp_dir().join(format!("gsreloc-pack-kill-write-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    succeeded(&run_pack_voxel(&out, "0.08", &["--iterations", "0"]));
+    let new = whole_map(&out);
+    succeeded(&run_pack(&out, &["--iterations", "0"]));
+    let old = whole_map(&out);
+    assert_ne!(old, new);
+    let (mut kept_old, mut in_place, mut mid_write) = (0, 0, 0);
+    for file in ["", "gaussians.bin", "manifest.toml", "road.bin"] {
+        let mut child = pack_command(&out, "0.08")
+            .args(["--iterations", "0"])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let staged = out.with_file_name(format!(
+            ".{}.tmp-{}",
+            out.file_name().unwrap().to_string_lossy(),
+            child.id()
+        ));
+        let mut lines = std::io::BufReader::new(child.stderr.take().unwrap()).lines();
+        while let Some(Ok(line)) = lines.next() {
+            if line.starts_with("writing the tile set") {
+                break;
+            }
+        }
+        // The write is milliseconds long: poll for the file, give up after 10 s.
+        let until = std::time::Instant::now() + std::time::Duration::from_secs(10);
+        while !staged.join(file).exists() && std::time::Instant::now() < until {
+            std::hint::spin_loop();
+        }
+        child.kill().unwrap();
+        child.wait().unwrap();
+        mid_write += staged.exists() as u32;
+        match whole_map(&out) {
+            n if n == old => kept_old += 1,
+            n if n == new => {
+                in_place += 1;
+                // The next kill's bake starts from the old map again.
+                succeeded(&run_pack(&out, &["--iterations", "0"]));
+            }
+            n => panic!("{n} Gaussians: neither the old map ({old}) nor the new ({new})"),
+        }
+    }
+    println!(
+        "killed while writing: {kept_old} left the old map, {in_place} the new; {mid_write} a staged half"
+    );
+    assert!(
+        mid_write >= 1 && kept_old >= 1,
+        "no kill landed inside the write"
+    );
+    succeeded(&run_pack(&out, &["--iterations", "0"]));
+    assert!(staged_beside(&out).is_empty(), "{:?}", staged_beside(&out));
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// A bake onto a full disk (a tmpfs too small for the new map): a clear error naming the
+/// file and the cause, the old map whole, nothing staged left behind. Mounting needs root
+/// (CAP_SYS_ADMIN), which the CI machine has; elsewhere the test says so and passes.
+#[test]
+fn a_pack_onto_a_full_disk_fails_clearly_and_leaves_the_old_map() {
+    let mnt = std::env::temp_dir().join(format!("gsreloc-pack-full-{}", std::process::id()));
+    std::fs::create_dir_all(&mnt).unwrap();
+    // Room for the small map and a little more, not for the large one (see the sizes below).
+    let mounted = Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=6m", "tmpfs"])
+        .arg(&mnt)
+        .status()
+        .is_ok_and(|s| s.success());
+    if !mounted {
+        println!("skipped: mounting a tmpfs needs root (CAP_SYS_ADMIN)");
+        return;
+    }
+    struct Unmount(PathBuf);
+    impl Drop for Unmount {
+        fn drop(&mut self) {
+            let _ = Command::new("umount").arg(&self.0).status();
+            let _ = std::fs::remove_dir(&self.0);
+        }
+    }
+    let _unmount = Unmount(mnt.clone());
+    let out = mnt.join("town");
+    succeeded(&run_pack(&out, &["--iterations", "0"]));
+    let old = whole_map(&out);
+    let run = run_pack_voxel(&out, "0.04", &["--iterations", "0"]);
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success(), "the large map fitted: {err}");
+    assert!(
+        err.contains("No space left on device") && err.contains(".town.tmp-"),
+        "{err}"
+    );
+    assert_eq!(whole_map(&out), old);
+    assert!(staged_beside(&out).is_empty(), "{:?}", staged_beside(&out));
 }
