@@ -67,7 +67,9 @@ pub struct SingleArgs {
     /// Use every n-th query frame.
     #[arg(long, default_value_t = 1)]
     pub every: usize,
-    /// Prior noise: uniform in ±xy metres and ±yaw degrees.
+    /// Prior noise: uniform in ±xy metres and ±yaw degrees (a car's x, y and heading). With
+    /// --rgbd (a hand-held camera) in all six degrees of freedom: ±xy metres along each
+    /// world axis, and a turn of ±yaw degrees about a uniformly random axis.
     #[arg(long, default_value_t = 10.0)]
     pub noise_xy: f64,
     #[arg(long, default_value_t = 90.0)]
@@ -260,7 +262,9 @@ fn single(_: &SingleArgs) -> anyhow::Result<()> {
 
 #[cfg(feature = "opencv")]
 fn single(a: &SingleArgs) -> anyhow::Result<()> {
+    use gsreloc::eval::relocalization::{perturb_6dof, summarize, QueryError};
     use gsreloc::geom::kitti360::{perturb, wrap_angle, yaw};
+    use gsreloc::geom::pose::pose_delta;
     use gsreloc::loc::relocalize::Status;
     use rand::{Rng, SeedableRng};
 
@@ -278,52 +282,59 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
     let csv_path = a.out.join("queries.csv");
     let mut csv = std::fs::File::create(&csv_path)
         .with_context(|| format!("{}: cannot create", csv_path.display()))?;
-    writeln!(csv, "frame,status,reason,init_dx,init_dy,init_dyaw_deg,err_dx,err_dy,err_dyaw_deg,candidates,refined,renders,best_ncc,matches,inliers,iterations,seconds")?;
+    writeln!(csv, "frame,status,reason,init_dx,init_dy,init_dyaw_deg,err_dyaw_deg,err_x_m,err_y_m,err_z_m,err_t_m,err_rot_deg,candidates,refined,renders,best_ncc,matches,inliers,iterations,seconds")?;
     let mut rng = rand_pcg::Pcg64::seed_from_u64(a.reloc.seed);
     let bar = gsreloc::progress::Progress::new("queries", queries.len() as u64);
     let (mut init, mut refined) = (Vec::new(), Vec::new());
     let mut successes = 0;
     let (mut renders, mut seconds) = (0usize, 0.0f64);
+    let mut field = Vec::new();
     for (frame, truth) in &queries {
-        let (nx, ny, nyaw) = (
-            rng.random_range(-a.noise_xy..=a.noise_xy),
-            rng.random_range(-a.noise_xy..=a.noise_xy),
-            rng.random_range(-a.noise_yaw..=a.noise_yaw).to_radians(),
-        );
-        let prior = perturb(truth, nx, ny, nyaw);
+        let (nx, ny, nz, nyaw, prior) = if a.rgbd {
+            let p = perturb_6dof(truth, a.noise_xy, a.noise_yaw, &mut rng);
+            let (d, (_, turn)) = (p.centre() - truth.centre(), pose_delta(truth, &p));
+            (d.x, d.y, d.z, turn.to_radians(), p)
+        } else {
+            let (nx, ny, nyaw) = (
+                rng.random_range(-a.noise_xy..=a.noise_xy),
+                rng.random_range(-a.noise_xy..=a.noise_xy),
+                rng.random_range(-a.noise_yaw..=a.noise_yaw).to_radians(),
+            );
+            (nx, ny, 0.0, nyaw, perturb(truth, nx, ny, nyaw))
+        };
         let image = data.image(*frame)?;
         let r = reloc.localize(&set, &image, &prior)?;
-        let tc = truth.centre();
+        let q = QueryError::of(truth, r.camera_to_world().as_ref());
+        field.push(q);
         // 7-Scenes' world z is not up, so a heading about it is ill-conditioned: there the
         // rotation column is the whole rotation error.
-        let (ex, ey, eyaw) = match r.camera_to_world() {
-            Some(pose) if a.rgbd => {
-                let (_, rot) = gsreloc::geom::pose::pose_delta(truth, &pose);
-                ((r.x - tc.x).abs(), (r.y - tc.y).abs(), rot)
-            }
-            Some(_) => (
-                (r.x - tc.x).abs(),
-                (r.y - tc.y).abs(),
-                wrap_angle(r.yaw_deg.to_radians() - yaw(truth))
-                    .abs()
-                    .to_degrees(),
-            ),
-            None => (f64::NAN, f64::NAN, f64::NAN),
+        let (ex, ey, ez) = (q.offset_m.x.abs(), q.offset_m.y.abs(), q.offset_m.z.abs());
+        let eyaw = match r.camera_to_world() {
+            Some(_) if a.rgbd => q.rotation_deg,
+            Some(_) => wrap_angle(r.yaw_deg.to_radians() - yaw(truth))
+                .abs()
+                .to_degrees(),
+            None => f64::NAN,
         };
         let ok = r.status == Status::Success && ex.hypot(ey) < 1.0 && eyaw < 5.0;
         if ok {
             successes += 1;
-            refined.push([ex, ey, eyaw]);
+            refined.push([ex, ey, ez, eyaw]);
         }
-        init.push([nx.abs(), ny.abs(), nyaw.abs().to_degrees()]);
+        init.push([nx.abs(), ny.abs(), nz.abs(), nyaw.abs().to_degrees()]);
         renders += r.renders;
         seconds += r.seconds.total;
         writeln!(
             csv,
-            "{frame},{:?},\"{}\",{nx:.4},{ny:.4},{:.4},{ex:.4},{ey:.4},{eyaw:.4},{},{},{},{:.4},{},{},{},{:.3}",
+            "{frame},{:?},\"{}\",{nx:.4},{ny:.4},{:.4},{eyaw:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{},{},{},{:.4},{},{},{},{:.3}",
             r.status,
             r.reason.replace('"', "'"),
             nyaw.to_degrees(),
+            q.offset_m.x,
+            q.offset_m.y,
+            q.offset_m.z,
+            q.translation_m,
+            q.rotation_deg,
             r.candidates_scored,
             r.candidates_refined,
             r.renders,
@@ -336,7 +347,7 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
         bar.inc(1);
     }
     bar.finish();
-    let col = |v: &[[f64; 3]], k: usize| -> Vec<f64> { v.iter().map(|e| e[k]).collect() };
+    let col = |v: &[[f64; 4]], k: usize| -> Vec<f64> { v.iter().map(|e| e[k]).collect() };
     println!(
         "Success: {successes}/{} ({:.1}%)",
         queries.len(),
@@ -348,17 +359,27 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
         renders as f64 / n,
         seconds / n
     );
+    let f = summarize(&field);
+    println!(
+        "Field metrics ({} queries, {} with a pose; no pose counts as outside): median {:.1} cm, {:.2} deg; within 5 cm and 5 deg {:.1}%, within 2 cm and 2 deg {:.1}%",
+        f.queries,
+        f.with_pose,
+        f.median_translation_m * 100.0,
+        f.median_rotation_deg,
+        f.within_5cm_5deg * 100.0,
+        f.within_2cm_2deg * 100.0
+    );
     let rot = if a.rgbd { "Rotation" } else { "Yaw" };
-    println!("| | X (m) | Y (m) | {rot} (deg) |");
-    println!("| --- | --- | --- | --- |");
+    println!("| | X (m) | Y (m) | Z (m) | {rot} (deg) |");
+    println!("| --- | --- | --- | --- | --- |");
     for (name, v) in [("Init", &init), ("Refine", &refined)] {
-        let cells: Vec<String> = (0..3)
+        let cells: Vec<String> = (0..4)
             .map(|k| {
                 let (m, s) = mean_std(&col(v, k));
                 format!("{m:.3} ({s:.3})")
             })
             .collect();
-        println!("| {name} | {} | {} | {} |", cells[0], cells[1], cells[2]);
+        println!("| {name} | {} |", cells.join(" | "));
     }
     for (name, v, max) in [
         ("init", &init, a.noise_xy.max(a.noise_yaw)),
@@ -374,7 +395,7 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
             xy_max,
             12,
         )?;
-        let yw: Vec<f64> = v.iter().map(|e| e[2]).collect();
+        let yw: Vec<f64> = v.iter().map(|e| e[3]).collect();
         plot::histogram(
             &a.out.join(format!("{name}_yaw.png")),
             &format!("{name}: yaw error"),
