@@ -24,6 +24,9 @@ pub enum EvalCommand {
     NccProfile(ProfileArgs),
     /// A tracked trajectory against ground truth: APE and RPE (the paper's Table II), plots.
     Live(super::eval_live::LiveArgs),
+    /// RGB-D relocalization without rendering: the nearest map frame's real image and depth,
+    /// XFeat, PnP. The baseline `eval single --rgbd` is compared with.
+    KeyframeBaseline(super::eval_baseline::BaselineArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -86,6 +89,7 @@ pub fn run(c: &EvalCommand) -> anyhow::Result<()> {
         EvalCommand::Single(a) => single(a),
         EvalCommand::NccProfile(a) => ncc_profile(a),
         EvalCommand::Live(a) => super::eval_live::live(a),
+        EvalCommand::KeyframeBaseline(a) => super::eval_baseline::run(a),
     }
 }
 

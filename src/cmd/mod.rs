@@ -5,6 +5,7 @@ pub mod bench_render_map;
 pub mod bench_track;
 pub mod demo;
 pub mod eval;
+pub mod eval_baseline;
 pub mod eval_live;
 pub mod info;
 pub mod keys;
