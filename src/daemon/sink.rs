@@ -86,13 +86,10 @@ impl Sink {
     pub fn open(spec: &SinkSpec, access: &SocketAccess) -> Result<Sink, String> {
         Ok(match spec {
             SinkSpec::Tum(path) => {
+                crate::data::tum::check_replaceable(path).map_err(|e| e.to_string())?;
                 let f = std::fs::File::create(path).map_err(|e| io_error(path, e))?;
                 let mut out = BufWriter::new(f);
-                writeln!(
-                    out,
-                    "# timestamp tx ty tz qx qy qz qw (camera-to-world, metres)"
-                )
-                .map_err(|e| io_error(path, e))?;
+                writeln!(out, "{}", crate::data::tum::HEADER).map_err(|e| io_error(path, e))?;
                 Sink::Tum {
                     path: path.clone(),
                     out,

@@ -25,9 +25,40 @@ pub fn format_line(s: &Stamped) -> String {
     )
 }
 
+/// The first line of every TUM file gsreloc writes.
+pub const HEADER: &str = "# timestamp tx ty tz qx qy qz qw (camera-to-world, metres)";
+
+/// Whether a TUM file may be written at `path`: nothing is there, an empty file, or a TUM
+/// file gsreloc wrote (its first line is [`HEADER`]: an earlier run's output). Anything else
+/// is somebody's file, and a typo in an output path must not destroy it: an error that
+/// names it, the file left as it is.
+pub fn check_replaceable(path: &Path) -> DataResult<()> {
+    use std::io::Read;
+    let mut f = match std::fs::File::open(path) {
+        Ok(f) => f,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(DataError::io(path, e)),
+    };
+    let is_file = f.metadata().map(|m| m.is_file()).unwrap_or(false);
+    let mut head = vec![0u8; HEADER.len()];
+    let n = match is_file {
+        true => f.read(&mut head).map_err(|e| DataError::io(path, e))?,
+        false => usize::MAX,
+    };
+    if n == 0 || head == HEADER.as_bytes() {
+        return Ok(());
+    }
+    Err(DataError::format(
+        path,
+        "exists and is not a TUM file that gsreloc wrote (its first line is not gsreloc's \
+         header); it is left as it is (choose another path)",
+    ))
+}
+
 pub fn write(path: &Path, poses: &[Stamped]) -> DataResult<()> {
+    check_replaceable(path)?;
     let mut f = std::fs::File::create(path).map_err(|e| DataError::io(path, e))?;
-    let mut text = String::from("# timestamp tx ty tz qx qy qz qw (camera-to-world, metres)\n");
+    let mut text = format!("{HEADER}\n");
     for p in poses {
         text.push_str(&format_line(p));
         text.push('\n');
@@ -69,4 +100,44 @@ pub fn read(path: &Path) -> DataResult<Vec<Stamped>> {
         });
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_nothing_an_empty_file_or_our_own_tum_file_is_replaced() {
+        let dir = std::env::temp_dir().join(format!("gsreloc-tum-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let ours = dir.join("est.tum");
+        let pose = Stamped {
+            timestamp: 1.5,
+            pose: CameraToWorld(Se3::identity()),
+        };
+        write(&ours, &[pose]).unwrap();
+        write(&ours, &[pose, pose]).unwrap();
+        assert_eq!(
+            read(&ours).unwrap().len(),
+            2,
+            "an earlier output is replaced"
+        );
+        let empty = dir.join("empty.tum");
+        std::fs::write(&empty, "").unwrap();
+        assert!(check_replaceable(&empty).is_ok());
+        assert!(check_replaceable(&dir.join("missing.tum")).is_ok());
+        let theirs = dir.join("notes.txt");
+        std::fs::write(&theirs, "precious data\n").unwrap();
+        let e = write(&theirs, &[pose]).unwrap_err().to_string();
+        assert!(
+            e.contains("notes.txt") && e.contains("left as it is"),
+            "{e}"
+        );
+        assert_eq!(std::fs::read_to_string(&theirs).unwrap(), "precious data\n");
+        assert!(
+            check_replaceable(&dir).is_err(),
+            "a folder is not a TUM file"
+        );
+        std::fs::remove_dir_all(&dir).ok();
+    }
 }
