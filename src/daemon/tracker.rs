@@ -115,8 +115,9 @@ struct Roads {
 }
 
 impl Roads {
-    /// The roads of `set`, the first one under the submap around (`x`, `y`).
-    fn of(set: &TileSet, held: bool, x: f64, y: f64, radius: f64, capacity: usize) -> Roads {
+    /// The roads of `set`; for a map without a road grid, the first one `under_submap`
+    /// gives (the road under the first submap's Gaussians), asked for only then.
+    fn of(set: &TileSet, held: bool, under_submap: impl FnOnce() -> RoadGrid) -> Roads {
         // A map baked with its road (from the range sensor) holds to that; an older map to
         // the road under each submap's Gaussians.
         let map_road = set.road().filter(|_| held).cloned();
@@ -129,13 +130,11 @@ impl Roads {
                 "the map has no road grid: the camera's height is held to the road under each submap's Gaussians"
             );
         }
-        let road = map_road.unwrap_or_else(|| {
-            per_submap
-                .then(|| submap::select(set, x, y, radius, capacity).ok())
-                .flatten()
-                .map(|s| road_of(&s.gaussians, per_submap))
-                .unwrap_or_default()
-        });
+        let road = match (map_road, per_submap) {
+            (Some(road), _) => road,
+            (None, true) => under_submap(),
+            (None, false) => RoadGrid::default(),
+        };
         Roads {
             road,
             from_map,
@@ -239,7 +238,12 @@ impl Tracker {
         let capacity = reloc.config().max_gaussians;
         let held = cfg.motion.camera_height_m > 0.0;
         let c = prior.centre();
-        let roads = Roads::of(&set, held, c.x, c.y, cfg.submap_radius, capacity);
+        // The first submap is the one the first search loads, around the prior.
+        let roads = Roads::of(&set, held, || {
+            submap::select(&set, c.x, c.y, cfg.submap_radius, capacity)
+                .map(|s| road_of(&s.gaussians, true))
+                .unwrap_or_default()
+        });
         let (req_tx, ready_rx) = spawn_streamer(
             Arc::clone(&set),
             cfg.submap_radius,
@@ -702,7 +706,7 @@ impl Tracker {
             .map_err(|e| e.to_string())?;
         let set = Arc::new(set);
         let held = self.cfg.motion.camera_height_m > 0.0;
-        let roads = Roads::of(&set, held, here.x, here.y, radius, capacity);
+        let roads = Roads::of(&set, held, || road_of(&s.gaussians, true));
         // Dropping the old request channel ends the old streamer.
         (self.requests, self.ready) =
             spawn_streamer(Arc::clone(&set), radius, capacity, roads.per_submap);

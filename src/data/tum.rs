@@ -39,14 +39,12 @@ pub fn check_replaceable(path: &Path) -> DataResult<()> {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
         Err(e) => return Err(DataError::io(path, e)),
     };
-    let is_file = f.metadata().map(|m| m.is_file()).unwrap_or(false);
     let mut head = vec![0u8; HEADER.len()];
-    let n = match is_file {
-        true => f.read(&mut head).map_err(|e| DataError::io(path, e))?,
-        false => usize::MAX,
-    };
-    if n == 0 || head == HEADER.as_bytes() {
-        return Ok(());
+    if f.metadata().is_ok_and(|m| m.is_file()) {
+        let n = f.read(&mut head).map_err(|e| DataError::io(path, e))?;
+        if n == 0 || head == HEADER.as_bytes() {
+            return Ok(());
+        }
     }
     Err(DataError::format(
         path,

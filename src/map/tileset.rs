@@ -240,18 +240,15 @@ impl Drop for Staged {
 }
 
 /// The hidden folders that bakes of `name` killed before they finished left beside it
-/// (`.NAME.tmp-PID`, or `.NAME.old-PID` where the set could not be exchanged, of a process
-/// that is gone): removed, as no one will finish them.
+/// (`.NAME.tmp-PID` of a process that is gone): removed, as no one will finish them. A
+/// `.NAME.old-PID` (the fallback swap killed between its two renames) is left alone: it may
+/// be the only copy of the map.
 fn remove_stale_stages(parent: &Path, name: &str) {
     let Ok(entries) = std::fs::read_dir(parent) else {
         return;
     };
-    let pid_of = |n: &str| {
-        ["tmp", "old"].iter().find_map(|kind| {
-            n.strip_prefix(&format!(".{name}.{kind}-"))
-                .and_then(|p| p.parse::<i32>().ok())
-        })
-    };
+    let prefix = format!(".{name}.tmp-");
+    let pid_of = |n: &str| n.strip_prefix(&prefix).and_then(|p| p.parse::<i32>().ok());
     for e in entries.flatten() {
         let Some(pid) = e.file_name().to_str().and_then(pid_of) else {
             continue;
