@@ -8,9 +8,8 @@
 
 layout(local_size_x = LANES) in;
 layout(push_constant) uniform Push { RadixParams R; };
-layout(std430, binding = 0) readonly buffer KeysHi { uint keys_hi[]; };
-layout(std430, binding = 1) readonly buffer KeysLo { uint keys_lo[]; };
-layout(std430, binding = 2) writeonly buffer Hist { uint hist[]; };
+layout(std430, binding = 0) readonly buffer Keys { uint keys[]; };
+layout(std430, binding = 1) writeonly buffer Hist { uint hist[]; };
 
 shared uint s_count[RADIX][LANES];
 
@@ -23,8 +22,7 @@ void main() {
     uint first = block * BLOCK + t * RUN;
     uint end = min(first + RUN, R.count);
     for (uint i = first; i < end; i++) {
-        uint key = R.word == 0u ? keys_lo[i] : keys_hi[i];
-        s_count[(key >> R.shift) & (RADIX - 1u)][t] += 1u;
+        s_count[(keys[i] >> R.shift) & (RADIX - 1u)][t] += 1u;
     }
     barrier();
     for (uint d = t; d < RADIX; d += LANES) {

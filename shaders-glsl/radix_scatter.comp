@@ -10,19 +10,16 @@
 
 layout(local_size_x = LANES) in;
 layout(push_constant) uniform Push { RadixParams R; };
-layout(std430, binding = 0) readonly buffer InHi { uint in_hi[]; };
-layout(std430, binding = 1) readonly buffer InLo { uint in_lo[]; };
-layout(std430, binding = 2) readonly buffer InVal { uint in_val[]; };
-layout(std430, binding = 3) readonly buffer Hist { uint hist[]; };
-layout(std430, binding = 4) writeonly buffer OutHi { uint out_hi[]; };
-layout(std430, binding = 5) writeonly buffer OutLo { uint out_lo[]; };
-layout(std430, binding = 6) writeonly buffer OutVal { uint out_val[]; };
+layout(std430, binding = 0) readonly buffer InKey { uint in_key[]; };
+layout(std430, binding = 1) readonly buffer InVal { uint in_val[]; };
+layout(std430, binding = 2) readonly buffer Hist { uint hist[]; };
+layout(std430, binding = 3) writeonly buffer OutKey { uint out_key[]; };
+layout(std430, binding = 4) writeonly buffer OutVal { uint out_val[]; };
 
 shared uint s_next[RADIX][LANES];
 
 uint digit_of(uint i) {
-    uint key = R.word == 0u ? in_lo[i] : in_hi[i];
-    return (key >> R.shift) & (RADIX - 1u);
+    return (in_key[i] >> R.shift) & (RADIX - 1u);
 }
 
 void main() {
@@ -50,8 +47,7 @@ void main() {
         uint d = digit_of(i);
         uint pos = s_next[d][t];
         s_next[d][t] = pos + 1u;
-        out_hi[pos] = in_hi[i];
-        out_lo[pos] = in_lo[i];
+        out_key[pos] = in_key[i];
         out_val[pos] = in_val[i];
     }
 }

@@ -2,8 +2,8 @@
 struct RadixParams {
     uint count;    // keys to sort
     uint shift;    // bit offset of this pass's 4-bit digit
-    uint word;     // 0: the low key word (depth bits), 1: the high word (tile)
     uint blocks;   // workgroups of BLOCK keys
+    uint pad;
 };
 
 #define RADIX_BITS 4u

@@ -43,8 +43,8 @@ struct RenderParams {
     float cy;
     float max_depth;       // Gaussians at or beyond this depth are dropped (overflow)
     uint gaussian_base;    // the first Gaussian of the half rendered (double-buffered submaps)
-    float pad1;
-    float pad2;
+    uint bin_chunks;       // the binning's chunks of the depth order (splat_bin.glsl)
+    uint bin_kept;         // the intersections binned (at most intersection_capacity)
 };
 
 // Tiles of 8x8 pixels (mirrors TILE in src/splat/cpu.rs): most Gaussians of a street map are

@@ -12,7 +12,7 @@ use gsreloc::gpu::rates::{self, DeviceRates};
 use gsreloc::map::{submap, TileSet};
 use gsreloc::splat::cpu::{NEAR, TILE};
 use gsreloc::splat::gaussian::GAUSSIAN_BYTES;
-use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities, DEPTH_SORT, TILE_SORT};
+use gsreloc::splat::gpu::{bin_chunks, GpuSplatter, SplatCapacities, BINNING, DEPTH_SORT};
 use gsreloc::splat::Gaussian;
 use nalgebra::Vector3;
 
@@ -48,26 +48,29 @@ fn kernel_cost(label: &str, dispatches: f64, c: &Counts) -> (f64, f64) {
             c.gaussians * PROJECT_FLOPS,
         ),
         "depth histogram" => (c.gaussians * PROJECTED_BYTES, c.gaussians * 4.0),
-        // The prefix sums over the Gaussians' and then the tiles' counts, whatever their
-        // dispatches: each count read and written twice (block sums, then the add).
-        "scan" => (
-            (c.gaussians + c.tiles) * 16.0,
-            2.0 * (c.gaussians + c.tiles),
-        ),
+        // The prefix sums over the Gaussians' counts and then the binning's (tile, chunk)
+        // counters, whatever their dispatches: each read and written twice (block sums,
+        // then the add).
+        "scan" => {
+            let chunks = bin_chunks(c.intersections as u32, c.tiles as u32);
+            let counters = c.tiles * chunks as f64;
+            (
+                (c.gaussians + counters) * 16.0,
+                2.0 * (c.gaussians + counters),
+            )
+        }
         // Each slot's depth-order index and count read, its count written in that order.
         "gather" => (c.gaussians * 12.0, 0.0),
-        // Each projection and its place in depth order read, each intersection's key and
-        // value written.
-        "emit" => (
-            c.gaussians * (PROJECTED_BYTES + 8.0) + c.intersections * 8.0,
-            c.intersections * 4.0,
-        ),
-        // One radix pass over the slots (depth) or the intersections (tile): keys read
-        // (histogram); keys and values read and written (scatter).
+        // One radix pass over the slots: keys read (histogram); keys and values read and
+        // written (scatter).
         l if l == DEPTH_SORT[0] => per_pass((c.gaussians * 4.0, c.gaussians * 2.0)),
         l if l == DEPTH_SORT[1] => per_pass((c.gaussians * 16.0, c.gaussians * 4.0)),
-        l if l == TILE_SORT[0] => per_pass((c.intersections * 4.0, c.intersections * 2.0)),
-        l if l == TILE_SORT[1] => per_pass((c.intersections * 16.0, c.intersections * 4.0)),
+        // Each slot's place in depth order, count and tile box read; each intersection's
+        // counter read and written; placing also writes each intersection's slot.
+        l if l == BINNING[0] => (c.gaussians * 24.0 + c.intersections * 8.0, c.intersections),
+        l if l == BINNING[2] => (c.gaussians * 24.0 + c.intersections * 12.0, c.intersections),
+        // Two counters read and a range written per tile.
+        l if l == BINNING[1] => (c.tiles * 16.0, c.tiles),
         // Each intersection's value and projection read, each pixel's colour, depth and
         // alpha written; every intersection blended over its tile's pixels.
         "rasterise" => (
@@ -275,12 +278,13 @@ mod tests {
             pixels: 64.0 * 64.0,
             tiles: 64.0,
         };
-        let one = kernel_cost(TILE_SORT[1], 1.0, &c);
-        let four = kernel_cost(TILE_SORT[1], 4.0, &c);
+        let one = kernel_cost(DEPTH_SORT[1], 1.0, &c);
+        let four = kernel_cost(DEPTH_SORT[1], 4.0, &c);
         assert_eq!((4.0 * one.0, 4.0 * one.1), four);
-        // The depth sort moves the slots, the tile sort the intersections.
-        let depth = kernel_cost(DEPTH_SORT[1], 1.0, &c);
-        assert_eq!(depth.0 * c.intersections, one.0 * c.gaussians);
+        // Placing moves what counting does and writes each intersection's slot besides.
+        let count = kernel_cost(BINNING[0], 1.0, &c);
+        let place = kernel_cost(BINNING[2], 1.0, &c);
+        assert_eq!(place.0 - count.0, 4.0 * c.intersections);
         assert_eq!(kernel_cost("scan", 2.0, &c), kernel_cost("scan", 30.0, &c));
         assert_eq!(kernel_cost("unknown", 1.0, &c), (0.0, 0.0));
     }

@@ -1,6 +1,7 @@
-//! The GPU renderer: project, prefix sum, emit intersections keyed by (tile, depth), radix
-//! sort them, rasterise; and the backward pass (rasterise backward, project backward). It
-//! renders a batch of views in one go (the NCC search renders many poses per query).
+//! The GPU renderer: project, radix sort the Gaussians by depth, bin their tile
+//! intersections by tile in that order (a counting sort, `splat_bin.glsl`), rasterise; and
+//! the backward pass (rasterise backward, project backward). It renders a batch of views in
+//! one go (the NCC search renders many poses per query).
 //!
 //! Every buffer is carved from the arena at creation for fixed capacities (Gaussians,
 //! views, image size, intersections). A frame that would exceed the intersection capacity
@@ -55,7 +56,9 @@ pub struct RenderParams {
     pub max_depth: f32,
     /// The first Gaussian of the half being rendered (double-buffered submaps; else 0).
     pub gaussian_base: u32,
-    pub pad: [f32; 2],
+    /// The binning's chunks of the depth order, and the intersections it bins.
+    pub bin_chunks: u32,
+    pub bin_kept: u32,
 }
 
 /// Mirrors `RadixParams` in `shaders-glsl/radix_types.glsl`.
@@ -64,8 +67,8 @@ pub struct RenderParams {
 pub struct RadixParams {
     pub count: u32,
     pub shift: u32,
-    pub word: u32,
     pub blocks: u32,
+    pub pad: u32,
 }
 
 const _: () = assert!(std::mem::size_of::<RadixParams>() == 16);
@@ -79,6 +82,24 @@ const HIST_BUCKETS: usize = 1024;
 /// The depth range of the overflow histogram, metres.
 const HIST_FAR: f32 = 1000.0;
 
+/// llvmpipe stops an invocation after this many loop iterations, all its loops together
+/// (and says nothing).
+const LOOP_LIMIT: u32 = 65535;
+/// At least this many binning chunks (8 workgroups of 8), so that every core has several.
+const BIN_MIN_CHUNKS: u32 = 64;
+/// The binning's (tile, chunk) counters, at most (64 MiB, within the 128 MiB one storage
+/// buffer may span on lavapipe).
+const BIN_MAX_COUNTERS: u64 = 16 << 20;
+
+/// The binning's chunks of the depth order for `intersections` over views of
+/// `tiles_per_view` (`splat_bin.glsl`): enough for every core, and none past `LOOP_LIMIT`.
+/// A chunk walks its share of the intersections and at most one Gaussian past it (a view's
+/// tiles), each intersection at most 3 iterations (its slot's, its row's, its own), after a
+/// binary search of at most 2 x 32.
+pub fn bin_chunks(intersections: u32, tiles_per_view: u32) -> u32 {
+    let share = LOOP_LIMIT.saturating_sub(64 + 3 * tiles_per_view) / 3;
+    intersections.div_ceil(share.max(1)).max(BIN_MIN_CHUNKS)
+}
 /// The fixed capacities of a renderer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SplatCapacities {
@@ -144,11 +165,22 @@ impl SplatCapacities {
         let px = self.width as u64 * self.height as u64 * self.max_views as u64;
         self.max_gaussians as u64 * (2 * GAUSSIAN_BYTES)
             + nv * (64 + 4 + 4 + 4 + 40)
-            + i.max(nv) * 24
-            + i.div_ceil(1024) * 64
-            + t * 12
+            + nv * 16
+            + nv.div_ceil(1024) * 64
+            + i * 4
+            + self.bin_counters() * 4
+            + self.bin_counters().div_ceil(1024) * 8
+            + t * 8
             + px * (7 + 5) * 4
             + 64 * 1024
+    }
+
+    /// The binning's (tile, chunk) counters (and one for the total): enough for a render of
+    /// every view at full size with every intersection, within `BIN_MAX_COUNTERS`.
+    fn bin_counters(&self) -> u64 {
+        let t = self.tiles_per_view() as u64 * self.max_views as u64;
+        let chunks = bin_chunks(self.max_intersections, self.tiles_per_view());
+        (t * chunks as u64 + 1).min(BIN_MAX_COUNTERS)
     }
 }
 
@@ -284,12 +316,10 @@ impl Scan {
     }
 }
 
-/// A stable LSD radix sort of keys in two words (low: a depth code; high: a tile) with a
-/// value, 4 bits a pass. A render sorts twice with it: its (view, Gaussian) slots by their
-/// 16-bit depth code, and then the intersections, emitted in that order, by tile alone
-/// (as many bits as the render's tiles need); being stable, the second keeps each tile's
-/// intersections in depth order. Both sorts over all the intersections' 28 bits took 8
-/// passes; these take 4 over the slots and 3 or 4 over the intersections.
+/// A stable LSD radix sort of keys with a value, 4 bits a pass: a render sorts its
+/// (view, Gaussian) slots by their 16-bit depth code with it. (The intersections are then
+/// binned by tile in that order without a sort: `splat_bin.glsl`. Sorting them by tile with
+/// this, 3 passes, took 91 of a render's 350 ms at 704x188; docs/results.md.)
 struct RadixSort {
     /// Histogram of the keys in set A, of set B.
     hist: [BoundKernel; 2],
@@ -300,9 +330,10 @@ struct RadixSort {
     values: [Buffer; 2],
 }
 
-/// The dispatch labels of the two sorts' histogram and scatter passes.
+/// The dispatch labels of the depth sort's histogram and scatter passes.
 pub const DEPTH_SORT: [&str; 2] = ["depth sort histogram", "depth sort scatter"];
-pub const TILE_SORT: [&str; 2] = ["tile sort histogram", "tile sort scatter"];
+/// The dispatch labels of the binning's count, ranges and place kernels.
+pub const BINNING: [&str; 3] = ["bin count", "bin ranges", "bin place"];
 
 /// The depth code's bits (`depth_code` in splat_math.glsl).
 const DEPTH_CODE_BITS: u32 = 16;
@@ -314,69 +345,58 @@ impl RadixSort {
         arena: &Arena,
         blocks: &Arc<Kernel>,
         add: &Arc<Kernel>,
-        a: &[Buffer; 3],
-        b: &[Buffer; 3],
+        a: &[Buffer; 2],
+        b: &[Buffer; 2],
         max_keys: u32,
     ) -> GpuResult<RadixSort> {
         let max_blocks = max_keys.div_ceil(1024).max(1);
         let hist_buf = arena.buffer(MemoryKind::DeviceLocal, 16 * max_blocks as u64 * 4)?;
         let push = std::mem::size_of::<RadixParams>() as u32;
-        let hist = Kernel::embedded(gpu, "radix_hist", 3, push)?;
-        let scatter = Kernel::embedded(gpu, "radix_scatter", 7, push)?;
+        let hist = Kernel::embedded(gpu, "radix_hist", 2, push)?;
+        let scatter = Kernel::embedded(gpu, "radix_scatter", 5, push)?;
         Ok(RadixSort {
             hist: [
-                hist.bind(&[&a[0], &a[1], &hist_buf])?,
-                hist.bind(&[&b[0], &b[1], &hist_buf])?,
+                hist.bind(&[&a[0], &hist_buf])?,
+                hist.bind(&[&b[0], &hist_buf])?,
             ],
             scatter: [
-                scatter.bind(&[&a[0], &a[1], &a[2], &hist_buf, &b[0], &b[1], &b[2]])?,
-                scatter.bind(&[&b[0], &b[1], &b[2], &hist_buf, &a[0], &a[1], &a[2]])?,
+                scatter.bind(&[&a[0], &a[1], &hist_buf, &b[0], &b[1]])?,
+                scatter.bind(&[&b[0], &b[1], &hist_buf, &a[0], &a[1]])?,
             ],
             scan: Scan::new(arena, blocks, add, &hist_buf, 16 * max_blocks)?,
-            values: [a[2].clone(), b[2].clone()],
+            values: [a[1].clone(), b[1].clone()],
         })
     }
 
-    /// The passes (bit shift, key word) of the depth code in the low key word.
-    fn depth_passes() -> Vec<(u32, u32)> {
-        (0..DEPTH_CODE_BITS / 4).map(|k| (4 * k, 0)).collect()
-    }
-
-    /// The passes of the tile in the high key word, for `tiles` tiles: a render at a
-    /// quarter of the capacity's size sorts one pass fewer.
-    fn tile_passes(tiles: u32) -> Vec<(u32, u32)> {
-        let tile_bits = 32 - tiles.saturating_sub(1).leading_zeros();
-        (0..tile_bits.div_ceil(4)).map(|k| (4 * k, 1)).collect()
-    }
-
-    /// Sorts `count` keys by `passes`; the sorted values end in set A.
+    /// Sorts `count` keys by their low `bits`; the sorted values end in set A.
     fn record(
         &self,
         stream: &mut Stream,
         count: u32,
-        passes: &[(u32, u32)],
+        bits: u32,
         labels: [&'static str; 2],
     ) -> GpuResult<()> {
         if count < 2 {
             return Ok(());
         }
         let blocks = count.div_ceil(1024);
-        for (i, &(shift, word)) in passes.iter().enumerate() {
+        let passes = bits.div_ceil(4);
+        for i in 0..passes {
             let r = RadixParams {
                 count,
-                shift,
-                word,
+                shift: 4 * i,
                 blocks,
+                pad: 0,
             };
             stream.dispatch(
-                &self.hist[i % 2],
+                &self.hist[i as usize % 2],
                 bytemuck::bytes_of(&r),
                 [blocks, 1, 1],
                 labels[0],
             )?;
             self.scan.record(stream, 16 * blocks)?;
             stream.dispatch(
-                &self.scatter[i % 2],
+                &self.scatter[i as usize % 2],
                 bytemuck::bytes_of(&r),
                 [blocks, 1, 1],
                 labels[1],
@@ -384,7 +404,7 @@ impl RadixSort {
         }
         // After an odd number of passes the result is in set B: only its values are read
         // (the rasteriser reads the sorted slots), and copying them is a small part of a pass.
-        if passes.len() % 2 == 1 {
+        if passes % 2 == 1 {
             stream.copy(&self.values[1], &self.values[0], count as u64 * 4)?;
         }
         Ok(())
@@ -398,13 +418,15 @@ struct Kernels {
     /// `order` before the intersections are emitted over them.
     sorted_slots: Buffer,
     hist: BoundKernel,
-    emit: BoundKernel,
     sort: RadixSort,
+    bin_count: BoundKernel,
+    bin_ranges: BoundKernel,
+    bin_place: BoundKernel,
     raster: BoundKernel,
     raster_bwd: BoundKernel,
     project_bwd: BoundKernel,
     scan_offsets: Scan,
-    scan_tiles: Scan,
+    scan_bins: Scan,
 }
 
 struct Buffers {
@@ -416,8 +438,12 @@ struct Buffers {
     /// The (view, Gaussian) slots in depth order, nearest first.
     order: Buffer,
     hist: Buffer,
+    /// The binning's (tile, chunk) counters, and one past them (`splat_bin.glsl`).
+    bins: Buffer,
     tile_counts: Buffer,
     tile_start: Buffer,
+    /// Each tile's intersections in depth order: their slots.
+    sorted_slot: Buffer,
     out_colour: Buffer,
     out_depth: Buffer,
     out_alpha: Buffer,
@@ -511,8 +537,10 @@ impl GpuSplatter {
             offsets: dl(nv * 4)?,
             order: dl(nv * 4)?,
             hist: dl(HIST_BUCKETS as u64 * 4)?,
+            bins: dl(caps.bin_counters() * 4)?,
             tile_counts: dl(t * 4)?,
             tile_start: dl(t * 4)?,
+            sorted_slot: dl(i * 4)?,
             out_colour: dl(px * 12)?,
             out_depth: dl(px * 4)?,
             out_alpha: dl(px * 4)?,
@@ -525,23 +553,19 @@ impl GpuSplatter {
             upload: arena.buffer(MemoryKind::HostVisible, caps.upload_bytes())?,
             readback: arena.buffer(MemoryKind::HostVisible, caps.readback_bytes())?,
         };
-        if caps.max_intersections > 65535 * 1024 {
+        if nv > 65535 * 1024 {
             return Err(GpuError::InvalidUse {
                 what: "GpuSplatter::new",
-                detail: format!(
-                    "{} intersections exceed the sort's 67,107,840",
-                    caps.max_intersections
-                ),
+                detail: format!("{nv} (view, Gaussian) slots exceed the sort's 67,107,840"),
             });
         }
-        // Keys and values sorted back and forth between two sets (the result in the first):
-        // first the slots' depth codes and slots, then the intersections' tiles and slots.
-        let keys = i.max(nv);
-        let keys_a = [dl(keys * 4)?, dl(keys * 4)?, dl(keys * 4)?];
-        let keys_b = [dl(keys * 4)?, dl(keys * 4)?, dl(keys * 4)?];
-        let [isect_tile, depth_key, isect_slot] = keys_a.clone();
-        let slot_of = isect_slot.clone();
-        let sorted_slot = isect_slot.clone();
+        // The slots' depth codes and slots, sorted back and forth between two sets (the
+        // result in the first).
+        let keys_a = [dl(nv * 4)?, dl(nv * 4)?];
+        let keys_b = [dl(nv * 4)?, dl(nv * 4)?];
+        let [depth_key, slot_of] = keys_a.clone();
+        let sorted_slot = b.sorted_slot.clone();
+        let bin_inputs = [&b.projected, &b.counts, &b.order, &b.offsets, &b.bins];
         let out_t = dl(px * 4)?;
         let out_last = dl(px * 4)?;
         let (blocks, add) = (kernel(gpu, "scan_blocks", 2)?, kernel(gpu, "scan_add", 2)?);
@@ -557,17 +581,16 @@ impl GpuSplatter {
             gather: kernel(gpu, "splat_gather_counts", 3)?
                 .bind(&[&b.order, &b.counts, &b.offsets])?,
             hist: kernel(gpu, "splat_depth_hist", 3)?.bind(&[&b.projected, &b.counts, &b.hist])?,
-            emit: kernel(gpu, "splat_emit", 7)?.bind(&[
-                &b.projected,
-                &b.counts,
-                &b.offsets,
-                &b.order,
-                &isect_tile,
-                &isect_slot,
+            sort: RadixSort::new(gpu, arena, &blocks, &add, &keys_a, &keys_b, nv as u32)?,
+            sorted_slots: slot_of.clone(),
+            bin_count: kernel(gpu, "splat_bin_count", 5)?.bind(&bin_inputs)?,
+            bin_ranges: kernel(gpu, "splat_bin_ranges", 3)?.bind(&[
+                &b.bins,
+                &b.tile_start,
                 &b.tile_counts,
             ])?,
-            sort: RadixSort::new(gpu, arena, &blocks, &add, &keys_a, &keys_b, keys as u32)?,
-            sorted_slots: isect_slot.clone(),
+            bin_place: kernel(gpu, "splat_bin_place", 6)?
+                .bind(&[&bin_inputs[..], &[&sorted_slot]].concat())?,
             raster: kernel(gpu, "splat_raster", 9)?.bind(&[
                 &b.projected,
                 &b.tile_start,
@@ -600,7 +623,7 @@ impl GpuSplatter {
                 &b.pose_grad,
             ])?,
             scan_offsets: Scan::new(arena, &blocks, &add, &b.offsets, nv as u32)?,
-            scan_tiles: Scan::new(arena, &blocks, &add, &b.tile_start, t as u32)?,
+            scan_bins: Scan::new(arena, &blocks, &add, &b.bins, caps.bin_counters() as u32)?,
         };
         let stream = Stream::new(gpu, 64)?;
         Ok(GpuSplatter {
@@ -695,7 +718,8 @@ impl GpuSplatter {
             cy: cam.cy as f32,
             max_depth,
             gaussian_base: self.active * self.caps.max_gaussians,
-            pad: [0.0; 2],
+            bin_chunks: 0,
+            bin_kept: 0,
         }
     }
 
@@ -715,7 +739,7 @@ impl GpuSplatter {
         )?;
         self.k
             .sort
-            .record(&mut self.stream, n, &RadixSort::depth_passes(), DEPTH_SORT)?;
+            .record(&mut self.stream, n, DEPTH_CODE_BITS, DEPTH_SORT)?;
         self.stream
             .copy(&self.k.sorted_slots, &self.b.order, n as u64 * 4)?;
         let gp = RenderParams {
@@ -827,24 +851,8 @@ impl GpuSplatter {
         stats.dropped = (total - kept) as u32;
         stats.intersections = kept as u32;
 
-        let tiles = p.tiles_x * p.tiles_y * views;
         self.stream.begin()?;
-        self.stream.fill(&self.b.tile_counts, 0)?;
-        self.stream.dispatch(
-            &self.k.emit,
-            bytemuck::bytes_of(&p),
-            self.groups(views),
-            "emit",
-        )?;
-        self.stream
-            .copy(&self.b.tile_counts, &self.b.tile_start, tiles as u64 * 4)?;
-        self.k.scan_tiles.record(&mut self.stream, tiles)?;
-        self.k.sort.record(
-            &mut self.stream,
-            kept as u32,
-            &RadixSort::tile_passes(tiles),
-            TILE_SORT,
-        )?;
+        self.record_binning(&mut p, views, kept as u32)?;
         self.stream.dispatch(
             &self.k.raster,
             bytemuck::bytes_of(&p),
@@ -856,6 +864,49 @@ impl GpuSplatter {
         stats.timings = timings;
         self.last = Some((*cam, views));
         Ok(stats)
+    }
+
+    /// Records the binning of the `kept` intersections by tile, in depth order
+    /// (`splat_bin.glsl`): each tile's range and the slots of its intersections.
+    fn record_binning(&mut self, p: &mut RenderParams, views: u32, kept: u32) -> GpuResult<()> {
+        let tiles = p.tiles_x * p.tiles_y * views;
+        let chunks = bin_chunks(kept, p.tiles_x * p.tiles_y);
+        if tiles as u64 * chunks as u64 + 1 > self.caps.bin_counters() {
+            return Err(GpuError::InvalidUse {
+                what: "GpuSplatter::render",
+                detail: format!(
+                    "{kept} intersections over {tiles} tiles need more binning counters than \
+                     the renderer's {}",
+                    self.caps.bin_counters()
+                ),
+            });
+        }
+        p.bin_chunks = chunks;
+        p.bin_kept = kept;
+        let counters = tiles * chunks + 1;
+        let slots = RenderParams {
+            pass_count: p.gaussian_count * views,
+            ..*p
+        };
+        let walk = [chunks.div_ceil(8), 1, 1];
+        self.stream.fill(&self.b.bins, 0)?;
+        let push = bytemuck::bytes_of(&slots);
+        self.stream
+            .dispatch(&self.k.bin_count, push, walk, BINNING[0])?;
+        self.k.scan_bins.record(&mut self.stream, counters)?;
+        let per_tile = RenderParams {
+            pass_count: tiles,
+            ..*p
+        };
+        self.stream.dispatch(
+            &self.k.bin_ranges,
+            bytemuck::bytes_of(&per_tile),
+            [tiles.div_ceil(256), 1, 1],
+            BINNING[1],
+        )?;
+        self.stream
+            .dispatch(&self.k.bin_place, push, walk, BINNING[2])?;
+        Ok(())
     }
 
     fn stream_timings(&self) -> &[DispatchTiming] {
@@ -1096,5 +1147,33 @@ fn to_gpu_view(pose: &WorldToCamera) -> GpuView {
     };
     GpuView {
         rows: [row(0), row(1), row(2)],
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A chunk's worst walk: its share, one Gaussian of a whole view past it, 3 iterations
+    /// an intersection, and the binary searches.
+    fn worst_walk(intersections: u32, tiles_per_view: u32) -> u64 {
+        let share = intersections.div_ceil(bin_chunks(intersections, tiles_per_view)) as u64;
+        3 * (share + tiles_per_view as u64) + 64
+    }
+
+    #[test]
+    fn no_binning_chunk_walks_past_llvmpipes_loop_limit() {
+        // The demo map at both sizes, a 7-Scenes frame, and the capacity's worst.
+        for (intersections, tpv) in [
+            (1_108_200, 88 * 24),
+            (2_148_567, 176 * 47),
+            (4_000_000, 80 * 60),
+            (30 << 20, 176 * 47),
+        ] {
+            let walk = worst_walk(intersections, tpv);
+            assert!(walk <= LOOP_LIMIT as u64, "{intersections} over {tpv}: {walk}");
+        }
+        // Few intersections still make enough chunks for every core.
+        assert_eq!(bin_chunks(10, 4), BIN_MIN_CHUNKS);
     }
 }
