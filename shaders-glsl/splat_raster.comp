@@ -3,24 +3,30 @@
 // one view per workgroup, over the tile's depth-sorted segment. An invocation is one column
 // of the tile and blends its TILE_SIDE pixels together: each intersection is read once per
 // column, not once per pixel, and nothing is staged in shared memory, so there is no
-// barrier. On llvmpipe a workgroup's 8 columns are one 8-lane vector; the rasterise of
-// `bench render --map` went from 2902 to 836 ms (docs/results.md). On a GPU a workgroup of
-// 8 fills a quarter of a 32-lane subgroup: a shape to revisit when one is measured.
+// barrier. On llvmpipe a workgroup's 8 columns are one 8-lane vector (docs/results.md); on a
+// GPU a workgroup of 8 fills a quarter of a 32-lane subgroup: a shape to revisit when one
+// is measured.
 // A pixel stops where T would fall below 1e-4, the tile once all its pixels have stopped
 // (trained maps are opaque long before the end of a tile's list); a pixel keeps the final T
 // and how far it got for the backward pass.
+//
+// Every lane reads every entry itself, from uniform texel buffers. On llvmpipe (Mesa 22.3) a
+// storage-buffer load is a loop over the lanes for each 32-bit word, and subgroupBroadcast is
+// one such loop for each word broadcast: lanes loading 8 entries and broadcasting them took
+// 162-195 ms of `bench render --map` at 704x188, texel fetches of the entry by every lane
+// 115-132 ms (docs/results.md). A texel fetch is a vector gather.
 #extension GL_GOOGLE_include_directive : require
-#extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_KHR_shader_subgroup_vote : require
 #extension GL_EXT_control_flow_attributes : require
 #include "splat_types.glsl"
 
 layout(local_size_x = TILE_SIDE) in;
 layout(push_constant) uniform Push { RenderParams P; };
-layout(std430, binding = 0) readonly buffer Proj { Projected projected[]; };
+// `Projected` as 4 texels of 16 bytes (the first three are read), and the sorted slots.
+layout(binding = 0) uniform usamplerBuffer projected_texels;
 layout(std430, binding = 1) readonly buffer TileStart { uint tile_start[]; };
 layout(std430, binding = 2) readonly buffer TileCounts { uint tile_counts[]; };
-layout(std430, binding = 3) readonly buffer SortedSlot { uint sorted_slot[]; };
+layout(binding = 3) uniform usamplerBuffer sorted_slot_texels;
 layout(std430, binding = 4) writeonly buffer OutColour { float out_colour[]; };
 layout(std430, binding = 5) writeonly buffer OutDepth { float out_depth[]; };
 layout(std430, binding = 6) writeonly buffer OutAlpha { float out_alpha[]; };
@@ -48,27 +54,27 @@ void main() {
         live[r] = pix0.x < P.width && pix0.y + r < P.height;
         alive += live[r] ? 1u : 0u;
     }
-    // The tile's list in batches of TILE_SIDE: lane j loads entry k0 + j, and each entry
-    // reaches every lane by subgroupBroadcast (the workgroup is one subgroup). On llvmpipe a
-    // load whose address differs between lanes is one scalar load per lane, so the 8 lanes
-    // loading 8 entries cost what all 8 loading the same entry did. The loop runs while any
-    // column of the tile is live, so that every lane is there to broadcast.
-    uint lane = gl_LocalInvocationID.x;
+    // Whether any pixel of the tile is still live is asked every TILE entries (asked at every
+    // entry it cost 15% more), and the TILE entries between are a loop of a constant count
+    // with a guard, which the compiler can unroll (bounded by n instead it cost 30% more).
     for (uint k0 = 0u; k0 < n && subgroupAny(alive > 0u); k0 += TILE) {
-        Projected mine = projected[sorted_slot[start + min(k0 + lane, n - 1u)]];
         [[unroll]] for (uint j = 0u; j < TILE; j++) {
             uint k = k0 + j;
             if (k >= n) {
-                break;
+                continue;
             }
-            vec2 mean = subgroupBroadcast(mine.mean2d, j);
-            vec4 co = subgroupBroadcast(vec4(mine.conic_radius.xyz, mine.opacity), j);
-            vec4 cd = subgroupBroadcast(vec4(mine.colour.rgb, mine.depth), j);
+            int slot = int(texelFetch(sorted_slot_texels, int(start + k)).x);
+            vec4 mean_depth_opacity = uintBitsToFloat(texelFetch(projected_texels, 4 * slot));
+            vec4 conic = uintBitsToFloat(texelFetch(projected_texels, 4 * slot + 1));
+            vec3 colour = uintBitsToFloat(texelFetch(projected_texels, 4 * slot + 2)).rgb;
+            vec2 mean = mean_depth_opacity.xy;
+            float opacity = mean_depth_opacity.w;
+            vec4 cd = vec4(colour, mean_depth_opacity.z);
             float dx = px - mean.x;
             for (uint r = 0u; r < TILE; r++) {
                 float dy = float(pix0.y + r) + 0.5 - mean.y;
-                float power = -0.5 * (co.x * dx * dx + 2.0 * co.y * dx * dy + co.z * dy * dy);
-                float alpha = min(ALPHA_MAX, co.w * exp(power));
+                float power = -0.5 * (conic.x * dx * dx + 2.0 * conic.y * dx * dy + conic.z * dy * dy);
+                float alpha = min(ALPHA_MAX, opacity * exp(power));
                 if (live[r] && power <= 0.0 && alpha >= ALPHA_MIN) {
                     float next = T[r] * (1.0 - alpha);
                     if (next < T_MIN) {

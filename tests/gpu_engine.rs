@@ -4,7 +4,7 @@ mod common;
 
 use common::{small_arena, test_gpu};
 use gsreloc::gpu::{
-    ArenaCapacities, Gpu, GpuConfig, GpuError, Kernel, MemoryKind, Stream, Validation,
+    ArenaCapacities, Gpu, GpuConfig, GpuError, Kernel, MemoryKind, Resource, Stream, Validation,
 };
 use gsreloc::loc::ncc::{structured_images, GpuNcc};
 
@@ -137,8 +137,28 @@ fn misuse_of_streams_and_kernels_is_an_error() {
     let err = kernel.bind(&[&a]).err().expect("wrong binding count");
     assert!(
         err.to_string()
-            .contains("takes 3 storage buffers, 1 were given"),
+            .contains("takes [Storage, Storage, Storage], [Storage] were given"),
         "{err}"
+    );
+    // A texel view where a storage buffer is declared is refused, and the other way round.
+    let view = a.texel_view(ash::vk::Format::R32_UINT, 4).unwrap();
+    let err = kernel
+        .bind_resources(&[
+            Resource::Texels(&view),
+            Resource::Storage(&a),
+            Resource::Storage(&a),
+        ])
+        .err()
+        .expect("a texel view for a storage buffer");
+    assert!(
+        err.to_string()
+            .contains("[Texels, Storage, Storage] were given"),
+        "{err}"
+    );
+    assert!(
+        a.texel_view(ash::vk::Format::R32G32B32A32_UINT, 2048)
+            .is_err(),
+        "no whole texel"
     );
     let bound = kernel.bind(&[&a, &a, &a]).unwrap();
     let mut stream = Stream::new(&t.gpu, 2).unwrap();
@@ -169,7 +189,7 @@ fn misuse_of_streams_and_kernels_is_an_error() {
         Kernel::embedded(&t.gpu, "nope", 1, 0),
         Err(GpuError::ShaderMissing(_))
     ));
-    drop((bound, kernel, a, host, stream));
+    drop((bound, kernel, view, a, host, stream));
     t.finish();
 }
 

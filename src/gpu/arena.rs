@@ -79,6 +79,7 @@ pub struct Arena {
 
 const ALL_USAGE: vk::BufferUsageFlags = vk::BufferUsageFlags::from_raw(
     vk::BufferUsageFlags::STORAGE_BUFFER.as_raw()
+        | vk::BufferUsageFlags::UNIFORM_TEXEL_BUFFER.as_raw()
         | vk::BufferUsageFlags::TRANSFER_SRC.as_raw()
         | vk::BufferUsageFlags::TRANSFER_DST.as_raw(),
 );
@@ -304,6 +305,35 @@ impl Drop for BufferInner {
     }
 }
 
+/// A buffer seen as texels of one format, bound where a kernel reads it with `texelFetch`
+/// (a uniform texel buffer). On llvmpipe a storage-buffer load whose address differs
+/// between lanes is a loop over the lanes, one per 32-bit word; a texel fetch is a vector
+/// gather of all lanes' texels. Holds its buffer; destroyed with its last holder.
+pub struct TexelView {
+    buffer: Buffer,
+    view: vk::BufferView,
+}
+
+impl TexelView {
+    pub(crate) fn handle(&self) -> vk::BufferView {
+        self.view
+    }
+}
+
+impl Drop for TexelView {
+    fn drop(&mut self) {
+        // SAFETY: the last holder is gone; descriptor sets that name the view hold an Arc to it.
+        unsafe {
+            self.buffer
+                .inner
+                .block
+                .shared
+                .device
+                .destroy_buffer_view(self.view, None)
+        };
+    }
+}
+
 /// A buffer carved from the arena. Clones share it; it is destroyed with its last clone.
 /// Its bytes stay reserved in the arena until the arena itself is dropped.
 #[derive(Clone)]
@@ -322,6 +352,40 @@ impl Buffer {
 
     pub fn kind(&self) -> MemoryKind {
         self.inner.block.kind
+    }
+
+    /// The whole buffer as texels of `format` (`texel_bytes` each; a trailing part of a
+    /// texel is left out of the view).
+    pub fn texel_view(
+        &self,
+        format: vk::Format,
+        texel_bytes: u64,
+    ) -> GpuResult<std::sync::Arc<TexelView>> {
+        let range = self.size() / texel_bytes * texel_bytes;
+        if range == 0 {
+            return Err(GpuError::InvalidUse {
+                what: "Buffer::texel_view",
+                detail: format!(
+                    "a {}-byte buffer holds no {texel_bytes}-byte texel",
+                    self.size()
+                ),
+            });
+        }
+        let info = vk::BufferViewCreateInfo::default()
+            .buffer(self.handle())
+            .format(format)
+            .offset(0)
+            .range(range);
+        let device = &self.inner.block.shared.device;
+        // SAFETY: the buffer is live and was made with UNIFORM_TEXEL_BUFFER usage; the range
+        // lies within it; the view is destroyed in TexelView's Drop, before the buffer (it
+        // holds a clone).
+        let view = unsafe { device.create_buffer_view(&info, None) }
+            .map_err(vk_err("vkCreateBufferView"))?;
+        Ok(std::sync::Arc::new(TexelView {
+            buffer: self.clone(),
+            view,
+        }))
     }
 
     fn mapped_range(&self, what: &'static str, offset: usize, bytes: usize) -> GpuResult<*mut u8> {

@@ -1,16 +1,50 @@
 //! Compute pipelines from the embedded SPIR-V, and their descriptor sets bound to buffers.
 //!
-//! Every kernel takes only storage buffers (set 0, bindings 0..n) and one push-constant block,
-//! which keeps binding a kernel a one-line affair.
+//! Every kernel takes buffers (set 0, bindings 0..n: storage buffers, or uniform texel buffers
+//! where llvmpipe gathers faster) and one push-constant block, which keeps binding a kernel a
+//! one-line affair.
 
 use std::sync::Arc;
 
 use ash::vk;
 
-use super::arena::Buffer;
+use super::arena::{Buffer, TexelView};
 use super::context::{DeviceShared, Gpu};
 use super::error::{vk_err, GpuError, GpuResult};
 use super::shaders;
+
+/// What one binding of a kernel is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Binding {
+    /// `buffer` in GLSL: read and written.
+    Storage,
+    /// `samplerBuffer` / `usamplerBuffer` in GLSL: read with `texelFetch`.
+    Texels,
+}
+
+impl Binding {
+    fn descriptor_type(self) -> vk::DescriptorType {
+        match self {
+            Binding::Storage => vk::DescriptorType::STORAGE_BUFFER,
+            Binding::Texels => vk::DescriptorType::UNIFORM_TEXEL_BUFFER,
+        }
+    }
+}
+
+/// What is bound at one binding.
+pub enum Resource<'a> {
+    Storage(&'a Buffer),
+    Texels(&'a Arc<TexelView>),
+}
+
+impl Resource<'_> {
+    fn binding(&self) -> Binding {
+        match self {
+            Resource::Storage(_) => Binding::Storage,
+            Resource::Texels(_) => Binding::Texels,
+        }
+    }
+}
 
 /// A compute pipeline and its layouts.
 pub struct Kernel {
@@ -20,7 +54,7 @@ pub struct Kernel {
     set_layout: vk::DescriptorSetLayout,
     pub(crate) layout: vk::PipelineLayout,
     pub(crate) pipeline: vk::Pipeline,
-    storage_buffers: u32,
+    bindings: Vec<Binding>,
     push_constant_bytes: u32,
 }
 
@@ -38,22 +72,34 @@ impl Drop for Kernel {
 }
 
 impl Kernel {
-    /// The kernel compiled from `shaders-glsl/<name>.comp`.
+    /// The kernel compiled from `shaders-glsl/<name>.comp`, whose bindings are all storage
+    /// buffers.
     pub fn embedded(
         gpu: &Gpu,
         name: &'static str,
         storage_buffers: u32,
         push_constant_bytes: u32,
     ) -> GpuResult<Arc<Kernel>> {
+        let bindings = vec![Binding::Storage; storage_buffers as usize];
+        Self::embedded_with(gpu, name, &bindings, push_constant_bytes)
+    }
+
+    /// The kernel compiled from `shaders-glsl/<name>.comp`, with these bindings.
+    pub fn embedded_with(
+        gpu: &Gpu,
+        name: &'static str,
+        bindings: &[Binding],
+        push_constant_bytes: u32,
+    ) -> GpuResult<Arc<Kernel>> {
         let spirv = shaders::spirv(name).ok_or_else(|| GpuError::ShaderMissing(name.into()))?;
-        Self::from_spirv(gpu, name, spirv, storage_buffers, push_constant_bytes)
+        Self::from_spirv(gpu, name, spirv, bindings, push_constant_bytes)
     }
 
     pub fn from_spirv(
         gpu: &Gpu,
         name: &'static str,
         spirv: &[u32],
-        storage_buffers: u32,
+        bindings: &[Binding],
         push_constant_bytes: u32,
     ) -> GpuResult<Arc<Kernel>> {
         let shared = gpu.shared.clone();
@@ -65,7 +111,7 @@ impl Kernel {
             set_layout: vk::DescriptorSetLayout::null(),
             layout: vk::PipelineLayout::null(),
             pipeline: vk::Pipeline::null(),
-            storage_buffers,
+            bindings: bindings.to_vec(),
             push_constant_bytes,
         };
         // From here on, an early return drops `k`, which destroys what was created so far
@@ -75,11 +121,13 @@ impl Kernel {
         // destroyed in Drop.
         k.module = unsafe { d.create_shader_module(&module_info, None) }
             .map_err(vk_err("vkCreateShaderModule"))?;
-        let bindings: Vec<vk::DescriptorSetLayoutBinding> = (0..storage_buffers)
-            .map(|i| {
+        let bindings: Vec<vk::DescriptorSetLayoutBinding> = bindings
+            .iter()
+            .enumerate()
+            .map(|(i, b)| {
                 vk::DescriptorSetLayoutBinding::default()
-                    .binding(i)
-                    .descriptor_type(vk::DescriptorType::STORAGE_BUFFER)
+                    .binding(i as u32)
+                    .descriptor_type(b.descriptor_type())
                     .descriptor_count(1)
                     .stage_flags(vk::ShaderStageFlags::COMPUTE)
             })
@@ -124,16 +172,21 @@ impl Kernel {
         self.push_constant_bytes
     }
 
-    /// A descriptor set naming `buffers` as bindings 0..n, made once at set-up.
+    /// A descriptor set naming the storage `buffers` as bindings 0..n, made once at set-up.
     pub fn bind(self: &Arc<Self>, buffers: &[&Buffer]) -> GpuResult<BoundKernel> {
-        if buffers.len() != self.storage_buffers as usize {
+        let resources: Vec<Resource> = buffers.iter().map(|b| Resource::Storage(b)).collect();
+        self.bind_resources(&resources)
+    }
+
+    /// A descriptor set naming `resources` as bindings 0..n, made once at set-up.
+    pub fn bind_resources(self: &Arc<Self>, resources: &[Resource]) -> GpuResult<BoundKernel> {
+        let given: Vec<Binding> = resources.iter().map(Resource::binding).collect();
+        if given != self.bindings {
             return Err(GpuError::InvalidUse {
                 what: "Kernel::bind",
                 detail: format!(
-                    "kernel `{}` takes {} storage buffers, {} were given",
-                    self.name,
-                    self.storage_buffers,
-                    buffers.len()
+                    "kernel `{}` takes {:?}, {:?} were given",
+                    self.name, self.bindings, given
                 ),
             });
         }
@@ -154,36 +207,64 @@ impl Kernel {
         // the kernels take.
         let set = unsafe { d.allocate_descriptor_sets(&alloc) }
             .map_err(vk_err("vkAllocateDescriptorSets"))?[0];
-        let infos: Vec<vk::DescriptorBufferInfo> = buffers
+        // Every info is made before any write points at it, and none moves after.
+        let buffer_infos: Vec<vk::DescriptorBufferInfo> = resources
             .iter()
-            .map(|b| {
-                vk::DescriptorBufferInfo::default()
+            .map(|r| match r {
+                Resource::Storage(b) => vk::DescriptorBufferInfo::default()
                     .buffer(b.handle())
                     .offset(0)
-                    .range(b.size())
+                    .range(b.size()),
+                Resource::Texels(_) => vk::DescriptorBufferInfo::default(),
             })
             .collect();
-        let writes: Vec<vk::WriteDescriptorSet> = infos
+        let views: Vec<vk::BufferView> = resources
+            .iter()
+            .map(|r| match r {
+                Resource::Storage(_) => vk::BufferView::null(),
+                Resource::Texels(v) => v.handle(),
+            })
+            .collect();
+        let writes: Vec<vk::WriteDescriptorSet> = resources
             .iter()
             .enumerate()
-            .map(|(i, info)| {
-                vk::WriteDescriptorSet::default()
+            .map(|(i, r)| {
+                let write = vk::WriteDescriptorSet::default()
                     .dst_set(set)
                     .dst_binding(i as u32)
-                    .descriptor_type(vk::DescriptorType::STORAGE_BUFFER)
-                    .buffer_info(std::slice::from_ref(info))
+                    .descriptor_type(r.binding().descriptor_type());
+                match r {
+                    Resource::Storage(_) => {
+                        write.buffer_info(std::slice::from_ref(&buffer_infos[i]))
+                    }
+                    Resource::Texels(_) => write.texel_buffer_view(std::slice::from_ref(&views[i])),
+                }
             })
             .collect();
-        // SAFETY: each write names a set allocated above and a live buffer of this device, within
-        // its size.
+        // SAFETY: each write names a set allocated above and a live buffer (within its size) or
+        // buffer view of this device, of the type its binding was declared with (checked above).
         unsafe { d.update_descriptor_sets(&writes, &[]) };
+        let mut held = BoundResources::default();
+        for r in resources {
+            match r {
+                Resource::Storage(b) => held.buffers.push((*b).clone()),
+                Resource::Texels(v) => held.views.push(Arc::clone(v)),
+            }
+        }
         Ok(BoundKernel {
             kernel: self.clone(),
             set,
             pool,
-            _buffers: buffers.iter().map(|b| (*b).clone()).collect(),
+            _held: held,
         })
     }
+}
+
+/// What a bound set names, held so that none is destroyed while the set names it.
+#[derive(Default)]
+struct BoundResources {
+    buffers: Vec<Buffer>,
+    views: Vec<Arc<TexelView>>,
 }
 
 /// A kernel with its buffers bound: what a command stream dispatches.
@@ -191,8 +272,7 @@ pub struct BoundKernel {
     pub(crate) kernel: Arc<Kernel>,
     pub(crate) set: vk::DescriptorSet,
     pool: vk::DescriptorPool,
-    // Held so that no bound buffer is destroyed while the set names it.
-    _buffers: Vec<Buffer>,
+    _held: BoundResources,
 }
 
 impl BoundKernel {

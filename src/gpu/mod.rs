@@ -9,9 +9,9 @@ mod select;
 pub mod shaders;
 mod stream;
 
-pub use arena::{Arena, ArenaCapacities, Buffer, MemoryKind};
+pub use arena::{Arena, ArenaCapacities, Buffer, MemoryKind, TexelView};
 pub use context::{list_devices, DeviceInfo, Gpu, GpuConfig, Validation};
 pub use error::{GpuError, GpuResult};
-pub use kernel::{BoundKernel, Kernel};
+pub use kernel::{Binding, BoundKernel, Kernel, Resource};
 pub use select::{choose_device, DeviceCandidate};
 pub use stream::{DispatchTiming, Stream};

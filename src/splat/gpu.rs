@@ -10,9 +10,11 @@
 use std::sync::Arc;
 
 use crate::geom::{PinholeCamera, WorldToCamera};
+use ash::vk;
+
 use crate::gpu::{
-    Arena, BoundKernel, Buffer, DispatchTiming, Gpu, GpuError, GpuResult, Kernel, MemoryKind,
-    Stream,
+    Arena, Binding, BoundKernel, Buffer, DispatchTiming, Gpu, GpuError, GpuResult, Kernel,
+    MemoryKind, Resource, Stream,
 };
 
 use super::cpu::{NEAR, TILE};
@@ -476,6 +478,16 @@ fn kernel(gpu: &Gpu, name: &'static str, buffers: u32) -> GpuResult<Arc<Kernel>>
     Kernel::embedded(gpu, name, buffers, PUSH)
 }
 
+/// The rasteriser: the projections and the sorted slots as texels (`splat_raster.comp` says
+/// why), the rest storage buffers.
+fn raster_kernel(gpu: &Gpu) -> GpuResult<Arc<Kernel>> {
+    use Binding::{Storage, Texels};
+    let bindings = [
+        Texels, Storage, Storage, Texels, Storage, Storage, Storage, Storage, Storage,
+    ];
+    Kernel::embedded_with(gpu, "splat_raster", &bindings, PUSH)
+}
+
 impl GpuSplatter {
     pub fn new(gpu: &Gpu, arena: &Arena, caps: SplatCapacities) -> GpuResult<GpuSplatter> {
         Self::with_halves(gpu, arena, caps, 1)
@@ -591,16 +603,16 @@ impl GpuSplatter {
             ])?,
             bin_place: kernel(gpu, "splat_bin_place", 6)?
                 .bind(&[&bin_inputs[..], &[&sorted_slot]].concat())?,
-            raster: kernel(gpu, "splat_raster", 9)?.bind(&[
-                &b.projected,
-                &b.tile_start,
-                &b.tile_counts,
-                &sorted_slot,
-                &b.out_colour,
-                &b.out_depth,
-                &b.out_alpha,
-                &out_t,
-                &out_last,
+            raster: raster_kernel(gpu)?.bind_resources(&[
+                Resource::Texels(&b.projected.texel_view(vk::Format::R32G32B32A32_UINT, 16)?),
+                Resource::Storage(&b.tile_start),
+                Resource::Storage(&b.tile_counts),
+                Resource::Texels(&sorted_slot.texel_view(vk::Format::R32_UINT, 4)?),
+                Resource::Storage(&b.out_colour),
+                Resource::Storage(&b.out_depth),
+                Resource::Storage(&b.out_alpha),
+                Resource::Storage(&out_t),
+                Resource::Storage(&out_last),
             ])?,
             raster_bwd: kernel(gpu, "splat_raster_bwd", 10)?.bind(&[
                 &b.projected,
@@ -1171,7 +1183,10 @@ mod tests {
             (30 << 20, 176 * 47),
         ] {
             let walk = worst_walk(intersections, tpv);
-            assert!(walk <= LOOP_LIMIT as u64, "{intersections} over {tpv}: {walk}");
+            assert!(
+                walk <= LOOP_LIMIT as u64,
+                "{intersections} over {tpv}: {walk}"
+            );
         }
         // Few intersections still make enough chunks for every core.
         assert_eq!(bin_chunks(10, 4), BIN_MIN_CHUNKS);
