@@ -16,7 +16,7 @@ void main() {
     if (tile >= P.pass_count) {
         return;
     }
-    // Past the intersections kept nothing is placed (splat_bin_place.comp).
+    // Past the intersections kept nothing is placed (splat_bin_walk.comp).
     uint start = min(bins[tile * P.bin_chunks], P.bin_kept);
     uint end = min(bins[(tile + 1u) * P.bin_chunks], P.bin_kept);
     tile_start[tile] = start;

@@ -27,7 +27,7 @@ struct Projected {
     uvec4 tiles;         // x0, x1, y0, y1: tiles [x0, x1) x [y0, y1)
 };
 
-// `RenderParams`: push constants of every splatting kernel. 64 bytes.
+// `RenderParams`: push constants of every splatting kernel. 80 bytes.
 struct RenderParams {
     uint gaussian_count;
     uint view_count;
@@ -45,6 +45,10 @@ struct RenderParams {
     uint gaussian_base;    // the first Gaussian of the half rendered (double-buffered submaps)
     uint bin_chunks;       // the binning's chunks of the depth order (splat_bin.glsl)
     uint bin_kept;         // the intersections binned (at most intersection_capacity)
+    uint bin_pass;         // splat_bin_walk.comp: 0 counts, 1 places
+    uint pad0;
+    uint pad1;
+    uint pad2;
 };
 
 // Tiles of 8x8 pixels (mirrors TILE in src/splat/cpu.rs): most Gaussians of a street map are

@@ -23,6 +23,8 @@ const PROJECTED_BYTES: f64 = 64.0;
 /// Flops to project one Gaussian: the covariance from scale and rotation, J W Σ Wᵀ Jᵀ, the
 /// conic, the radius and the tile box (counted from `splat_project.comp`, roughly).
 const PROJECT_FLOPS: f64 = 200.0;
+/// Flops to find one Gaussian's tiles in its rows (`bin_row_span`, 2 rows on average).
+const SPAN_FLOPS: f64 = 80.0;
 /// Flops to blend one intersection at one pixel: the conic's power, exp, alpha and the
 /// colour, depth and transmittance updates.
 const BLEND_FLOPS: f64 = 20.0;
@@ -65,10 +67,17 @@ fn kernel_cost(label: &str, dispatches: f64, c: &Counts) -> (f64, f64) {
         // written (scatter).
         l if l == DEPTH_SORT[0] => per_pass((c.gaussians * 4.0, c.gaussians * 2.0)),
         l if l == DEPTH_SORT[1] => per_pass((c.gaussians * 16.0, c.gaussians * 4.0)),
-        // Each slot's place in depth order, count and tile box read; each intersection's
-        // counter read and written; placing also writes each intersection's slot.
-        l if l == BINNING[0] => (c.gaussians * 24.0 + c.intersections * 8.0, c.intersections),
-        l if l == BINNING[2] => (c.gaussians * 24.0 + c.intersections * 12.0, c.intersections),
+        // Each slot's place in depth order, projection and tile box read, and its rows'
+        // spans found; each intersection's counter read and written; placing also writes
+        // each intersection's slot.
+        l if l == BINNING[0] => (
+            c.gaussians * (4.0 + PROJECTED_BYTES) + c.intersections * 8.0,
+            c.gaussians * SPAN_FLOPS + c.intersections,
+        ),
+        l if l == BINNING[2] => (
+            c.gaussians * (4.0 + PROJECTED_BYTES) + c.intersections * 12.0,
+            c.gaussians * SPAN_FLOPS + c.intersections,
+        ),
         // Two counters read and a range written per tile.
         l if l == BINNING[1] => (c.tiles * 16.0, c.tiles),
         // Each intersection's value and projection read, each pixel's colour, depth and

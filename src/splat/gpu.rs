@@ -61,6 +61,9 @@ pub struct RenderParams {
     /// The binning's chunks of the depth order, and the intersections it bins.
     pub bin_chunks: u32,
     pub bin_kept: u32,
+    /// The binning walk's pass: 0 counts, 1 places.
+    pub bin_pass: u32,
+    pub pad: [u32; 3],
 }
 
 /// Mirrors `RadixParams` in `shaders-glsl/radix_types.glsl`.
@@ -76,7 +79,7 @@ pub struct RadixParams {
 const _: () = assert!(std::mem::size_of::<RadixParams>() == 16);
 const _: () = assert!(std::mem::size_of::<GpuView>() == 48);
 const _: () = assert!(std::mem::size_of::<GpuProjected>() == 64);
-const _: () = assert!(std::mem::size_of::<RenderParams>() == 64);
+const _: () = assert!(std::mem::size_of::<RenderParams>() == 80);
 
 const PUSH: u32 = std::mem::size_of::<RenderParams>() as u32;
 const PROJ_GRAD: u64 = 10;
@@ -189,9 +192,10 @@ impl SplatCapacities {
 /// What one batch render did.
 #[derive(Debug, Clone, Default)]
 pub struct RenderStats {
-    /// Intersections rendered.
+    /// Intersections rendered: (Gaussian, tile) pairs where the Gaussian reaches the tile.
     pub intersections: u32,
-    /// Intersections dropped to stay within capacity (farthest first).
+    /// Intersections dropped to stay within capacity (farthest first), counted over the
+    /// Gaussians' bounding boxes of tiles, as the capacity is.
     pub dropped: u32,
     /// Gaussians at or beyond this depth were dropped (infinite when none).
     pub max_depth: f32,
@@ -421,9 +425,8 @@ struct Kernels {
     sorted_slots: Buffer,
     hist: BoundKernel,
     sort: RadixSort,
-    bin_count: BoundKernel,
+    bin_walk: BoundKernel,
     bin_ranges: BoundKernel,
-    bin_place: BoundKernel,
     raster: BoundKernel,
     raster_bwd: BoundKernel,
     project_bwd: BoundKernel,
@@ -486,6 +489,13 @@ fn raster_kernel(gpu: &Gpu) -> GpuResult<Arc<Kernel>> {
         Texels, Storage, Storage, Texels, Storage, Storage, Storage, Storage, Storage,
     ];
     Kernel::embedded_with(gpu, "splat_raster", &bindings, PUSH)
+}
+
+/// The binning's walk: the projections and the depth order as texels, the rest storage.
+fn bin_walk_kernel(gpu: &Gpu) -> GpuResult<Arc<Kernel>> {
+    use Binding::{Storage, Texels};
+    let bindings = [Texels, Texels, Storage, Storage, Storage];
+    Kernel::embedded_with(gpu, "splat_bin_walk", &bindings, PUSH)
 }
 
 impl GpuSplatter {
@@ -577,7 +587,9 @@ impl GpuSplatter {
         let keys_b = [dl(nv * 4)?, dl(nv * 4)?];
         let [depth_key, slot_of] = keys_a.clone();
         let sorted_slot = b.sorted_slot.clone();
-        let bin_inputs = [&b.projected, &b.counts, &b.order, &b.offsets, &b.bins];
+        // The projections and the depth order as texels, for the walks of the raster and the
+        // binning (splat_raster.comp says why).
+        let projected_texels = b.projected.texel_view(vk::Format::R32G32B32A32_UINT, 16)?;
         let out_t = dl(px * 4)?;
         let out_last = dl(px * 4)?;
         let (blocks, add) = (kernel(gpu, "scan_blocks", 2)?, kernel(gpu, "scan_add", 2)?);
@@ -595,16 +607,20 @@ impl GpuSplatter {
             hist: kernel(gpu, "splat_depth_hist", 3)?.bind(&[&b.projected, &b.counts, &b.hist])?,
             sort: RadixSort::new(gpu, arena, &blocks, &add, &keys_a, &keys_b, nv as u32)?,
             sorted_slots: slot_of.clone(),
-            bin_count: kernel(gpu, "splat_bin_count", 5)?.bind(&bin_inputs)?,
+            bin_walk: bin_walk_kernel(gpu)?.bind_resources(&[
+                Resource::Texels(&projected_texels),
+                Resource::Texels(&b.order.texel_view(vk::Format::R32_UINT, 4)?),
+                Resource::Storage(&b.offsets),
+                Resource::Storage(&b.bins),
+                Resource::Storage(&sorted_slot),
+            ])?,
             bin_ranges: kernel(gpu, "splat_bin_ranges", 3)?.bind(&[
                 &b.bins,
                 &b.tile_start,
                 &b.tile_counts,
             ])?,
-            bin_place: kernel(gpu, "splat_bin_place", 6)?
-                .bind(&[&bin_inputs[..], &[&sorted_slot]].concat())?,
             raster: raster_kernel(gpu)?.bind_resources(&[
-                Resource::Texels(&b.projected.texel_view(vk::Format::R32G32B32A32_UINT, 16)?),
+                Resource::Texels(&projected_texels),
                 Resource::Storage(&b.tile_start),
                 Resource::Storage(&b.tile_counts),
                 Resource::Texels(&sorted_slot.texel_view(vk::Format::R32_UINT, 4)?),
@@ -732,6 +748,8 @@ impl GpuSplatter {
             gaussian_base: self.active * self.caps.max_gaussians,
             bin_chunks: 0,
             bin_kept: 0,
+            bin_pass: 0,
+            pad: [0; 3],
         }
     }
 
@@ -861,7 +879,6 @@ impl GpuSplatter {
             stats.max_depth = p.max_depth;
         }
         stats.dropped = (total - kept) as u32;
-        stats.intersections = kept as u32;
 
         self.stream.begin()?;
         self.record_binning(&mut p, views, kept as u32)?;
@@ -872,6 +889,9 @@ impl GpuSplatter {
             "rasterise",
         )?;
         self.stream.submit_and_wait()?;
+        let mut binned = [0u32];
+        self.b.readback.read(&mut binned)?;
+        stats.intersections = binned[0].min(kept as u32);
         timings.extend_from_slice(self.stream_timings());
         stats.timings = timings;
         self.last = Some((*cam, views));
@@ -902,10 +922,17 @@ impl GpuSplatter {
         };
         let walk = [chunks.div_ceil(8), 1, 1];
         self.stream.fill(&self.b.bins, 0)?;
-        let push = bytemuck::bytes_of(&slots);
-        self.stream
-            .dispatch(&self.k.bin_count, push, walk, BINNING[0])?;
+        self.stream.dispatch(
+            &self.k.bin_walk,
+            bytemuck::bytes_of(&slots),
+            walk,
+            BINNING[0],
+        )?;
         self.k.scan_bins.record(&mut self.stream, counters)?;
+        // The total binned (the last counter, after the scan), for the render's stats.
+        let total_at = (counters as u64 - 1) * 4;
+        self.stream
+            .copy_region(&self.b.bins, total_at, &self.b.readback, 0, 4)?;
         let per_tile = RenderParams {
             pass_count: tiles,
             ..*p
@@ -916,8 +943,16 @@ impl GpuSplatter {
             [tiles.div_ceil(256), 1, 1],
             BINNING[1],
         )?;
-        self.stream
-            .dispatch(&self.k.bin_place, push, walk, BINNING[2])?;
+        let place = RenderParams {
+            bin_pass: 1,
+            ..slots
+        };
+        self.stream.dispatch(
+            &self.k.bin_walk,
+            bytemuck::bytes_of(&place),
+            walk,
+            BINNING[2],
+        )?;
         Ok(())
     }
 

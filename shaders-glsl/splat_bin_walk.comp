@@ -1,0 +1,54 @@
+#version 450
+// Binning's walk (see splat_bin.glsl), in two passes of one kernel (P.bin_pass):
+//   0: per (tile, chunk), how many intersections the chunk's slots have with the tile
+//      (`bins` zeroed before);
+//   1: after the scan, each intersection's slot written at its (tile, chunk) counter, which
+//      is then bumped. Nothing is written past the intersections kept (the capacity).
+// One kernel, so that both passes find the same tiles to the last rounding: a Gaussian's
+// tiles in each of its rows are those its ellipse reaches (`bin_row_span`), not the whole
+// box that the projection counted. The reads are texel fetches (splat_raster.comp says why).
+#extension GL_GOOGLE_include_directive : require
+#include "splat_types.glsl"
+
+// A workgroup of 8: on llvmpipe one 8-lane vector, each lane a chunk.
+layout(local_size_x = 8) in;
+layout(push_constant) uniform Push { RenderParams P; };
+// `Projected` as 4 texels of 16 bytes, and the slots in depth order.
+layout(binding = 0) uniform usamplerBuffer projected_texels;
+layout(binding = 1) uniform usamplerBuffer order_texels;
+layout(std430, binding = 2) readonly buffer Offsets { uint offsets[]; };
+layout(std430, binding = 3) buffer Bins { uint bins[]; };
+layout(std430, binding = 4) writeonly buffer SortedSlot { uint sorted_slot[]; };
+#include "splat_bin.glsl"
+
+void main() {
+    uint chunk = gl_GlobalInvocationID.x;
+    if (chunk >= P.bin_chunks) {
+        return;
+    }
+    uvec2 range = bin_chunk_range(P, chunk);
+    for (uint i = range.x; i < range.y; i++) {
+        uint slot = texelFetch(order_texels, int(i)).x;
+        int at = 4 * int(slot);
+        vec4 mean_depth_opacity = uintBitsToFloat(texelFetch(projected_texels, at));
+        vec3 conic = uintBitsToFloat(texelFetch(projected_texels, at + 1)).xyz;
+        uvec4 box = texelFetch(projected_texels, at + 3);
+        BinEllipse e = bin_ellipse(mean_depth_opacity.xy, conic, mean_depth_opacity.w);
+        uint v = slot / P.gaussian_count;
+        for (uint ty = box.z; ty < box.w; ty++) {
+            uvec2 span = bin_row_span(e, box, ty);
+            for (uint tx = span.x; tx < span.y; tx++) {
+                uint counter = bin_tile(P, v, tx, ty) * P.bin_chunks + chunk;
+                if (P.bin_pass == 0u) {
+                    bins[counter] += 1u;
+                } else {
+                    uint pos = bins[counter];
+                    bins[counter] = pos + 1u;
+                    if (pos < P.bin_kept) {
+                        sorted_slot[pos] = slot;
+                    }
+                }
+            }
+        }
+    }
+}
