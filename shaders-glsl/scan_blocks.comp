@@ -1,45 +1,38 @@
 #version 450
 // Exclusive prefix sum of u32 values, in place, one block of 1024 per workgroup; the block's
-// total goes to `sums` for the next level (see src/splat/gpu.rs, `Scan`).
+// total goes to `sums` for the next level (see src/splat/gpu.rs, `Scan`). A workgroup is
+// SCAN_LANES invocations, each scanning a run of 1024 / SCAN_LANES consecutive values
+// serially; the runs' totals are then scanned across the lanes (the workgroup is one
+// subgroup). On llvmpipe 8 invocations are one 8-lane vector with no barrier to switch at:
+// 256 invocations and a tree over shared memory (17 barriers) took 10-15 ms a render.
 #extension GL_GOOGLE_include_directive : require
+#extension GL_KHR_shader_subgroup_arithmetic : require
 #include "splat_types.glsl"
 
-layout(local_size_x = 256) in;
+#define SCAN_LANES 8u
+#define SCAN_RUN (1024u / SCAN_LANES)
+
+layout(local_size_x = SCAN_LANES) in;
 layout(push_constant) uniform Push { RenderParams P; };   // P.pass_count = length
 layout(std430, binding = 0) buffer Data { uint data[]; };
 layout(std430, binding = 1) writeonly buffer Sums { uint sums[]; };
 
-shared uint s_totals[256];
-
 void main() {
     uint t = gl_LocalInvocationID.x;
-    uint base = gl_WorkGroupID.x * 1024u + t * 4u;
-    uint n = P.pass_count;
-    uint v[4];
-    uint running = 0u;
-    for (uint k = 0u; k < 4u; k++) {
-        uint i = base + k;
-        uint x = i < n ? data[i] : 0u;
-        v[k] = running;
+    uint first = gl_WorkGroupID.x * 1024u + t * SCAN_RUN;
+    uint end = min(first + SCAN_RUN, P.pass_count);
+    uint total = 0u;
+    for (uint i = first; i < end; i++) {
+        total += data[i];
+    }
+    uint running = subgroupExclusiveAdd(total);
+    uint block_total = subgroupAdd(total);
+    for (uint i = first; i < end; i++) {
+        uint x = data[i];
+        data[i] = running;
         running += x;
     }
-    s_totals[t] = running;
-    barrier();
-    // Hillis-Steele inclusive scan of the 256 thread totals.
-    for (uint offset = 1u; offset < 256u; offset <<= 1) {
-        uint add = t >= offset ? s_totals[t - offset] : 0u;
-        barrier();
-        s_totals[t] += add;
-        barrier();
-    }
-    uint before = t > 0u ? s_totals[t - 1u] : 0u;
-    for (uint k = 0u; k < 4u; k++) {
-        uint i = base + k;
-        if (i < n) {
-            data[i] = v[k] + before;
-        }
-    }
-    if (t == 255u) {
-        sums[gl_WorkGroupID.x] = s_totals[255];
+    if (t == 0u) {
+        sums[gl_WorkGroupID.x] = block_total;
     }
 }
