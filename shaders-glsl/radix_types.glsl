@@ -1,13 +1,13 @@
 // Mirrors `RadixParams` in src/splat/gpu.rs (16 bytes): one pass of the LSD radix sort.
 struct RadixParams {
     uint count;    // keys to sort
-    uint shift;    // bit offset of this pass's 4-bit digit
+    uint shift;    // bit offset of this pass's digit
     uint blocks;   // workgroups of BLOCK keys
     uint pad;
 };
 
-#define RADIX_BITS 4u
-#define RADIX 16u
+#define RADIX_BITS 8u
+#define RADIX 256u
 #define BLOCK 1024u
 // A block is shared by LANES invocations, each counting and moving a run of BLOCK / LANES
 // consecutive keys serially. On llvmpipe 8 invocations are one 8-lane vector, so a block

@@ -171,7 +171,7 @@ impl SplatCapacities {
         self.max_gaussians as u64 * (2 * GAUSSIAN_BYTES)
             + nv * (64 + 4 + 4 + 4 + 40)
             + nv * 16
-            + nv.div_ceil(1024) * 64
+            + nv.div_ceil(1024) * RADIX * 4 * 2
             + i * 4
             + self.bin_counters() * 4
             + self.bin_counters().div_ceil(1024) * 8
@@ -322,7 +322,7 @@ impl Scan {
     }
 }
 
-/// A stable LSD radix sort of keys with a value, 4 bits a pass: a render sorts its
+/// A stable LSD radix sort of keys with a value, RADIX_BITS a pass: a render sorts its
 /// (view, Gaussian) slots by their 16-bit depth code with it. (The intersections are then
 /// binned by tile in that order without a sort: `splat_bin.glsl`. Sorting them by tile with
 /// this, 3 passes, took 91 of a render's 350 ms at 704x188; docs/results.md.)
@@ -341,6 +341,11 @@ pub const DEPTH_SORT: [&str; 2] = ["depth sort histogram", "depth sort scatter"]
 /// The dispatch labels of the binning's count, ranges and place kernels.
 pub const BINNING: [&str; 3] = ["bin count", "bin ranges", "bin place"];
 
+/// The radix sort's digit (mirrors RADIX_BITS in radix_types.glsl): 8 bits, 2 passes over
+/// the depth code, where 4-bit digits took 4 (20-24 ms of a render at 704x188 against 15-17).
+const RADIX_BITS: u32 = 8;
+const RADIX: u64 = 1 << RADIX_BITS;
+
 /// The depth code's bits (`depth_code` in splat_math.glsl).
 const DEPTH_CODE_BITS: u32 = 16;
 
@@ -356,7 +361,7 @@ impl RadixSort {
         max_keys: u32,
     ) -> GpuResult<RadixSort> {
         let max_blocks = max_keys.div_ceil(1024).max(1);
-        let hist_buf = arena.buffer(MemoryKind::DeviceLocal, 16 * max_blocks as u64 * 4)?;
+        let hist_buf = arena.buffer(MemoryKind::DeviceLocal, RADIX * max_blocks as u64 * 4)?;
         let push = std::mem::size_of::<RadixParams>() as u32;
         let hist = Kernel::embedded(gpu, "radix_hist", 2, push)?;
         let scatter = Kernel::embedded(gpu, "radix_scatter", 5, push)?;
@@ -369,7 +374,7 @@ impl RadixSort {
                 scatter.bind(&[&a[0], &a[1], &hist_buf, &b[0], &b[1]])?,
                 scatter.bind(&[&b[0], &b[1], &hist_buf, &a[0], &a[1]])?,
             ],
-            scan: Scan::new(arena, blocks, add, &hist_buf, 16 * max_blocks)?,
+            scan: Scan::new(arena, blocks, add, &hist_buf, RADIX as u32 * max_blocks)?,
             values: [a[1].clone(), b[1].clone()],
         })
     }
@@ -386,11 +391,11 @@ impl RadixSort {
             return Ok(());
         }
         let blocks = count.div_ceil(1024);
-        let passes = bits.div_ceil(4);
+        let passes = bits.div_ceil(RADIX_BITS);
         for i in 0..passes {
             let r = RadixParams {
                 count,
-                shift: 4 * i,
+                shift: RADIX_BITS * i,
                 blocks,
                 pad: 0,
             };
@@ -400,7 +405,7 @@ impl RadixSort {
                 [blocks, 1, 1],
                 labels[0],
             )?;
-            self.scan.record(stream, 16 * blocks)?;
+            self.scan.record(stream, RADIX as u32 * blocks)?;
             stream.dispatch(
                 &self.scatter[i as usize % 2],
                 bytemuck::bytes_of(&r),
