@@ -9,8 +9,5 @@ struct MatchParams {
 // Rows of B one invocation scores (mirrors CHUNK_ROWS in matching.rs).
 #define MATCH_CHUNK_ROWS 256u
 
-// Rows of B a subgroup shares per step, one a lane: subgroups must have at least this many
-// lanes (mirrors TILE in matching.rs).
-#define MATCH_TILE 8u
 // Invocations a workgroup (mirrors GROUP in matching.rs).
 #define MATCH_GROUP 64

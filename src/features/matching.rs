@@ -18,9 +18,6 @@ pub struct Match {
 
 /// Rows of B one workgroup scores (`MATCH_CHUNK_ROWS` in `shaders-glsl/match_types.glsl`).
 pub const CHUNK_ROWS: u32 = 256;
-/// Rows of B a subgroup shares per step, one a lane (`MATCH_TILE`): the unrolled kernels
-/// need subgroups of at least this many lanes (on smaller ones [`ANY_DIM`] serves).
-pub const TILE: u32 = 8;
 /// Invocations a workgroup (`MATCH_GROUP`).
 pub const GROUP: u32 = 64;
 /// The descriptor lengths with an unrolled kernel (`shaders-glsl/match_nn_d*.comp`): XFeat's
@@ -121,17 +118,35 @@ impl GpuMatcher {
         if let Some(k) = self.kernels.iter().position(|(d, ..)| *d == dim) {
             return Ok(Some(k));
         }
-        // The unrolled kernels share rows of B across TILE lanes of a subgroup.
-        let shares = self.gpu.info().subgroup_size >= TILE;
-        let (name, rows) = match DIMS.iter().find(|(d, ..)| *d == dim && shares) {
+        let (name, rows) = match DIMS.iter().find(|(d, ..)| *d == dim) {
             Some(&(_, name, rows)) => (name, rows),
             None if dim % 4 == 0 => ANY_DIM,
             None => return Ok(None),
         };
         let push = std::mem::size_of::<MatchParams>() as u32;
-        let kernel = Kernel::embedded(&self.gpu, name, 3, push)?;
-        let ab = kernel.bind(&[&self.a, &self.b, &self.best_ab])?;
-        let ba = kernel.bind(&[&self.b, &self.a, &self.best_ba])?;
+        let (ab, ba) = if name == ANY_DIM.0 {
+            let kernel = Kernel::embedded(&self.gpu, name, 3, push)?;
+            (
+                kernel.bind(&[&self.a, &self.b, &self.best_ab])?,
+                kernel.bind(&[&self.b, &self.a, &self.best_ba])?,
+            )
+        } else {
+            // The unrolled kernels read the rows as texels (match_nn.glsl says why).
+            use crate::gpu::{Binding, Resource};
+            let bindings = [Binding::Texels, Binding::Texels, Binding::Storage];
+            let kernel = Kernel::embedded_with(&self.gpu, name, &bindings, push)?;
+            let rows =
+                |buf: &crate::gpu::Buffer| buf.texel_view(ash::vk::Format::R32G32B32A32_SFLOAT, 16);
+            let (a, b) = (rows(&self.a)?, rows(&self.b)?);
+            let bind = |x, y, best| {
+                kernel.bind_resources(&[
+                    Resource::Texels(x),
+                    Resource::Texels(y),
+                    Resource::Storage(best),
+                ])
+            };
+            (bind(&a, &b, &self.best_ab)?, bind(&b, &a, &self.best_ba)?)
+        };
         self.kernels.push((dim, rows, ab, ba));
         Ok(Some(self.kernels.len() - 1))
     }
