@@ -38,6 +38,11 @@ pub fn xfeat_model() -> PathBuf {
     models_dir().join(XFEAT_MODEL)
 }
 
+/// LighterGlue, for the matcher comparison (`eval single --matcher lighterglue`).
+pub fn lighterglue_model() -> PathBuf {
+    models_dir().join("lighterglue_L3.onnx")
+}
+
 /// The real 7-Scenes subset committed with the repository (frames 0-80 of chess), which the
 /// tests and the demo use; the whole sequence stays outside, behind `GSRELOC_DATA`.
 pub fn chess_subset() -> PathBuf {

@@ -122,3 +122,40 @@ fn xfeat_without_a_model_is_a_clear_error() {
     let err = "surf".parse::<FeatureKind>().err().unwrap();
     assert!(err.to_string().contains("sift, orb or xfeat"), "{err}");
 }
+
+#[test]
+fn lighterglue_matches_real_frames_consistently_with_the_ground_truth() {
+    use gsreloc::features::lighterglue::{LighterGlue, MIN_SCORE};
+    let d = chess();
+    let (i0, i1) = (
+        d.load_color(0).unwrap().to_gray(),
+        d.load_color(10).unwrap().to_gray(),
+    );
+    let mut f = extractor(FeatureKind::Xfeat, 1024, Some(&model())).unwrap();
+    let (a, b) = (f.extract(&i0).unwrap(), f.extract(&i1).unwrap());
+    let mut glue = LighterGlue::load(&gsreloc::assets::lighterglue_model()).unwrap();
+    let size = (i0.width, i0.height);
+    let m = glue.match_pairs(&a, size, &b, size).unwrap();
+    let share = geometric_agreement(&d, &a, &b, &m);
+    println!(
+        "LighterGlue: {} matches, {:.0}% within 4 px of the truth",
+        m.len(),
+        100.0 * share
+    );
+    assert!(m.len() > 80, "{} matches", m.len());
+    assert!(
+        share > 0.6,
+        "{share:.2} of matches agree with the ground truth"
+    );
+    assert!(m.iter().all(|x| x.similarity > MIN_SCORE));
+    // One keypoint at most once on each side.
+    let mut seen_a: Vec<u32> = m.iter().map(|x| x.a).collect();
+    seen_a.sort_unstable();
+    seen_a.dedup();
+    assert_eq!(seen_a.len(), m.len());
+    // SIFT's 128-float descriptors are refused by name, not fed to the model.
+    let mut sift = extractor(FeatureKind::Sift, 256, None).unwrap();
+    let s = sift.extract(&i0).unwrap();
+    let err = glue.match_pairs(&s, size, &s, size).unwrap_err();
+    assert!(err.to_string().contains("XFeat's 64"), "{err}");
+}

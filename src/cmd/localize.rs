@@ -17,6 +17,11 @@ pub struct RelocArgs {
     pub model: Option<PathBuf>,
     #[arg(long, default_value_t = 1024)]
     pub max_keypoints: usize,
+    /// The refinement's matcher between the query and a render: mnn (mutual nearest
+    /// neighbours) or lighterglue (XFeat features only; models/lighterglue_L3.onnx), for the
+    /// matcher comparison of docs/results.md.
+    #[arg(long, default_value = "mnn")]
+    pub matcher: String,
     /// Search range around the prior in x and y, metres.
     #[arg(long, default_value_t = 15.0)]
     pub range: f64,
@@ -180,7 +185,17 @@ mod imp {
         let mut cfg = config(a);
         cfg.background = set.manifest.source.background.unwrap_or([0.0; 3]);
         cfg.max_gaussians = (set.manifest.gaussians as usize).clamp(1, cfg.max_gaussians);
-        Ok((cam, Relocalizer::new(gpu, cam, cfg, f)?))
+        let mut reloc = Relocalizer::new(gpu, cam, cfg, f)?;
+        match (a.matcher.as_str(), kind) {
+            ("mnn", _) => {}
+            ("lighterglue", FeatureKind::Xfeat) => {
+                let path = gsreloc::assets::lighterglue_model();
+                reloc.use_lighterglue(gsreloc::features::lighterglue::LighterGlue::load(&path)?);
+            }
+            ("lighterglue", _) => anyhow::bail!("--matcher lighterglue needs --features xfeat"),
+            (other, _) => anyhow::bail!("--matcher {other:?}: expected mnn or lighterglue"),
+        }
+        Ok((cam, reloc))
     }
 
     /// `x,y,yaw[,z]` (metres, degrees) as a level camera; without z, `height` above the

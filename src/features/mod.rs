@@ -5,6 +5,8 @@
 //! of f32 rows compared by dot product: unit vectors for SIFT and XFeat (cosine similarity),
 //! ±1/√256 for ORB's 256 bits, so that one matcher serves all three.
 
+#[cfg(feature = "onnx")]
+pub mod lighterglue;
 pub mod matching;
 #[cfg(feature = "onnx")]
 pub mod onnx;

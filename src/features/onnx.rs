@@ -253,6 +253,50 @@ impl OnnxModel {
     }
 }
 
+/// One output of a model run: its values, by their element type.
+#[derive(Debug, Clone)]
+pub enum OutputValues {
+    F32(Vec<f32>),
+    I64(Vec<i64>),
+}
+
+impl OnnxModel {
+    /// Runs a model with named f32 inputs (name, values, shape); every output as (name,
+    /// shape, values), f32 or i64.
+    #[allow(clippy::type_complexity)]
+    pub fn run_named_f32(
+        &mut self,
+        inputs: Vec<(&'static str, Vec<f32>, Vec<usize>)>,
+    ) -> Result<Vec<(String, Vec<i64>, OutputValues)>, OnnxError> {
+        let name = self.path.display().to_string();
+        let run_err = |e: ort::Error| OnnxError::Run {
+            path: name.clone(),
+            message: e.to_string(),
+        };
+        let mut named = Vec::with_capacity(inputs.len());
+        for (n, values, shape) in inputs {
+            let tensor = ort::value::Tensor::from_array((shape, values)).map_err(run_err)?;
+            named.push((
+                std::borrow::Cow::Borrowed(n),
+                ort::session::SessionInputValue::from(tensor),
+            ));
+        }
+        let outputs = self.session.run(named).map_err(run_err)?;
+        let mut out = Vec::new();
+        for (n, value) in outputs.iter() {
+            let (shape, values) = match value.try_extract_tensor::<f32>() {
+                Ok((s, d)) => (s.iter().copied().collect(), OutputValues::F32(d.to_vec())),
+                Err(_) => {
+                    let (s, d) = value.try_extract_tensor::<i64>().map_err(run_err)?;
+                    (s.iter().copied().collect(), OutputValues::I64(d.to_vec()))
+                }
+            };
+            out.push((n.to_string(), shape, values));
+        }
+        Ok(out)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -326,6 +326,10 @@ pub struct Relocalizer {
     /// The coarse grid's scoring, at the shifts of its wider yaw step (coarse-to-fine only).
     ncc_coarse: Option<ShiftedNcc>,
     pub(super) matcher: GpuMatcher,
+    /// LighterGlue in place of the mutual nearest neighbours in the refinement, where the
+    /// matcher comparison asks for it (`eval single --matcher lighterglue`).
+    #[cfg(feature = "onnx")]
+    glue: Option<crate::features::lighterglue::LighterGlue>,
     pub(super) features: Box<dyn FeatureExtractor>,
     /// The inliers of every step of the refinement under way.
     pub(super) evidence: Evidence,
@@ -394,12 +398,40 @@ impl Relocalizer {
             ncc,
             ncc_coarse,
             matcher,
+            #[cfg(feature = "onnx")]
+            glue: None,
             features,
             evidence: Evidence::default(),
             gaussians: 0,
             renders: 0,
             _arena: arena,
         })
+    }
+
+    /// Matches the refinement's renders with LighterGlue from now on.
+    #[cfg(feature = "onnx")]
+    pub fn use_lighterglue(&mut self, glue: crate::features::lighterglue::LighterGlue) {
+        self.glue = Some(glue);
+    }
+
+    /// The refinement's matches between the query and a render, both of `cam`'s size.
+    fn refine_matches(
+        &mut self,
+        query: &Features,
+        render: &Features,
+        cam: &PinholeCamera,
+    ) -> Result<Vec<crate::features::matching::Match>, RelocError> {
+        #[cfg(feature = "onnx")]
+        if let Some(glue) = self.glue.as_mut() {
+            let size = (cam.width, cam.height);
+            return glue.match_pairs(query, size, render, size).map_err(|e| {
+                crate::features::FeatureError::Backend("LighterGlue".into(), e.to_string()).into()
+            });
+        }
+        let _ = cam;
+        Ok(self
+            .matcher
+            .match_mutual(query, render, self.features.min_similarity())?)
     }
 
     /// Loads the voxels around `(x, y)`; an empty neighbourhood is an error.
@@ -551,9 +583,7 @@ impl Relocalizer {
             ncc = super::ncc::ncc_one(&query_at.luma, &img.luma_over(self.cfg.background));
             debug_dump(&format!("refine_{it}.png"), &gray);
             let rf = self.features.extract(&gray)?;
-            let m = self
-                .matcher
-                .match_mutual(query, &rf, self.features.min_similarity())?;
+            let m = self.refine_matches(query, &rf, &cam)?;
             report.matches = m.len();
             report.iterations = it;
             match pnp_step(
