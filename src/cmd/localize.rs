@@ -22,6 +22,10 @@ pub struct RelocArgs {
     /// matcher comparison of docs/results.md.
     #[arg(long, default_value = "mnn")]
     pub matcher: String,
+    /// The similarity a mutual-nearest-neighbour match must reach [default: the features'
+    /// own, 0.82 for XFeat], for the matcher comparison's threshold sweep.
+    #[arg(long)]
+    pub min_similarity: Option<f32>,
     /// Search range around the prior in x and y, metres.
     #[arg(long, default_value_t = 15.0)]
     pub range: f64,
@@ -186,6 +190,9 @@ mod imp {
         cfg.background = set.manifest.source.background.unwrap_or([0.0; 3]);
         cfg.max_gaussians = (set.manifest.gaussians as usize).clamp(1, cfg.max_gaussians);
         let mut reloc = Relocalizer::new(gpu, cam, cfg, f)?;
+        if let Some(s) = a.min_similarity {
+            reloc.set_min_similarity(s);
+        }
         match (a.matcher.as_str(), kind) {
             ("mnn", _) => {}
             ("lighterglue", FeatureKind::Xfeat) => {

@@ -330,6 +330,8 @@ pub struct Relocalizer {
     /// matcher comparison asks for it (`eval single --matcher lighterglue`).
     #[cfg(feature = "onnx")]
     glue: Option<crate::features::lighterglue::LighterGlue>,
+    /// The refinement's match threshold in place of the features' own (a sweep's).
+    min_similarity: Option<f32>,
     pub(super) features: Box<dyn FeatureExtractor>,
     /// The inliers of every step of the refinement under way.
     pub(super) evidence: Evidence,
@@ -400,6 +402,7 @@ impl Relocalizer {
             matcher,
             #[cfg(feature = "onnx")]
             glue: None,
+            min_similarity: None,
             features,
             evidence: Evidence::default(),
             gaussians: 0,
@@ -412,6 +415,11 @@ impl Relocalizer {
     #[cfg(feature = "onnx")]
     pub fn use_lighterglue(&mut self, glue: crate::features::lighterglue::LighterGlue) {
         self.glue = Some(glue);
+    }
+
+    /// Mutual-nearest-neighbour matches in the refinement must reach `s` from now on.
+    pub fn set_min_similarity(&mut self, s: f32) {
+        self.min_similarity = Some(s);
     }
 
     /// The refinement's matches between the query and a render, both of `cam`'s size.
@@ -429,9 +437,10 @@ impl Relocalizer {
             });
         }
         let _ = cam;
-        Ok(self
-            .matcher
-            .match_mutual(query, render, self.features.min_similarity())?)
+        let min = self
+            .min_similarity
+            .unwrap_or_else(|| self.features.min_similarity());
+        Ok(self.matcher.match_mutual(query, render, min)?)
     }
 
     /// Loads the voxels around `(x, y)`; an empty neighbourhood is an error.
