@@ -529,8 +529,9 @@ impl GpuSplatter {
         caps: SplatCapacities,
         halves: u32,
     ) -> GpuResult<GpuSplatter> {
-        // The rasteriser broadcasts a tile's entries across its workgroup of TILE lanes,
-        // which must be one subgroup.
+        // The rasteriser (a tile's TILE lanes ask whether any pixel is live) and the scan
+        // (its 8 runs' totals) use subgroup operations over their workgroups, which must each
+        // be within one subgroup.
         if gpu.info().subgroup_size < TILE {
             return Err(GpuError::InvalidUse {
                 what: "GpuSplatter::new",
