@@ -23,6 +23,19 @@ fn model() -> PathBuf {
     gsreloc::assets::xfeat_model()
 }
 
+/// Frames 0 and 10 of the chess subset, grey: the pair every test here matches.
+fn frames_0_and_10(
+    d: &RgbdDataset,
+) -> (
+    gsreloc::data::image::GrayImage,
+    gsreloc::data::image::GrayImage,
+) {
+    (
+        d.load_color(0).unwrap().to_gray(),
+        d.load_color(10).unwrap().to_gray(),
+    )
+}
+
 /// Share of matches whose frame-0 keypoint, lifted with frame 0's depth and moved by the
 /// ground-truth poses, lands within 4 px of its frame-10 keypoint.
 fn geometric_agreement(
@@ -62,10 +75,7 @@ fn geometric_agreement(
 #[test]
 fn every_extractor_matches_real_frames_consistently_with_the_ground_truth() {
     let d = chess();
-    let (i0, i1) = (
-        d.load_color(0).unwrap().to_gray(),
-        d.load_color(10).unwrap().to_gray(),
-    );
+    let (i0, i1) = frames_0_and_10(&d);
     let t = test_gpu(ArenaCapacities {
         device_local: 16 << 20,
         host_visible: 16 << 20,
@@ -127,10 +137,7 @@ fn xfeat_without_a_model_is_a_clear_error() {
 fn lighterglue_matches_real_frames_consistently_with_the_ground_truth() {
     use gsreloc::features::lighterglue::{LighterGlue, MIN_SCORE};
     let d = chess();
-    let (i0, i1) = (
-        d.load_color(0).unwrap().to_gray(),
-        d.load_color(10).unwrap().to_gray(),
-    );
+    let (i0, i1) = frames_0_and_10(&d);
     let mut f = extractor(FeatureKind::Xfeat, 1024, Some(&model())).unwrap();
     let (a, b) = (f.extract(&i0).unwrap(), f.extract(&i1).unwrap());
     let mut glue = LighterGlue::load(&gsreloc::assets::lighterglue_model()).unwrap();
@@ -149,10 +156,12 @@ fn lighterglue_matches_real_frames_consistently_with_the_ground_truth() {
     );
     assert!(m.iter().all(|x| x.similarity > MIN_SCORE));
     // One keypoint at most once on each side.
-    let mut seen_a: Vec<u32> = m.iter().map(|x| x.a).collect();
-    seen_a.sort_unstable();
-    seen_a.dedup();
-    assert_eq!(seen_a.len(), m.len());
+    for side in [0, 1] {
+        let mut seen: Vec<u32> = m.iter().map(|x| [x.a, x.b][side]).collect();
+        seen.sort_unstable();
+        seen.dedup();
+        assert_eq!(seen.len(), m.len(), "side {side}");
+    }
     // SIFT's 128-float descriptors are refused by name, not fed to the model.
     let mut sift = extractor(FeatureKind::Sift, 256, None).unwrap();
     let s = sift.extract(&i0).unwrap();

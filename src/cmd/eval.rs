@@ -281,12 +281,10 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
         .step_by(a.every.max(1))
         .collect();
     anyhow::ensure!(!queries.is_empty(), "no query frames");
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("{}: cannot create", a.out.display()))?;
-    let csv_path = a.out.join("queries.csv");
-    let mut csv = std::fs::File::create(&csv_path)
-        .with_context(|| format!("{}: cannot create", csv_path.display()))?;
-    writeln!(csv, "frame,status,reason,init_dx,init_dy,init_dyaw_deg,err_dyaw_deg,err_x_m,err_y_m,err_z_m,err_t_m,err_rot_deg,candidates,refined,renders,best_ncc,matches,inliers,iterations,seconds")?;
+    let mut csv = super::queries_csv(
+        &a.out,
+        "frame,status,reason,init_dx,init_dy,init_dyaw_deg,err_dyaw_deg,err_x_m,err_y_m,err_z_m,err_t_m,err_rot_deg,candidates,refined,renders,best_ncc,matches,inliers,iterations,seconds",
+    )?;
     let mut rng = rand_pcg::Pcg64::seed_from_u64(a.reloc.seed);
     let bar = gsreloc::progress::Progress::new("queries", queries.len() as u64);
     let (mut init, mut refined) = (Vec::new(), Vec::new());
@@ -411,7 +409,7 @@ fn single(a: &SingleArgs) -> anyhow::Result<()> {
     }
     println!(
         "per query: {}; histograms in {}",
-        csv_path.display(),
+        a.out.join("queries.csv").display(),
         a.out.display()
     );
     super::save_pipeline_cache(&gpu);

@@ -68,12 +68,10 @@ pub fn run(a: &BaselineArgs) -> anyhow::Result<()> {
         min_inliers: a.min_inliers,
         ..RefineConfig::default()
     };
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("{}: cannot create", a.out.display()))?;
-    let csv_path = a.out.join("queries.csv");
-    let mut csv = std::fs::File::create(&csv_path)
-        .with_context(|| format!("{}: cannot create", csv_path.display()))?;
-    writeln!(csv, "frame,map_frame,matches,inliers,err_x_m,err_y_m,err_z_m,err_t_m,err_rot_deg,seconds,reason")?;
+    let mut csv = super::queries_csv(
+        &a.out,
+        "frame,map_frame,matches,inliers,err_x_m,err_y_m,err_z_m,err_t_m,err_rot_deg,seconds,reason",
+    )?;
     let mut rng = rand_pcg::Pcg64::seed_from_u64(a.seed);
     let picked: Vec<_> = queries.frames.iter().step_by(a.every.max(1)).collect();
     let bar = gsreloc::progress::Progress::new("queries", picked.len() as u64);
@@ -150,6 +148,6 @@ pub fn run(a: &BaselineArgs) -> anyhow::Result<()> {
         f.within_2cm_2deg * 100.0,
         seconds / f.queries.max(1) as f64
     );
-    println!("per query: {}", csv_path.display());
+    println!("per query: {}", a.out.join("queries.csv").display());
     Ok(())
 }

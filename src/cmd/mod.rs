@@ -78,3 +78,17 @@ pub fn save_pipeline_cache(gpu: &Gpu) {
         }
     }
 }
+
+/// `dir/queries.csv` (the folder made first) with its `header` line written: the per-query
+/// table of the relocalization evaluations (which need OpenCV).
+#[cfg(feature = "opencv")]
+pub fn queries_csv(dir: &std::path::Path, header: &str) -> anyhow::Result<std::fs::File> {
+    use anyhow::Context;
+    use std::io::Write;
+    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    let path = dir.join("queries.csv");
+    let mut csv = std::fs::File::create(&path)
+        .with_context(|| format!("{}: cannot create", path.display()))?;
+    writeln!(csv, "{header}").with_context(|| format!("{}: cannot write", path.display()))?;
+    Ok(csv)
+}

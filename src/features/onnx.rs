@@ -170,6 +170,13 @@ pub struct ModelSignature {
     pub outputs: Vec<String>,
 }
 
+/// One output of a model run: its values, by their element type.
+#[derive(Debug, Clone)]
+pub enum OutputValues {
+    F32(Vec<f32>),
+    I64(Vec<i64>),
+}
+
 /// A loaded model.
 pub struct OnnxModel {
     path: PathBuf,
@@ -251,16 +258,7 @@ impl OnnxModel {
         }
         Ok(out)
     }
-}
 
-/// One output of a model run: its values, by their element type.
-#[derive(Debug, Clone)]
-pub enum OutputValues {
-    F32(Vec<f32>),
-    I64(Vec<i64>),
-}
-
-impl OnnxModel {
     /// Runs a model with named f32 inputs (name, values, shape); every output as (name,
     /// shape, values), f32 or i64.
     #[allow(clippy::type_complexity)]

@@ -422,7 +422,9 @@ impl Relocalizer {
         self.min_similarity = Some(s);
     }
 
-    /// The refinement's matches between the query and a render, both of `cam`'s size.
+    /// The refinement's matches between the query and a render, both of `cam`'s size (which
+    /// only LighterGlue needs).
+    #[cfg_attr(not(feature = "onnx"), allow(unused_variables))]
     fn refine_matches(
         &mut self,
         query: &Features,
@@ -436,7 +438,6 @@ impl Relocalizer {
                 crate::features::FeatureError::Backend("LighterGlue".into(), e.to_string()).into()
             });
         }
-        let _ = cam;
         let min = self
             .min_similarity
             .unwrap_or_else(|| self.features.min_similarity());

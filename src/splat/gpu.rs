@@ -9,9 +9,9 @@
 
 use std::sync::Arc;
 
-use crate::geom::{PinholeCamera, WorldToCamera};
 use ash::vk;
 
+use crate::geom::{PinholeCamera, WorldToCamera};
 use crate::gpu::{
     Arena, Binding, BoundKernel, Buffer, DispatchTiming, Gpu, GpuError, GpuResult, Kernel,
     MemoryKind, Resource, Stream,
@@ -379,6 +379,11 @@ impl RadixSort {
         })
     }
 
+    /// Where a sort leaves its values (set A's).
+    fn sorted_values(&self) -> &Buffer {
+        &self.values[0]
+    }
+
     /// Sorts `count` keys by their low `bits`; the sorted values end in set A.
     fn record(
         &self,
@@ -425,9 +430,6 @@ impl RadixSort {
 struct Kernels {
     project: BoundKernel,
     gather: BoundKernel,
-    /// Where the sort leaves its values (set A's): the depth sort's slots, read into
-    /// `order` before the intersections are emitted over them.
-    sorted_slots: Buffer,
     hist: BoundKernel,
     sort: RadixSort,
     bin_walk: BoundKernel,
@@ -612,7 +614,6 @@ impl GpuSplatter {
                 .bind(&[&b.order, &b.counts, &b.offsets])?,
             hist: kernel(gpu, "splat_depth_hist", 3)?.bind(&[&b.projected, &b.counts, &b.hist])?,
             sort: RadixSort::new(gpu, arena, &blocks, &add, &keys_a, &keys_b, nv as u32)?,
-            sorted_slots: slot_of.clone(),
             bin_walk: bin_walk_kernel(gpu)?.bind_resources(&[
                 Resource::Texels(&projected_texels),
                 Resource::Texels(&b.order.texel_view(vk::Format::R32_UINT, 4)?),
@@ -777,7 +778,7 @@ impl GpuSplatter {
             .sort
             .record(&mut self.stream, n, DEPTH_CODE_BITS, DEPTH_SORT)?;
         self.stream
-            .copy(&self.k.sorted_slots, &self.b.order, n as u64 * 4)?;
+            .copy(self.k.sort.sorted_values(), &self.b.order, n as u64 * 4)?;
         let gp = RenderParams {
             pass_count: n,
             ..*p
@@ -887,7 +888,7 @@ impl GpuSplatter {
         stats.dropped = (total - kept) as u32;
 
         self.stream.begin()?;
-        self.record_binning(&mut p, views, kept as u32)?;
+        self.record_binning(&p, views, kept as u32)?;
         self.stream.dispatch(
             &self.k.raster,
             bytemuck::bytes_of(&p),
@@ -906,7 +907,7 @@ impl GpuSplatter {
 
     /// Records the binning of the `kept` intersections by tile, in depth order
     /// (`splat_bin.glsl`): each tile's range and the slots of its intersections.
-    fn record_binning(&mut self, p: &mut RenderParams, views: u32, kept: u32) -> GpuResult<()> {
+    fn record_binning(&mut self, p: &RenderParams, views: u32, kept: u32) -> GpuResult<()> {
         let tiles = p.tiles_x * p.tiles_y * views;
         let chunks = bin_chunks(kept, p.tiles_x * p.tiles_y);
         if tiles as u64 * chunks as u64 + 1 > self.caps.bin_counters() {
@@ -919,11 +920,11 @@ impl GpuSplatter {
                 ),
             });
         }
-        p.bin_chunks = chunks;
-        p.bin_kept = kept;
         let counters = tiles * chunks + 1;
         let slots = RenderParams {
             pass_count: p.gaussian_count * views,
+            bin_chunks: chunks,
+            bin_kept: kept,
             ..*p
         };
         let walk = [chunks.div_ceil(8), 1, 1];
@@ -941,7 +942,7 @@ impl GpuSplatter {
             .copy_region(&self.b.bins, total_at, &self.b.readback, 0, 4)?;
         let per_tile = RenderParams {
             pass_count: tiles,
-            ..*p
+            ..slots
         };
         self.stream.dispatch(
             &self.k.bin_ranges,
