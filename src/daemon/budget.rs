@@ -30,7 +30,10 @@ impl Default for BudgetConfig {
     fn default() -> Self {
         let l = |downsample| Level { downsample };
         BudgetConfig {
-            levels: vec![l(2), l(4), l(8)],
+            // Full size first: the map's last training pass ran at the camera's size, and a
+            // vehicle's GPU renders it within the deadline; the controller steps down where
+            // a machine cannot.
+            levels: vec![l(1), l(2), l(4), l(8)],
             degrade_at: 0.8,
             restore_below: 0.45,
             restore_after: 10,

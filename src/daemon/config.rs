@@ -22,17 +22,18 @@ pub struct TrackConfig {
     pub max_keypoints: usize,
     /// A tracked frame needs at least this many PnP inliers...
     pub min_inliers: usize,
-    /// ...its last render an NCC of at least this against the frame...
-    pub min_ncc: f64,
-    /// ...and its pose within this of the constant-velocity prediction (metres, degrees).
+    /// ...and its pose within this of the constant-velocity prediction (metres, degrees,
+    /// for a frame 0.1 s after the last; in proportion for a longer interval). A car's yaw
+    /// rate can step to 40 degrees a second at a corner (the revisit drive's turn: 0 to 38
+    /// within a frame), and the prediction lags such a step by up to two frames.
     pub max_jump_m: f64,
     pub max_jump_deg: f64,
-    /// Photometric alignments after PnP, each against a fresh render at the refined pose
-    /// (0: PnP's pose is the measurement).
+    /// Photometric alignments after PnP (0: PnP's pose is the measurement). A tracked frame
+    /// aligns to its keyframe's image; a relocalization renders at the refined pose. Where
+    /// the camera's height is known (`motion.camera_height_m`) the alignment leaves out
+    /// what lies within [`ROAD_CLEARANCE_M`] of the road: another sun casts the facades'
+    /// shadows elsewhere on it.
     pub align_renders: u32,
-    /// The alignment leaves out render pixels more than this far below the camera (metres;
-    /// 0 keeps all): the road, where another sun casts the facades' shadows elsewhere.
-    pub align_max_drop_m: f64,
     /// Consecutive failed frames before the tracker relocalizes around its prediction.
     pub lost_after: u32,
     /// While lost, the last motion is carried on for at most this long (seconds): a
@@ -95,6 +96,17 @@ impl Default for ReplayConfig {
     }
 }
 
+/// What the photometric alignment leaves out above the road, metres: the road itself and
+/// what stands low on it, whose shading follows the sun.
+pub const ROAD_CLEARANCE_M: f64 = 1.0;
+
+impl TrackConfig {
+    /// How far below the camera the alignment keeps render points (0: all of them).
+    pub fn align_max_drop_m(&self) -> f64 {
+        (self.motion.camera_height_m - ROAD_CLEARANCE_M).max(0.0)
+    }
+}
+
 impl Default for TrackConfig {
     fn default() -> Self {
         TrackConfig {
@@ -103,19 +115,20 @@ impl Default for TrackConfig {
             model: crate::assets::xfeat_model(),
             max_keypoints: 1024,
             min_inliers: 25,
-            min_ncc: 0.2,
             max_jump_m: 1.0,
-            max_jump_deg: 5.0,
-            align_renders: 0,
-            align_max_drop_m: 0.0,
+            max_jump_deg: 10.0,
+            // On the whole revisit drive, one run each: APE 0.068 m, RPE 0.029 m with one
+            // alignment, 0.074 / 0.034 m with PnP alone (docs/results.md).
+            align_renders: 1,
             lost_after: 2,
             max_coast_s: 1.0,
             motion: MotionConfig::default(),
             keyframe: KeyframeTrigger::default(),
+            // The replay's prior noise (a car's GNSS fix and heading): the box covers it.
             init_search: SearchBox {
-                range_m: 2.0,
+                range_m: 1.0,
                 step_m: 1.0,
-                yaw_range_deg: 10.0,
+                yaw_range_deg: 5.0,
                 step_yaw_deg: 5.0,
             },
             recover_search: SearchBox {

@@ -2,8 +2,12 @@
 //! (crossbeam): ingest (a source: replay, socket or stdin) → track (owns the GPU) → publish
 //! (the sinks and the metrics). The latest frame wins: ingest puts each frame into a
 //! one-frame slot, and a frame still waiting there is replaced and counted as dropped, so a
-//! slow tracker never blocks the source and never works on old frames. Frames travel in
-//! buffers from a fixed pool that go back to it after tracking, so memory stays flat.
+//! slow tracker never blocks the source and never works on old frames. One exception: while
+//! the tracker relocalizes a frame (seconds on this machine), the frame after it and then
+//! one a second are held for it, and it walks through them to the newest frame: the first
+//! gives the pose found a velocity, and each later one is a second's prediction away from
+//! the one before, not the relocalization's seconds. Frames travel in buffers from a fixed pool that go back to it after
+//! tracking, so memory stays flat.
 
 pub mod budget;
 pub mod config;
@@ -136,6 +140,11 @@ pub trait FrameTracker {
     /// The frame size it accepts.
     fn frame_size(&self) -> (u32, u32);
     fn track(&mut self, frame: &Frame, level: budget::Level) -> TrackOutput;
+    /// Whether the next frame tracked is a relocalization, slow enough that the frames
+    /// after it are dropped: then some of them are held back for the tracker.
+    fn wants_successor(&self) -> bool {
+        false
+    }
     /// Work between frames, off the frame's path: a submap that the streamer made ready,
     /// a keyframe that came due.
     fn between_frames(&mut self) -> BetweenFrames {
@@ -189,6 +198,11 @@ pub fn stop_requested() -> bool {
 /// What ingest shares with the loop.
 pub struct Ingest {
     slot: ArrayQueue<Frame>,
+    /// The frame after a relocalized one and then one each [`HOLD_SPAN_S`], held for the
+    /// tracker while `holding` asks (`hold_from`: the next one's earliest time, f64 bits).
+    held: ArrayQueue<Frame>,
+    holding: AtomicBool,
+    hold_from: AtomicU64,
     pool: ArrayQueue<Frame>,
     outputs: Sender<Message>,
     received: AtomicU64,
@@ -212,8 +226,18 @@ pub struct Ingest {
     tracker_thread: std::sync::OnceLock<std::thread::Thread>,
 }
 
-/// Frame buffers: one filling in ingest, one waiting in the slot, one being tracked.
-const POOL_FRAMES: usize = 3;
+/// Frames held behind a relocalization, at most (a relocalization of up to that many
+/// seconds is walked through; after a longer one the walk jumps its last gap).
+const HELD_FRAMES: usize = 8;
+
+/// Frame buffers: one filling in ingest, one waiting in the slot, the held ones, one being
+/// tracked.
+const POOL_FRAMES: usize = 3 + HELD_FRAMES;
+
+/// The frames held behind a relocalization are this far apart: the velocity of two poses
+/// 0.1 s apart is up to 2 degrees a second off in yaw, which over a relocalization's gap of
+/// seconds turned the prediction 7 degrees away; over a second it is 2.
+const HOLD_SPAN_S: f64 = 1.0;
 
 impl Ingest {
     /// A frame buffer to fill (from the pool; a new one only if all are in flight).
@@ -262,13 +286,42 @@ impl Ingest {
             frame.arrived = Instant::now();
         }
         self.accepted.fetch_add(1, Ordering::SeqCst);
+        // The frames held behind a relocalization are kept for the tracker, not replaced.
+        let frame = match self.to_hold(frame.timestamp) {
+            true => match self.held.push(frame) {
+                Ok(()) => return self.wake_tracker(),
+                Err(frame) => frame,
+            },
+            false => frame,
+        };
         if let Some(old) = self.slot.force_push(frame) {
             self.dropped.fetch_add(1, Ordering::SeqCst);
             self.recycle(old);
         }
+        self.wake_tracker();
+    }
+
+    /// Whether a frame at `t` is one to hold: the first after the relocalized frame, then
+    /// the first [`HOLD_SPAN_S`] after the last one held.
+    fn to_hold(&self, t: f64) -> bool {
+        let due = f64::from_bits(self.hold_from.load(Ordering::SeqCst));
+        if !self.holding.load(Ordering::SeqCst) || self.held.is_full() || t < due {
+            return false;
+        }
+        self.hold_from
+            .store((t + HOLD_SPAN_S).to_bits(), Ordering::SeqCst);
+        true
+    }
+
+    fn wake_tracker(&self) {
         if let Some(t) = self.tracker_thread.get() {
             t.unpark();
         }
+    }
+
+    /// The next frame to track: one held after a relocalization first, else the latest.
+    fn next_frame(&self) -> Option<Frame> {
+        self.held.pop().or_else(|| self.slot.pop())
     }
 
     /// A bad frame: its status line goes straight to the publisher.
@@ -342,6 +395,9 @@ pub fn run_loop_until(
     }
     let ingest = Arc::new(Ingest {
         slot: ArrayQueue::new(1),
+        held: ArrayQueue::new(HELD_FRAMES),
+        holding: AtomicBool::new(false),
+        hold_from: AtomicU64::new(0),
         pool,
         outputs: tx.clone(),
         received: AtomicU64::new(0),
@@ -414,7 +470,7 @@ fn track_frames(
         if RELOAD.swap(false, Ordering::SeqCst) {
             reload(tracker, ingest);
         }
-        let Some(frame) = ingest.slot.pop() else {
+        let Some(frame) = ingest.next_frame() else {
             if ingest.source_done.load(Ordering::SeqCst) && ingest.slot.is_empty() {
                 break;
             }
@@ -423,6 +479,15 @@ fn track_frames(
         };
         let level = budget.index();
         let started = Instant::now();
+        // Frames are held from a relocalization until the walk through them has caught up.
+        // Every-frame replays drop nothing, so nothing needs holding.
+        let searching = tracker.wants_successor();
+        let catching_up = !ingest.held.is_empty();
+        if searching && !ingest.holding.load(Ordering::SeqCst) {
+            ingest.hold_from.store(0f64.to_bits(), Ordering::SeqCst);
+        }
+        let hold = (searching || catching_up) && !ingest.every_frame;
+        ingest.holding.store(hold, Ordering::SeqCst);
         let mut out = tracker.track(&frame, budget.level());
         let latency = frame.arrived.elapsed().as_secs_f64();
         out.level = level;
@@ -431,8 +496,11 @@ fn track_frames(
         out.deadline_missed = latency > deadline;
         // The budget governs the live path: the tracker's own time, not the wait behind
         // keyframe work between frames (which yields to the frames: it never delays a frame
-        // that is being tracked).
-        budget.observe(out.live_s / deadline);
+        // that is being tracked), nor a relocalization's seconds or the walk after it (they
+        // took the frames after it to quarter size, where too few matched to track).
+        if !searching && !catching_up {
+            budget.observe(out.live_s / deadline);
+        }
         ingest.recycle(frame);
         ingest.finished.fetch_add(1, Ordering::SeqCst);
         if let Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) =

@@ -7,6 +7,7 @@
 //! on a streamer thread and swapped in between frames, and keyframes are made there too.
 
 use std::sync::Arc;
+use std::time::Instant;
 
 use crossbeam::channel::{Receiver, Sender};
 
@@ -44,10 +45,12 @@ enum State {
         velocity: Option<Vector6<f64>>,
         first: bool,
     },
-    /// `last` at `last_t`, moving at `motion` (none until a second pose).
+    /// `last` at `last_t` (its frame arrived at `last_arrived`), moving at `motion` (none
+    /// until a second pose).
     Tracking {
         last: CameraToWorld,
         last_t: f64,
+        last_arrived: Instant,
         motion: Option<Motion>,
         failures: u32,
     },
@@ -82,6 +85,14 @@ fn road_of(gaussians: &[Gaussian], held: bool) -> RoadGrid {
         RoadGrid::default()
     }
 }
+
+/// How far a frame interval may differ from the time between the frames' arrivals, as a
+/// fraction of it, and still count as frames dropped rather than the clock jumping.
+const CLOCK_SLACK: f64 = 0.2;
+
+/// The frame interval the jump gates (`max_jump_m`, `max_jump_deg`) are set for: the
+/// camera's 10 Hz (KITTI-360's, the synthetic rig's).
+const GATE_INTERVAL_S: f64 = 0.1;
 
 pub struct Tracker {
     reloc: Relocalizer,
@@ -209,7 +220,7 @@ impl TrackConfig {
             },
             align: AlignConfig {
                 renders: self.align_renders,
-                max_drop_m: self.align_max_drop_m,
+                max_drop_m: self.align_max_drop_m(),
                 ..d.align
             },
             submap_radius: self.submap_radius,
@@ -343,6 +354,7 @@ impl Tracker {
                 self.state = State::Tracking {
                     last: p,
                     last_t: frame.timestamp,
+                    last_arrived: frame.arrived,
                     motion: None,
                     failures: 0,
                 };
@@ -367,7 +379,7 @@ impl Tracker {
     /// solve against it, check the measurement, fuse it with the prediction, and schedule
     /// the next keyframe. Nothing here renders unless no keyframe is ready at all.
     fn register_frame(&mut self, frame: &Frame, level: Level) -> Result<TrackOutput, RelocError> {
-        let prior = self.predict(frame.timestamp);
+        let prior = self.predict(frame.timestamp, frame.arrived);
         let downsample = level.downsample.max(1);
         let renders = self.ensure_keyframe(&prior.pose, downsample)?;
         let Some(kf) = self.keyframe.as_ref() else {
@@ -403,11 +415,13 @@ impl Tracker {
         Ok(out)
     }
 
-    /// The constant-velocity prediction for a frame at `t` from the last tracked pose.
-    fn predict(&self, t: f64) -> Prior {
+    /// The constant-velocity prediction for a frame at `t` (arrived at `arrived`) from the
+    /// last tracked pose.
+    fn predict(&self, t: f64, arrived: Instant) -> Prior {
         let State::Tracking {
             last,
             last_t,
+            last_arrived,
             motion,
             failures,
         } = self.state
@@ -416,8 +430,14 @@ impl Tracker {
         };
         let dt = t - last_t;
         // A clock that stands still, runs back or jumps further than coasting may go says
-        // nothing about the motion: the velocity is learned again.
-        let clock_ok = dt > 0.0 && dt <= self.cfg.max_coast_s;
+        // nothing about the motion: the velocity is learned again. A longer interval that
+        // passed as long on the wall clock is frames dropped behind a relocalization
+        // (seconds on this machine): the velocity then carries the track over it.
+        let waited = arrived
+            .saturating_duration_since(last_arrived)
+            .as_secs_f64();
+        let dropped = failures == 0 && (dt - waited).abs() <= CLOCK_SLACK * dt;
+        let clock_ok = dt > 0.0 && (dt <= self.cfg.max_coast_s || dropped);
         let motion = motion.filter(|_| clock_ok);
         // A velocity needs two poses; the first interval predicts standing still, with no
         // gating on it.
@@ -436,18 +456,27 @@ impl Tracker {
     }
 
     /// Renders a keyframe on the live path only when there is none (a relocalization's
-    /// could not be made between frames); returns the renders it took. A keyframe of
-    /// another size than the budget's serves until one of that size is made.
+    /// could not be made between frames) or the one there is lies too far from this
+    /// frame's prediction (the first frame after the frame held behind a relocalization,
+    /// seconds on); returns the renders it took. A keyframe of another size than the
+    /// budget's serves until one of that size is made.
     fn ensure_keyframe(&mut self, at: &CameraToWorld, downsample: u32) -> Result<u32, RelocError> {
-        if self.keyframe.is_some() {
-            return Ok(0);
+        let far = self
+            .keyframe
+            .as_ref()
+            .map(|k| self.cfg.keyframe.too_far(k, at));
+        match far {
+            Some(None) => return Ok(0),
+            Some(Some(why)) => tracing::debug!("keyframe rendered on the live path: {why}"),
+            None => {}
         }
         self.make_keyframe(at, downsample)?;
         Ok(1)
     }
 
-    /// Why the measured pose `p` is not to be trusted: too few inliers, too low an NCC
-    /// against the keyframe, or too far from the prediction.
+    /// Why the measured pose `p` is not to be trusted: too few inliers, or too far from the
+    /// prediction. (Not its NCC: under the drive's other sun correct poses score 0.1 against
+    /// their keyframe, 3 cm away, so a threshold rejected good frames.)
     fn check(&self, s: &TrackStep, prior: &Prior, p: &CameraToWorld) -> Result<(), String> {
         let (dt_m, dr_deg) = pose_delta(&prior.pose, p);
         // The raw measurement before the filter: what a corner that misleads the
@@ -469,13 +498,14 @@ impl Tracker {
                 s.inliers, self.cfg.min_inliers
             ));
         }
-        if s.ncc.is_nan() || (s.ncc as f64) < self.cfg.min_ncc {
-            return Err(format!("NCC {:.3} below {}", s.ncc, self.cfg.min_ncc));
-        }
-        if prior.motion.is_some() && (dt_m > self.cfg.max_jump_m || dr_deg > self.cfg.max_jump_deg)
-        {
+        // The gates hold for one frame interval; over a longer one (frames dropped while
+        // the tracker was busy) the prediction's error grows with it, and so do they.
+        let widen = (prior.dt / GATE_INTERVAL_S).max(1.0);
+        let (max_m, max_deg) = (self.cfg.max_jump_m * widen, self.cfg.max_jump_deg * widen);
+        if prior.motion.is_some() && (dt_m > max_m || dr_deg > max_deg) {
             return Err(format!(
-                "{dt_m:.2} m and {dr_deg:.1} degrees from the prediction"
+                "{dt_m:.2} m and {dr_deg:.1} degrees from the prediction ({:.2} s ahead)",
+                prior.dt
             ));
         }
         Ok(())
@@ -553,6 +583,7 @@ impl Tracker {
                 self.state = State::Tracking {
                     last: p,
                     last_t: frame.timestamp,
+                    last_arrived: frame.arrived,
                     motion: m,
                     failures: 0,
                 };
@@ -571,6 +602,7 @@ impl Tracker {
                     State::Tracking {
                         last: prior.pose,
                         last_t: frame.timestamp,
+                        last_arrived: frame.arrived,
                         motion: prior.motion.map(|m| self.cfg.motion.coasted(&m, prior.dt)),
                         failures,
                     }
@@ -599,6 +631,10 @@ impl FrameTracker for Tracker {
     fn frame_size(&self) -> (u32, u32) {
         let c = self.reloc.camera();
         (c.width, c.height)
+    }
+
+    fn wants_successor(&self) -> bool {
+        matches!(self.state, State::Searching { .. })
     }
 
     fn track(&mut self, frame: &Frame, level: Level) -> TrackOutput {
@@ -643,7 +679,7 @@ impl FrameTracker for Tracker {
             None => (false, false),
         };
         let keyframe_s = self.keyframe_due.take().and_then(|(pose, downsample)| {
-            let t = std::time::Instant::now();
+            let t = Instant::now();
             match self.make_keyframe(&pose, downsample) {
                 Ok(()) => Some(t.elapsed().as_secs_f64()),
                 Err(e) => {
@@ -758,7 +794,7 @@ impl Tracker {
             );
             return Err(());
         }
-        let t = std::time::Instant::now();
+        let t = Instant::now();
         match self.reloc.swap_in_submap(&s.gaussians) {
             Ok(()) => {
                 self.submap_centre = Some((s.x, s.y));

@@ -45,6 +45,45 @@ impl Keyframe {
     }
 }
 
+impl Keyframe {
+    /// NCC between the frame's `luma` (at this keyframe's size) and the keyframe's image
+    /// seen from `pose`: each keyframe pixel whose depth the alignment trusts, lifted and
+    /// moved into the frame, against the frame's pixel it lands on. Comparing the two
+    /// images as they are would score the view's own change (a turn moves a 1408-wide
+    /// image 55 px a degree) instead of the pose. 0 when under a tenth of the keyframe's
+    /// pixels land on the frame.
+    pub fn ncc_at(&self, pose: &CameraToWorld, luma: &[f32]) -> f32 {
+        let (w, h) = (self.cam.width, self.cam.height);
+        let to_frame = pose.inverse().0.compose(&self.pose.0);
+        let (mut ours, mut theirs) = (Vec::new(), Vec::new());
+        // Every other pixel each way: the score is a mean over tens of thousands of pixels.
+        for j in (0..h).step_by(2) {
+            for i in (0..w).step_by(2) {
+                let k = (j * w + i) as usize;
+                let z = self.align_depth[k];
+                if z <= 0.0 {
+                    continue;
+                }
+                let p = self
+                    .cam
+                    .unproject(&PinholeCamera::pixel_centre(i, j), z as f64);
+                let Some(uv) = self.cam.project(&to_frame.transform_point(&p)) else {
+                    continue;
+                };
+                if !self.cam.contains(&uv) {
+                    continue;
+                }
+                ours.push(self.luma[k]);
+                theirs.push(luma[uv.y as usize * w as usize + uv.x as usize]);
+            }
+        }
+        if ours.len() * 40 < (w * h) as usize {
+            return 0.0;
+        }
+        super::ncc::ncc_one(&theirs, &ours)
+    }
+}
+
 /// When a new keyframe is due: the pose predicted for the next frame is this far from the
 /// keyframe, or the last frame's PnP inliers have fallen to this fraction of the keyframe's
 /// first frame's.
@@ -73,6 +112,19 @@ impl KeyframeTrigger {
     /// Why a new keyframe is due for a frame predicted at `pose`, after one tracked with
     /// `inliers` (None: the keyframe still serves).
     pub fn due(&self, kf: &Keyframe, pose: &CameraToWorld, inliers: usize) -> Option<String> {
+        self.too_far(kf, pose).or_else(|| match kf.first_inliers {
+            Some(first) if (inliers as f64) < self.min_inlier_fraction * first as f64 => {
+                Some(format!(
+                    "{inliers} inliers against keyframe {}'s first {first}",
+                    kf.id
+                ))
+            }
+            _ => None,
+        })
+    }
+
+    /// Why `kf` is too far from a frame at `pose` to serve it (None: near enough).
+    pub fn too_far(&self, kf: &Keyframe, pose: &CameraToWorld) -> Option<String> {
         let u = kf.used_from(pose);
         if u.distance_m > self.max_distance_m {
             return Some(format!("{:.2} m from keyframe {}", u.distance_m, kf.id));
@@ -83,15 +135,7 @@ impl KeyframeTrigger {
                 u.angle_deg, kf.id
             ));
         }
-        match kf.first_inliers {
-            Some(first) if (inliers as f64) < self.min_inlier_fraction * first as f64 => {
-                Some(format!(
-                    "{inliers} inliers against keyframe {}'s first {first}",
-                    kf.id
-                ))
-            }
-            _ => None,
-        }
+        None
     }
 }
 
@@ -131,6 +175,48 @@ mod tests {
     fn at(x: f64, yaw_deg: f64) -> CameraToWorld {
         let r = nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), yaw_deg.to_radians());
         CameraToWorld(Se3::from_rt(*r.matrix(), Vector3::new(x, 0.0, 0.0)))
+    }
+
+    /// A keyframe facing a textured wall 5 m ahead, and the frame's luma from a camera at
+    /// `x` metres to its right: the same wall, moved.
+    fn wall_and_frame(x: f64) -> (Keyframe, Vec<f32>) {
+        let cam = PinholeCamera {
+            width: 64,
+            height: 48,
+            fx: 40.0,
+            fy: 40.0,
+            cx: 32.0,
+            cy: 24.0,
+        };
+        let wall = |wx: f64, wy: f64| ((wx * 7.0).sin() * (wy * 5.0).cos()) as f32;
+        let seen_from = |x: f64| -> Vec<f32> {
+            (0..48)
+                .flat_map(|j| (0..64).map(move |i| (i, j)))
+                .map(|(i, j)| {
+                    let p = cam.unproject(&PinholeCamera::pixel_centre(i, j), 5.0);
+                    wall(p.x + x, p.y)
+                })
+                .collect()
+        };
+        let mut kf = keyframe_at(0.0, None);
+        kf.cam = cam;
+        kf.luma = seen_from(0.0);
+        kf.align_depth = vec![5.0; 64 * 48];
+        (kf, seen_from(x))
+    }
+
+    #[test]
+    fn the_keyframe_seen_from_the_true_pose_matches_the_frame_and_from_a_wrong_one_does_not() {
+        let (kf, frame) = wall_and_frame(0.3);
+        let truth = kf.ncc_at(&at(0.3, 0.0), &frame);
+        let unmoved = kf.ncc_at(&at(0.0, 0.0), &frame);
+        // Nearest-pixel sampling costs a little of a perfect 1.
+        assert!(truth > 0.9, "NCC at the true pose {truth}");
+        assert!(unmoved < 0.5, "NCC at the keyframe's own pose {unmoved}");
+        // A keyframe with no trusted depth has nothing to compare.
+        let mut blind = kf;
+        blind.align_depth.fill(0.0);
+        assert_eq!(blind.ncc_at(&at(0.3, 0.0), &frame), 0.0);
     }
 
     #[test]

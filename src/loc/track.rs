@@ -23,7 +23,8 @@ pub const TRACK_MAX_SHIFT: f32 = 0.04;
 #[derive(Debug, Clone)]
 pub struct TrackStep {
     pub pose: Option<CameraToWorld>,
-    /// NCC of the keyframe's image against the frame at the keyframe's size.
+    /// NCC of the keyframe's image seen from the measured pose against the frame
+    /// ([`Keyframe::ncc_at`]).
     pub ncc: f32,
     pub matches: usize,
     pub inliers: usize,
@@ -92,29 +93,39 @@ impl Relocalizer {
             alpha: &kf.alpha,
             features: &kf.features,
         };
-        let ncc = super::ncc::ncc_one(&luma, &kf.luma);
         let mut report = Report::failed();
         // Guided, only the matches near where the prediction puts the keyframe's points.
-        let m = match guided {
-            true => {
-                let gate = (TRACK_MAX_SHIFT * small.width as f32) as f64;
-                self.gated(&all, &features, &lifted, &kf.cam, predicted, gate)
-            }
-            false => all,
-        };
-        report.matches = m.len();
-        report.iterations = 1;
-        self.evidence.clear();
+        let gated = guided.then(|| {
+            let gate = (TRACK_MAX_SHIFT * small.width as f32) as f64;
+            self.gated(&all, &features, &lifted, &kf.cam, predicted, gate)
+        });
         let cfg = &self.cfg.refine;
-        let step = pnp_step_from(
-            &kf.cam,
-            &lifted,
-            predicted,
-            &features,
-            &m,
-            cfg,
-            &mut self.evidence,
-        );
+        let mut solve = |m: &[Match]| {
+            self.evidence.clear();
+            let step = pnp_step_from(
+                &kf.cam,
+                &lifted,
+                predicted,
+                &features,
+                m,
+                cfg,
+                &mut self.evidence,
+            );
+            (m.len(), step)
+        };
+        // A prediction that has fallen behind the motion (a turn's first frames: the yaw
+        // rate steps from 0 to 38 degrees a second on the revisit drive) puts the true
+        // matches outside the gate; then PnP's RANSAC gets every match, as the first frame
+        // after a relocalization does.
+        let (matches, step) = match gated {
+            Some(m) => match solve(&m) {
+                (n, Ok(s)) if s.inliers >= cfg.min_inliers => (n, Ok(s)),
+                _ => solve(&all),
+            },
+            None => solve(&all),
+        };
+        report.matches = matches;
+        report.iterations = 1;
         let t_pnp = t0.elapsed().as_secs_f64();
         let pose = match step {
             Ok(step) => {
@@ -156,6 +167,8 @@ impl Relocalizer {
             ms(t_match, t_pnp),
             ms(t_pnp, t0.elapsed().as_secs_f64())
         );
+        // The keyframe seen from the measured pose against the frame (NaN without a pose).
+        let ncc = pose.map_or(f32::NAN, |p| kf.ncc_at(&p, &luma));
         Ok(TrackStep {
             pose,
             ncc,
