@@ -31,9 +31,11 @@ impl Default for BudgetConfig {
         let l = |downsample| Level { downsample };
         BudgetConfig {
             // Full size first: the map's last training pass ran at the camera's size, and a
-            // vehicle's GPU renders it within the deadline; the controller steps down where
-            // a machine cannot.
-            levels: vec![l(1), l(2), l(4), l(8)],
+            // vehicle's GPU renders it within the deadline; the controller steps down to
+            // half size where a machine cannot. Not further: at quarter size the revisit
+            // drive's frames matched their keyframes 37-58 times, 14-23 PnP inliers, and
+            // the track was lost.
+            levels: vec![l(1), l(2)],
             degrade_at: 0.8,
             restore_below: 0.45,
             restore_after: 10,

@@ -494,12 +494,14 @@ fn track_frames(
         out.latency_s = latency;
         out.live_s = started.elapsed().as_secs_f64();
         out.deadline_missed = latency > deadline;
-        // The budget governs the live path: the tracker's own time, not the wait behind
-        // keyframe work between frames (which yields to the frames: it never delays a frame
-        // that is being tracked), nor a relocalization's seconds or the walk after it (they
-        // took the frames after it to quarter size, where too few matched to track).
-        if !searching && !catching_up {
-            budget.observe(out.live_s / deadline);
+        // The budget governs the deadline: a frame's latency, its wait in the slot behind
+        // keyframe work included (at 10 Hz on lavapipe a full-size frame and its keyframe
+        // take 0.55 s, so the frames' rate is what has to come down). Not a
+        // relocalization's own seconds. The frames walked through after it are late by
+        // them, and their lateness steps the budget down: the walk catches up sooner at a
+        // smaller size.
+        if !searching {
+            budget.observe(latency / deadline);
         }
         ingest.recycle(frame);
         ingest.finished.fetch_add(1, Ordering::SeqCst);
@@ -594,5 +596,105 @@ fn publish(
     match first_error {
         Some(e) => Err(e),
         None => Ok(snapshot(&mut m)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A tracker whose first frame is a relocalization of `search`; every other frame takes
+    /// a millisecond. It records the frames it was given.
+    struct Searcher {
+        search: Duration,
+        seen: Vec<u64>,
+    }
+
+    impl FrameTracker for Searcher {
+        fn frame_size(&self) -> (u32, u32) {
+            (2, 2)
+        }
+
+        fn track(&mut self, frame: &Frame, _: budget::Level) -> TrackOutput {
+            let first = self.seen.is_empty();
+            self.seen.push(frame.seq);
+            std::thread::sleep(if first {
+                self.search
+            } else {
+                Duration::from_millis(1)
+            });
+            let status = match first {
+                true => TrackStatus::Relocalizing,
+                false => TrackStatus::Tracking,
+            };
+            TrackOutput::new(frame.seq, frame.timestamp, status, None, String::new())
+        }
+
+        fn wants_successor(&self) -> bool {
+            self.seen.is_empty()
+        }
+    }
+
+    /// Frames 0.1 s apart on their clock, sent `gap` apart on the wall clock.
+    fn frames_at(count: u64, gap: Duration) -> Source {
+        Box::new(move |ing: &Ingest| {
+            for i in 0..count {
+                let mut f = ing.buffer();
+                f.seq = ing.next_seq();
+                f.timestamp = i as f64 * 0.1;
+                f.arrived = Instant::now();
+                f.image = RgbImage {
+                    width: 2,
+                    height: 2,
+                    data: vec![0; 12],
+                };
+                ing.push(f);
+                std::thread::sleep(gap);
+            }
+            Ok(())
+        })
+    }
+
+    fn config(every_frame: bool) -> LoopConfig {
+        LoopConfig {
+            deadline: Duration::from_secs(1),
+            budget: BudgetConfig::default(),
+            publish_queue: 64,
+            metrics_every: None,
+            every_frame,
+        }
+    }
+
+    #[test]
+    fn the_frames_behind_a_relocalization_are_held_one_a_second_and_walked_through() {
+        let mut tr = Searcher {
+            search: Duration::from_millis(400),
+            seen: Vec::new(),
+        };
+        run_loop(
+            &mut tr,
+            frames_at(60, Duration::from_millis(10)),
+            vec![],
+            &config(false),
+        )
+        .unwrap();
+        // The frame after the searched one, then the first a second (10 frames) on from the
+        // last held, while the search and the walk last; then the latest frames again.
+        assert_eq!(tr.seen[..4], [0, 1, 11, 21], "{:?}", tr.seen);
+        assert!(tr.seen.windows(2).all(|w| w[0] < w[1]), "{:?}", tr.seen);
+        assert_eq!(*tr.seen.last().unwrap(), 59, "{:?}", tr.seen);
+        // An every-frame replay holds nothing: it drops nothing to begin with.
+        let mut tr = Searcher {
+            search: Duration::from_millis(50),
+            seen: Vec::new(),
+        };
+        run_loop(
+            &mut tr,
+            frames_at(20, Duration::ZERO),
+            vec![],
+            &config(true),
+        )
+        .unwrap();
+        assert_eq!(tr.seen, (0..20).collect::<Vec<u64>>());
     }
 }

@@ -29,6 +29,18 @@ use crate::geom::{CameraToWorld, Se3};
 /// What the filter holds of the motion: a twist per second in the pivot's frame (the
 /// camera's axes at `MotionConfig::pivot_m`), and the rate of change of its along-road part
 /// (the camera's z).
+/// The frame interval the gates on a measurement's distance from the prediction are set
+/// for (the tracker's jump gates, the filter's innovation bound): the camera's 10 Hz
+/// (KITTI-360's, the synthetic rig's).
+pub const GATE_INTERVAL_S: f64 = 0.1;
+
+/// How much wider those gates are for a frame `dt` seconds after the last: in proportion,
+/// as the prediction's error grows with the interval (frames dropped while the tracker was
+/// busy); never narrower.
+pub fn gate_widening(dt: f64) -> f64 {
+    (dt / GATE_INTERVAL_S).max(1.0)
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Motion {
     pub velocity: Vector6<f64>,
@@ -84,7 +96,9 @@ pub struct MotionConfig {
     /// A measured position farther from the prediction than this many `position_noise_m`
     /// counts as only this far (in the same direction): one bad refinement moves the track
     /// a bounded step, while a real change of course, seen frame after frame, still wins.
-    /// 0 turns the bound off.
+    /// 0 turns the bound off. It holds for a frame 0.1 s on and widens with a longer
+    /// interval ([`gate_widening`]): behind a relocalization's walk (a second a step) it
+    /// held a correct measurement 2.3 m from the prediction to 0.24 m.
     pub innovation_gate: f64,
     /// The first velocity, from the first two poses, moves only along the view: a car
     /// neither slides sideways nor leaves its road, while two poses 0.1 s apart, each
@@ -473,7 +487,7 @@ impl MotionConfig {
     ) -> (CameraToWorld, Motion) {
         let predicted = self.at_pivot(predicted);
         let mut innovation = predicted.inverse().compose(&self.at_pivot(measured)).log();
-        let limit = self.innovation_gate * self.position_noise_m;
+        let limit = self.innovation_gate * self.position_noise_m * gate_widening(dt);
         let moved = innovation.fixed_rows::<3>(0).norm();
         if limit > 0.0 && moved > limit {
             innovation.fixed_rows_mut::<3>(0).scale_mut(limit / moved);

@@ -90,10 +90,6 @@ fn road_of(gaussians: &[Gaussian], held: bool) -> RoadGrid {
 /// fraction of it, and still count as frames dropped rather than the clock jumping.
 const CLOCK_SLACK: f64 = 0.2;
 
-/// The frame interval the jump gates (`max_jump_m`, `max_jump_deg`) are set for: the
-/// camera's 10 Hz (KITTI-360's, the synthetic rig's).
-const GATE_INTERVAL_S: f64 = 0.1;
-
 pub struct Tracker {
     reloc: Relocalizer,
     set: Arc<TileSet>,
@@ -500,9 +496,18 @@ impl Tracker {
         }
         // The gates hold for one frame interval; over a longer one (frames dropped while
         // the tracker was busy) the prediction's error grows with it, and so do they.
-        let widen = (prior.dt / GATE_INTERVAL_S).max(1.0);
-        let (max_m, max_deg) = (self.cfg.max_jump_m * widen, self.cfg.max_jump_deg * widen);
-        if prior.motion.is_some() && (dt_m > max_m || dr_deg > max_deg) {
+        // Without a velocity (the frame after a relocalization) the prediction is the last
+        // pose, and only a PnP that ran off (the refinement's own bounds) is refused.
+        let widen = super::motion::gate_widening(prior.dt);
+        let (max_m, max_deg) = match prior.motion {
+            Some(_) => (self.cfg.max_jump_m, self.cfg.max_jump_deg),
+            None => {
+                let r = &self.reloc.config().refine;
+                (r.max_shift, r.max_turn_deg)
+            }
+        };
+        let (max_m, max_deg) = (max_m * widen, max_deg * widen);
+        if dt_m > max_m || dr_deg > max_deg {
             return Err(format!(
                 "{dt_m:.2} m and {dr_deg:.1} degrees from the prediction ({:.2} s ahead)",
                 prior.dt

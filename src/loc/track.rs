@@ -11,7 +11,6 @@ use super::relocalize::{box_gray, to_f32, RelocError, Relocalizer, Report};
 use crate::data::image::RgbImage;
 use crate::features::matching::Match;
 use crate::features::Features;
-use crate::geom::pose::pose_delta;
 use crate::geom::{CameraToWorld, PinholeCamera};
 
 /// Tracking starts close to the truth, so a true match lands near where the prediction puts
@@ -131,27 +130,22 @@ impl Relocalizer {
             Ok(step) => {
                 report.inliers = step.inliers;
                 report.position_spread_m = step.spread.map(|s| s.into());
-                let (st, sr) = pose_delta(predicted, &step.pose);
-                if st > self.cfg.refine.max_shift || sr > self.cfg.refine.max_turn_deg {
-                    report.reason =
-                        format!("PnP diverged: {st:.2} m and {sr:.1} degrees from the prediction");
-                    None
-                } else {
-                    let mut pose = step.pose;
-                    if self.cfg.align.renders > 0 {
-                        let reference = Reference {
-                            cam: kf.cam,
-                            luma: &kf.luma,
-                            depth: &kf.align_depth,
-                        };
-                        if let Some(a) =
-                            self.align_to(&reference, &kf.pose, &pose, &luma, &mut report)
-                        {
-                            pose = a;
-                        }
+                // How far the pose may be from the prediction is the tracker's to judge (its
+                // jump gates widen with the frame interval; a fixed 15 degrees rejected the
+                // turn's exit at 10 Hz, 0.5 s after the last frame, 17.9 degrees on).
+                let mut pose = step.pose;
+                if self.cfg.align.renders > 0 {
+                    let reference = Reference {
+                        cam: kf.cam,
+                        luma: &kf.luma,
+                        depth: &kf.align_depth,
+                    };
+                    if let Some(a) = self.align_to(&reference, &kf.pose, &pose, &luma, &mut report)
+                    {
+                        pose = a;
                     }
-                    Some(pose)
                 }
+                Some(pose)
             }
             Err(e) => {
                 report.reason = e.to_string();
