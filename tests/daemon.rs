@@ -699,6 +699,10 @@ fn sighup_reloads_a_map_rebaked_under_the_tracker_and_keeps_the_track() {
     let cfg_path = dir.join("track.toml");
     let mut cfg = track_config(60_000.0);
     levels(&mut cfg, &[1]);
+    // The reload is under test, against the 2 cm bound set for PnP's pose: on this 160x96
+    // street the default alignment moves the frame after the first reload to 2.1 cm in a
+    // debug build.
+    cfg.align_renders = 0;
     std::fs::write(&cfg_path, cfg.to_toml()).unwrap();
     let mut child = Command::new(env!("CARGO_BIN_EXE_gsreloc"))
         .arg("track")

@@ -25,9 +25,9 @@ type Vec8 = SVector<f64, 8>;
 
 #[derive(Debug, Clone)]
 pub struct AlignConfig {
-    /// Renders at the refined pose, each followed by an alignment (0: off, the default:
-    /// under another sun it needs `max_drop_m`, which needs a camera at a known height over
-    /// a road, as `tools/track_lavapipe.toml` sets them; see the README).
+    /// Renders at the refined pose, each followed by an alignment (0: off, the default of
+    /// `gsreloc localize`; the tracker aligns once, and leaves out the road where it knows
+    /// the camera's height over it: `TrackConfig::align_max_drop_m`).
     pub renders: u32,
     /// Pyramid levels, each half the size of the one before.
     pub levels: u32,
