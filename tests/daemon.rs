@@ -458,8 +458,12 @@ fn overload_keeps_the_newest_frame_and_memory_flat() {
         .collect();
     let mut tr = tracker(&t, &s, &cfg);
     let started = std::time::Instant::now();
-    let (probe_summary, _) = run_stream(&mut tr, probe, &loop_config(&cfg, true));
-    let service_s = started.elapsed().as_secs_f64() / n_probe as f64;
+    let (probe_summary, outs) = run_stream(&mut tr, probe, &loop_config(&cfg, true));
+    // Less the first frame's search, which the stream's frames (tracked) do not pay: with
+    // it the service time came out long, the stream slower than twice the tracker's rate,
+    // and 206 of 800 were dropped.
+    let search_s = outs.first().map_or(0.0, |o| o.live_s);
+    let service_s = (started.elapsed().as_secs_f64() - search_s) / (n_probe - 1) as f64;
     println!("probe: {probe_summary}; {:.1} ms a frame", service_s * 1e3);
     cfg.deadline_ms = service_s * 1e3 * 0.9;
     let frame = wire(*ts0, img);
