@@ -72,6 +72,28 @@ fn geometric_agreement(
     good as f64 / judged as f64
 }
 
+/// More than 80 matches between frames 0 and 10, and over 60% of them within 4 px of where
+/// the ground truth's depth and poses put them.
+fn assert_agrees_with_the_truth(
+    what: &str,
+    d: &RgbdDataset,
+    a: &Features,
+    b: &Features,
+    m: &[gsreloc::features::matching::Match],
+) {
+    let share = geometric_agreement(d, a, b, m);
+    println!(
+        "{what}: {} matches, {:.0}% within 4 px of the truth",
+        m.len(),
+        100.0 * share
+    );
+    assert!(m.len() > 80, "{what}: {} matches", m.len());
+    assert!(
+        share > 0.6,
+        "{what}: {share:.2} of matches agree with the ground truth"
+    );
+}
+
 #[test]
 fn every_extractor_matches_real_frames_consistently_with_the_ground_truth() {
     let d = chess();
@@ -92,18 +114,7 @@ fn every_extractor_matches_real_frames_consistently_with_the_ground_truth() {
         );
         assert!(a.len() <= 1024);
         let m = match_mutual_cpu(&a, &b, f.min_similarity());
-        let share = geometric_agreement(&d, &a, &b, &m);
-        println!(
-            "{kind:?}: {} matches, {:.0}% within 4 px of the truth",
-            m.len(),
-            100.0 * share
-        );
-        assert!(m.len() > 80, "{kind:?}: {} matches", m.len());
-        assert!(
-            share > 0.6,
-            "{kind:?}: {:.2} of matches agree with the ground truth",
-            share
-        );
+        assert_agrees_with_the_truth(&format!("{kind:?}"), &d, &a, &b, &m);
         let g = gpu.match_mutual(&a, &b, f.min_similarity()).unwrap();
         assert_eq!(g.len(), m.len(), "{kind:?}");
         for (x, y) in g.iter().zip(&m) {
@@ -143,17 +154,7 @@ fn lighterglue_matches_real_frames_consistently_with_the_ground_truth() {
     let mut glue = LighterGlue::load(&gsreloc::assets::lighterglue_model()).unwrap();
     let size = (i0.width, i0.height);
     let m = glue.match_pairs(&a, size, &b, size).unwrap();
-    let share = geometric_agreement(&d, &a, &b, &m);
-    println!(
-        "LighterGlue: {} matches, {:.0}% within 4 px of the truth",
-        m.len(),
-        100.0 * share
-    );
-    assert!(m.len() > 80, "{} matches", m.len());
-    assert!(
-        share > 0.6,
-        "{share:.2} of matches agree with the ground truth"
-    );
+    assert_agrees_with_the_truth("LighterGlue", &d, &a, &b, &m);
     assert!(m.iter().all(|x| x.similarity > MIN_SCORE));
     // One keypoint at most once on each side.
     for side in [0, 1] {

@@ -117,8 +117,8 @@ impl Default for TrackConfig {
             min_inliers: 25,
             max_jump_m: 1.0,
             max_jump_deg: 10.0,
-            // On the whole revisit drive, one run each: APE 0.068 m, RPE 0.029 m with one
-            // alignment, 0.074 / 0.034 m with PnP alone (docs/results.md).
+            // On the whole revisit drive, seeds 1-3: APE 0.0966, 0.0624, 0.0945 m with one
+            // alignment, 0.0972, 0.0865, 0.1083 m with PnP alone (docs/experiments.md).
             align_renders: 1,
             lost_after: 2,
             max_coast_s: 1.0,

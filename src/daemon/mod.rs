@@ -6,8 +6,8 @@
 //! the tracker relocalizes a frame (seconds on this machine), the frame after it and then
 //! one a second are held for it, and it walks through them to the newest frame: the first
 //! gives the pose found a velocity, and each later one is a second's prediction away from
-//! the one before, not the relocalization's seconds. Frames travel in buffers from a fixed pool that go back to it after
-//! tracking, so memory stays flat.
+//! the one before, not the relocalization's seconds. Frames travel in buffers from a fixed
+//! pool that go back to it after tracking, so memory stays flat.
 
 pub mod budget;
 pub mod config;

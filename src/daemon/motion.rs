@@ -548,6 +548,13 @@ pub fn alpha_beta(lambda: f64) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_gates_widen_in_proportion_to_a_longer_interval_and_never_narrow() {
+        assert_eq!(gate_widening(GATE_INTERVAL_S), 1.0);
+        assert_eq!(gate_widening(0.05), 1.0);
+        assert!((gate_widening(0.5) - 5.0).abs() < 1e-12);
+    }
     use crate::geom::pose::pose_delta;
     use rand::{Rng, SeedableRng};
 

@@ -43,9 +43,7 @@ impl Keyframe {
             angle_deg,
         }
     }
-}
 
-impl Keyframe {
     /// NCC between the frame's `luma` (at this keyframe's size) and the keyframe's image
     /// seen from `pose`: each keyframe pixel whose depth the alignment trusts, lifted and
     /// moved into the frame, against the frame's pixel it lands on. Comparing the two
