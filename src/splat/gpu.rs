@@ -498,6 +498,16 @@ fn raster_kernel(gpu: &Gpu) -> GpuResult<Arc<Kernel>> {
     Kernel::embedded_with(gpu, "splat_raster", &bindings, PUSH)
 }
 
+/// The rasteriser's backward pass: as the rasteriser, the projections and the sorted slots
+/// as texels, the rest storage buffers.
+fn raster_bwd_kernel(gpu: &Gpu) -> GpuResult<Arc<Kernel>> {
+    use Binding::{Storage, Texels};
+    let mut bindings = [Storage; 10];
+    bindings[0] = Texels;
+    bindings[3] = Texels;
+    Kernel::embedded_with(gpu, "splat_raster_bwd", &bindings, PUSH)
+}
+
 /// The binning's walk: the projections and the depth order as texels, the rest storage.
 fn bin_walk_kernel(gpu: &Gpu) -> GpuResult<Arc<Kernel>> {
     use Binding::{Storage, Texels};
@@ -637,17 +647,17 @@ impl GpuSplatter {
                 Resource::Storage(&out_t),
                 Resource::Storage(&out_last),
             ])?,
-            raster_bwd: kernel(gpu, "splat_raster_bwd", 10)?.bind(&[
-                &b.projected,
-                &b.tile_start,
-                &b.tile_counts,
-                &sorted_slot,
-                &out_t,
-                &out_last,
-                &b.grad_colour,
-                &b.grad_depth,
-                &b.grad_alpha,
-                &b.proj_grad,
+            raster_bwd: raster_bwd_kernel(gpu)?.bind_resources(&[
+                Resource::Texels(&projected_texels),
+                Resource::Storage(&b.tile_start),
+                Resource::Storage(&b.tile_counts),
+                Resource::Texels(&sorted_slot.texel_view(vk::Format::R32_UINT, 4)?),
+                Resource::Storage(&out_t),
+                Resource::Storage(&out_last),
+                Resource::Storage(&b.grad_colour),
+                Resource::Storage(&b.grad_depth),
+                Resource::Storage(&b.grad_alpha),
+                Resource::Storage(&b.proj_grad),
             ])?,
             project_bwd: kernel(gpu, "splat_project_bwd", 6)?.bind(&[
                 &b.gaussians,
