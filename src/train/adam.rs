@@ -13,6 +13,8 @@ pub struct AdamConfig {
     pub lr_rotation: f32,
     pub lr_colour: f32,
     pub lr_opacity: f32,
+    /// Band 1 of the spherical harmonics.
+    pub lr_sh: f32,
     pub beta1: f32,
     pub beta2: f32,
     pub eps: f32,
@@ -27,6 +29,8 @@ impl Default for AdamConfig {
             lr_rotation: 1e-3,
             lr_colour: 2.5e-3,
             lr_opacity: 5e-2,
+            // 3DGS: the higher bands at a twentieth of the colour's rate.
+            lr_sh: 2.5e-3 / 20.0,
             beta1: 0.9,
             beta2: 0.999,
             eps: 1e-15,
@@ -41,7 +45,8 @@ impl AdamConfig {
             3..=5 => self.lr_scale,
             6..=9 => self.lr_rotation,
             10..=12 => self.lr_colour,
-            _ => self.lr_opacity,
+            13 => self.lr_opacity,
+            _ => self.lr_sh,
         }
     }
 }
@@ -62,7 +67,8 @@ pub struct AdamParams {
     pub lr_rotation: f32,
     pub lr_colour: f32,
     pub lr_opacity: f32,
-    pub pad: [f32; 4],
+    pub lr_sh: f32,
+    pub pad: [f32; 3],
 }
 
 const _: () = assert!(std::mem::size_of::<AdamParams>() == 64);
@@ -174,7 +180,8 @@ impl GpuAdam {
             lr_rotation: cfg.lr_rotation,
             lr_colour: cfg.lr_colour,
             lr_opacity: cfg.lr_opacity,
-            pad: [0.0; 4],
+            lr_sh: cfg.lr_sh,
+            pad: [0.0; 3],
         };
         let groups = count.div_ceil(256).max(1);
         self.stream.begin()?;

@@ -31,6 +31,7 @@ use gsreloc::splat::{ply, Gaussian};
 use gsreloc::train::adam::AdamConfig;
 use gsreloc::train::densify::DensifyConfig;
 use gsreloc::train::depth::nearest_per_pixel;
+use gsreloc::train::exposure::Exposure;
 
 #[derive(Parser)]
 #[command(
@@ -463,7 +464,7 @@ fn main() -> anyhow::Result<()> {
             Data::Rgbd(d),
             Source {
                 dataset: a.dataset.display().to_string(),
-                sequence: "rgbd".into(),
+                sequence: gsreloc::map::tileset::HANDHELD_SEQUENCE.into(),
                 frames,
                 camera: None,
                 background: None,
@@ -629,11 +630,14 @@ fn main() -> anyhow::Result<()> {
         seed: a.seed,
     };
     let mut trained = gaussians;
+    // One exposure per training frame, learned in the first pass and refined in the second.
+    let mut exposures = vec![Exposure::default(); used.len()];
     if a.iterations > 0 {
         let cam = cam_full.box_filtered(coarse_factor);
         let frames = load_training_frames(&data, &used, &cam, coarse_factor, a.w_depth > 0.0)?;
         let b = bar("training");
-        let (t, reports) = train::train_submaps(&gpu, trained, &frames, &cam, &cfg, &b)?;
+        let (t, reports) =
+            train::train_submaps(&gpu, trained, &frames, &mut exposures, &cam, &cfg, &b)?;
         b.finish();
         drop(frames);
         trained = t;
@@ -658,7 +662,15 @@ fn main() -> anyhow::Result<()> {
         };
         let frames = load_training_frames(&data, &used, &cam_train, fine_factor, a.w_depth > 0.0)?;
         let b = bar("training at the fine size");
-        let (t, reports) = train::train_submaps(&gpu, trained, &frames, &cam_train, &fine_cfg, &b)?;
+        let (t, reports) = train::train_submaps(
+            &gpu,
+            trained,
+            &frames,
+            &mut exposures,
+            &cam_train,
+            &fine_cfg,
+            &b,
+        )?;
         b.finish();
         trained = t;
         fine_submaps = reports;

@@ -8,7 +8,8 @@
 //! An iteration renders one frame t at training size on the GPU and takes
 //! `L = w1 ((1 - λ) L1 + λ D-SSIM) + w2 L_reproj + w3 L_depth` over its static pixels, where
 //! the reprojection loss warps image t into frame t+1 through the rendered depth and the
-//! depth loss holds that depth to the range sensor's where it hit; the backward
+//! depth loss holds that depth to the range sensor's where it hit; the photometric loss
+//! sees the render through the frame's learned exposure (`gsreloc::train::exposure`); the backward
 //! pass and Adam run on the GPU; densification follows the 3DGS schedule.
 
 use anyhow::Context;
@@ -22,6 +23,7 @@ use gsreloc::train::densify::{
     camera_extent, densify, reset_opacity, DensifyConfig, DensifyReport, DensifyStats,
 };
 use gsreloc::train::depth::depth_loss;
+use gsreloc::train::exposure::Exposure;
 use gsreloc::train::loss::photometric_loss;
 use gsreloc::train::reproj::{reprojection_loss, FloatImage};
 use kiddo::{KdTree, SquaredEuclidean};
@@ -106,10 +108,12 @@ fn gaussian_arc(gaussians: &[Gaussian], tree: &KdTree<f64, 3>, s: &[f64]) -> Vec
         .collect()
 }
 
+/// `exposures` holds one per frame, carried from pass to pass.
 pub fn train_submaps(
     gpu: &Gpu,
     gaussians: Vec<Gaussian>,
     frames: &[TrainFrame],
+    exposures: &mut [Exposure],
     cam: &PinholeCamera,
     cfg: &TrainConfig,
     bar: &gsreloc::progress::Progress,
@@ -164,8 +168,9 @@ pub fn train_submaps(
         );
         let start = std::time::Instant::now();
         let gaussians_in = inside.len();
-        let (trained, owner, mut report) =
-            train_one(gpu, inside, owner, frames, &frame_ids, cam, cfg, k, bar)?;
+        let (trained, owner, mut report) = train_one(
+            gpu, inside, owner, frames, exposures, &frame_ids, cam, cfg, k, bar,
+        )?;
         report.frames = frame_ids.len();
         report.gaussians_in = gaussians_in;
         let owned: Vec<Gaussian> = trained
@@ -197,6 +202,7 @@ fn train_one(
     gaussians: Vec<Gaussian>,
     mut owner: Vec<u32>,
     frames: &[TrainFrame],
+    exposures: &mut [Exposure],
     ids: &[usize],
     cam: &PinholeCamera,
     cfg: &TrainConfig,
@@ -241,7 +247,12 @@ fn train_one(
         report.add_kernel_times(&rendered.timings);
         let img = t.splat.read_view(0)?;
         lap(0, &mut report);
-        let photo = photometric_loss(&img.colour, &tf.target, &tf.mask, cfg.lambda, &mut d_colour);
+        // The loss sees the render through this image's exposure, which learns beside the map.
+        let exposure = &mut exposures[fi];
+        let exposed = exposure.apply(&img.colour);
+        let photo = photometric_loss(&exposed, &tf.target, &tf.mask, cfg.lambda, &mut d_colour);
+        let d_exposure = exposure.backward(&img.colour, &mut d_colour);
+        exposure.step(d_exposure.map(|g| g * cfg.w_photo as f32));
         if cfg.w_photo != 1.0 {
             d_colour.iter_mut().for_each(|g| *g *= cfg.w_photo as f32);
         }
