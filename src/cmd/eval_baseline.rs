@@ -35,6 +35,11 @@ pub struct BaselineArgs {
     /// PnP's inlier threshold for a pose.
     #[arg(long, default_value_t = 25)]
     pub min_inliers: usize,
+    /// Track instead: the first query's prior is drawn as above, every later one is the
+    /// last pose found (the baseline's tracker, beside `gsreloc track --rgbd` on the same
+    /// frames); writes `est.tum` and `gt.tum` for `gsreloc eval live`.
+    #[arg(long)]
+    pub track: bool,
     #[arg(long, default_value = "out/keyframe_baseline")]
     pub out: PathBuf,
 }
@@ -49,6 +54,7 @@ pub fn run(a: &BaselineArgs) -> anyhow::Result<()> {
     use anyhow::Context;
     use gsreloc::data::manifest::parse_range;
     use gsreloc::data::rgbd::RgbdDataset;
+    use gsreloc::data::tum::{self, Stamped};
     use gsreloc::eval::relocalization::{perturb_6dof, summarize, QueryError};
     use gsreloc::features::matching::match_mutual_cpu;
     use gsreloc::features::{extractor, FeatureKind};
@@ -77,9 +83,13 @@ pub fn run(a: &BaselineArgs) -> anyhow::Result<()> {
     let bar = gsreloc::progress::Progress::new("queries", picked.len() as u64);
     let (mut errors, mut seconds) = (Vec::new(), 0.0);
     let cam = map.camera;
+    let (mut last, mut estimates, mut truths) = (None, Vec::new(), Vec::new());
     for q in &picked {
         let t0 = std::time::Instant::now();
-        let prior = perturb_6dof(&q.cam_to_world, a.noise_xy, a.noise_yaw, &mut rng);
+        let prior = match last {
+            Some(p) if a.track => p,
+            _ => perturb_6dof(&q.cam_to_world, a.noise_xy, a.noise_yaw, &mut rng),
+        };
         // Retrieval by the prior: the map frame nearest it, a degree counting as a centimetre.
         let near = map
             .frames
@@ -118,6 +128,15 @@ pub fn run(a: &BaselineArgs) -> anyhow::Result<()> {
             Err(e) => (None, 0, e.to_string()),
         };
         let e = QueryError::of(&q.cam_to_world, pose.as_ref());
+        let timestamp = q.index as f64 / gsreloc::data::drive::RGBD_RATE_HZ;
+        truths.push(Stamped {
+            timestamp,
+            pose: q.cam_to_world,
+        });
+        if let Some(p) = pose {
+            last = Some(p);
+            estimates.push(Stamped { timestamp, pose: p });
+        }
         let s = t0.elapsed().as_secs_f64();
         seconds += s;
         writeln!(
@@ -149,5 +168,18 @@ pub fn run(a: &BaselineArgs) -> anyhow::Result<()> {
         seconds / f.queries.max(1) as f64
     );
     println!("per query: {}", a.out.join("queries.csv").display());
+    if a.track {
+        let (est, gt) = (a.out.join("est.tum"), a.out.join("gt.tum"));
+        tum::write(&est, &estimates)?;
+        tum::write(&gt, &truths)?;
+        println!(
+            "tracked {} of {} frames ({} without a pose); trajectories: {} {}",
+            estimates.len(),
+            truths.len(),
+            truths.len() - estimates.len(),
+            est.display(),
+            gt.display()
+        );
+    }
     Ok(())
 }

@@ -33,6 +33,11 @@ pub struct RelocArgs {
     pub step_xy: f64,
     #[arg(long, default_value_t = 10.0)]
     pub step_yaw: f64,
+    /// Search turn around the prior, ± degrees (180: the full turn). On a hand-held camera's
+    /// map (`--rgbd`) the recovery after a failed refinement looks within ±range metres along
+    /// each camera axis and ±yaw-range degrees about each; --range 0 is refinement only.
+    #[arg(long, default_value_t = 180.0)]
+    pub yaw_range: f64,
     /// Coarse grid first, then the fine grid around its best.
     #[arg(long)]
     pub coarse_to_fine: bool,
@@ -135,6 +140,7 @@ mod imp {
                 range_xy: a.range,
                 step_xy: a.step_xy,
                 step_yaw_deg: a.step_yaw,
+                yaw_range_deg: a.yaw_range.clamp(0.0, 180.0),
                 coarse_to_fine: a.coarse_to_fine,
                 coarse_rounds: a.coarse_rounds.unwrap_or(ds.coarse_rounds).max(1),
                 coarse_factor: a.coarse_factor.unwrap_or(ds.coarse_factor).max(1.0),

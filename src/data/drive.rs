@@ -12,7 +12,7 @@ use super::{DataError, DataResult};
 use crate::geom::{CameraToWorld, PinholeCamera};
 
 /// 7-Scenes was recorded at 30 Hz and its frames carry no time stamps.
-const RGBD_RATE_HZ: f64 = 30.0;
+pub const RGBD_RATE_HZ: f64 = 30.0;
 
 pub enum Drive {
     Kitti(Box<Kitti360>),

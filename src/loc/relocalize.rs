@@ -22,11 +22,12 @@ use crate::features::matching::GpuMatcher;
 use crate::features::{FeatureExtractor, Features};
 use crate::geom::kitti360::{perturb, yaw};
 use crate::geom::pose::pose_delta;
-use crate::geom::{CameraToWorld, PinholeCamera, WorldToCamera};
+use crate::geom::{CameraToWorld, PinholeCamera, Se3, WorldToCamera};
 use crate::gpu::{Arena, ArenaCapacities, Gpu};
 use crate::map::submap;
 use crate::map::TileSet;
 use crate::splat::gpu::{GpuSplatter, SplatCapacities};
+use nalgebra::Vector3;
 
 #[derive(Debug, Clone)]
 pub struct RelocConfig {
@@ -262,11 +263,6 @@ fn turned_by_shift(pose: &CameraToWorld, shift: i32, fx: f64) -> CameraToWorld {
     )
 }
 
-/// The best `k` of `ranked` (sorted best first) that are distinct hypotheses: a candidate
-/// within 1.5 steps in both position and yaw of one already taken is the same place seen
-/// again, and refining it would end where that one did. Keeping only the top few of a
-/// ranking let one look-alike (a street seen from its other end scores as well as the
-/// truth at 1/8 size) take every slot.
 /// The best `keep` distinct coarse cells of `ranked` (best first) whose own cell no place in
 /// `searched` covers. A cell beside a better one is left out of that round (the same
 /// hypothesis, most likely) but not out of the next: the fine grid around a place reaches
@@ -297,6 +293,11 @@ fn same_place(a: &CameraToWorld, b: &CameraToWorld, step_xy: f64, step_yaw_deg: 
     dt <= 1.5 * step_xy && dr <= 1.5 * step_yaw_deg
 }
 
+/// The best `k` of `ranked` (sorted best first) that are distinct hypotheses: a candidate
+/// within 1.5 steps in both position and yaw of one already taken is the same place seen
+/// again, and refining it would end where that one did. Keeping only the top few of a
+/// ranking let one look-alike (a street seen from its other end scores as well as the
+/// truth at 1/8 size) take every slot.
 fn distinct_best(
     ranked: &[(CameraToWorld, f32)],
     k: usize,
@@ -827,7 +828,11 @@ impl Relocalizer {
         };
         let renders_before = self.renders;
         let search = self.cfg.search.over(area);
-        let ranked = self.search(&search, &small, prior, &query_at, &mut report)?;
+        let ranked = if set.manifest.source.is_handheld() {
+            self.search_handheld(&search, &small, prior, &query_at, &mut report)?
+        } else {
+            self.search(&search, &small, prior, &query_at, &mut report)?
+        };
         report.renders = self.renders - renders_before;
         report.seconds.search = t1.elapsed().as_secs_f64() - report.seconds.refine;
         if let Some(pose) = ranked {
@@ -951,6 +956,46 @@ impl Relocalizer {
         Ok(None)
     }
 
+    /// A hand-held camera's search: the refinement from the prior, and where it fails, the
+    /// recovery. A grid over six degrees of freedom is too large to render, so the recovery
+    /// climbs: candidates at ±half the search range along each camera axis and turned by
+    /// ±half the search turn about each (every pairing of one shift and one turn), ranked
+    /// by NCC; then again around the best at half those offsets; then the best distinct
+    /// candidates of both rounds are refined in turn. An area of zero range is refinement
+    /// only.
+    fn search_handheld(
+        &mut self,
+        s: &SearchConfig,
+        small: &[f32],
+        prior: &CameraToWorld,
+        query: &QueryAtLevel,
+        report: &mut Report,
+    ) -> Result<Option<CameraToWorld>, RelocError> {
+        if let Some(pose) = self.refine_in_turn(query, &[(*prior, f32::NAN)], report)? {
+            return Ok(Some(pose));
+        }
+        if s.range_xy <= 0.0 {
+            return Ok(None);
+        }
+        tracing::debug!(
+            "the refinement from the prior failed ({}); recovering",
+            report.reason
+        );
+        let (mut shift, mut turn) = (s.range_xy / 2.0, s.yaw_range_deg / 2.0);
+        let mut centre = *prior;
+        let mut ranked: Vec<(CameraToWorld, f32)> = Vec::new();
+        for _ in 0..RECOVERY_ROUNDS {
+            let scored = self.score(small, &offsets_6dof(&centre, shift, turn), false)?;
+            note_scores(report, &scored);
+            ranked.extend(scored);
+            ranked.sort_by(|a, b| b.1.total_cmp(&a.1));
+            centre = ranked[0].0;
+            (shift, turn) = (shift / 2.0, turn / 2.0);
+        }
+        let tries = distinct_best(&ranked, s.refine_tries.max(1), shift * 2.0, turn * 2.0);
+        self.refine_in_turn(query, &tries, report)
+    }
+
     /// Refines the candidates in the order given until one succeeds.
     fn refine_in_turn(
         &mut self,
@@ -978,6 +1023,35 @@ impl Relocalizer {
     }
 }
 
+/// Rounds of the hand-held recovery's climb (`Relocalizer::search_handheld`).
+const RECOVERY_ROUNDS: usize = 2;
+
+/// `centre` and the poses `shift` metres from it along one of its camera axes or none, and
+/// turned by `turn_deg` about one of its camera axes or none: every pairing, 49 poses.
+fn offsets_6dof(centre: &CameraToWorld, shift: f64, turn_deg: f64) -> Vec<CameraToWorld> {
+    let axes = |size: f64| {
+        let mut v = vec![Vector3::zeros()];
+        for k in 0..3 {
+            for sign in [-1.0, 1.0] {
+                let mut a = Vector3::zeros();
+                a[k] = sign * size;
+                v.push(a);
+            }
+        }
+        v
+    };
+    let mut out = Vec::with_capacity(49);
+    for t in axes(shift) {
+        for r in axes(turn_deg.to_radians()) {
+            // In the camera's own frame: the pose composed with a motion of the camera.
+            let turn = nalgebra::Rotation3::from_scaled_axis(r);
+            let motion = Se3::from_rt(*turn.matrix(), t);
+            out.push(CameraToWorld(centre.0.compose(&motion)));
+        }
+    }
+    out
+}
+
 /// Counts the scored candidates into the report and keeps its best score.
 fn note_scores(report: &mut Report, scored: &[(CameraToWorld, f32)]) {
     report.candidates_scored += scored.len();
@@ -1002,6 +1076,30 @@ mod tests {
             width: 176,
             height: 47,
         }
+    }
+
+    #[test]
+    fn the_handheld_offsets_pair_each_shift_with_each_turn_in_the_camera_frame() {
+        let centre = CameraToWorld(Se3::from_rt(
+            *nalgebra::Rotation3::from_euler_angles(0.3, -0.2, 1.1).matrix(),
+            Vector3::new(1.0, 2.0, 0.5),
+        ));
+        let poses = offsets_6dof(&centre, 0.25, 15.0);
+        assert_eq!(poses.len(), 49);
+        let mut counts = std::collections::BTreeMap::new();
+        for p in &poses {
+            let (dt, dr) = pose_delta(&centre, p);
+            let key = ((dt * 100.0).round() as i64, dr.round() as i64);
+            *counts.entry(key).or_insert(0) += 1;
+            // A shift along a camera axis: the offset seen from the centre's camera has one
+            // non-zero coordinate.
+            let local = centre.0.inverse().transform_point(&p.centre());
+            let nonzero = local.iter().filter(|v| v.abs() > 1e-9).count();
+            assert!(nonzero <= 1, "{local:?}");
+        }
+        let expected: std::collections::BTreeMap<_, _> =
+            [((0, 0), 1), ((0, 15), 6), ((25, 0), 6), ((25, 15), 36)].into();
+        assert_eq!(counts, expected);
     }
 
     #[test]
