@@ -348,7 +348,7 @@ fn a_band_3_ply_gives_band_1_in_3dgs_channel_order() {
         ]
         .map(String::from),
     );
-    let mut file = format!("ply\nformat binary_little_endian 1.0\nelement vertex 1\n");
+    let mut file = "ply\nformat binary_little_endian 1.0\nelement vertex 1\n".to_string();
     for n in &names {
         file.push_str(&format!("property float {n}\n"));
     }

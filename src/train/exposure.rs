@@ -63,13 +63,13 @@ impl Exposure {
     pub fn step(&mut self, grad: [f32; 6]) {
         self.steps += 1;
         let (b1, b2) = (1.0 - BETA1.powi(self.steps), 1.0 - BETA2.powi(self.steps));
-        for k in 0..6 {
+        for (k, grad_k) in grad.iter().enumerate() {
             let (value, rest) = if k < 3 {
                 (&mut self.gain[k], 1.0)
             } else {
                 (&mut self.bias[k - 3], 0.0)
             };
-            let g = grad[k] + PRIOR_WEIGHT * (*value - rest);
+            let g = grad_k + PRIOR_WEIGHT * (*value - rest);
             self.moment1[k] = BETA1 * self.moment1[k] + (1.0 - BETA1) * g;
             self.moment2[k] = BETA2 * self.moment2[k] + (1.0 - BETA2) * g * g;
             *value -=
@@ -120,7 +120,7 @@ mod tests {
         photometric_loss(&e.apply(&colour), &target, &mask, lambda, &mut d);
         let g = e.backward(&colour, &mut d);
         let step = 1e-3f32;
-        for k in 0..6 {
+        for (k, analytic) in g.iter().enumerate() {
             let (mut plus, mut minus) = (e, e);
             if k < 3 {
                 plus.gain[k] += step;
@@ -131,9 +131,8 @@ mod tests {
             }
             let numeric = (loss(&plus, &colour) - loss(&minus, &colour)) / (2.0 * step as f64);
             assert!(
-                (numeric - g[k] as f64).abs() < 2e-2 * numeric.abs().max(1e-2),
-                "parameter {k}: analytic {} numeric {numeric}",
-                g[k]
+                (numeric - *analytic as f64).abs() < 2e-2 * numeric.abs().max(1e-2),
+                "parameter {k}: analytic {analytic} numeric {numeric}"
             );
         }
         for px in [0usize, 40, 100] {
