@@ -17,7 +17,7 @@ use gsreloc::data::image::RgbImage;
 use gsreloc::data::kitti360::{labels, Kitti360};
 use gsreloc::data::manifest::{parse_range, Manifest};
 use gsreloc::data::rgbd::RgbdDataset;
-use gsreloc::eval::photometric::{median_depth_error, psnr};
+use gsreloc::eval::photometric::{median_depth_error, psnr, with_fitted_exposure};
 use gsreloc::geom::{CameraToWorld, PinholeCamera, Se3};
 use gsreloc::gpu::{Arena, Gpu, GpuConfig};
 use gsreloc::map::cloud::{kitti360_cloud, rgbd_cloud, CloudConfig};
@@ -380,6 +380,8 @@ fn load_training_frames(
 
 struct Eval {
     psnr: Vec<f64>,
+    /// PSNR with the held-out image's own exposure fitted (`with_fitted_exposure`).
+    psnr_exposed: Vec<f64>,
     /// PSNR at the training size, against the real image box-filtered to it.
     psnr_train_size: Vec<f64>,
     depth: Vec<f64>,
@@ -699,6 +701,7 @@ fn main() -> anyhow::Result<()> {
     let t3 = Instant::now();
     let mut eval = Eval {
         psnr: Vec::new(),
+        psnr_exposed: Vec::new(),
         psnr_train_size: Vec::new(),
         depth: Vec::new(),
     };
@@ -723,6 +726,8 @@ fn main() -> anyhow::Result<()> {
                         .is_none_or(|s| s.data[k] != labels::SKY && !labels::is_movable(s.data[k]))
                 };
                 eval.psnr.extend(psnr(&img.colour, &real, keep));
+                let exposed = with_fitted_exposure(&img.colour, &real, keep);
+                eval.psnr_exposed.extend(psnr(&exposed, &real, keep));
                 eval.add_train_size(
                     &mut r,
                     &cam_train,
@@ -764,6 +769,8 @@ fn main() -> anyhow::Result<()> {
                     write_comparison(&dir.join(format!("{f:06}.png")), &real, &img.colour)?;
                 }
                 eval.psnr.extend(psnr(&img.colour, &real, |_| true));
+                let exposed = with_fitted_exposure(&img.colour, &real, |_| true);
+                eval.psnr_exposed.extend(psnr(&exposed, &real, |_| true));
                 eval.add_train_size(
                     &mut r,
                     &cam_train,
@@ -857,6 +864,11 @@ fn main() -> anyhow::Result<()> {
             " over static non-sky pixels"
         },
         100.0 * median(&mut eval.depth)
+    );
+    println!(
+        "  held-out frames with their own exposure fitted (a gain and an offset per channel, what training learns for its images): PSNR median {:.2} dB (min {:.2})",
+        median(&mut eval.psnr_exposed.clone()),
+        eval.psnr_exposed.iter().cloned().fold(f64::INFINITY, f64::min),
     );
     println!(
         "  held-out frames at the training size (1/{train_factor}, the real image box-filtered): PSNR median {:.2} dB (min {:.2})",
