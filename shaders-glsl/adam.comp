@@ -1,10 +1,8 @@
 #version 450
 // One Adam step over every Gaussian parameter, in place, with a learning rate per parameter
-// kind (mean, log-scale, rotation, colour, opacity logit, band-1 colour). Mirrors adam_cpu in
-// src/train/adam.rs.
+// kind (mean, log-scale, rotation, colour, opacity logit). Mirrors adam_cpu in src/train/adam.rs.
 #extension GL_GOOGLE_include_directive : require
 #include "adam_types.glsl"
-#include "splat_types.glsl"
 
 layout(local_size_x = 256) in;
 layout(push_constant) uniform Push { AdamParams A; };
@@ -18,8 +16,7 @@ float rate(uint k) {
     if (k < 6u) return A.lr_scale;
     if (k < 10u) return A.lr_rotation;
     if (k < 13u) return A.lr_colour;
-    if (k < SH_PARAM) return A.lr_opacity;
-    return A.lr_sh;
+    return A.lr_opacity;
 }
 
 void main() {
@@ -32,5 +29,5 @@ void main() {
     float v = A.beta2 * m2[i] + (1.0 - A.beta2) * g * g;
     m1[i] = m;
     m2[i] = v;
-    params[i] -= rate(i % GAUSSIAN_FLOATS) * (m / A.bias1) / (sqrt(v / A.bias2) + A.eps);
+    params[i] -= rate(i % 14u) * (m / A.bias1) / (sqrt(v / A.bias2) + A.eps);
 }

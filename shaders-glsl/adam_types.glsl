@@ -1,6 +1,6 @@
 // Mirrors `AdamParams` in src/train/adam.rs (64 bytes).
 struct AdamParams {
-    uint count;          // parameters in all (Gaussians x GAUSSIAN_FLOATS)
+    uint count;          // parameters in all (Gaussians x 14)
     uint pad0;
     float beta1;
     float beta2;
@@ -12,7 +12,7 @@ struct AdamParams {
     float lr_rotation;
     float lr_colour;
     float lr_opacity;
-    float lr_sh;
+    float pad1;
     float pad2;
     float pad3;
     float pad4;

@@ -39,17 +39,6 @@ vec2 fov_limits(RenderParams P) {
     return JACOBIAN_FOV_LIMIT * 0.5 * vec2(float(P.width) / P.fx, float(P.height) / P.fy);
 }
 
-// Band 1's three coefficients for channel-triples r, g, b (Gaussian::sh in gaussian.rs).
-vec3 sh_band1(Gaussian gs, uint k) {
-    return vec3(gs.sh[3u * k], gs.sh[3u * k + 1u], gs.sh[3u * k + 2u]);
-}
-
-// The colour seen along the unit world direction `dir` from the camera to the Gaussian.
-vec3 view_colour(Gaussian gs, vec3 dir) {
-    vec3 c = vec3(gs.colour[0], gs.colour[1], gs.colour[2]);
-    return c + SH_C1 * (-dir.y * sh_band1(gs, 0u) + dir.z * sh_band1(gs, 1u) - dir.x * sh_band1(gs, 2u));
-}
-
 // Returns false when the Gaussian is culled (and p.conic_radius.w = 0).
 bool project_gaussian(Gaussian gs, View view, RenderParams P, out Projected p) {
     p.mean2d = vec2(0.0);
@@ -64,8 +53,6 @@ bool project_gaussian(Gaussian gs, View view, RenderParams P, out Projected p) {
     if (pc.z < NEAR || pc.z >= P.max_depth) {
         return false;
     }
-    // From the camera to the Gaussian, in the world: W^T pc / |pc|.
-    p.colour = vec4(view_colour(gs, transpose(W) * normalize(pc)), 0.0);
     float opacity = 1.0 / (1.0 + exp(-gs.opacity_logit));
     if (opacity * 255.0 <= 1.0) {
         return false;

@@ -1,6 +1,6 @@
 #version 450
 // The backward pass of the projection: from the gradients of each projected Gaussian (2D
-// mean, conic, opacity, colour, depth) to its 23 parameters and to each view's pose twist
+// mean, conic, opacity, colour, depth) to its 14 parameters and to each view's pose twist
 // [v; w] (T_cw <- exp(xi) T_cw). x: Gaussian, y: view. Mirrors project_backward in
 // src/splat/cpu.rs.
 #extension GL_GOOGLE_include_directive : require
@@ -62,29 +62,11 @@ void main() {
         mat3x2 J = mat3x2(fx / z, 0.0, 0.0, fy / z, -fx * tx / (z * z), -fy * ty / (z * z));
 
         float o = pr.opacity;
-        uint out_base = g * GAUSSIAN_FLOATS;
+        uint out_base = g * 14u;
         atomicAdd(gauss_grad[out_base + 13u], g_opacity * o * (1.0 - o));
         atomicAdd(gauss_grad[out_base + 10u], g_colour.r);
         atomicAdd(gauss_grad[out_base + 11u], g_colour.g);
         atomicAdd(gauss_grad[out_base + 12u], g_colour.b);
-
-        // Band 1: each coefficient by its basis along the view, and the view direction
-        // (W^T pc / |pc|) back to pc. A turn of the camera moves pc and W alike and leaves
-        // the direction as it was, so this part reaches the mean and the pose's translation
-        // only.
-        float pc_len = length(pc);
-        vec3 u = pc / pc_len;
-        vec3 dir = transpose(W) * u;
-        vec3 basis = SH_C1 * vec3(-dir.y, dir.z, -dir.x);
-        for (uint k = 0u; k < 3u; k++) {
-            for (uint ch = 0u; ch < 3u; ch++) {
-                atomicAdd(gauss_grad[out_base + SH_PARAM + 3u * k + ch], g_colour[ch] * basis[k]);
-            }
-        }
-        vec3 g_dir = SH_C1 * vec3(-dot(g_colour, sh_band1(gs, 2u)), -dot(g_colour, sh_band1(gs, 0u)),
-                                  dot(g_colour, sh_band1(gs, 1u)));
-        vec3 g_u = W * g_dir;
-        vec3 g_pc_view = (g_u - u * dot(u, g_u)) / pc_len;
 
         vec3 cn = pr.conic_radius.xyz;
         mat2 Q = mat2(cn.x, cn.y, cn.y, cn.z);
@@ -100,7 +82,7 @@ void main() {
                + g_j[1][1] * (-fy / (z * z)) + g_j[2][1] * (2.0 * fy * ty / (z * z * z) - fy * cy3.z / (z * z));
         g_p.z += -g_mean.x * fx * x / (z * z) - g_mean.y * fy * y / (z * z);
 
-        vec3 g_m = transpose(W) * (g_p + g_pc_view);
+        vec3 g_m = transpose(W) * g_p;
         atomicAdd(gauss_grad[out_base + 0u], g_m.x);
         atomicAdd(gauss_grad[out_base + 1u], g_m.y);
         atomicAdd(gauss_grad[out_base + 2u], g_m.z);
@@ -108,7 +90,7 @@ void main() {
         for (int k = 0; k < 3; k++) {
             vec3 e = vec3(0.0);
             e[k] = 1.0;
-            pose[k] = g_p[k] + g_pc_view[k];
+            pose[k] = g_p[k];
             pose[3 + k] = g_rot_point[k] + 2.0 * sum_product(g_cov_cam, hat(e) * cov_cam);
         }
 

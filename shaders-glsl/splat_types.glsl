@@ -1,20 +1,14 @@
 // Shared structs of the splatting kernels. Each mirrors a #[repr(C)] type in src/splat/gpu.rs
 // field for field; the sizes are checked there.
 
-// `Gaussian` in src/splat/gaussian.rs: 23 floats, 92 bytes.
+// `Gaussian` in src/splat/gaussian.rs: 14 floats, 56 bytes.
 struct Gaussian {
     float mean[3];
     float log_scale[3];
     float rotation[4];   // w, x, y, z; not necessarily normalised
-    float colour[3];     // spherical harmonics band 0, as linear RGB
+    float colour[3];
     float opacity_logit;
-    float sh[9];         // band 1: three coefficients, each r, g, b (gaussian.rs)
 };
-// Floats of a Gaussian (PARAMS), and the first of `sh` (SH_PARAM).
-#define GAUSSIAN_FLOATS 23u
-#define SH_PARAM 14u
-// sqrt(3 / (4 pi)), SH_C1 in gaussian.rs.
-#define SH_C1 0.48860252
 
 // `GpuView`: world-to-camera of one view, rows of R with t in w. 48 bytes.
 struct View {

@@ -5,7 +5,7 @@ use gsreloc::splat::gaussian::GAUSSIAN_BYTES;
 use std::path::PathBuf;
 
 use gsreloc::map::road::RoadGrid;
-use gsreloc::map::tileset::{write_road, write_tileset, Source, VERSION};
+use gsreloc::map::tileset::{write_road, write_tileset, Source};
 use gsreloc::map::{TileSet, VoxelKey};
 use gsreloc::splat::Gaussian;
 use rand::{Rng, SeedableRng};
@@ -23,7 +23,6 @@ fn street(n: usize, seed: u64) -> Vec<Gaussian> {
             rotation: [1.0, 0.0, 0.0, 0.0],
             colour: [rng.random(), rng.random(), rng.random()],
             opacity_logit: 1.0,
-            sh: [0; 9].map(|_: i32| rng.random_range(-0.1..0.1)),
         })
         .collect()
 }
@@ -56,7 +55,7 @@ fn a_tile_set_round_trips_through_the_mapped_reader() {
     let mut seen = 0;
     for (i, v) in set.voxels().iter().enumerate() {
         let key = VoxelKey::from_hash(v.key);
-        for g in set.gaussians_of(i).unwrap().iter() {
+        for g in set.gaussians_of(i).unwrap() {
             assert_eq!(
                 VoxelKey::of(g.mean[0] as f64, g.mean[1] as f64, 1.0),
                 key,
@@ -218,7 +217,7 @@ fn corrupted_files_are_refused_by_name() {
     let m = dir.join("manifest.toml");
     let text = std::fs::read_to_string(&m)
         .unwrap()
-        .replace(&format!("version = {VERSION}"), "version = 9");
+        .replace("version = 1", "version = 9");
     std::fs::write(&m, text).unwrap();
     let err = TileSet::open(&dir).err().unwrap().to_string();
     assert!(
@@ -360,38 +359,4 @@ fn a_signed_set_verifies_and_any_flipped_byte_or_missing_signature_is_refused_by
     let text = std::fs::read_to_string(&sig).unwrap();
     std::fs::write(&sig, text.replacen("signature = \"", "signature = \"0", 1)).unwrap();
     assert!(verify(&dir, &public).unwrap_err().contains(SIGNATURE_FILE));
-}
-
-#[test]
-fn a_version_1_set_opens_with_band_1_zero_and_round_trips_as_the_current_version() {
-    // The demo map was baked as version 1 (56-byte records, before band 1).
-    let town = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("maptiles/town");
-    let set = TileSet::open(&town).unwrap();
-    assert_eq!(
-        set.manifest.version, 1,
-        "the demo map is the version-1 fixture"
-    );
-    let first = set.gaussians_of(0).unwrap();
-    assert_eq!(first.len(), set.voxels()[0].count as usize);
-    assert!(first.iter().all(|g| g.sh == [0.0; 9]));
-    assert!(first
-        .iter()
-        .any(|g| g.colour != [0.0; 3] && g.opacity_logit != 0.0));
-    // Written again, it is the current version, and reads back the same.
-    let dir = folder("v1_rewritten");
-    let some: Vec<Gaussian> = first.to_vec();
-    write_tileset(&dir, &some, 1.0, source()).unwrap();
-    let again = TileSet::open(&dir).unwrap();
-    assert_eq!(again.manifest.version, VERSION);
-    assert_eq!(again.read_all().unwrap().len(), some.len());
-    let mut sorted_in: Vec<[u32; 3]> = some.iter().map(|g| g.mean.map(f32::to_bits)).collect();
-    let mut sorted_out: Vec<[u32; 3]> = again
-        .read_all()
-        .unwrap()
-        .iter()
-        .map(|g| g.mean.map(f32::to_bits))
-        .collect();
-    sorted_in.sort();
-    sorted_out.sort();
-    assert_eq!(sorted_in, sorted_out);
 }

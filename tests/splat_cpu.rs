@@ -3,7 +3,6 @@
 
 use gsreloc::geom::{PinholeCamera, Se3, WorldToCamera};
 use gsreloc::splat::cpu::{backward_params, render, render_params};
-use gsreloc::splat::gaussian::{PARAMS, SH_FLOATS, SH_PARAM};
 use gsreloc::splat::{random_scene, Gaussian};
 use nalgebra::Vector6;
 use rand::{Rng, SeedableRng};
@@ -42,12 +41,7 @@ fn random_loss(n: usize, seed: u64) -> Loss {
     }
 }
 
-fn loss_value(
-    params: &[[f64; PARAMS]],
-    cam: &PinholeCamera,
-    pose: &WorldToCamera,
-    w: &Loss,
-) -> f64 {
+fn loss_value(params: &[[f64; 14]], cam: &PinholeCamera, pose: &WorldToCamera, w: &Loss) -> f64 {
     let r = render_params(params, cam, pose);
     let mut l = 0.0;
     for k in 0..r.colour.len() {
@@ -89,16 +83,15 @@ fn backward_matches_finite_differences_for_every_parameter_kind_and_the_pose() {
     // Seed 4 spreads Gaussians past 1.3 half fields of view, where the Jacobian is clamped.
     for (seed, spread) in [(1u64, 0.45f32), (2, 0.45), (3, 0.45), (4, 1.1)] {
         let scene = random_scene(40, (2.0, 6.0), spread, seed);
-        let params: Vec<[f64; PARAMS]> = scene.iter().map(Gaussian::to_params).collect();
+        let params: Vec<[f64; 14]> = scene.iter().map(Gaussian::to_params).collect();
         let w = random_loss((cam.width * cam.height) as usize, seed + 100);
         let grads = backward_params(&params, &cam, &pose, &w.colour, &w.depth, &w.alpha);
-        let kinds: [(&str, std::ops::Range<usize>); 6] = [
+        let kinds: [(&str, std::ops::Range<usize>); 5] = [
             ("mean", 0..3),
             ("log_scale", 3..6),
             ("rotation", 6..10),
             ("colour", 10..13),
             ("opacity", 13..14),
-            ("band-1 colour", SH_PARAM..PARAMS),
         ];
         for (name, range) in kinds {
             let scale = grads
@@ -189,7 +182,6 @@ fn an_opaque_gaussian_in_front_hides_what_is_behind() {
         rotation: [1.0, 0.0, 0.0, 0.0],
         colour: [0.0, 0.0, 1.0],
         opacity_logit: 8.0,
-        sh: [0.0; SH_FLOATS],
     };
     let front = Gaussian {
         mean: [0.0, 0.0, 2.0],
@@ -221,7 +213,6 @@ fn ply_round_trips_and_bad_files_are_errors() {
         assert_eq!(a.rotation, b.rotation);
         assert_eq!(a.log_scale, b.log_scale);
         assert_eq!(a.opacity_logit, b.opacity_logit);
-        assert_eq!(a.sh, b.sh, "band 1 through f_rest");
         for c in 0..3 {
             assert!(
                 (a.colour[c] - b.colour[c]).abs() < 1e-6,
@@ -235,8 +226,9 @@ fn ply_round_trips_and_bad_files_are_errors() {
         .position(|w| w == b"end_header\n")
         .unwrap()
         + 11;
-    let header = std::str::from_utf8(&bytes[..header_end]).unwrap();
-    assert!(header.contains("property float f_dc_0\n") && header.contains("f_rest_8\n"));
+    assert!(std::str::from_utf8(&bytes[..header_end])
+        .unwrap()
+        .contains("property float f_dc_0\n"));
     std::fs::write(&path, &bytes[..bytes.len() - 10]).unwrap();
     let err = read_ply(&path).unwrap_err().to_string();
     assert!(
@@ -258,8 +250,6 @@ fn ply_colours_clamp_at_zero_as_in_3dgs_and_a_huge_count_is_refused() {
     let mut scene = random_scene(50, (2.0, 6.0), 0.45, 8);
     for (i, g) in scene.iter_mut().enumerate() {
         g.colour = [-0.4, 0.3, if i % 2 == 0 { -0.05 } else { 1.2 }];
-        // Band 0 alone: a file with band 1 is not clamped (3DGS clamps the sum per view).
-        g.sh = [0.0; SH_FLOATS];
     }
     let path = dir.join("negative.ply");
     write_ply(&path, &scene).unwrap();
@@ -331,47 +321,4 @@ fn the_render_command_writes_colour_depth_and_alpha() {
         .unwrap();
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("expected 7 comma-separated numbers"));
-}
-
-#[test]
-fn a_band_3_ply_gives_band_1_in_3dgs_channel_order() {
-    use gsreloc::splat::ply::read_ply;
-    let dir = std::env::temp_dir().join(format!("gsreloc-ply-band3-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let mut names: Vec<String> = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2"]
-        .map(String::from)
-        .to_vec();
-    names.extend((0..45).map(|i| format!("f_rest_{i}")));
-    names.extend(
-        [
-            "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3",
-        ]
-        .map(String::from),
-    );
-    let mut file = "ply\nformat binary_little_endian 1.0\nelement vertex 1\n".to_string();
-    for n in &names {
-        file.push_str(&format!("property float {n}\n"));
-    }
-    file.push_str("end_header\n");
-    let mut bytes = file.into_bytes();
-    for n in &names {
-        // f_rest_i holds i; everything else 0.5.
-        let v = n
-            .strip_prefix("f_rest_")
-            .map_or(0.5, |i| i.parse::<f32>().unwrap());
-        bytes.extend_from_slice(&v.to_le_bytes());
-    }
-    let path = dir.join("band3.ply");
-    std::fs::write(&path, &bytes).unwrap();
-    let g = read_ply(&path).unwrap()[0];
-    // 3DGS stores each channel's 15 higher-band coefficients together: r's, g's, b's.
-    for k in 0..3 {
-        for ch in 0..3 {
-            assert_eq!(
-                g.sh[3 * k + ch],
-                (ch * 15 + k) as f32,
-                "coefficient {k} channel {ch}"
-            );
-        }
-    }
 }

@@ -90,7 +90,6 @@ fn demo_splat(a: &SplatDemoArgs) -> anyhow::Result<()> {
                 rotation: [1.0, 0.0, 0.0, 0.0],
                 colour: [0, 1, 2].map(|c| rgb[c] as f32 / 255.0),
                 opacity_logit: 2.0,
-                sh: [0.0; gsreloc::splat::gaussian::SH_FLOATS],
             });
         }
     }

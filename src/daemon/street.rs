@@ -8,7 +8,6 @@ use rand::{Rng, SeedableRng};
 
 use crate::geom::kitti360::level_camera;
 use crate::geom::{CameraToWorld, PinholeCamera};
-use crate::splat::gaussian::SH_FLOATS;
 use crate::splat::Gaussian;
 
 pub const SKY: [f32; 3] = [0.55, 0.65, 0.85];
@@ -39,7 +38,6 @@ pub fn gaussians(columns: usize) -> Vec<Gaussian> {
             rotation: [1.0, 0.0, 0.0, 0.0],
             colour: [0; 3].map(|_| rng.random_range(0.05..0.95)),
             opacity_logit: 3.0,
-            sh: [0.0; SH_FLOATS],
         })
     };
     for i in 0..columns {

@@ -13,7 +13,6 @@ use kiddo::{KdTree, SquaredEuclidean};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
 use super::cloud::ColouredPoint;
-use crate::splat::gaussian::SH_FLOATS;
 use crate::splat::Gaussian;
 
 /// Neighbours that decide whether a point lies on a plane, and which.
@@ -91,7 +90,6 @@ pub fn gaussians_from_points(points: &[ColouredPoint], cfg: &InitConfig) -> Vec<
                 rotation,
                 colour: p.colour,
                 opacity_logit: logit,
-                sh: [0.0; SH_FLOATS],
             }
         })
         .collect()

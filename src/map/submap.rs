@@ -41,7 +41,7 @@ pub fn select(
     }
     out.gaussians.reserve(total);
     for g in set.gaussians_of_each(&taken)? {
-        out.gaussians.extend_from_slice(&g);
+        out.gaussians.extend_from_slice(g);
     }
     Ok(out)
 }

@@ -6,8 +6,7 @@
 //! voxels.bin      32-byte header (b"GSRVOX\0\0", version, count, voxel size, record size),
 //!                 then VoxelRecord x count, sorted by key
 //! gaussians.bin   32-byte header (b"GSRGAU\0\0", version, count, record size),
-//!                 then Gaussian (92 bytes; 56 in version 1, without band 1) x count,
-//!                 grouped by voxel
+//!                 then Gaussian (56 bytes) x count, grouped by voxel
 //! road.bin        optional: 32-byte header (b"GSRROAD\0", version, cells, columns, rows),
 //!                 then the road's height (f32, NaN where none) x cells, row-major in y;
 //!                 the grid's origin and cell size are in the manifest's [road]
@@ -16,10 +15,8 @@
 //! and size, and reads no Gaussian: each voxel's range carries its own CRC, checked when the
 //! range is taken. `verify_all` reads everything. Writing goes to a temporary folder whose
 //! files are synced before it is renamed into place, so a crash never leaves a half map under
-//! the real name. Version 1 sets (before spherical-harmonics band 1) still open: their
-//! Gaussians are widened as they are read, with band 1 zero.
+//! the real name.
 
-use std::borrow::Cow;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -27,23 +24,11 @@ use serde::{Deserialize, Serialize};
 
 use super::grid::{VoxelGrid, VoxelKey};
 use super::road::RoadGrid;
-use crate::splat::gaussian::{GaussianBand0, GAUSSIAN_BYTES};
+use crate::splat::gaussian::GAUSSIAN_BYTES;
 use crate::splat::Gaussian;
 
 pub const FORMAT: &str = "gsreloc-tiles";
-/// The version written. 2: Gaussians carry spherical-harmonics band 1.
-pub const VERSION: u32 = 2;
-/// The versions read.
-const READABLE: [u32; 2] = [1, VERSION];
-
-/// Bytes of one Gaussian record in a set of `version`.
-fn record_bytes(version: u32) -> usize {
-    if version == 1 {
-        std::mem::size_of::<GaussianBand0>()
-    } else {
-        GAUSSIAN_BYTES as usize
-    }
-}
+pub const VERSION: u32 = 1;
 const VOXEL_MAGIC: &[u8; 8] = b"GSRVOX\0\0";
 const GAUSS_MAGIC: &[u8; 8] = b"GSRGAU\0\0";
 const ROAD_MAGIC: &[u8; 8] = b"GSRROAD\0";
@@ -484,11 +469,11 @@ pub fn write_road(dir: &Path, road: &RoadGrid) -> Result<Manifest, TileSetError>
 fn read_manifest(mpath: &Path) -> Result<Manifest, TileSetError> {
     let text = std::fs::read_to_string(mpath).map_err(|e| io_err(mpath, e))?;
     let manifest: Manifest = toml::from_str(&text).map_err(|e| format_err(mpath, e.to_string()))?;
-    if manifest.format != FORMAT || !READABLE.contains(&manifest.version) {
+    if manifest.format != FORMAT || manifest.version != VERSION {
         return Err(format_err(
             mpath,
             format!(
-                "{} version {}, this build reads {FORMAT} versions {READABLE:?}",
+                "{} version {}, this build reads {FORMAT} version {VERSION}",
                 manifest.format, manifest.version
             ),
         ));
@@ -515,9 +500,7 @@ fn read_road(dir: &Path, entry: &RoadEntry) -> Result<RoadGrid, TileSetError> {
     let path = dir.join(&entry.file.name);
     let bytes = std::fs::read(&path).map_err(|e| io_err(&path, e))?;
     let cells = entry.columns as u64 * entry.rows as u64;
-    // The road's layout is the same in every version (a road added to an older set by
-    // `gsreloc-pack --road-only` carries the newer version).
-    check_header(&path, &bytes, ROAD_MAGIC, &READABLE, 4, cells)?;
+    check_header(&path, &bytes, ROAD_MAGIC, 4, cells)?;
     let word = |o: usize| u32::from_le_bytes([bytes[o], bytes[o + 1], bytes[o + 2], bytes[o + 3]]);
     if (word(16), word(20)) != (entry.columns, entry.rows) {
         return Err(format_err(
@@ -585,7 +568,6 @@ fn check_header(
     path: &Path,
     bytes: &[u8],
     magic: &[u8; 8],
-    versions: &[u32],
     record: usize,
     expected_count: u64,
 ) -> Result<(), TileSetError> {
@@ -599,10 +581,13 @@ fn check_header(
         ));
     }
     let word = |o: usize| u32::from_le_bytes([bytes[o], bytes[o + 1], bytes[o + 2], bytes[o + 3]]);
-    if !versions.contains(&word(8)) {
+    if word(8) != VERSION {
         return Err(format_err(
             path,
-            format!("format version {}, expected one of {versions:?}", word(8)),
+            format!(
+                "format version {}, this build reads version {VERSION}",
+                word(8)
+            ),
         ));
     }
     let count = word(12) as u64;
@@ -634,14 +619,7 @@ impl TileSet {
         };
         let vpath = dir.join(&manifest.voxel_file.name);
         let voxels = map_file(&vpath)?;
-        check_header(
-            &vpath,
-            &voxels,
-            VOXEL_MAGIC,
-            &[manifest.version],
-            32,
-            manifest.voxels,
-        )?;
+        check_header(&vpath, &voxels, VOXEL_MAGIC, 32, manifest.voxels)?;
         check_whole_file(&vpath, &voxels, manifest.voxel_file.crc32)?;
         let gpath = dir.join(&manifest.gaussian_file.name);
         let (gaussian_handle, gaussians) = map_file_kept(&gpath)?;
@@ -649,8 +627,7 @@ impl TileSet {
             &gpath,
             &gaussians,
             GAUSS_MAGIC,
-            &[manifest.version],
-            record_bytes(manifest.version),
+            GAUSSIAN_BYTES as usize,
             manifest.gaussians,
         )?;
         let records: &[VoxelRecord] = bytemuck::try_cast_slice(&voxels[HEADER..])
@@ -718,21 +695,8 @@ impl TileSet {
         bytemuck::cast_slice(&self.voxels[HEADER..])
     }
 
-    /// The records of Gaussians `first..first + count`, as stored.
-    fn records(&self, first: usize, count: usize) -> &[u8] {
-        let size = record_bytes(self.manifest.version);
-        &self.gaussians[HEADER + first * size..HEADER + (first + count) * size]
-    }
-
-    /// Stored records as Gaussians: straight from the mapped file, or widened from a
-    /// version 1 set.
-    fn as_gaussians<'a>(&self, bytes: &'a [u8]) -> Cow<'a, [Gaussian]> {
-        if self.manifest.version == 1 {
-            let band0: &[GaussianBand0] = bytemuck::cast_slice(bytes);
-            Cow::Owned(band0.iter().map(GaussianBand0::widen).collect())
-        } else {
-            Cow::Borrowed(bytemuck::cast_slice(bytes))
-        }
+    fn all_gaussians(&self) -> &[Gaussian] {
+        bytemuck::cast_slice(&self.gaussians[HEADER..])
     }
 
     fn gaussian_path(&self) -> String {
@@ -766,23 +730,20 @@ impl TileSet {
 
     /// The Gaussians of voxel `index`, straight from the mapped file, checked against the
     /// voxel's CRC (and the file against truncation).
-    pub fn gaussians_of(&self, index: usize) -> Result<Cow<'_, [Gaussian]>, TileSetError> {
+    pub fn gaussians_of(&self, index: usize) -> Result<&[Gaussian], TileSetError> {
         self.check_intact()?;
         self.voxel_gaussians(index)
     }
 
     /// The Gaussians of each voxel of `indices`, in order, straight from the mapped file: the
     /// file checked against truncation once, each voxel against its CRC.
-    pub fn gaussians_of_each(
-        &self,
-        indices: &[usize],
-    ) -> Result<Vec<Cow<'_, [Gaussian]>>, TileSetError> {
+    pub fn gaussians_of_each(&self, indices: &[usize]) -> Result<Vec<&[Gaussian]>, TileSetError> {
         self.check_intact()?;
         indices.iter().map(|&i| self.voxel_gaussians(i)).collect()
     }
 
     /// One voxel's Gaussians, CRC-checked; the caller has checked the file is intact.
-    fn voxel_gaussians(&self, index: usize) -> Result<Cow<'_, [Gaussian]>, TileSetError> {
+    fn voxel_gaussians(&self, index: usize) -> Result<&[Gaussian], TileSetError> {
         let r = self
             .voxels()
             .get(index)
@@ -790,8 +751,8 @@ impl TileSet {
                 path: self.gaussian_path(),
                 message: format!("no voxel {index}"),
             })?;
-        let range = self.records(r.first as usize, r.count as usize);
-        let found = crc32fast::hash(range);
+        let range = &self.all_gaussians()[r.first as usize..(r.first + r.count) as usize];
+        let found = crc32fast::hash(bytemuck::cast_slice(range));
         if found != r.crc32 {
             return Err(TileSetError::Checksum {
                 path: self.gaussian_path(),
@@ -800,15 +761,14 @@ impl TileSet {
                 found,
             });
         }
-        Ok(self.as_gaussians(range))
+        Ok(range)
     }
 
     /// Every Gaussian of the map, in voxel order, after checking every CRC: the start of a
     /// further training pass over a baked map.
     pub fn read_all(&self) -> Result<Vec<Gaussian>, TileSetError> {
         self.verify_all()?;
-        let all = self.records(0, self.manifest.gaussians as usize);
-        Ok(self.as_gaussians(all).into_owned())
+        Ok(self.all_gaussians().to_vec())
     }
 
     /// Voxels within `radius` of `(x, y)`, nearest first, with their distances.

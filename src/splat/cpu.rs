@@ -4,14 +4,13 @@
 //! Forward: EWA projection (`J W Σ Wᵀ Jᵀ + 0.3 px²`), an opacity-aware 3-ish-sigma radius,
 //! 16x16 tiles, front-to-back compositing in (depth, index) order of colour, depth
 //! (`Σ zᵢ αᵢ Tᵢ`) and alpha, `α = min(0.99, o·exp(power))` skipped below 1/255, stop once
-//! `T` would fall below 1e-4; a Gaussian's colour is spherical harmonics bands 0 and 1 along
-//! the direction from the camera. Backward: gradients of any loss on those three images with
+//! `T` would fall below 1e-4. Backward: gradients of any loss on those three images with
 //! respect to every Gaussian parameter and to the camera pose (a left twist
 //! `T_cw ← exp(ξ) T_cw`, `ξ = [v; w]` in the camera frame).
 
 use nalgebra::{Matrix2, Matrix2x3, Matrix3, Vector3};
 
-use super::gaussian::{sigmoid, Gaussian, PARAMS, SH_C1, SH_FLOATS, SH_PARAM};
+use super::gaussian::{sigmoid, Gaussian, PARAMS};
 use crate::geom::{PinholeCamera, WorldToCamera};
 
 pub const TILE: u32 = 8;
@@ -108,23 +107,6 @@ struct Projection {
     scale: [f64; 3],
     cov_cam: Matrix3<f64>,
     j: Matrix2x3<f64>,
-    /// The unit direction from the camera to the Gaussian, in the world.
-    dir: Vector3<f64>,
-    /// Band 1 of the spherical harmonics (`Gaussian::sh`).
-    sh: [f64; SH_FLOATS],
-}
-
-/// Band 1's basis along the unit world direction `dir`, one value per coefficient triple
-/// (`Gaussian::sh`'s signs).
-fn sh_basis(dir: &Vector3<f64>) -> [f64; 3] {
-    let c1 = SH_C1 as f64;
-    [-c1 * dir.y, c1 * dir.z, -c1 * dir.x]
-}
-
-/// The colour seen along `dir`: band 0 plus band 1.
-fn view_colour(base: [f64; 3], sh: &[f64; SH_FLOATS], dir: &Vector3<f64>) -> [f64; 3] {
-    let basis = sh_basis(dir);
-    std::array::from_fn(|ch| base[ch] + (0..3).map(|k| basis[k] * sh[3 * k + ch]).sum::<f64>())
 }
 
 fn tiles_x(cam: &PinholeCamera) -> u32 {
@@ -194,14 +176,12 @@ fn project_full(
     if tiles[0] >= tiles[1] || tiles[2] >= tiles[3] {
         return None;
     }
-    let dir = w.transpose() * p.normalize();
-    let sh: [f64; SH_FLOATS] = std::array::from_fn(|k| g[SH_PARAM + k]);
     let out = Projected {
         mean2d,
         conic,
         depth: z,
         opacity,
-        colour: view_colour([g[10], g[11], g[12]], &sh, &dir),
+        colour: [g[10], g[11], g[12]],
         radius,
         tiles,
     };
@@ -214,8 +194,6 @@ fn project_full(
         scale,
         cov_cam,
         j,
-        dir,
-        sh,
     })
 }
 
@@ -497,33 +475,14 @@ fn project_backward(
         + g_j[(1, 1)] * (-fy / (z * z))
         + g_j[(1, 2)] * (2.0 * fy * ty / (z * z * z) - fy * dty_dz / (z * z));
     g_p.z += -g.mean2d[0] * fx * x / (z * z) - g.mean2d[1] * fy * y / (z * z);
-    // Band 1: each coefficient by its basis, and the view direction d = Wᵀ p / |p| back to
-    // p. A turn of the camera moves p and W alike and leaves d as it was, so this part
-    // reaches the mean and the pose's translation only.
-    let basis = sh_basis(&f.dir);
-    for k in 0..3 {
-        for ch in 0..3 {
-            out[SH_PARAM + 3 * k + ch] += g.colour[ch] * basis[k];
-        }
-    }
-    let c1 = SH_C1 as f64;
-    let along = |k: usize| {
-        (0..3)
-            .map(|ch| g.colour[ch] * f.sh[3 * k + ch])
-            .sum::<f64>()
-    };
-    let g_dir = Vector3::new(-c1 * along(2), -c1 * along(0), c1 * along(1));
-    let u = f.p.normalize();
-    let g_u = w * g_dir;
-    let g_p_view = (g_u - u * u.dot(&g_u)) / f.p.norm();
     // Camera point -> mean, and the pose twist (p' = p + v + w × p).
-    let g_m = w.transpose() * (g_p + g_p_view);
+    let g_m = w.transpose() * g_p;
     out[0] += g_m.x;
     out[1] += g_m.y;
     out[2] += g_m.z;
     let g_rot_point = f.p.cross(&g_p);
     for k in 0..3 {
-        pose[k] += g_p[k] + g_p_view[k];
+        pose[k] += g_p[k];
         pose[3 + k] += g_rot_point[k];
     }
     // Camera covariance -> pose rotation (Σc' = (I + [w]×) Σc (I + [w]×)ᵀ).

@@ -1,5 +1,4 @@
-//! The Gaussian record (23 f32 = 92 bytes: geometry, opacity, and colour to spherical
-//! harmonics band 1) and its activations.
+//! The Gaussian record (RGB only, 14 f32 = 56 bytes) and its activations.
 
 use rand::{Rng, SeedableRng};
 
@@ -12,61 +11,19 @@ pub struct Gaussian {
     pub log_scale: [f32; 3],
     /// Rotation quaternion w, x, y, z; not necessarily normalised.
     pub rotation: [f32; 4],
-    /// Linear RGB seen head-on from every side: band 0 of the spherical harmonics
-    /// (`0.5 + C0 · f_dc` in a 3DGS PLY).
+    /// Linear RGB as trained (no spherical harmonics).
     pub colour: [f32; 3],
     /// Logit of the opacity.
     pub opacity_logit: f32,
-    /// Band 1 of the spherical harmonics: the colour seen along the unit direction `d` from
-    /// the camera is `colour + C1 (-d.y sh[0..3] + d.z sh[3..6] - d.x sh[6..9])`, each
-    /// triple r, g, b (3DGS's basis and signs; `f_rest_*` in its PLY). Band 1 only: it
-    /// carries a glossy surface's or a wet road's brightening towards a view, at 36 bytes a
-    /// Gaussian against 180 for bands 1-3.
-    pub sh: [f32; SH_FLOATS],
 }
-
-/// Floats of [`Gaussian::sh`]: band 1's three coefficients for each of r, g, b.
-pub const SH_FLOATS: usize = 9;
-
-/// The band-1 spherical-harmonics constant, sqrt(3 / (4 pi)).
-pub const SH_C1: f32 = 0.488_602_52;
 
 /// Bytes of one [`Gaussian`] record, on the GPU and in the tile files (`splat_types.glsl`
 /// mirrors it).
 pub const GAUSSIAN_BYTES: u64 = std::mem::size_of::<Gaussian>() as u64;
-const _: () = assert!(GAUSSIAN_BYTES == 92);
-
-/// The record of tile sets of format version 1: a [`Gaussian`] without band 1. Read by
-/// widening (band 1 zero), so maps baked before band 1 still open.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct GaussianBand0 {
-    pub mean: [f32; 3],
-    pub log_scale: [f32; 3],
-    pub rotation: [f32; 4],
-    pub colour: [f32; 3],
-    pub opacity_logit: f32,
-}
-
-const _: () = assert!(std::mem::size_of::<GaussianBand0>() == 56);
-
-impl GaussianBand0 {
-    pub fn widen(&self) -> Gaussian {
-        Gaussian {
-            mean: self.mean,
-            log_scale: self.log_scale,
-            rotation: self.rotation,
-            colour: self.colour,
-            opacity_logit: self.opacity_logit,
-            sh: [0.0; SH_FLOATS],
-        }
-    }
-}
+const _: () = assert!(GAUSSIAN_BYTES == 56);
 
 /// Parameters per Gaussian, in the order of [`Gaussian`]'s fields.
-pub const PARAMS: usize = 23;
-/// The first parameter of [`Gaussian::sh`].
-pub const SH_PARAM: usize = 14;
+pub const PARAMS: usize = 14;
 
 pub fn sigmoid(x: f64) -> f64 {
     1.0 / (1.0 + (-x).exp())
@@ -126,7 +83,6 @@ pub fn random_scene(n: usize, depth: (f32, f32), spread: f32, seed: u64) -> Vec<
                 rotation: [0; 4].map(|_: i32| rng.random_range(-1.0f32..1.0)),
                 colour: [0; 3].map(|_: i32| rng.random_range(0.05f32..1.0)),
                 opacity_logit: rng.random_range(-1.0f32..2.5),
-                sh: [0; SH_FLOATS].map(|_: i32| rng.random_range(-0.2f32..0.2)),
             }
         })
         .collect()

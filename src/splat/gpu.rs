@@ -1140,7 +1140,7 @@ impl GpuSplatter {
         &self.b.gaussians
     }
 
-    /// The Gaussians' gradients of the last backward pass, PARAMS floats each.
+    /// The Gaussians' gradients of the last backward pass, 14 floats each.
     pub fn gradient_buffer(&self) -> &Buffer {
         &self.b.gauss_grad
     }

@@ -1,32 +1,23 @@
-//! The standard 3DGS PLY (binary little-endian): x y z nx ny nz f_dc_0..2 f_rest_0..8
-//! opacity scale_0..2 rot_0..3. Colour is spherical-harmonics band 0, `rgb = 0.5 + C0 · f_dc`,
-//! and band 1 is `f_rest_*` as 3DGS orders it (each channel's coefficients together: r's,
-//! then g's, then b's); opacity is the logit, scale the log, rot is w x y z. Extra float
-//! properties are read past, so maps from other trainers open too; of a file with higher
-//! bands (45 `f_rest_*` for band 3) band 1 is read and the rest dropped with a warning. A file
-//! of band 0 alone has its colour clamped at 0, as 3DGS clamps the colour it blends (with
-//! band 1 3DGS clamps the sum, which depends on the view, and this renderer does not clamp).
+//! The standard 3DGS PLY (binary little-endian): x y z nx ny nz f_dc_0..2 opacity
+//! scale_0..2 rot_0..3. Colour is spherical-harmonics band 0, `rgb = max(0, 0.5 + C0 · f_dc)`
+//! (3DGS clamps a Gaussian's colour at 0 before blending); opacity is the logit, scale the
+//! log, rot is w x y z. Extra float properties are read past, so maps from other trainers
+//! open too; higher SH bands (f_rest_*) are dropped with a warning: this renderer draws
+//! band 0 only.
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::path::Path;
 
-use super::gaussian::{Gaussian, SH_FLOATS};
+use super::gaussian::Gaussian;
 use crate::data::{DataError, DataResult};
 
 /// The band-0 spherical-harmonics constant.
 pub const SH_C0: f32 = 0.282_094_8;
 
-const WRITTEN: [&str; 26] = [
-    "x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "f_rest_0", "f_rest_1",
-    "f_rest_2", "f_rest_3", "f_rest_4", "f_rest_5", "f_rest_6", "f_rest_7", "f_rest_8", "opacity",
-    "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3",
+const WRITTEN: [&str; 17] = [
+    "x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1",
+    "scale_2", "rot_0", "rot_1", "rot_2", "rot_3",
 ];
-
-/// `f_rest_*` index of band 1's coefficient `k` (0-2) of channel `ch` in a file with `per`
-/// higher-band coefficients a channel (3 for band 1, 15 for band 3).
-fn rest_index(k: usize, ch: usize, per: usize) -> usize {
-    ch * per + k
-}
 
 pub fn write_ply(path: &Path, gaussians: &[Gaussian]) -> DataResult<()> {
     let io = |e: std::io::Error| DataError::io(path, e);
@@ -38,22 +29,13 @@ pub fn write_ply(path: &Path, gaussians: &[Gaussian]) -> DataResult<()> {
             "ply\nformat binary_little_endian 1.0\nelement vertex {}\n",
             gaussians.len()
         );
-        // A map without band 1 is written as band 0 alone, as 3DGS reads it (and clamps).
-        let band1 = gaussians.iter().any(|g| g.sh != [0.0; SH_FLOATS]);
-        let written = |p: &str| band1 || !p.starts_with("f_rest_");
-        for p in WRITTEN.iter().filter(|p| written(p)) {
+        for p in WRITTEN {
             header.push_str(&format!("property float {p}\n"));
         }
         header.push_str("end_header\n");
         w.write_all(header.as_bytes()).map_err(io)?;
         for g in gaussians {
             let dc = g.colour.map(|c| (c - 0.5) / SH_C0);
-            let mut rest = [0.0f32; SH_FLOATS];
-            for k in 0..3 {
-                for ch in 0..3 {
-                    rest[rest_index(k, ch, 3)] = g.sh[3 * k + ch];
-                }
-            }
             let values = [
                 g.mean[0],
                 g.mean[1],
@@ -64,15 +46,6 @@ pub fn write_ply(path: &Path, gaussians: &[Gaussian]) -> DataResult<()> {
                 dc[0],
                 dc[1],
                 dc[2],
-                rest[0],
-                rest[1],
-                rest[2],
-                rest[3],
-                rest[4],
-                rest[5],
-                rest[6],
-                rest[7],
-                rest[8],
                 g.opacity_logit,
                 g.log_scale[0],
                 g.log_scale[1],
@@ -82,11 +55,7 @@ pub fn write_ply(path: &Path, gaussians: &[Gaussian]) -> DataResult<()> {
                 g.rotation[2],
                 g.rotation[3],
             ];
-            for (v, _) in values
-                .iter()
-                .zip(WRITTEN.iter())
-                .filter(|(_, p)| written(p))
-            {
+            for v in values {
                 w.write_all(&v.to_le_bytes()).map_err(io)?;
             }
         }
@@ -157,31 +126,11 @@ pub fn read_ply(path: &Path) -> DataResult<Vec<Gaussian>> {
     ];
     let idx: Vec<usize> = want.iter().map(|n| index(n)).collect::<DataResult<_>>()?;
     let rest = props.iter().filter(|p| p.starts_with("f_rest_")).count();
-    if rest % 3 != 0 || (rest > 0 && rest < SH_FLOATS) {
-        return Err(bad(format!(
-            "{rest} f_rest_* properties: expected none or three per channel for each \
-             coefficient of bands 1 and up (9 for band 1, 45 for band 3)"
-        )));
-    }
-    let per = rest / 3;
-    // Band 1's properties, where the file has them.
-    let band1: Option<Vec<usize>> = if rest > 0 {
-        let mut v = vec![0; SH_FLOATS];
-        for k in 0..3 {
-            for ch in 0..3 {
-                v[3 * k + ch] = index(&format!("f_rest_{}", rest_index(k, ch, per)))?;
-            }
-        }
-        Some(v)
-    } else {
-        None
-    };
-    if rest > SH_FLOATS {
+    if rest > 0 {
         tracing::warn!(
-            "{}: {} of its {rest} f_rest_* properties (spherical-harmonics bands 2 and up) \
-             are ignored: this renderer draws bands 0 and 1",
-            path.display(),
-            rest - SH_FLOATS
+            "{}: {rest} f_rest_* properties (view-dependent colour) are ignored: this \
+             renderer draws spherical-harmonics band 0 only",
+            path.display()
         );
     }
     let stride = props.len() * 4;
@@ -207,18 +156,12 @@ pub fn read_ply(path: &Path) -> DataResult<Vec<Gaussian>> {
     for v in bytes.chunks_exact(stride) {
         let f = |i: usize| f32::from_le_bytes([v[4 * i], v[4 * i + 1], v[4 * i + 2], v[4 * i + 3]]);
         let g = |k: usize| f(idx[k]);
-        let base = [3, 4, 5].map(|k| 0.5 + SH_C0 * g(k));
-        let (colour, sh) = match &band1 {
-            Some(b) => (base, std::array::from_fn(|i| f(b[i]))),
-            None => (base.map(|c| c.max(0.0)), [0.0; SH_FLOATS]),
-        };
         out.push(Gaussian {
             mean: [g(0), g(1), g(2)],
-            colour,
+            colour: [3, 4, 5].map(|k| (0.5 + SH_C0 * g(k)).max(0.0)),
             opacity_logit: g(6),
             log_scale: [g(7), g(8), g(9)],
             rotation: [g(10), g(11), g(12), g(13)],
-            sh,
         });
     }
     Ok(out)

@@ -13,8 +13,6 @@ pub struct AdamConfig {
     pub lr_rotation: f32,
     pub lr_colour: f32,
     pub lr_opacity: f32,
-    /// Band 1 of the spherical harmonics.
-    pub lr_sh: f32,
     pub beta1: f32,
     pub beta2: f32,
     pub eps: f32,
@@ -29,8 +27,6 @@ impl Default for AdamConfig {
             lr_rotation: 1e-3,
             lr_colour: 2.5e-3,
             lr_opacity: 5e-2,
-            // 3DGS: the higher bands at a twentieth of the colour's rate.
-            lr_sh: 2.5e-3 / 20.0,
             beta1: 0.9,
             beta2: 0.999,
             eps: 1e-15,
@@ -45,8 +41,7 @@ impl AdamConfig {
             3..=5 => self.lr_scale,
             6..=9 => self.lr_rotation,
             10..=12 => self.lr_colour,
-            13 => self.lr_opacity,
-            _ => self.lr_sh,
+            _ => self.lr_opacity,
         }
     }
 }
@@ -67,8 +62,7 @@ pub struct AdamParams {
     pub lr_rotation: f32,
     pub lr_colour: f32,
     pub lr_opacity: f32,
-    pub lr_sh: f32,
-    pub pad: [f32; 3],
+    pub pad: [f32; 4],
 }
 
 const _: () = assert!(std::mem::size_of::<AdamParams>() == 64);
@@ -180,8 +174,7 @@ impl GpuAdam {
             lr_rotation: cfg.lr_rotation,
             lr_colour: cfg.lr_colour,
             lr_opacity: cfg.lr_opacity,
-            lr_sh: cfg.lr_sh,
-            pad: [0.0; 3],
+            pad: [0.0; 4],
         };
         let groups = count.div_ceil(256).max(1);
         self.stream.begin()?;

@@ -92,7 +92,7 @@ impl DensifyStats {
     }
 }
 
-/// Adam's two moments, laid out like the Gaussians (PARAMS floats each).
+/// Adam's two moments, laid out like the Gaussians (14 floats each).
 pub type Moments = Vec<[f32; PARAMS]>;
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -234,7 +234,6 @@ mod tests {
             rotation: [1.0, 0.0, 0.0, 0.0],
             colour: [0.5; 3],
             opacity_logit: (opacity / (1.0 - opacity)).ln(),
-            sh: [0.0; crate::splat::gaussian::SH_FLOATS],
         }
     }
 
