@@ -16,10 +16,19 @@ use gsreloc::gpu::ArenaCapacities;
 use gsreloc::loc::relocalize::{RelocConfig, RelocError, Relocalizer, SearchConfig, Status};
 use gsreloc::map::cloud::{rgbd_cloud, CloudConfig};
 use gsreloc::map::init::{gaussians_from_points, InitConfig};
-use gsreloc::map::tileset::{write_tileset, Source};
+use gsreloc::map::tileset::{write_tileset, Source, HANDHELD_SEQUENCE};
 use gsreloc::map::TileSet;
 
 fn chess_map(name: &str) -> (RgbdDataset, TileSet) {
+    chess_map_of(name, Source::default().sequence)
+}
+
+/// The map as `gsreloc-pack --rgbd` records it: a hand-held camera's.
+fn handheld_chess_map(name: &str) -> (RgbdDataset, TileSet) {
+    chess_map_of(name, HANDHELD_SEQUENCE.to_string())
+}
+
+fn chess_map_of(name: &str, sequence: String) -> (RgbdDataset, TileSet) {
     let root = gsreloc::assets::chess_subset();
     let d = RgbdDataset::open(&root, Some(0..=80)).unwrap();
     let frames: Vec<u32> = d
@@ -49,6 +58,7 @@ fn chess_map(name: &str) -> (RgbdDataset, TileSet) {
         0.25,
         Source {
             camera: Some(d.camera),
+            sequence,
             ..Source::default()
         },
     )
@@ -155,6 +165,38 @@ fn failures_are_reported_as_failures_with_their_reason() {
     assert_eq!(r.status, Status::Failed);
     assert!(r.pose.is_none() && !r.reason.is_empty(), "{r:?}");
     drop(reloc);
+    t.finish();
+}
+
+#[test]
+fn a_handheld_map_recovers_in_six_degrees_of_freedom_only_where_the_refinement_failed() {
+    let (d, set) = handheld_chess_map("handheld");
+    assert!(set.manifest.source.is_handheld());
+    let t = test_gpu(ArenaCapacities {
+        device_local: 1 << 20,
+        host_visible: 1 << 20,
+    });
+    let (truth, _, query) = held_out_query(&d);
+    // Half a turn away: the refinement from the prior cannot succeed.
+    let away = perturb(&truth, 0.0, 0.0, 180f64.to_radians());
+    let run = |range_xy: f64| {
+        let mut cfg = refine_only(&set, 2);
+        cfg.search.range_xy = range_xy;
+        cfg.search.yaw_range_deg = 30.0;
+        let f = extractor(FeatureKind::Orb, 1000, None).unwrap();
+        let mut reloc = Relocalizer::new(&t.gpu, d.camera, cfg, f).unwrap();
+        reloc.localize(&set, &query, &away).unwrap()
+    };
+    // Range 0: refinement only, nothing scored.
+    let r = run(0.0);
+    assert_eq!(r.status, Status::Failed);
+    assert_eq!(r.candidates_scored, 0, "{r:?}");
+    // Range 0.5 m: the refinement failed, so the recovery's two rounds of 49 are scored and
+    // rendered, and its best candidates refined.
+    let r = run(0.5);
+    assert_eq!(r.candidates_scored, 98, "{r:?}");
+    assert!(r.renders >= 98 && r.candidates_refined >= 2, "{r:?}");
+    assert!(r.status == Status::Success || !r.reason.is_empty(), "{r:?}");
     t.finish();
 }
 
