@@ -1027,10 +1027,15 @@ impl Relocalizer {
 const RECOVERY_ROUNDS: usize = 2;
 
 /// `centre` and the poses `shift` metres from it along one of its camera axes or none, and
-/// turned by `turn_deg` about one of its camera axes or none: every pairing, 49 poses.
+/// turned by `turn_deg` about one of its camera axes or none: every pairing, 49 poses (7
+/// where one of the two is zero).
 fn offsets_6dof(centre: &CameraToWorld, shift: f64, turn_deg: f64) -> Vec<CameraToWorld> {
+    // An offset of zero size is none: the tracker's recovery may search positions only.
     let axes = |size: f64| {
         let mut v = vec![Vector3::zeros()];
+        if size <= 0.0 {
+            return v;
+        }
         for k in 0..3 {
             for sign in [-1.0, 1.0] {
                 let mut a = Vector3::zeros();
@@ -1084,6 +1089,7 @@ mod tests {
             *nalgebra::Rotation3::from_euler_angles(0.3, -0.2, 1.1).matrix(),
             Vector3::new(1.0, 2.0, 0.5),
         ));
+        assert_eq!(offsets_6dof(&centre, 0.25, 0.0).len(), 7);
         let poses = offsets_6dof(&centre, 0.25, 15.0);
         assert_eq!(poses.len(), 49);
         let mut counts = std::collections::BTreeMap::new();
