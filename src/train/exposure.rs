@@ -82,7 +82,7 @@ impl Exposure {
 mod tests {
     use super::*;
     use crate::data::image::RgbImage;
-    use crate::train::loss::photometric_loss;
+    use crate::train::loss::{photometric_loss, random_image};
     use rand::{Rng, SeedableRng};
 
     fn scene(seed: u64, w: usize, h: usize) -> (Vec<[f32; 3]>, RgbImage) {
@@ -90,13 +90,7 @@ mod tests {
         let colour: Vec<[f32; 3]> = (0..w * h)
             .map(|_| [0; 3].map(|_: i32| rng.random_range(0.1f32..0.8)))
             .collect();
-        let target = RgbImage {
-            width: w as u32,
-            height: h as u32,
-            data: (0..3 * w * h)
-                .map(|_| rng.random_range(0..=255u8))
-                .collect(),
-        };
+        let target = random_image(&mut rng, w, h);
         (colour, target)
     }
 

@@ -138,6 +138,18 @@ pub fn photometric_loss(
     }
 }
 
+/// A `w` x `h` image of uniformly random bytes: the tests' target.
+#[cfg(test)]
+pub(crate) fn random_image(rng: &mut impl rand::Rng, w: usize, h: usize) -> RgbImage {
+    RgbImage {
+        width: w as u32,
+        height: h as u32,
+        data: (0..3 * w * h)
+            .map(|_| rng.random_range(0..=255u8))
+            .collect(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -147,13 +159,7 @@ mod tests {
     fn gradient_matches_finite_differences() {
         let (w, h) = (23usize, 17usize);
         let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
-        let target = RgbImage {
-            width: w as u32,
-            height: h as u32,
-            data: (0..3 * w * h)
-                .map(|_| rng.random_range(0..=255u8))
-                .collect(),
-        };
+        let target = random_image(&mut rng, w, h);
         let rendered: Vec<[f32; 3]> = (0..w * h)
             .map(|_| {
                 [
