@@ -130,7 +130,7 @@ fn tracker(t: &common::TestGpu, s: &Street, cfg: &TrackConfig) -> Tracker {
     };
     let f = extractor(FeatureKind::Sift, 1000, None).unwrap();
     let reloc = Relocalizer::new(&t.gpu, s.cam, reloc_cfg, f).unwrap();
-    Tracker::new(reloc, Arc::clone(&s.set), cfg.clone(), s.frames[0].1)
+    Tracker::new(reloc, Arc::clone(&s.set), cfg.clone(), None, s.frames[0].1)
 }
 
 fn loop_config(cfg: &TrackConfig, every_frame: bool) -> LoopConfig {
@@ -164,6 +164,33 @@ fn rss_kib() -> u64 {
         .find_map(|l| l.strip_prefix("VmRSS:"))
         .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
         .unwrap()
+}
+
+/// The output's JSON line carries its pose's covariance: 36 numbers, row-major, symmetric and
+/// positive definite, the position's block (world axes, m^2) first and the rotation's
+/// (rad^2) second, each as the filter's spread says.
+fn covariance_is_published(o: &TrackOutput) {
+    let line: serde_json::Value =
+        serde_json::from_str(&gsreloc::daemon::sink::json_line(o)).unwrap();
+    let values: Vec<f64> = line["covariance"]
+        .as_array()
+        .unwrap_or_else(|| panic!("frame {}: no covariance in {line}", o.seq))
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert_eq!(values.len(), 36);
+    let c = nalgebra::Matrix6::from_row_slice(&values);
+    assert_eq!(c, o.covariance.unwrap(), "row-major");
+    assert!((c - c.transpose()).norm() <= 1e-12 * c.norm(), "{c}");
+    assert!(
+        c.cholesky().is_some(),
+        "frame {}: not positive definite: {c}",
+        o.seq
+    );
+    // Centimetres of position, a fraction of a degree of rotation: in that order.
+    let (position, rotation) = (c[(0, 0)].sqrt(), c[(3, 3)].sqrt().to_degrees());
+    assert!(position > 1e-4 && position < 0.5, "{position} m");
+    assert!(rotation < 5.0, "{rotation} degrees");
 }
 
 #[test]
@@ -205,6 +232,7 @@ fn a_rendered_drive_tracks_to_millimetres_without_device_allocations() {
         );
         let err = (o.pose.unwrap().centre() - truth.centre()).norm();
         worst = worst.max(err);
+        covariance_is_published(o);
     }
     assert!(worst < 0.02, "worst position error {worst:.4} m");
     assert!(

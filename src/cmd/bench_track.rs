@@ -126,7 +126,13 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
         };
         let kind: FeatureKind = a.features.parse()?;
         let reloc = Relocalizer::new(&gpu, cam, reloc_cfg, extractor(kind, 1000, None)?)?;
-        let mut tracker = Tracker::new(reloc, Arc::clone(&set), cfg.clone(), street::pose_at(0.0));
+        let mut tracker = Tracker::new(
+            reloc,
+            Arc::clone(&set),
+            cfg.clone(),
+            None,
+            street::pose_at(0.0),
+        );
         let bytes = frames.clone();
         let (tx, rx) = crossbeam::channel::unbounded();
         let period = Duration::from_secs_f64(1.0 / a.rate_hz);

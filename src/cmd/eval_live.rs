@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use gsreloc::data::tum::{self, Stamped};
+use gsreloc::eval::consistency::{consistency, read_published};
 use gsreloc::eval::plot::{self, readable_range, Line, Panel, ESTIMATE, GROUND_TRUTH, HIGHLIGHT};
 use gsreloc::eval::trajectory::{ape_errors, associate, live_table};
 
@@ -17,6 +18,11 @@ pub struct LiveArgs {
     /// The estimate, TUM format (as `gsreloc track --sink tum:...` writes it).
     #[arg(long)]
     pub est: PathBuf,
+    /// The tracker's JSON lines (`gsreloc track --sink jsonl:-`): with them the filter's
+    /// consistency (NEES of position and rotation under the published covariance) too,
+    /// per frame in `nees.csv`.
+    #[arg(long)]
+    pub poses: Option<PathBuf>,
     /// Largest timestamp difference for a pair, seconds (evo's default).
     #[arg(long, default_value_t = 0.01)]
     pub max_dt: f64,
@@ -36,6 +42,25 @@ pub fn live(a: &LiveArgs) -> anyhow::Result<()> {
     let json = a.out.join("table.json");
     std::fs::write(&json, serde_json::to_string_pretty(&table)?)
         .with_context(|| format!("{}: cannot write", json.display()))?;
+    if let Some(p) = &a.poses {
+        let published = read_published(p)?;
+        let c = consistency(&gt, &published, a.max_dt).with_context(|| {
+            format!(
+                "{}: no tracked frame with a covariance and a truth",
+                p.display()
+            )
+        })?;
+        print!("{c}");
+        let csv = a.out.join("nees.csv");
+        let mut text = String::from("timestamp,nees_position,nees_rotation\n");
+        for f in &c.per_frame {
+            text += &format!("{:.6},{:.4},{:.4}\n", f.timestamp, f.position, f.rotation);
+        }
+        std::fs::write(&csv, text).with_context(|| format!("{}: cannot write", csv.display()))?;
+        let json = a.out.join("nees.json");
+        std::fs::write(&json, serde_json::to_string_pretty(&c)?)
+            .with_context(|| format!("{}: cannot write", json.display()))?;
+    }
     let png = a.out.join("trajectory_xyz_rpy.png");
     let pairs = associate(&gt, &est, a.max_dt);
     trajectory_plot(&png, &gt, &est, &pairs, &table)?;

@@ -43,6 +43,11 @@ pub struct TrackArgs {
     /// Replay: a 7-Scenes RGB-D dataset.
     #[arg(long)]
     pub rgbd: bool,
+    /// The rig's calibration: a KITTI-360 root whose `calibration/` places the camera on the
+    /// vehicle (a replay of a KITTI-360 root reads its own). Without one the camera is the
+    /// vehicle.
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
     /// Replay: also write the replayed frames' ground truth here (TUM), for `eval live`.
     #[arg(long)]
     pub gt_out: Option<PathBuf>,
@@ -77,6 +82,7 @@ mod imp {
     use gsreloc::daemon::tracker::Tracker;
     use gsreloc::daemon::{install_signal_handlers, run_loop, source, LoopConfig, Source};
     use gsreloc::data::drive::Drive;
+    use gsreloc::data::kitti360::Calibration;
     use gsreloc::data::tum::{self, Stamped};
     use gsreloc::geom::kitti360::perturb;
     use gsreloc::map::TileSet;
@@ -99,9 +105,14 @@ mod imp {
             Some(p) => Some(crate::cmd::localize::prior_pose(p, &set, a.camera_height)?),
             None => None,
         };
+        let mut camera_to_vehicle = match &a.calibration {
+            Some(root) => Some(Calibration::read(root)?.camera_to_vehicle()),
+            None => None,
+        };
         let source: Source = match spec.clone() {
             SourceSpec::Replay(root) => {
                 let drive = Drive::open(&root, a.rgbd, a.frames.as_deref())?;
+                camera_to_vehicle = camera_to_vehicle.or(drive.camera_to_vehicle());
                 let frames = drive.frames();
                 let first = frames.first().context("the replay has no frames")?;
                 if prior.is_none() {
@@ -161,8 +172,8 @@ mod imp {
             crate::cmd::keys::check_trusted(&dir, key.as_ref()).map_err(|e| format!("{e:#}"))?;
             TileSet::open(&dir).map_err(|e| e.to_string())
         };
-        let mut tracker =
-            Tracker::open(&gpu, Arc::clone(&set), cfg, prior)?.with_reopen(Box::new(reopen));
+        let mut tracker = Tracker::open(&gpu, Arc::clone(&set), cfg, camera_to_vehicle, prior)?
+            .with_reopen(Box::new(reopen));
         install_signal_handlers().context("installing the SIGINT, SIGTERM and SIGHUP handlers")?;
         let allocations = gpu.memory_allocations();
         let summary =

@@ -6,7 +6,6 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::budget::BudgetConfig;
-use super::motion::MotionConfig;
 use super::unix::SocketAccess;
 use crate::loc::keyframe::KeyframeTrigger;
 
@@ -20,17 +19,12 @@ pub struct TrackConfig {
     /// The XFeat backbone (ONNX), when `features = "xfeat"`.
     pub model: PathBuf,
     pub max_keypoints: usize,
-    /// A tracked frame needs at least this many PnP inliers...
+    /// A tracked frame needs at least this many PnP inliers, and its pose must pass the
+    /// motion filter's chi-square test against the prediction ([`super::motion`]).
     pub min_inliers: usize,
-    /// ...and its pose within this of the constant-velocity prediction (metres, degrees,
-    /// for a frame 0.1 s after the last; in proportion for a longer interval). A car's yaw
-    /// rate can step to 40 degrees a second at a corner (the revisit drive's turn: 0 to 38
-    /// within a frame), and the prediction lags such a step by up to two frames.
-    pub max_jump_m: f64,
-    pub max_jump_deg: f64,
     /// Photometric alignments after PnP (0: PnP's pose is the measurement). A tracked frame
     /// aligns to its keyframe's image; a relocalization renders at the refined pose. Where
-    /// the camera's height is known (`motion.camera_height_m`) the alignment leaves out
+    /// the camera's height is known (`rig.camera_height_m`) the alignment leaves out
     /// what lies within [`ROAD_CLEARANCE_M`] of the road: another sun casts the facades'
     /// shadows elsewhere on it.
     pub align_renders: u32,
@@ -39,8 +33,8 @@ pub struct TrackConfig {
     /// While lost, the last motion is carried on for at most this long (seconds): a
     /// prediction coasting further would leave the map.
     pub max_coast_s: f64,
-    /// The motion model that fuses each measured pose with the prediction.
-    pub motion: MotionConfig,
+    /// The rig's physical facts that no calibration file holds.
+    pub rig: RigConfig,
     /// When tracking makes a new keyframe (between frames) to match frames against.
     pub keyframe: KeyframeTrigger,
     /// The first frame's search around the prior.
@@ -61,6 +55,25 @@ pub struct TrackConfig {
     pub replay: ReplayConfig,
     /// The frame and pose sockets' mode and the uids allowed to connect.
     pub socket: SocketAccess,
+}
+
+/// The rig's facts beside its calibration (where the camera sits on the vehicle comes from
+/// the dataset's `calib_cam_to_pose.txt`, the platform from the map).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RigConfig {
+    /// The camera's height above the road, metres (0: not held to the map's road). The map's
+    /// road under a measured pose is then a second measure of its height, far better than
+    /// PnP's on a straight street, where up and down trades against pitch.
+    pub camera_height_m: f64,
+}
+
+impl Default for RigConfig {
+    fn default() -> Self {
+        RigConfig {
+            camera_height_m: 0.0,
+        }
+    }
 }
 
 /// A search grid: ±`range_m` in x and y in steps of `step_m`, ±`yaw_range_deg` in steps.
@@ -103,7 +116,7 @@ pub const ROAD_CLEARANCE_M: f64 = 1.0;
 impl TrackConfig {
     /// How far below the camera the alignment keeps render points (0: all of them).
     pub fn align_max_drop_m(&self) -> f64 {
-        (self.motion.camera_height_m - ROAD_CLEARANCE_M).max(0.0)
+        (self.rig.camera_height_m - ROAD_CLEARANCE_M).max(0.0)
     }
 }
 
@@ -115,14 +128,12 @@ impl Default for TrackConfig {
             model: crate::assets::xfeat_model(),
             max_keypoints: 1024,
             min_inliers: 25,
-            max_jump_m: 1.0,
-            max_jump_deg: 10.0,
             // On the whole revisit drive, seeds 1-3: APE 0.0966, 0.0624, 0.0945 m with one
             // alignment, 0.0972, 0.0865, 0.1083 m with PnP alone (docs/experiments.md).
             align_renders: 1,
             lost_after: 2,
             max_coast_s: 1.0,
-            motion: MotionConfig::default(),
+            rig: RigConfig::default(),
             keyframe: KeyframeTrigger::default(),
             // The replay's prior noise (a car's GNSS fix and heading): the box covers it.
             init_search: SearchBox {
@@ -182,7 +193,12 @@ impl TrackConfig {
                 self.deadline_ms
             ));
         }
-        self.motion.check()?;
+        let h = self.rig.camera_height_m;
+        if !(h >= 0.0 && h.is_finite()) {
+            return Err(format!(
+                "rig.camera_height_m = {h}: expected metres above the road, 0 (off) or more"
+            ));
+        }
         if self.budget.levels.is_empty() {
             return Err("budget.levels is empty: expected at least one level".into());
         }
@@ -235,9 +251,13 @@ mod tests {
         std::fs::write(&p, "deadline = 50\n").unwrap();
         let e = TrackConfig::read(&p).unwrap_err().to_string();
         assert!(e.contains("unknown field") && e.contains("deadline"), "{e}");
-        std::fs::write(&p, "[motion]\ngain_rotation = 0\n").unwrap();
+        std::fs::write(&p, "[rig]\ncamera_height_m = -1\n").unwrap();
         let e = TrackConfig::read(&p).unwrap_err().to_string();
-        assert!(e.contains("motion.gain_rotation = 0"), "{e}");
+        assert!(e.contains("rig.camera_height_m = -1"), "{e}");
+        // The noise knobs the filter replaced are gone.
+        std::fs::write(&p, "[motion]\nposition_noise_m = 0.08\n").unwrap();
+        let e = TrackConfig::read(&p).unwrap_err().to_string();
+        assert!(e.contains("unknown field") && e.contains("motion"), "{e}");
         std::fs::write(&p, "deadline_ms = 50\n").unwrap();
         assert_eq!(TrackConfig::read(&p).unwrap().deadline_ms, 50.0);
         std::fs::remove_dir_all(&dir).ok();

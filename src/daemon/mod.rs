@@ -87,6 +87,10 @@ pub struct TrackOutput {
     /// which way the frame pinned the camera least; its size leaves out the map's own
     /// errors, which on the demo map are several times larger.
     pub position_spread_m: Option<[f64; 3]>,
+    /// The pose's covariance in the motion filter (with the pose, whenever it has one): the
+    /// camera's position in world axes (metres) then a rotation about the world's x, y, z
+    /// axes (radians), as ROS's `geometry_msgs/PoseWithCovariance` orders it.
+    pub covariance: Option<nalgebra::Matrix6<f64>>,
     /// The budget level the frame ran at (0 is the best).
     pub level: usize,
     /// Renders on the frame's own path (0 when it was tracked against a ready keyframe).
@@ -120,6 +124,7 @@ impl TrackOutput {
             ncc: f32::NAN,
             iterations: 0,
             position_spread_m: None,
+            covariance: None,
             level: 0,
             renders: 0,
             keyframe: None,

@@ -1,1086 +1,915 @@
-//! The tracker's motion model: a constant-velocity alpha-beta filter on SE(3), its velocity
-//! a twist in the camera frame, and along the road a constant-acceleration (alpha-beta-gamma)
-//! one, for a car brakes and speeds up for seconds at a time.
+//! The tracker's motion model: one error-state Kalman filter on SE(3).
 //!
-//! One frame's refined pose is noisy (centimetres to a decimetre on the demo map, most of it
-//! sideways, where a shift trades against a turn), while a car's path is smooth: it cannot
-//! accelerate much, and hardly at all up and down. The translation gains come from that
-//! balance, per camera axis, as the steady state of a Kalman filter for a constant-velocity
-//! target (Kalata's tracking index: the acceleration's spread over one frame against the
-//! measurement's); the orientation, which a camera measures well, takes a gain of its own.
+//! The state is the vehicle's pose (vehicle to world), its twist per second in its own frame
+//! and, for a car, its acceleration along the road. The covariance of their errors is always
+//! carried: 13 x 13, the pose's error a right perturbation (translation first, then rotation,
+//! as [`Se3::exp`] takes a twist), then the twist's, then the acceleration's.
 //!
-//! Along the road a constant velocity lags a braking car: at 3 m/s^2 the steady state of
-//! the filter sits about 5 cm ahead of it (`a dt^2 (1 - alpha) / beta`), and as far behind
-//! while it speeds up again. There the filter also tracks the acceleration, driven by the
-//! spread of its change (jerk), with the steady-state Kalman gains of that model.
+//! The vehicle is the rig's own frame ([`Rig`]): for KITTI-360 the IMU of
+//! `calib_cam_to_pose.txt`, the point the car turns about, with camera-like axes (x right,
+//! y down, z forward); without a rig the camera is the vehicle. The prediction is a constant
+//! twist; what it cannot know (the accelerations, the along-road jerk) spreads as the
+//! platform's physics says ([`Platform`]).
 //!
-//! Steady-state gains assume a filter that has settled: from its first pose they hold that
-//! one measurement, errors and all, as if it were many, and let it go as slowly as they let
-//! any error go. With `kalman_from_start` the filter carries its covariance instead, from
-//! the spread of its first two poses, and each frame's gains come from the spread reached
-//! and that frame's own noise: the first frames are averaged, the gains settle on the
-//! steady state, and a noisy frame amid good ones weighs as little as it should.
+//! Each measured camera pose brings its own 6 x 6 covariance, the PnP fit's `s^2 (J^T J)^-1`.
+//! The map's own errors are far larger than the fit's residuals imply, so the filter learns
+//! a factor on each block (translation, rotation) online from its normalised innovations
+//! ([`ModelError`]). The road's height under the camera is a seventh, scalar measurement in the
+//! same update. One chi-square test of the innovation against `H P H^T + R` gates the update:
+//! a rejected measurement leaves the prediction, which the tracker coasts on.
 
-use nalgebra::{Matrix3, Vector3, Vector6};
-use serde::{Deserialize, Serialize};
+use nalgebra::{Matrix3, SMatrix, SVector, Vector3, Vector6};
 
 use crate::geom::{CameraToWorld, Se3};
 
-/// What the filter holds of the motion: a twist per second in the pivot's frame (the
-/// camera's axes at `MotionConfig::pivot_m`), and the rate of change of its along-road part
-/// (the camera's z).
-/// The frame interval the gates on a measurement's distance from the prediction are set
-/// for (the tracker's jump gates, the filter's innovation bound): the camera's 10 Hz
-/// (KITTI-360's, the synthetic rig's).
-pub const GATE_INTERVAL_S: f64 = 0.1;
+/// The error state's size: pose 6, twist 6, along-road acceleration 1.
+pub const STATE: usize = 13;
+pub type Covariance = SMatrix<f64, STATE, STATE>;
+/// A 6 x 6 pose covariance (translation first).
+pub type PoseCovariance = SMatrix<f64, 6, 6>;
+/// The measurement: a pose (6) and the road's height (1; zero weight when there is none).
+const MEASURED: usize = 7;
+const ACCEL: usize = 12;
 
-/// How much wider those gates are for a frame `dt` seconds after the last: in proportion,
-/// as the prediction's error grows with the interval (frames dropped while the tracker was
-/// busy); never narrower.
-pub fn gate_widening(dt: f64) -> f64 {
-    (dt / GATE_INTERVAL_S).max(1.0)
+/// The probability under which the innovation's chi-square test keeps a measurement: one in
+/// a thousand consistent measurements is refused.
+pub const GATE_PROBABILITY: f64 = 0.999;
+
+/// The spread (1 sigma, metres) of the map's road height under the camera against the
+/// camera's calibrated height: the road grid's own error and the car's heave on its springs.
+pub const ROAD_NOISE_M: f64 = 0.02;
+
+/// What the camera rides on, for the physics of its motion.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Platform {
+    /// A road vehicle: it brakes and speeds up for seconds at a time (the acceleration along
+    /// the road is a state, driven by a jerk), and hardly slides sideways or leaves its road.
+    Car,
+    /// A hand-held camera: it accelerates every way alike, and turns every way.
+    Handheld,
 }
 
+/// The spreads (1 sigma) of what the prediction cannot know, per second, along the vehicle's
+/// x (across), y (down), z (along) axes and about them.
+struct Physics {
+    /// m/s^2 (for a car, the along-road one is the acceleration state's starting spread).
+    accel: [f64; 3],
+    /// rad/s^2: a car's yaw rate steps from 0 to 38 degrees a second within a frame at a
+    /// corner (the synthetic revisit's turn); it hardly pitches or rolls.
+    angular: [f64; 3],
+    /// m/s^3 along the road: a car takes about half a second to brake from 0 to 3 m/s^2.
+    /// 0: no acceleration state.
+    jerk_along: f64,
+    /// The twist's spread before any measurement of it: m/s (a car's speed is anything up
+    /// to 20 m/s along its road, well under 1 m/s across and up), then rad/s.
+    start_twist: [f64; 6],
+}
+
+impl Platform {
+    fn physics(self) -> Physics {
+        match self {
+            Platform::Car => Physics {
+                accel: [1.0, 0.5, 3.0],
+                angular: [0.5, 4.0, 0.5],
+                jerk_along: 5.0,
+                start_twist: [0.5, 0.5, 20.0, 0.2, 0.7, 0.2],
+            },
+            Platform::Handheld => Physics {
+                accel: [1.0; 3],
+                angular: [2.0; 3],
+                jerk_along: 0.0,
+                start_twist: [0.5, 0.5, 0.5, 1.0, 1.0, 1.0],
+            },
+        }
+    }
+}
+
+/// The rig: where the camera sits on the vehicle, and what the vehicle is.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Motion {
-    pub velocity: Vector6<f64>,
-    /// m/s^2 (0 unless `jerk_along` is on).
-    pub accel_along: f64,
-    /// With `kalman_from_start`: the covariance of position, velocity and acceleration along
-    /// each camera axis (x, y, z; the acceleration is a state only along z, with
-    /// `jerk_along` on). None: the steady-state gains.
-    pub spread: Option<[Matrix3<f64>; 3]>,
-}
-
-impl Motion {
-    /// A motion at `velocity`, not accelerating.
-    pub fn steady(velocity: Vector6<f64>) -> Motion {
-        Motion {
-            velocity,
-            accel_along: 0.0,
-            spread: None,
-        }
-    }
-
-    /// The motion `dt` seconds on, unmeasured: its acceleration carried into the velocity.
-    pub fn carried(&self, dt: f64) -> Motion {
-        let mut m = *self;
-        m.velocity[2] += self.accel_along * dt;
-        m
-    }
-}
-
-#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct MotionConfig {
-    /// The spread (1 sigma, metres) of one frame's refined position; 0 takes each
-    /// measurement as it is.
-    pub position_noise_m: f64,
-    /// The spread (1 sigma, m/s^2) of the car's acceleration along the road (the camera's
-    /// z axis: braking, speeding up)...
-    pub accel_along: f64,
-    /// ...across it (x: a car does not slide sideways, and the turn itself is in the
-    /// velocity's rotation, so what is left is the lever arm from the rear axle to the
-    /// camera times the yaw rate's change, unless `pivot_m` puts the filter on that axle)...
-    pub accel_across: f64,
-    /// ...and up and down (the camera's y axis).
-    pub accel_vertical: f64,
-    /// The spread (1 sigma, m/s^3) of the change of the acceleration along the road: with
-    /// it the filter tracks that acceleration too, and `accel_along` is not used (0: a
-    /// constant velocity along the road as across it). A car takes about half a second to
-    /// brake from 0 to 3 m/s^2.
-    pub jerk_along: f64,
-    /// The fraction of the way from the predicted orientation to the measured one (1: the
-    /// measurement).
-    pub gain_rotation: f64,
-    /// A measured position farther from the prediction than this many `position_noise_m`
-    /// counts as only this far (in the same direction): one bad refinement moves the track
-    /// a bounded step, while a real change of course, seen frame after frame, still wins.
-    /// 0 turns the bound off. It holds for a frame 0.1 s on and widens with a longer
-    /// interval ([`gate_widening`]): behind a relocalization's walk (a second a step) it
-    /// held a correct measurement 2.3 m from the prediction to 0.24 m.
-    pub innovation_gate: f64,
-    /// The first velocity, from the first two poses, moves only along the view: a car
-    /// neither slides sideways nor leaves its road, while two poses 0.1 s apart, each
-    /// some centimetres off, make a sideways rate of a metre a second that the filter, which
-    /// trusts little sideways change, takes many frames to unlearn. Off for a camera that
-    /// moves every way alike (handheld).
-    pub first_velocity_along_only: bool,
-    /// The camera's calibrated height above the road, metres (0: not held to the road, as
-    /// for a handheld camera). The map's road under a measured pose is a second measure of
-    /// its height, far better than PnP's on a straight street, where up and down trades
-    /// against pitch.
+pub struct Rig {
+    /// Camera (rectified camera 0) to vehicle.
+    pub camera_to_vehicle: Se3,
+    pub platform: Platform,
+    /// The camera's calibrated height above the road, metres (0: not held to the road).
     pub camera_height_m: f64,
-    /// The spread (1 sigma, metres) of that measure: the map's road, the car's heave on its
-    /// springs.
-    pub road_noise_m: f64,
-    /// The PnP inliers at which one frame's position spreads `position_noise_m`. A frame
-    /// with n inliers spreads `sqrt(reference_inliers / n)` times that, as a least-squares
-    /// pose from n like points does, so a frame of few matches (a turn past close walls)
-    /// moves the track less and one of many more. 0: every frame alike.
-    pub reference_inliers: usize,
-    /// The render's NCC against the frame at which one frame's position spreads
-    /// `position_noise_m` (0: off). A frame whose refined render matches it at NCC c spreads
-    /// `sqrt((1 - c) / (1 - reference_ncc))` times that: the residual of two normalised
-    /// images is 2 (1 - c) a pixel, and a photometric fit's pose spreads as the square root
-    /// of its residual, so where the map renders a corner badly (the side street's mouth,
-    /// NCC 0.34-0.38, against a median of 0.50 over the revisit drive) that frame moves the
-    /// track less.
-    pub reference_ncc: f64,
-    /// Adds each frame's step scatter (how far its refinement's renders disagreed,
-    /// `refine::Evidence::step_scatter`, per camera axis) to its position noise, in
-    /// quadrature: where the map misleads, the renders disagree, and that frame moves the
-    /// track less along the axis they disagree on. Off: the noise as set.
-    pub noise_from_step_scatter: bool,
-    /// The factor on `position_noise_m` per camera axis (x, y, z) for the measurement at
-    /// hand: set by [`MotionConfig::for_measurement`], not configured.
-    #[serde(skip)]
-    pub axis_factor: [f64; 3],
-    /// Gains from the filter's covariance, carried from its first two poses (see the
-    /// module's comment), rather than its steady state from the first frame on.
-    pub kalman_from_start: bool,
-    /// Where the car turns about, in camera 0's frame (metres; x right, y down, z forward):
-    /// the point whose velocity points along the car's heading, its rear axle's midpoint
-    /// (on the synthetic rig the IMU, which the drives steer). The filter's constant
-    /// velocity is that point's: the camera ahead of it swings sideways in a turn, at the
-    /// yaw rate times its lever arm (1.3 m at 0.65 rad/s is 0.85 m/s), which a
-    /// camera-frame filter that trusts little sideways change takes many frames to learn.
-    /// [0, 0, 0]: the camera's own (a handheld camera).
-    pub pivot_m: [f64; 3],
 }
 
-impl Default for MotionConfig {
-    fn default() -> Self {
-        MotionConfig {
-            position_noise_m: 0.05,
-            accel_along: 3.0,
-            accel_across: 1.0,
-            accel_vertical: 0.5,
-            jerk_along: 5.0,
-            gain_rotation: 1.0,
-            innovation_gate: 3.0,
-            first_velocity_along_only: true,
+impl Rig {
+    /// A car whose camera is its vehicle frame (no calibration says otherwise).
+    pub fn car_camera(camera_height_m: f64) -> Rig {
+        Rig {
+            camera_to_vehicle: Se3::identity(),
+            platform: Platform::Car,
+            camera_height_m,
+        }
+    }
+
+    /// A hand-held camera: the camera is the vehicle, and there is no road.
+    pub fn handheld() -> Rig {
+        Rig {
+            camera_to_vehicle: Se3::identity(),
+            platform: Platform::Handheld,
             camera_height_m: 0.0,
-            road_noise_m: 0.02,
-            reference_inliers: 0,
-            reference_ncc: 0.0,
-            noise_from_step_scatter: false,
-            axis_factor: [1.0; 3],
-            kalman_from_start: false,
-            pivot_m: [0.0; 3],
         }
     }
 }
 
-impl MotionConfig {
-    /// Values that parse but cannot work.
-    pub fn check(&self) -> Result<(), String> {
-        if !(self.position_noise_m >= 0.0 && self.position_noise_m.is_finite()) {
-            return Err(format!(
-                "motion.position_noise_m = {}: expected a number of metres, 0 or more",
-                self.position_noise_m
-            ));
-        }
-        for (name, a) in [
-            ("accel_along", self.accel_along),
-            ("accel_across", self.accel_across),
-            ("accel_vertical", self.accel_vertical),
-        ] {
-            if !(a > 0.0 && a.is_finite()) {
-                return Err(format!("motion.{name} = {a}: expected a positive m/s^2"));
+/// The filter's state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct State {
+    /// Vehicle to world.
+    pub pose: Se3,
+    /// Per second, in the vehicle's frame, translation first.
+    pub twist: Vector6<f64>,
+    /// m/s^2 along the vehicle's z (0 for a platform without it).
+    pub accel_along: f64,
+    pub cov: Covariance,
+    /// Measurements taken since the start (the velocity is known from the first on).
+    pub updates: u32,
+}
+
+/// The map's own error, which the fit's covariance leaves out: a variance per camera axis
+/// (x, y, z in m^2, then rotations about them in rad^2) added to each measurement's, learned
+/// online from the innovations (covariance matching, as Sage and Husa's adaptive filter): an
+/// axis whose innovations spread more than `H P H^T + R` says gets more.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ModelError {
+    pub variance: [f64; 6],
+    /// Innovations learned from so far.
+    pub samples: u32,
+}
+
+/// How fast the model error follows the innovations once it has seen 1 / rate of them: about
+/// the last 1 / rate measurements. Before that it is their plain mean, so that the first
+/// frames, whose model error is unknown, are not taken at the fit's word for long.
+const LEARNING_RATE: f64 = 0.1;
+
+impl ModelError {
+    /// One step towards the variance that explains axis by axis the innovation `y` (camera
+    /// frame) beyond the prediction's spread `predicted` and the fit's `fit`. Each squared
+    /// innovation counts at most up to the gate's sigmas, so one outlier moves it a bounded
+    /// step.
+    fn learn(&mut self, y: &Vector6<f64>, predicted: &PoseCovariance, fit: &PoseCovariance) {
+        let cap = chi_square_quantile(GATE_PROBABILITY, 1);
+        self.samples = self.samples.saturating_add(1);
+        let rate = (1.0 / self.samples as f64).max(LEARNING_RATE);
+        for k in 0..6 {
+            let known = predicted[(k, k)] + fit[(k, k)];
+            let expected = known + self.variance[k];
+            let sq = (y[k] * y[k]).min(cap * expected);
+            if sq.is_finite() {
+                let target = (sq - known).max(0.0);
+                self.variance[k] += rate * (target - self.variance[k]);
             }
         }
-        if !(self.jerk_along >= 0.0 && self.jerk_along.is_finite()) {
-            return Err(format!(
-                "motion.jerk_along = {}: expected m/s^3, 0 (off) or more",
-                self.jerk_along
-            ));
-        }
-        if !(self.innovation_gate >= 0.0 && self.innovation_gate.is_finite()) {
-            return Err(format!(
-                "motion.innovation_gate = {}: expected a number of sigmas, 0 or more",
-                self.innovation_gate
-            ));
-        }
-        if !(self.camera_height_m >= 0.0 && self.camera_height_m.is_finite()) {
-            return Err(format!(
-                "motion.camera_height_m = {}: expected metres above the road, 0 (off) or more",
-                self.camera_height_m
-            ));
-        }
-        if !(self.road_noise_m > 0.0 && self.road_noise_m.is_finite()) {
-            return Err(format!(
-                "motion.road_noise_m = {}: expected a positive number of metres",
-                self.road_noise_m
-            ));
-        }
-        if !self
-            .pivot_m
-            .iter()
-            .all(|v| v.is_finite() && v.abs() <= 20.0)
-        {
-            return Err(format!(
-                "motion.pivot_m = {:?}: expected metres in the camera's frame, within 20 m",
-                self.pivot_m
-            ));
-        }
-        if !(self.reference_ncc >= 0.0 && self.reference_ncc < 1.0) {
-            return Err(format!(
-                "motion.reference_ncc = {}: expected an NCC in [0, 1) (0: off)",
-                self.reference_ncc
-            ));
-        }
-        if !(self.gain_rotation > 0.0 && self.gain_rotation <= 1.0) {
-            return Err(format!(
-                "motion.gain_rotation = {}: expected a fraction in (0, 1]",
-                self.gain_rotation
-            ));
-        }
-        Ok(())
     }
 
-    /// This model for a measurement from `inliers` PnP inliers: its position noise scaled
-    /// by `reference_inliers` (see there).
-    pub fn for_inliers(&self, inliers: usize) -> MotionConfig {
-        if self.reference_inliers == 0 || inliers == 0 {
-            return *self;
-        }
-        self.with_noise_scaled((self.reference_inliers as f64 / inliers as f64).sqrt())
+    /// The fit's covariance `cov` with the model error added.
+    fn apply(&self, cov: &PoseCovariance) -> PoseCovariance {
+        cov + PoseCovariance::from_diagonal(&Vector6::from(self.variance))
     }
 
-    /// This model with its position noise `scale` times as large.
-    fn with_noise_scaled(&self, scale: f64) -> MotionConfig {
-        MotionConfig {
-            position_noise_m: self.position_noise_m * scale,
-            ..*self
-        }
-    }
-
-    /// This model for a measurement whose render matched the frame at NCC `ncc`: its
-    /// position noise scaled by `reference_ncc` (see there). An NCC outside (-1, 1), as a
-    /// frame that was not rendered gives (NaN), leaves it as it is.
-    pub fn for_ncc(&self, ncc: f64) -> MotionConfig {
-        if self.reference_ncc <= 0.0 || !(ncc > -1.0 && ncc < 1.0) {
-            return *self;
-        }
-        self.with_noise_scaled(((1.0 - ncc) / (1.0 - self.reference_ncc)).sqrt())
-    }
-
-    /// This model for a measurement from `inliers` PnP inliers, whose render matched the
-    /// frame at NCC `ncc` and whose refinement's steps scattered by `scatter` (metres along
-    /// the camera's x, y, z): the noise scaled by the inliers and the NCC, and with
-    /// `noise_from_step_scatter` the scatter added to it per axis.
-    pub fn for_measurement(
-        &self,
-        inliers: usize,
-        ncc: f64,
-        scatter: Option<[f64; 3]>,
-    ) -> MotionConfig {
-        let mut m = self.for_inliers(inliers).for_ncc(ncc);
-        let base = m.position_noise_m;
-        if let (true, Some(s)) = (self.noise_from_step_scatter, scatter) {
-            if base > 0.0 && s.iter().all(|v| v.is_finite()) {
-                m.axis_factor = s.map(|v| (1.0 + (v / base).powi(2)).sqrt());
+    /// The model error's 1-sigma spreads: metres along the camera's axes, then degrees.
+    pub fn sigmas(&self) -> [f64; 6] {
+        std::array::from_fn(|k| {
+            let s = self.variance[k].max(0.0).sqrt();
+            if k < 3 {
+                s
+            } else {
+                s.to_degrees()
             }
-        }
-        m
+        })
     }
+}
 
-    /// The position noise (metres) along camera axis `k`.
-    fn noise_along(&self, k: usize) -> f64 {
-        self.position_noise_m * self.axis_factor[k]
-    }
+/// One measured camera pose.
+#[derive(Debug, Clone, Copy)]
+pub struct Measurement {
+    pub pose: CameraToWorld,
+    /// Its fit's covariance: a right perturbation in the camera's frame, translation first.
+    pub covariance: PoseCovariance,
+    /// The map's road height (world z) under the camera, where the rig holds it.
+    pub road_z: Option<f64>,
+}
 
-    /// The gains (alpha on the pose, beta on the velocity) per twist component, translation
-    /// first, for a frame interval of `dt` seconds.
-    pub fn gains(&self, dt: f64) -> ([f64; 6], [f64; 6]) {
-        let mut alpha = [1.0; 6];
-        let mut beta = [1.0; 6];
-        if self.position_noise_m > 0.0 {
-            // Camera axes: x across the road, y down, z along it.
-            let accel = [self.accel_across, self.accel_vertical, self.accel_along];
-            for k in 0..3 {
-                (alpha[k], beta[k]) = alpha_beta(accel[k] * dt * dt / self.noise_along(k));
-            }
-        }
-        let a = self.gain_rotation;
-        // Benedict-Bordner: the velocity gain that goes with alpha (1 with 1).
-        for k in 3..6 {
-            alpha[k] = a;
-            beta[k] = a * a / (2.0 - a);
-        }
-        (alpha, beta)
-    }
+/// What the gate made of a measurement.
+#[derive(Debug, Clone, Copy)]
+pub struct Verdict {
+    /// The normalised innovation squared and its degrees of freedom.
+    pub nis: f64,
+    pub dof: usize,
+    /// The translation's, the rotation's and the road's own parts of it (3, 3 and 1 degrees
+    /// of freedom; the road's 0 without one).
+    pub parts: [f64; 3],
+    pub accepted: bool,
+}
 
-    /// The gains of the along-road position, velocity and acceleration on the along-road
-    /// innovation, when the filter tracks that acceleration (`jerk_along` and
-    /// `position_noise_m` on): the steady state of the Kalman filter for a constant
-    /// acceleration driven by a jerk held over each interval.
-    pub fn along_gains(&self, dt: f64) -> Option<Vector3<f64>> {
-        if self.jerk_along <= 0.0 || self.position_noise_m <= 0.0 || dt <= 0.0 {
-            return None;
-        }
-        Some(self.settled(2, dt).0)
-    }
+/// The chi-square quantile for probability `p` and `k` degrees of freedom (Wilson and
+/// Hilferty's cube-root normal approximation; within 2% for k >= 3 at these p).
+pub fn chi_square_quantile(p: f64, k: usize) -> f64 {
+    let k = k as f64;
+    let a = 2.0 / (9.0 * k);
+    (k * (1.0 - a + normal_quantile(p) * a.sqrt()).powi(3)).max(0.0)
+}
 
-    /// Whether camera axis `k` carries an acceleration state.
-    fn accelerates(&self, k: usize) -> bool {
-        k == 2 && self.jerk_along > 0.0
-    }
-
-    /// Camera axis `k`'s model over `dt`: the transition of (position, velocity,
-    /// acceleration) and the column that the process noise enters by. Without an
-    /// acceleration state the acceleration is white, held over each interval (the model of
-    /// Kalata's tracking index); with one, so is the jerk.
-    fn axis_model(&self, k: usize, dt: f64) -> (Matrix3<f64>, Vector3<f64>) {
-        let f = Matrix3::new(1.0, dt, dt * dt / 2.0, 0.0, 1.0, dt, 0.0, 0.0, 1.0);
-        let g = if self.accelerates(k) {
-            Vector3::new(dt.powi(3) / 6.0, dt * dt / 2.0, dt) * self.jerk_along
+/// The standard normal quantile (Acklam's rational approximation, relative error < 1.2e-9).
+pub fn normal_quantile(p: f64) -> f64 {
+    const A: [f64; 6] = [
+        -3.969683028665376e1,
+        2.209460984245205e2,
+        -2.759285104469687e2,
+        1.383_577_518_672_69e2,
+        -3.066479806614716e1,
+        2.506628277459239,
+    ];
+    const B: [f64; 5] = [
+        -5.447609879822406e1,
+        1.615858368580409e2,
+        -1.556989798598866e2,
+        6.680131188771972e1,
+        -1.328068155288572e1,
+    ];
+    const C: [f64; 6] = [
+        -7.784894002430293e-3,
+        -3.223964580411365e-1,
+        -2.400758277161838,
+        -2.549732539343734,
+        4.374664141464968,
+        2.938163982698783,
+    ];
+    const D: [f64; 4] = [
+        7.784695709041462e-3,
+        3.224671290700398e-1,
+        2.445134137142996,
+        3.754408661907416,
+    ];
+    let tail = |q: f64| {
+        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+    };
+    if p <= 0.0 || p >= 1.0 {
+        return if p <= 0.0 {
+            f64::NEG_INFINITY
         } else {
-            let accel = [self.accel_across, self.accel_vertical, self.accel_along];
-            Vector3::new(dt * dt / 2.0, dt, 0.0) * accel[k]
+            f64::INFINITY
         };
-        (f, g)
+    }
+    if p < 0.02425 {
+        tail((-2.0 * p.ln()).sqrt())
+    } else if p > 1.0 - 0.02425 {
+        -tail((-2.0 * (1.0 - p).ln()).sqrt())
+    } else {
+        let q = p - 0.5;
+        let r = q * q;
+        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q
+            / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
+    }
+}
+
+/// The skew-symmetric matrix of `v`.
+fn hat(v: &Vector3<f64>) -> Matrix3<f64> {
+    v.cross_matrix()
+}
+
+/// The adjoint of `t` on twists (translation first): `t exp(xi) t^-1 = exp(Ad(t) xi)`.
+pub fn adjoint(t: &Se3) -> PoseCovariance {
+    let r = t.rotation();
+    let mut ad = PoseCovariance::zeros();
+    ad.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
+    ad.fixed_view_mut::<3, 3>(3, 3).copy_from(&r);
+    ad.fixed_view_mut::<3, 3>(0, 3)
+        .copy_from(&(hat(&t.translation()) * r));
+    ad
+}
+
+/// A right-perturbation covariance of a pose `t`, translation first, as the covariance of its
+/// position (world axes, metres) and of a rotation about the world's axes (radians): the
+/// order and frame of ROS's `geometry_msgs/PoseWithCovariance`.
+pub fn in_world_axes(t: &Se3, cov: &PoseCovariance) -> PoseCovariance {
+    let r = t.rotation();
+    let mut j = PoseCovariance::zeros();
+    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
+    j.fixed_view_mut::<3, 3>(3, 3).copy_from(&r);
+    j * cov * j.transpose()
+}
+
+/// The motion model of one rig.
+#[derive(Debug, Clone, Copy)]
+pub struct MotionModel {
+    pub rig: Rig,
+}
+
+impl MotionModel {
+    pub fn new(rig: Rig) -> MotionModel {
+        MotionModel { rig }
     }
 
-    /// The covariance of axis `k` carried `dt` seconds on, unmeasured.
-    fn predicted_spread(&self, k: usize, p: &Matrix3<f64>, dt: f64) -> Matrix3<f64> {
-        let (f, g) = self.axis_model(k, dt);
-        f * p * f.transpose() + g * g.transpose()
+    fn physics(&self) -> Physics {
+        self.rig.platform.physics()
     }
 
-    /// One Kalman step of axis `k` from covariance `p`: the gains on its position
-    /// innovation, and the covariance after the measurement.
-    fn kalman_step(&self, k: usize, p: &Matrix3<f64>, dt: f64) -> (Vector3<f64>, Matrix3<f64>) {
-        let predicted = self.predicted_spread(k, p, dt);
-        let r = self.noise_along(k).powi(2);
-        let gain = predicted.column(0) / (predicted[(0, 0)] + r);
-        (gain, predicted - gain * predicted.row(0))
+    fn vehicle_to_camera(&self) -> Se3 {
+        self.rig.camera_to_vehicle.inverse()
     }
 
-    /// The steady state of axis `k`: its gains and its covariance after a measurement.
-    fn settled(&self, k: usize, dt: f64) -> (Vector3<f64>, Matrix3<f64>) {
-        // The Riccati recursion from a wide start; it settles in about 70 steps at 0.1 s.
-        let wide = if self.accelerates(k) { 1.0 } else { 0.0 };
-        let mut p = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, wide));
-        let mut k_last = Vector3::zeros();
-        for _ in 0..1000 {
-            let (gain, next) = self.kalman_step(k, &p, dt);
-            p = next;
-            let settled = (gain - k_last).norm() < 1e-12;
-            k_last = gain;
-            if settled {
-                break;
+    /// The camera's pose when the vehicle is at `state`.
+    pub fn camera(&self, state: &State) -> CameraToWorld {
+        CameraToWorld(state.pose.compose(&self.rig.camera_to_vehicle))
+    }
+
+    /// The vehicle's pose when the camera is at `camera`.
+    fn vehicle(&self, camera: &CameraToWorld) -> Se3 {
+        camera.0.compose(&self.vehicle_to_camera())
+    }
+
+    /// A camera-frame pose covariance as the vehicle's.
+    fn in_vehicle_frame(&self, cov: &PoseCovariance) -> PoseCovariance {
+        let ad = adjoint(&self.rig.camera_to_vehicle);
+        ad * cov * ad.transpose()
+    }
+
+    /// The camera pose's covariance at `state`: a right perturbation in the camera's frame,
+    /// translation first.
+    pub fn camera_covariance(&self, state: &State) -> PoseCovariance {
+        let ad = adjoint(&self.vehicle_to_camera());
+        let p = state.cov.fixed_view::<6, 6>(0, 0).into_owned();
+        symmetric(&(ad * p * ad.transpose()))
+    }
+
+    /// The filter started at a first measured pose, inflated by `model_error`: its twist
+    /// unknown but for the platform's spread.
+    pub fn start(&self, m: &Measurement, model_error: &ModelError) -> State {
+        let p = self.physics();
+        let mut cov = Covariance::zeros();
+        cov.fixed_view_mut::<6, 6>(0, 0)
+            .copy_from(&self.in_vehicle_frame(&model_error.apply(&m.covariance)));
+        for k in 0..6 {
+            cov[(6 + k, 6 + k)] = p.start_twist[k].powi(2);
+        }
+        if p.jerk_along > 0.0 {
+            cov[(ACCEL, ACCEL)] = p.accel[2].powi(2);
+        }
+        State {
+            pose: self.vehicle(&m.pose),
+            twist: Vector6::zeros(),
+            accel_along: 0.0,
+            cov: symmetric(&cov),
+            updates: 0,
+        }
+    }
+
+    /// The twist unmeasured again (a clock that jumped says nothing about the motion), the
+    /// pose kept.
+    pub fn forget_motion(&self, state: &State) -> State {
+        let p = self.physics();
+        let mut s = *state;
+        s.twist = Vector6::zeros();
+        s.accel_along = 0.0;
+        for i in 6..STATE {
+            for j in 0..STATE {
+                s.cov[(i, j)] = 0.0;
+                s.cov[(j, i)] = 0.0;
             }
         }
-        (k_last, p)
-    }
-
-    /// The motion that the first two poses, `dt` seconds apart, start the filter with:
-    /// `velocity` between them, and with `kalman_from_start` its spread. The position
-    /// spreads as this measurement does; the velocity as the difference of two such (along
-    /// the view, or every way with `first_velocity_along_only` off), or across and up and
-    /// down, where a car does not slide, as little as a settled filter knows it; the
-    /// acceleration by `accel_along`.
-    pub fn start(&self, velocity: Vector6<f64>, dt: f64) -> Motion {
-        let mut m = Motion::steady(velocity);
-        if !self.kalman_from_start || self.position_noise_m <= 0.0 || dt <= 0.0 {
-            return m;
+        for k in 0..6 {
+            s.cov[(6 + k, 6 + k)] = p.start_twist[k].powi(2);
         }
-        let spread = std::array::from_fn(|k| {
-            let r = self.noise_along(k).powi(2);
-            let v = if k == 2 || !self.first_velocity_along_only {
-                2.0 * r / (dt * dt)
-            } else {
-                self.settled(k, dt).1[(1, 1)]
-            };
-            let a = if self.accelerates(k) {
-                self.accel_along.powi(2)
-            } else {
-                0.0
-            };
-            Matrix3::from_diagonal(&Vector3::new(r, v, a))
-        });
-        m.spread = Some(spread);
-        m
+        if p.jerk_along > 0.0 {
+            s.cov[(ACCEL, ACCEL)] = p.accel[2].powi(2);
+        }
+        s.updates = 0;
+        s
     }
 
-    /// The motion `dt` seconds on, unmeasured (a frame that failed): its acceleration
-    /// carried into the velocity and its spread grown by the model's.
-    pub fn coasted(&self, motion: &Motion, dt: f64) -> Motion {
-        let mut m = motion.carried(dt);
-        if let Some(spread) = &mut m.spread {
-            for (k, p) in spread.iter_mut().enumerate() {
-                *p = self.predicted_spread(k, p, dt);
+    /// The state `dt` seconds on: the twist held (and the acceleration carried into it), the
+    /// covariance grown by the platform's spreads.
+    pub fn predict(&self, s: &State, dt: f64) -> State {
+        let dt = dt.max(0.0);
+        let p = self.physics();
+        let mut u = s.twist * dt;
+        u[2] += s.accel_along * dt * dt / 2.0;
+        let mut f = Covariance::identity();
+        f.fixed_view_mut::<6, 6>(0, 0)
+            .copy_from(&adjoint(&Se3::exp(&-u)));
+        for k in 0..6 {
+            f[(k, 6 + k)] = dt;
+        }
+        if p.jerk_along > 0.0 {
+            f[(2, ACCEL)] = dt * dt / 2.0;
+            f[(8, ACCEL)] = dt;
+        }
+        let mut cov = f * s.cov * f.transpose();
+        // The white acceleration held over the interval (per axis), or along a car's road the
+        // white jerk.
+        for k in 0..6 {
+            let mut g = SVector::<f64, STATE>::zeros();
+            if k == 2 && p.jerk_along > 0.0 {
+                g[2] = dt.powi(3) / 6.0;
+                g[8] = dt * dt / 2.0;
+                g[ACCEL] = dt;
+                g *= p.jerk_along;
+            } else {
+                let sigma = if k < 3 { p.accel[k] } else { p.angular[k - 3] };
+                g[k] = dt * dt / 2.0 * sigma;
+                g[6 + k] = dt * sigma;
             }
+            cov += g * g.transpose();
         }
-        m
+        let mut twist = s.twist;
+        twist[2] += s.accel_along * dt;
+        State {
+            pose: s.pose.compose(&Se3::exp(&u)),
+            twist,
+            accel_along: s.accel_along,
+            cov: symmetric(&cov),
+            updates: s.updates,
+        }
     }
 
-    /// The velocity (a twist per second in the pivot's frame) of the first interval, from
-    /// `last` to `measured` over `dt` seconds.
-    pub fn first_velocity(
+    /// The measurement's innovation, its Jacobian and its noise at the predicted `s`. The
+    /// seventh row is the road's height, zero (and of unit noise, so it weighs nothing)
+    /// where there is none.
+    #[allow(clippy::type_complexity)]
+    fn linearise(
         &self,
-        last: &CameraToWorld,
-        measured: &CameraToWorld,
-        dt: f64,
-    ) -> Vector6<f64> {
-        let mut v = self
-            .at_pivot(last)
-            .inverse()
-            .compose(&self.at_pivot(measured))
-            .log()
-            / dt;
-        if self.first_velocity_along_only {
-            // Camera axes: x across the road, y down.
-            v[0] = 0.0;
-            v[1] = 0.0;
-        }
-        v
+        s: &State,
+        m: &Measurement,
+        model_error: &ModelError,
+    ) -> (
+        SVector<f64, MEASURED>,
+        SMatrix<f64, MEASURED, STATE>,
+        SMatrix<f64, MEASURED, MEASURED>,
+        usize,
+    ) {
+        let mut y = SVector::<f64, MEASURED>::zeros();
+        let mut h = SMatrix::<f64, MEASURED, STATE>::zeros();
+        let mut r = SMatrix::<f64, MEASURED, MEASURED>::zeros();
+        let pose_y = s.pose.inverse().compose(&self.vehicle(&m.pose)).log();
+        y.fixed_rows_mut::<6>(0).copy_from(&pose_y);
+        h.fixed_view_mut::<6, 6>(0, 0)
+            .copy_from(&PoseCovariance::identity());
+        r.fixed_view_mut::<6, 6>(0, 0)
+            .copy_from(&self.in_vehicle_frame(&model_error.apply(&m.covariance)));
+        r[(6, 6)] = 1.0;
+        let held = self.rig.camera_height_m > 0.0;
+        let dof = match (held, m.road_z) {
+            (true, Some(z)) => {
+                // The camera's centre, c = R t_vc + t, moves by R drho - R [t_vc]x dphi.
+                let rot = s.pose.rotation();
+                let t_vc = self.rig.camera_to_vehicle.translation();
+                let centre = s.pose.transform_point(&t_vc);
+                y[6] = z + self.rig.camera_height_m - centre.z;
+                let dp = rot.row(2).into_owned();
+                let dr = -(rot * hat(&t_vc)).row(2).into_owned();
+                h.fixed_view_mut::<1, 3>(6, 0).copy_from(&dp);
+                h.fixed_view_mut::<1, 3>(6, 3).copy_from(&dr);
+                r[(6, 6)] = ROAD_NOISE_M.powi(2);
+                7
+            }
+            _ => 6,
+        };
+        (y, h, r, dof)
     }
 
-    /// A measured pose with its height fused with `camera_height_m` above the road at
-    /// `road_z` (world z up), each weighed by its spread (the measurement's that along the
-    /// camera's y, which on a car points down); the orientation as measured.
-    pub fn held_to_road(&self, measured: &CameraToWorld, road_z: f64) -> CameraToWorld {
-        if self.camera_height_m <= 0.0 {
-            return *measured;
-        }
-        let (pnp, road) = (self.noise_along(1).powi(2), self.road_noise_m.powi(2));
-        let k = if pnp > 0.0 { pnp / (pnp + road) } else { 0.0 };
-        let mut centre = measured.centre();
-        centre.z += k * (road_z + self.camera_height_m - centre.z);
-        CameraToWorld(Se3::from_rt(measured.0.rotation(), centre))
-    }
-
-    /// The pivot's pose (pivot to world) when the camera is at `camera`.
-    fn at_pivot(&self, camera: &CameraToWorld) -> Se3 {
-        camera.0.compose(&Se3::from_rt(
-            Matrix3::identity(),
-            Vector3::from(self.pivot_m),
-        ))
-    }
-
-    /// The camera's pose when the pivot is at `pivot`.
-    fn camera_at(&self, pivot: &Se3) -> CameraToWorld {
-        CameraToWorld(pivot.compose(&Se3::from_rt(
-            Matrix3::identity(),
-            -Vector3::from(self.pivot_m),
-        )))
-    }
-
-    /// The pose `dt` seconds on from `last` at `motion`.
-    pub fn predict(&self, last: &CameraToWorld, motion: &Motion, dt: f64) -> CameraToWorld {
-        let mut twist = motion.velocity * dt;
-        twist[2] += motion.accel_along * dt * dt / 2.0;
-        self.camera_at(&self.at_pivot(last).compose(&Se3::exp(&twist)))
-    }
-
-    /// The filtered pose and motion from the prediction over `dt` seconds (from a pose at
-    /// `motion`) and a measured pose.
+    /// The predicted state `s` updated by measurement `m`, or left as it is when the
+    /// innovation fails the chi-square test; `model_error` learns from the innovation either
+    /// way.
     pub fn update(
         &self,
-        predicted: &CameraToWorld,
-        motion: &Motion,
-        measured: &CameraToWorld,
-        dt: f64,
-    ) -> (CameraToWorld, Motion) {
-        let predicted = self.at_pivot(predicted);
-        let mut innovation = predicted.inverse().compose(&self.at_pivot(measured)).log();
-        let limit = self.innovation_gate * self.position_noise_m * gate_widening(dt);
-        let moved = innovation.fixed_rows::<3>(0).norm();
-        if limit > 0.0 && moved > limit {
-            innovation.fixed_rows_mut::<3>(0).scale_mut(limit / moved);
+        s: &State,
+        m: &Measurement,
+        model_error: &mut ModelError,
+    ) -> (State, Verdict) {
+        let (y, h, r, dof) = self.linearise(s, m, model_error);
+        let ph = s.cov * h.transpose();
+        let innovation_cov = symmetric(&(h * ph + r));
+        let Some(s_inv) = innovation_cov.try_inverse() else {
+            let verdict = Verdict {
+                nis: f64::INFINITY,
+                dof,
+                parts: [f64::INFINITY; 3],
+                accepted: false,
+            };
+            return (*s, verdict);
+        };
+        let nis = (y.transpose() * s_inv * y)[(0, 0)];
+        // The pose's innovation and predicted spread in the camera's frame, for the model
+        // error, whose axes are the camera's.
+        let to_camera = adjoint(&self.vehicle_to_camera());
+        let y_camera = to_camera * y.fixed_rows::<6>(0);
+        let hph = (h * ph).fixed_view::<6, 6>(0, 0).into_owned();
+        let predicted = to_camera * hph * to_camera.transpose();
+        model_error.learn(&y_camera, &predicted, &m.covariance);
+        let block = |o: usize| {
+            let sb = innovation_cov.fixed_view::<3, 3>(o, o).into_owned();
+            let yb = y.fixed_rows::<3>(o).into_owned();
+            sb.try_inverse()
+                .map_or(f64::NAN, |i| (yb.transpose() * i * yb)[(0, 0)])
+        };
+        let road = y[6] * y[6] / innovation_cov[(6, 6)];
+        let accepted = nis.is_finite() && nis <= chi_square_quantile(GATE_PROBABILITY, dof);
+        let verdict = Verdict {
+            nis,
+            dof,
+            parts: [block(0), block(3), road],
+            accepted,
+        };
+        if !accepted {
+            return (*s, verdict);
         }
-        let (alpha, beta) = self.gains(dt);
-        let mut step = innovation;
-        let mut m = *motion;
-        if let Some(spread) = &mut m.spread {
-            // The velocity at the predicted pose is the last one carried on by the
-            // acceleration; each axis takes its own Kalman step.
-            let carried = motion.carried(dt);
-            for (k, p) in spread.iter_mut().enumerate() {
-                let (gain, next) = self.kalman_step(k, p, dt);
-                *p = next;
-                step[k] = gain[0] * innovation[k];
-                m.velocity[k] = carried.velocity[k] + gain[1] * innovation[k];
-                if self.accelerates(k) {
-                    m.accel_along = carried.accel_along + gain[2] * innovation[k];
-                }
-            }
-            for k in 3..6 {
-                step[k] *= alpha[k];
-                m.velocity[k] += beta[k] * innovation[k] / dt.max(1e-6);
-            }
-            return (self.camera_at(&predicted.compose(&Se3::exp(&step))), m);
-        }
-        let along = self.along_gains(dt);
-        for k in 0..6 {
-            if k == 2 && along.is_some() {
-                continue;
-            }
-            step[k] *= alpha[k];
-            m.velocity[k] += beta[k] * innovation[k] / dt.max(1e-6);
-        }
-        match along {
-            Some(g) => {
-                // The velocity at the predicted pose is the last one carried on by the
-                // acceleration.
-                let r = innovation[2];
-                step[2] = g[0] * r;
-                m.velocity[2] = motion.carried(dt).velocity[2] + g[1] * r;
-                m.accel_along += g[2] * r;
-            }
-            None => m.accel_along = 0.0,
-        }
-        (self.camera_at(&predicted.compose(&Se3::exp(&step))), m)
+        let k = ph * s_inv;
+        let dx = k * y;
+        let i_kh = Covariance::identity() - k * h;
+        // Joseph's form: positive definite whatever the rounding.
+        let cov = i_kh * s.cov * i_kh.transpose() + k * r * k.transpose();
+        let state = State {
+            pose: s
+                .pose
+                .compose(&Se3::exp(&dx.fixed_rows::<6>(0).into_owned())),
+            twist: s.twist + dx.fixed_rows::<6>(6),
+            accel_along: s.accel_along + dx[ACCEL],
+            cov: symmetric(&cov),
+            updates: s.updates + 1,
+        };
+        (state, verdict)
     }
 }
 
-/// Kalata's steady-state alpha-beta gains for tracking index `lambda`.
-pub fn alpha_beta(lambda: f64) -> (f64, f64) {
-    let r = (4.0 + lambda - (8.0 * lambda + lambda * lambda).sqrt()) / 4.0;
-    let alpha = 1.0 - r * r;
-    let beta = 2.0 * (2.0 - alpha) - 4.0 * (1.0 - alpha).sqrt();
-    (alpha, beta)
+fn symmetric<const N: usize>(m: &SMatrix<f64, N, N>) -> SMatrix<f64, N, N> {
+    (m + m.transpose()) * 0.5
+}
+
+/// The normalised estimation error squared of a position and of an orientation: the truth
+/// `truth` against the estimate `est` with its camera covariance `cov` in world axes
+/// ([`in_world_axes`]). Each has 3 degrees of freedom: a consistent filter averages 3.
+pub fn nees(
+    est: &CameraToWorld,
+    truth: &CameraToWorld,
+    cov: &PoseCovariance,
+) -> Option<(f64, f64)> {
+    let dp = truth.centre() - est.centre();
+    let dr = Se3::from_rt(
+        truth.0.rotation() * est.0.rotation().transpose(),
+        Vector3::zeros(),
+    )
+    .log()
+    .fixed_rows::<3>(3)
+    .into_owned();
+    let pp = cov.fixed_view::<3, 3>(0, 0).into_owned().try_inverse()?;
+    let rr = cov.fixed_view::<3, 3>(3, 3).into_owned().try_inverse()?;
+    Some((
+        (dp.transpose() * pp * dp)[(0, 0)],
+        (dr.transpose() * rr * dr)[(0, 0)],
+    ))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
 
-    #[test]
-    fn the_gates_widen_in_proportion_to_a_longer_interval_and_never_narrow() {
-        assert_eq!(gate_widening(GATE_INTERVAL_S), 1.0);
-        assert_eq!(gate_widening(0.05), 1.0);
-        assert!((gate_widening(0.5) - 5.0).abs() < 1e-12);
+    type Rng = rand_pcg::Pcg64;
+
+    /// A measurement of `truth` drawn from covariance `cov` (camera frame).
+    fn measure(truth: &CameraToWorld, cov: &PoseCovariance, rng: &mut Rng) -> CameraToWorld {
+        let l = cov.cholesky().unwrap().l();
+        let z = Vector6::from_fn(|_, _| StandardNormal.sample(rng));
+        CameraToWorld(truth.0.compose(&Se3::exp(&(l * z))))
     }
-    use crate::geom::pose::pose_delta;
-    use rand::{Rng, SeedableRng};
 
-    #[test]
-    fn gains_follow_the_tracking_index() {
-        // A quiet target against a noisy measurement: small gains; the reverse: near 1.
-        let (a, b) = alpha_beta(0.01);
-        assert!(a < 0.2 && b < 0.02 && b > 0.0, "{a} {b}");
-        let (a, b) = alpha_beta(100.0);
-        assert!(a > 0.99 && b > 1.8, "{a} {b}");
-        // The Kalman steady state satisfies beta^2 / (1 - alpha) = lambda^2.
-        for lambda in [0.1, 0.4, 2.0] {
-            let (a, b) = alpha_beta(lambda);
-            assert!((b * b / (1.0 - a) - lambda * lambda).abs() < 1e-9);
+    fn diag(t: f64, r: f64) -> PoseCovariance {
+        PoseCovariance::from_diagonal(&Vector6::new(t * t, t * t, t * t, r * r, r * r, r * r))
+    }
+
+    /// The synthetic rig's camera: 1.3 m ahead of the IMU the drives steer, 0.25 m left of it
+    /// and 0.7 m above, turned a little.
+    fn synthetic_rig() -> Rig {
+        Rig {
+            camera_to_vehicle: Se3::exp(&Vector6::new(-0.25, -0.7, 1.3, 0.01, -0.02, 0.005)),
+            platform: Platform::Car,
+            camera_height_m: 0.0,
         }
-        let off = MotionConfig {
-            position_noise_m: 0.0,
-            ..MotionConfig::default()
-        };
-        assert_eq!(off.gains(0.1), ([1.0; 6], [1.0; 6]));
-        // Up and down and sideways the car hardly accelerates: the filter trusts its model
-        // more there than along the road.
-        let (alpha, _) = MotionConfig::default().gains(0.1);
-        assert!(alpha[1] < alpha[0] && alpha[0] < alpha[2], "{alpha:?}");
     }
 
-    #[test]
-    fn a_frame_of_few_inliers_moves_the_track_less() {
-        let cfg = MotionConfig {
-            position_noise_m: 0.08,
-            reference_inliers: 100,
-            ..MotionConfig::default()
-        };
-        assert_eq!(cfg.for_inliers(100).position_noise_m, 0.08);
-        assert!((cfg.for_inliers(25).position_noise_m - 0.16).abs() < 1e-12);
-        let (few, _) = cfg.for_inliers(25).gains(0.1);
-        let (many, _) = cfg.for_inliers(400).gains(0.1);
-        for k in 0..3 {
-            assert!(few[k] < many[k], "axis {k}: {few:?} against {many:?}");
+    /// A car's vehicle pose over time: 12 m/s, braking at 3 m/s^2 from 2 s to 4 s, turning at
+    /// 0.5 rad/s from 3 s to 5 s (yaw is about the vehicle's y, which points down).
+    fn truth_at(t: f64) -> (Se3, f64) {
+        let dt = 0.01;
+        let mut pose = Se3::identity();
+        let mut speed = 12.0;
+        let mut time = 0.0;
+        while time < t - 1e-9 {
+            let accel = if (2.0..4.0).contains(&time) {
+                -3.0
+            } else {
+                0.0
+            };
+            let yaw = if (3.0..5.0).contains(&time) {
+                -0.5
+            } else {
+                0.0
+            };
+            pose = pose.compose(&Se3::exp(&Vector6::new(
+                0.0,
+                0.0,
+                speed * dt,
+                0.0,
+                yaw * dt,
+                0.0,
+            )));
+            speed += accel * dt;
+            time += dt;
         }
-        let (a, b) = (
-            cfg.for_inliers(25).along_gains(0.1).unwrap(),
-            cfg.for_inliers(400).along_gains(0.1).unwrap(),
-        );
-        assert!(a[0] < b[0], "{a} against {b}");
-        let off = MotionConfig {
-            reference_inliers: 0,
-            ..cfg
-        };
-        assert_eq!(off.for_inliers(25).position_noise_m, 0.08);
+        (pose, speed)
     }
 
-    #[test]
-    fn a_frame_whose_render_matches_it_badly_moves_the_track_less() {
-        let cfg = MotionConfig {
-            position_noise_m: 0.08,
-            reference_ncc: 0.6,
-            ..MotionConfig::default()
-        };
-        assert!((cfg.for_ncc(0.6).position_noise_m - 0.08).abs() < 1e-12);
-        // NCC 0.2: twice the residual, sqrt(2) times the spread.
-        let bad = cfg.for_ncc(0.2).position_noise_m;
-        assert!((bad - 0.08 * 2f64.sqrt()).abs() < 1e-12, "{bad}");
-        let good = cfg.for_ncc(0.8).position_noise_m;
-        assert!(good < 0.08, "{good}");
-        let (a, b) = (
-            cfg.for_ncc(0.3).along_gains(0.1).unwrap(),
-            cfg.for_ncc(0.7).along_gains(0.1).unwrap(),
+    /// Runs the filter over 7 s of that drive, measured at 10 Hz with `fit` (the fit's
+    /// covariance it reports) while the truth is off by `scale` times that; returns the RMS
+    /// position error of the camera against that of the measurements, the mean position NEES
+    /// and the model error learned, judged after the first second.
+    fn drive(rig: Rig, fit: PoseCovariance, scale: f64, seed: u64) -> (f64, f64, f64, ModelError) {
+        let model = MotionModel::new(rig);
+        let mut rng = Rng::seed_from_u64(seed);
+        let actual = fit * scale;
+        let mut model_error = ModelError::default();
+        let camera = |v: &Se3| CameraToWorld(v.compose(&rig.camera_to_vehicle));
+        let first = measure(&camera(&truth_at(0.0).0), &actual, &mut rng);
+        let mut state = model.start(
+            &Measurement {
+                pose: first,
+                covariance: fit,
+                road_z: None,
+            },
+            &model_error,
         );
-        assert!(a[0] < b[0], "{a} against {b}");
-        // It composes with the inliers' scaling.
-        let both = MotionConfig {
-            reference_inliers: 100,
-            ..cfg
-        }
-        .for_measurement(25, 0.2, None);
-        assert!((both.position_noise_m - 0.16 * 2f64.sqrt()).abs() < 1e-12);
-        // Off, or a frame that was not rendered: the noise as set.
-        let off = MotionConfig {
-            reference_ncc: 0.0,
-            ..cfg
-        };
-        assert_eq!(off.for_ncc(0.2).position_noise_m, 0.08);
-        assert_eq!(cfg.for_ncc(f64::NAN).position_noise_m, 0.08);
-        assert_eq!(cfg.for_ncc(1.0).position_noise_m, 0.08);
-        assert!(MotionConfig {
-            reference_ncc: 1.0,
-            ..cfg
-        }
-        .check()
-        .is_err());
-        assert!(MotionConfig {
-            reference_ncc: f64::NAN,
-            ..cfg
-        }
-        .check()
-        .is_err());
-    }
-
-    #[test]
-    fn a_frame_whose_renders_disagree_moves_the_track_less_where_they_do() {
-        let cfg = MotionConfig {
-            position_noise_m: 0.08,
-            reference_inliers: 100,
-            noise_from_step_scatter: true,
-            ..MotionConfig::default()
-        };
-        // The steps agreed across and up and down, and scattered 12 cm along the view.
-        let scatter = Some([0.0, 0.0, 0.12]);
-        let m = cfg.for_measurement(25, f64::NAN, scatter);
-        // 16 cm from the inliers, 12 from the scatter: 20 cm along the view.
-        assert!((m.position_noise_m - 0.16).abs() < 1e-12);
-        assert!(
-            (m.noise_along(2) - 0.2).abs() < 1e-12,
-            "{:?}",
-            m.axis_factor
-        );
-        assert_eq!(m.noise_along(0), 0.16);
-        let (scattered, _) = m.gains(0.1);
-        let (alike, _) = cfg.for_inliers(25).gains(0.1);
-        assert_eq!(scattered[0], alike[0]);
-        let (g, g_alike) = (
-            m.along_gains(0.1).unwrap(),
-            cfg.for_inliers(25).along_gains(0.1).unwrap(),
-        );
-        assert!(g[0] < g_alike[0], "{g} against {g_alike}");
-        // Scattered up and down instead: the road holds the height harder.
-        let held = MotionConfig {
-            camera_height_m: 1.6,
-            ..cfg
-        };
-        let level =
-            crate::geom::kitti360::level_camera(nalgebra::Vector3::new(4.0, -1.0, 1.72), 0.4);
-        let z = |s: [f64; 3]| {
-            held.for_measurement(100, f64::NAN, Some(s))
-                .held_to_road(&level, 0.0)
-                .centre()
-                .z
-        };
-        assert!(z([0.0, 0.1, 0.0]) < z([0.0, 0.0, 0.0]));
-        // Off, or without a scatter: the noise as set.
-        let off = MotionConfig {
-            noise_from_step_scatter: false,
-            ..cfg
-        };
-        assert_eq!(
-            off.for_measurement(25, f64::NAN, scatter).axis_factor,
-            [1.0; 3]
-        );
-        assert_eq!(
-            cfg.for_measurement(25, f64::NAN, None).axis_factor,
-            [1.0; 3]
-        );
-    }
-
-    #[test]
-    fn a_measured_height_is_pulled_to_the_camera_height_above_the_road() {
-        let measured =
-            crate::geom::kitti360::level_camera(nalgebra::Vector3::new(4.0, -1.0, 1.72), 0.4);
-        let held = MotionConfig {
-            position_noise_m: 0.08,
-            camera_height_m: 1.6,
-            road_noise_m: 0.02,
-            ..MotionConfig::default()
-        };
-        // The road at 0.02: the camera belongs at 1.62, PnP says 10 cm higher.
-        let p = held.held_to_road(&measured, 0.02);
-        let c = p.centre();
-        // Weighed 0.08 against 0.02: 1/17 of the 10 cm is left.
-        assert!((c.z - (1.62 + 0.1 / 17.0)).abs() < 1e-9, "{}", c.z);
-        assert_eq!((c.x, c.y), (4.0, -1.0));
-        let (_, turned) = pose_delta(&measured, &p);
-        assert!(turned < 1e-9, "the orientation as measured");
-        let off = MotionConfig::default();
-        assert_eq!(off.held_to_road(&measured, 0.02), measured);
-    }
-
-    #[test]
-    fn the_first_velocity_of_a_car_moves_along_its_view() {
-        use crate::geom::kitti360::level_camera;
-        use nalgebra::Vector3;
-        // 1.5 m along a road heading 30 degrees, turning 1 degree, the second pose 8 cm
-        // off to one side and 3 cm up in its noise.
-        let heading = 30f64.to_radians();
-        let last = level_camera(Vector3::new(0.0, 0.0, 1.6), heading);
-        let ahead = Vector3::new(heading.cos(), heading.sin(), 0.0) * 1.5;
-        let side = Vector3::new(-heading.sin(), heading.cos(), 0.0) * 0.08;
-        let measured = level_camera(
-            Vector3::new(0.0, 0.0, 1.63) + ahead + side,
-            heading + 1f64.to_radians(),
-        );
-        let car = MotionConfig::default().first_velocity(&last, &measured, 0.1);
-        assert_eq!((car[0], car[1]), (0.0, 0.0), "{car}");
-        assert!((car[2] - 15.0).abs() < 0.1, "{car}");
-        assert!(
-            (car[4].abs() - 1f64.to_radians() / 0.1).abs() < 1e-3,
-            "{car}"
-        );
-        let handheld = MotionConfig {
-            first_velocity_along_only: false,
-            ..MotionConfig::default()
-        }
-        .first_velocity(&last, &measured, 0.1);
-        assert!(
-            handheld[0].abs() > 0.5 && handheld[1].abs() > 0.2,
-            "{handheld}"
-        );
-    }
-
-    #[test]
-    fn one_bad_measurement_moves_the_track_a_bounded_step() {
-        let dt = 0.1;
-        let velocity = Motion::steady(Vector6::new(0.0, 0.0, 10.0, 0.0, 0.0, 0.0));
-        let predicted = CameraToWorld(Se3::identity());
-        // A refinement that slid 1.5 m sideways.
-        let bad = CameraToWorld(Se3::exp(&Vector6::new(1.5, 0.0, 0.0, 0.0, 0.0, 0.0)));
-        let gated = MotionConfig::default();
-        let open = MotionConfig {
-            innovation_gate: 0.0,
-            ..gated
-        };
-        let (p_gated, _) = gated.update(&predicted, &velocity, &bad, dt);
-        let (p_open, _) = open.update(&predicted, &velocity, &bad, dt);
-        let (alpha, _) = gated.gains(dt);
-        let step = |p: &CameraToWorld| p.0.translation().x;
-        let bound = alpha[0] * gated.innovation_gate * gated.position_noise_m;
-        assert!((step(&p_gated) - bound).abs() < 1e-9, "{}", step(&p_gated));
-        assert!((step(&p_open) - alpha[0] * 1.5).abs() < 1e-9);
-        // A measurement inside the gate is taken as it is.
-        let near = CameraToWorld(Se3::exp(&Vector6::new(0.05, 0.0, 0.0, 0.0, 0.0, 0.0)));
-        let (a, _) = gated.update(&predicted, &velocity, &near, dt);
-        let (b, _) = open.update(&predicted, &velocity, &near, dt);
-        assert!((step(&a) - step(&b)).abs() < 1e-12);
-    }
-
-    /// `truth` measured with a position noise uniform within `spread` an axis (camera frame),
-    /// and that noise.
-    fn measure(
-        truth: &CameraToWorld,
-        spread: f64,
-        rng: &mut impl Rng,
-    ) -> (CameraToWorld, nalgebra::Vector3<f64>) {
-        let noise = nalgebra::Vector3::from_fn(|_, _| rng.random_range(-spread..spread));
-        let twist = Vector6::new(noise.x, noise.y, noise.z, 0.0, 0.0, 0.0);
-        (CameraToWorld(truth.0.compose(&Se3::exp(&twist))), noise)
-    }
-
-    #[test]
-    fn the_filter_follows_a_turning_car_without_lag_and_cuts_the_noise() {
-        // A car at 10 m/s turning at 0.3 rad/s: a constant twist in the camera frame
-        // (z forward, y down).
-        let truth_v = Motion::steady(Vector6::new(0.0, 0.0, 10.0, 0.0, -0.3, 0.0));
-        let dt = 0.1;
-        let cfg = MotionConfig::default();
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
-        let mut truth = CameraToWorld(Se3::identity());
-        let mut pose = truth;
-        // It starts from a wrong velocity, which it has to learn.
-        let mut velocity = Motion::steady(Vector6::new(0.0, 0.0, 8.0, 0.0, -0.2, 0.0));
-        let (mut raw, mut filtered) = (0.0, 0.0);
-        let mut bias = nalgebra::Vector3::zeros();
-        let n = 200;
-        for i in 0..n + 50 {
-            truth = MotionConfig::default().predict(&truth, &truth_v, dt);
-            let (measured, _) = measure(&truth, 0.1, &mut rng);
-            let predicted = cfg.predict(&pose, &velocity, dt);
-            (pose, velocity) = cfg.update(&predicted, &velocity, &measured, dt);
-            if i < 50 {
-                continue;
-            }
-            raw += pose_delta(&truth, &measured).0.powi(2);
-            filtered += pose_delta(&truth, &pose).0.powi(2);
-            bias += truth.0.inverse().compose(&pose.0).translation();
-        }
-        // A constant turn is what the model predicts: no lag.
-        let bias = bias / n as f64;
-        assert!(bias.norm() < 0.02, "{bias}");
-        let (raw, filtered) = ((raw / n as f64).sqrt(), (filtered / n as f64).sqrt());
-        assert!(
-            filtered < 0.75 * raw,
-            "filtered {filtered} m against {raw} m"
-        );
-        assert!(
-            (velocity.velocity - truth_v.velocity).norm() < 0.5,
-            "{velocity:?}"
-        );
-    }
-
-    /// RMS position error of a filter `cfg` over a car whose rear axle drives at 5 m/s
-    /// straight for 2 s, turns a quarter at 0.65 rad/s, then drives straight, with its camera
-    /// at `rig` from that axle; measured every 0.1 s with 3 cm of noise an axis. Judged from
-    /// the turn's start to a second after its end.
-    fn quarter_turn(cfg: &MotionConfig, rig: [f64; 3]) -> f64 {
-        let dt = 0.1;
-        let truth_cfg = MotionConfig {
-            pivot_m: rig,
-            ..MotionConfig::default()
-        };
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
-        let mut truth = CameraToWorld(Se3::identity());
-        let straight = Motion::steady(Vector6::new(0.0, 0.0, 5.0, 0.0, 0.0, 0.0));
-        let turning = Motion::steady(Vector6::new(0.0, 0.0, 5.0, 0.0, -0.65, 0.0));
-        let (mut pose, mut m) = (truth, straight);
-        let (mut sq, mut n) = (0.0, 0.0);
-        for i in 0..70 {
-            let turns = (20..44).contains(&i);
-            truth = truth_cfg.predict(&truth, if turns { &turning } else { &straight }, dt);
-            let (measured, _) = measure(&truth, 0.03, &mut rng);
-            let predicted = cfg.predict(&pose, &m, dt);
-            (pose, m) = cfg.update(&predicted, &m, &measured, dt);
-            if (20..54).contains(&i) {
-                sq += pose_delta(&truth, &pose).0.powi(2);
+        let (mut est_sq, mut raw_sq, mut nees_sum, mut n) = (0.0, 0.0, 0.0, 0.0);
+        for i in 1..70 {
+            let t = i as f64 * 0.1;
+            let truth = camera(&truth_at(t).0);
+            let measured = measure(&truth, &actual, &mut rng);
+            let predicted = model.predict(&state, 0.1);
+            let m = Measurement {
+                pose: measured,
+                covariance: fit,
+                road_z: None,
+            };
+            (state, _) = model.update(&predicted, &m, &mut model_error);
+            if i >= 10 {
+                let est = model.camera(&state);
+                est_sq += (est.centre() - truth.centre()).norm_squared();
+                raw_sq += (measured.centre() - truth.centre()).norm_squared();
+                let world = in_world_axes(&est.0, &model.camera_covariance(&state));
+                nees_sum += nees(&est, &truth, &world).unwrap().0;
                 n += 1.0;
             }
         }
-        (sq / n).sqrt()
+        (
+            (est_sq / n).sqrt(),
+            (raw_sq / n).sqrt(),
+            nees_sum / n,
+            model_error,
+        )
+    }
+
+    #[test]
+    fn the_filter_cuts_the_noise_of_a_braking_turning_car_and_is_consistent() {
+        let fit = diag(0.05, 0.003);
+        let mut nees = 0.0;
+        for seed in 0..8 {
+            let (est, raw, n, _) = drive(synthetic_rig(), fit, 1.0, seed);
+            assert!(est < 0.8 * raw, "seed {seed}: {est} m against {raw} m");
+            nees += n / 8.0;
+        }
+        // 3 degrees of freedom: a consistent filter's position NEES averages 3.
+        assert!((1.5..5.0).contains(&nees), "mean position NEES {nees}");
+    }
+
+    #[test]
+    fn the_model_error_learns_how_much_worse_the_map_is_than_the_fit() {
+        // The measurements scatter 25 times the fit's variance (5 times its sigma).
+        let fit = diag(0.01, 0.0006);
+        let mut logs = 0.0;
+        let mut nees = 0.0;
+        for seed in 0..8 {
+            let (_, _, n, model_error) = drive(synthetic_rig(), fit, 25.0, seed);
+            logs += (model_error.variance[..3].iter().sum::<f64>() / 3.0).ln() / 8.0;
+            nees += n / 8.0;
+        }
+        // The truth: 24 times the fit's 1e-4 m^2 beside it.
+        let learned = logs.exp();
+        assert!(
+            (1.2e-3..4.8e-3).contains(&learned),
+            "translation variance {learned}, the truth 2.4e-3"
+        );
+        assert!((1.0..8.0).contains(&nees), "mean position NEES {nees}");
+        // Measurements as good as their fit say leave it near 1.
+        let (_, _, _, calm) = drive(synthetic_rig(), fit, 1.0, 3);
+        assert!(calm.variance[..3].iter().all(|&v| v < 3e-4), "{calm:?}");
     }
 
     #[test]
     fn a_car_turns_about_its_rear_axle_not_its_camera() {
-        // The synthetic rig's camera: 1.3 m ahead of the IMU that the drives steer, 0.25 m
-        // left of it and 0.7 m above.
-        let rig = [0.25, 0.7, -1.3];
-        let about_axle = MotionConfig {
-            pivot_m: rig,
-            ..MotionConfig::default()
-        };
-        let about_camera = MotionConfig::default();
-        let (a, c) = (
-            quarter_turn(&about_axle, rig),
-            quarter_turn(&about_camera, rig),
-        );
-        // About the camera the filter takes the camera's sideways swing into and out of the
-        // turn (0.85 m/s) for a slide it hardly believes in, and lags it (4.1 cm RMS against
-        // 1.9 here).
-        assert!(a < 0.6 * c, "about the axle {a} m, about the camera {c} m");
-        assert!(a < 0.03, "{a}");
-        // A camera that does turn about itself is tracked as before by the default.
-        assert!(quarter_turn(&about_camera, [0.0; 3]) < 0.03);
-        assert!(MotionConfig {
-            pivot_m: [0.0, f64::NAN, 0.0],
-            ..MotionConfig::default()
+        // The filter's constant twist is the vehicle's: with the rig's calibration the
+        // camera's sideways swing in the turn is predicted; as if the camera were the
+        // vehicle, it is a slide the car's physics hardly allows.
+        // Judged through the turn (3-5.5 s), where the swing is, with 1 cm of noise.
+        let fit = diag(0.01, 0.001);
+        let (mut rig_sq, mut camera_sq) = (0.0, 0.0);
+        for seed in 0..6 {
+            rig_sq += turn_error(MotionModel::new(synthetic_rig()), fit, seed);
+            camera_sq += turn_error(MotionModel::new(Rig::car_camera(0.0)), fit, seed);
         }
-        .check()
-        .is_err());
-    }
-
-    /// RMS error, mean along-road lead and the measurements' RMS error over a car braking
-    /// at 3 m/s^2 from 17 m/s for 4 s, measured every 0.1 s with 8 cm of noise an axis.
-    fn braking(cfg: &MotionConfig) -> (f64, f64, f64) {
-        let dt = 0.1;
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
-        let mut truth = CameraToWorld(Se3::identity());
-        let mut truth_m = Motion::steady(Vector6::new(0.0, 0.0, 17.0, 0.0, 0.0, 0.0));
-        let mut pose = truth;
-        let mut m = truth_m;
-        let (mut sq, mut lead, mut raw, mut n) = (0.0, 0.0, 0.0, 0.0);
-        for i in 0..80 {
-            // Steady for 4 s, then braking.
-            truth_m.accel_along = if i < 40 { 0.0 } else { -3.0 };
-            truth = MotionConfig::default().predict(&truth, &truth_m, dt);
-            truth_m = truth_m.carried(dt);
-            let (measured, noise) = measure(&truth, 0.14, &mut rng);
-            let predicted = cfg.predict(&pose, &m, dt);
-            (pose, m) = cfg.update(&predicted, &m, &measured, dt);
-            // Judged once braking has gone on for a second.
-            if i >= 50 {
-                let e = truth.0.inverse().compose(&pose.0).translation();
-                sq += e.norm_squared();
-                raw += noise.norm_squared();
-                lead += e.z;
-                n += 1.0;
-            }
-        }
-        ((sq / n).sqrt(), lead / n, (raw / n).sqrt())
-    }
-
-    #[test]
-    fn the_filter_follows_a_braking_car_without_lag() {
-        let cfg = MotionConfig {
-            position_noise_m: 0.08,
-            ..MotionConfig::default()
-        };
-        let steady = MotionConfig {
-            jerk_along: 0.0,
-            ..cfg
-        };
-        let (rms, lead, raw) = braking(&cfg);
-        let (rms_cv, lead_cv, _) = braking(&steady);
-        // A constant velocity runs ahead of the braking car by centimetres; tracking the
-        // acceleration takes that lag away, and the noise it cuts stays cut.
-        assert!(lead_cv > 0.03, "constant velocity: {lead_cv} m ahead");
-        assert!(lead.abs() < 0.015, "with the acceleration: {lead} m ahead");
         assert!(
-            rms < rms_cv && rms < 0.75 * raw,
-            "{rms} against {rms_cv} m (measured {raw} m)"
+            rig_sq < 0.8 * camera_sq,
+            "about the axle {} m, about the camera {} m",
+            (rig_sq / 6.0).sqrt(),
+            (camera_sq / 6.0).sqrt()
         );
     }
 
-    fn from_start() -> MotionConfig {
-        MotionConfig {
-            position_noise_m: 0.08,
-            kalman_from_start: true,
-            ..MotionConfig::default()
-        }
-    }
-
-    #[test]
-    fn gains_carried_from_the_start_settle_on_the_steady_state() {
-        let (cfg, dt) = (from_start(), 0.1);
-        let mut m = cfg.start(Vector6::new(0.0, 0.0, 15.0, 0.0, 0.0, 0.0), dt);
-        let pose = CameraToWorld(Se3::identity());
-        let first = m.spread.unwrap();
-        for _ in 0..300 {
-            let predicted = cfg.predict(&pose, &m, dt);
-            (_, m) = cfg.update(&predicted, &m, &predicted, dt);
-        }
-        let spread = m.spread.unwrap();
-        let (alpha, beta) = cfg.gains(dt);
-        for k in 0..2 {
-            let (gain, _) = cfg.kalman_step(k, &spread[k], dt);
-            assert!(
-                (gain[0] - alpha[k]).abs() < 1e-6,
-                "axis {k}: {gain} against {alpha:?}"
+    /// The mean squared camera position error of `model` through the turn of the synthetic
+    /// rig's drive.
+    fn turn_error(model: MotionModel, fit: PoseCovariance, seed: u64) -> f64 {
+        {
+            let mut rng = Rng::seed_from_u64(seed);
+            let rig = synthetic_rig();
+            let camera = |v: &Se3| CameraToWorld(v.compose(&rig.camera_to_vehicle));
+            let mut model_error = ModelError::default();
+            let mut state = model.start(
+                &Measurement {
+                    pose: measure(&camera(&truth_at(0.0).0), &fit, &mut rng),
+                    covariance: fit,
+                    road_z: None,
+                },
+                &model_error,
             );
-            assert!(
-                (gain[1] * dt - beta[k]).abs() < 1e-6,
-                "axis {k}: {gain} against {beta:?}"
-            );
-            // From the start the first pose is one measurement: a larger gain than settled.
-            let (early, _) = cfg.kalman_step(k, &first[k], dt);
-            assert!(
-                early[0] > alpha[k] + 0.1,
-                "axis {k}: {early} against {alpha:?}"
-            );
-        }
-        let (gain, _) = cfg.kalman_step(2, &spread[2], dt);
-        let along = cfg.along_gains(dt).unwrap();
-        assert!((gain - along).norm() < 1e-6, "{gain} against {along}");
-        // Without it the filter starts settled, as before.
-        let settled = MotionConfig {
-            kalman_from_start: false,
-            ..cfg
-        };
-        assert!(settled.start(Vector6::zeros(), dt).spread.is_none());
-    }
-
-    #[test]
-    fn a_frame_that_fails_widens_the_spread_and_the_next_gains() {
-        let (cfg, dt) = (from_start(), 0.1);
-        let mut m = cfg.start(Vector6::new(0.0, 0.0, 15.0, 0.0, 0.0, 0.0), dt);
-        let pose = CameraToWorld(Se3::identity());
-        for _ in 0..100 {
-            let predicted = cfg.predict(&pose, &m, dt);
-            (_, m) = cfg.update(&predicted, &m, &predicted, dt);
-        }
-        let coasted = cfg.coasted(&m, dt);
-        for k in 0..3 {
-            let (after, _) = cfg.kalman_step(k, &coasted.spread.unwrap()[k], dt);
-            let (settled, _) = cfg.kalman_step(k, &m.spread.unwrap()[k], dt);
-            assert!(after[0] > settled[0], "axis {k}: {after} against {settled}");
-        }
-        assert_eq!(coasted.velocity, m.carried(dt).velocity);
-    }
-
-    /// RMS position error over frames 2-11 of a car at 15 m/s measured with a noise
-    /// uniform within 14 cm an axis (8 cm RMS), over 300 drives, the filter started from the
-    /// first two measured poses as the tracker starts it.
-    fn first_frames(cfg: &MotionConfig) -> f64 {
-        let dt = 0.1;
-        let truth_m = Motion::steady(Vector6::new(0.0, 0.0, 15.0, 0.0, 0.0, 0.0));
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
-        let (mut sq, mut n) = (0.0, 0.0);
-        for _ in 0..300 {
-            let mut truth = CameraToWorld(Se3::identity());
-            let (first, _) = measure(&truth, 0.14, &mut rng);
-            truth = MotionConfig::default().predict(&truth, &truth_m, dt);
-            let (mut pose, _) = measure(&truth, 0.14, &mut rng);
-            let mut m = cfg.start(cfg.first_velocity(&first, &pose, dt), dt);
-            for _ in 2..12 {
-                truth = MotionConfig::default().predict(&truth, &truth_m, dt);
-                let (measured, _) = measure(&truth, 0.14, &mut rng);
-                let predicted = cfg.predict(&pose, &m, dt);
-                (pose, m) = cfg.update(&predicted, &m, &measured, dt);
-                sq += pose_delta(&truth, &pose).0.powi(2);
-                n += 1.0;
+            let (mut sq, mut n) = (0.0, 0.0);
+            for i in 1..70 {
+                let truth = camera(&truth_at(i as f64 * 0.1).0);
+                let m = Measurement {
+                    pose: measure(&truth, &fit, &mut rng),
+                    covariance: fit,
+                    road_z: None,
+                };
+                let predicted = model.predict(&state, 0.1);
+                (state, _) = model.update(&predicted, &m, &mut model_error);
+                if (30..56).contains(&i) {
+                    sq += (model.camera(&state).centre() - truth.centre()).norm_squared();
+                    n += 1.0;
+                }
             }
+            sq / n
         }
-        (sq / n).sqrt()
     }
 
     #[test]
-    fn a_filter_run_from_its_first_poses_averages_the_first_frames() {
-        // 0.094 against 0.111 m when written; over frames 2-59, 0.085 against 0.089 m.
-        let carried = first_frames(&from_start());
-        let settled = first_frames(&MotionConfig {
-            kalman_from_start: false,
-            ..from_start()
-        });
-        assert!(
-            carried < 0.9 * settled,
-            "from the start {carried} m against settled gains {settled} m"
+    fn one_bad_measurement_is_refused_and_the_track_coasts() {
+        let model = MotionModel::new(synthetic_rig());
+        let fit = diag(0.05, 0.003);
+        let mut model_error = ModelError::default();
+        let at = |t: f64| CameraToWorld(truth_at(t).0.compose(&synthetic_rig().camera_to_vehicle));
+        let mut state = model.start(
+            &Measurement {
+                pose: at(0.0),
+                covariance: fit,
+                road_z: None,
+            },
+            &model_error,
         );
+        for i in 1..20 {
+            let predicted = model.predict(&state, 0.1);
+            let m = Measurement {
+                pose: at(i as f64 * 0.1),
+                covariance: fit,
+                road_z: None,
+            };
+            (state, _) = model.update(&predicted, &m, &mut model_error);
+        }
+        let predicted = model.predict(&state, 0.1);
+        // A refinement that slid 1.5 m sideways.
+        let slid = CameraToWorld(
+            at(2.0)
+                .0
+                .compose(&Se3::exp(&Vector6::new(1.5, 0.0, 0.0, 0.0, 0.0, 0.0))),
+        );
+        let bad = Measurement {
+            pose: slid,
+            covariance: fit,
+            road_z: None,
+        };
+        let (after, verdict) = model.update(&predicted, &bad, &mut model_error);
+        assert!(!verdict.accepted && verdict.dof == 6, "{verdict:?}");
+        assert_eq!(
+            after, predicted,
+            "a refused measurement leaves the prediction"
+        );
+        let good = Measurement {
+            pose: at(2.0),
+            covariance: fit,
+            road_z: None,
+        };
+        let (_, verdict) = model.update(&predicted, &good, &mut model_error);
+        assert!(verdict.accepted && verdict.nis < 10.0, "{verdict:?}");
     }
 
     #[test]
-    fn along_gains_grow_with_the_jerk_and_are_off_without_it() {
-        let cfg = MotionConfig {
-            position_noise_m: 0.08,
-            ..MotionConfig::default()
+    fn the_road_height_is_a_seventh_measurement_in_the_same_update() {
+        let rig = Rig {
+            camera_height_m: 1.6,
+            ..synthetic_rig()
         };
-        let g = cfg.along_gains(0.1).unwrap();
-        // Position, velocity and acceleration gains all positive, the position gain a
-        // fraction.
-        assert!(g[0] > 0.0 && g[0] < 1.0 && g[1] > 0.0 && g[2] > 0.0, "{g}");
-        let off = MotionConfig {
-            jerk_along: 0.0,
-            ..cfg
+        let model = MotionModel::new(rig);
+        let mut model_error = ModelError::default();
+        // The camera measured 10 cm too high, with 8 cm of spread; the road says 1.6 m.
+        let truth = CameraToWorld(
+            Se3::exp(&Vector6::new(
+                0.0,
+                0.0,
+                0.0,
+                std::f64::consts::FRAC_PI_2,
+                0.0,
+                0.0,
+            ))
+            .compose(&Se3::from_rt(
+                Matrix3::identity(),
+                Vector3::new(0.0, 0.0, 0.0),
+            )),
+        );
+        let truth = CameraToWorld(Se3::from_rt(
+            truth.0.rotation(),
+            Vector3::new(3.0, 1.0, 1.6),
+        ));
+        let high = CameraToWorld(Se3::from_rt(
+            truth.0.rotation(),
+            Vector3::new(3.0, 1.0, 1.7),
+        ));
+        let m = |road_z| Measurement {
+            pose: high,
+            covariance: diag(0.08, 0.003),
+            road_z,
         };
-        assert!(off.along_gains(0.1).is_none());
-        // More jerk (a livelier car) against the same noise: larger gains.
-        let lively = MotionConfig {
-            jerk_along: 20.0,
-            ..cfg
-        };
-        let h = lively.along_gains(0.1).unwrap();
-        assert!(h[0] > g[0] && h[2] > g[2], "{h} against {g}");
+        let state = model.start(&m(None), &model_error);
+        let (held, v) = model.update(&state, &m(Some(0.0)), &mut model_error);
+        assert_eq!(v.dof, 7);
+        let (free, v) = model.update(&state, &m(None), &mut model_error);
+        assert_eq!(v.dof, 6);
+        let z = |s: &State| model.camera(s).centre().z;
+        assert!(
+            z(&held) < z(&free) - 0.02,
+            "{} against {}",
+            z(&held),
+            z(&free)
+        );
+        assert!((z(&held) - 1.6).abs() < 0.05, "{}", z(&held));
+        // A rig without a height ignores the road.
+        let free_model = MotionModel::new(synthetic_rig());
+        let (_, v) = free_model.update(&state, &m(Some(0.0)), &mut model_error);
+        assert_eq!(v.dof, 6);
+    }
+
+    #[test]
+    fn the_covariance_stays_symmetric_positive_definite_and_grows_while_coasting() {
+        let model = MotionModel::new(synthetic_rig());
+        let state = model.start(
+            &Measurement {
+                pose: CameraToWorld(Se3::identity()),
+                covariance: diag(0.05, 0.003),
+                road_z: None,
+            },
+            &ModelError::default(),
+        );
+        let a = model.predict(&state, 0.1);
+        let b = model.predict(&a, 0.1);
+        for s in [&state, &a, &b] {
+            let c = model.camera_covariance(s);
+            assert!((c - c.transpose()).norm() < 1e-12);
+            assert!(c.cholesky().is_some());
+        }
+        assert!(b.cov.trace() > a.cov.trace() && a.cov.trace() > state.cov.trace());
+    }
+
+    #[test]
+    fn the_adjoint_moves_a_perturbation_across_a_pose() {
+        let t = Se3::exp(&Vector6::new(0.3, -1.0, 2.0, 0.2, -0.4, 0.1));
+        let xi = Vector6::new(0.01, 0.02, -0.03, 0.002, -0.001, 0.003);
+        let lhs = t.compose(&Se3::exp(&xi)).compose(&t.inverse());
+        let rhs = Se3::exp(&(adjoint(&t) * xi));
+        assert!((lhs.log() - rhs.log()).norm() < 1e-9);
+    }
+
+    #[test]
+    fn chi_square_quantiles_are_close_to_the_tables() {
+        // Tables: 16.27 (3 dof, 0.999), 22.46 (6), 24.32 (7), 7.815 (3, 0.95).
+        for (p, k, q) in [
+            (0.999, 3, 16.266),
+            (0.999, 6, 22.458),
+            (0.999, 7, 24.322),
+            (0.95, 3, 7.815),
+        ] {
+            let got = chi_square_quantile(p, k);
+            assert!((got - q).abs() < 0.02 * q, "{p} {k}: {got} against {q}");
+        }
+        assert!((normal_quantile(0.975) - 1.959964).abs() < 1e-5);
     }
 }

@@ -67,6 +67,10 @@ struct Line<'a> {
     /// Metres along the camera's x, y, z (see `TrackOutput::position_spread_m`).
     #[serde(skip_serializing_if = "Option::is_none")]
     position_spread_m: Option<[f64; 3]>,
+    /// The pose's 6x6 covariance, row-major: position x, y, z in world axes (m), then rotation
+    /// about the world's x, y, z (rad), as `geometry_msgs/PoseWithCovariance.covariance`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    covariance: Option<Vec<f64>>,
     level: usize,
     /// Renders on the frame's own path.
     renders: u32,
@@ -158,7 +162,8 @@ impl Sink {
     }
 }
 
-fn json_line(o: &TrackOutput) -> String {
+/// The JSON line of one output (the pose sink's protocol, docs/commands.md).
+pub fn json_line(o: &TrackOutput) -> String {
     let (t, q) = match &o.pose {
         Some(p) => {
             let tr = p.0.translation();
@@ -179,6 +184,9 @@ fn json_line(o: &TrackOutput) -> String {
         ncc: o.ncc.is_finite().then_some(o.ncc),
         iterations: o.iterations,
         position_spread_m: o.position_spread_m,
+        covariance: o
+            .covariance
+            .map(|c| (0..36).map(|k| c[(k / 6, k % 6)]).collect()),
         level: o.level,
         renders: o.renders,
         keyframe: o.keyframe,
@@ -220,6 +228,7 @@ mod tests {
             let mut o = output(i as u64, s);
             if s == TrackStatus::Tracking {
                 o.position_spread_m = Some([0.01, 0.02, 0.03]);
+                o.covariance = Some(nalgebra::Matrix6::from_fn(|i, j| (i * 6 + j) as f64));
                 o.renders = 1;
                 o.keyframe = Some(crate::loc::keyframe::KeyframeUse {
                     id: 4,
@@ -250,6 +259,11 @@ mod tests {
         assert_eq!(lines[0]["q"][3], 1.0);
         assert_eq!(lines[1]["position_spread_m"][2], 0.03);
         assert!(lines[0].get("position_spread_m").is_none());
+        // Row-major: entry 6 i + j is row i, column j.
+        let cov = lines[1]["covariance"].as_array().unwrap();
+        assert_eq!(cov.len(), 36);
+        assert_eq!((cov[1].as_f64(), cov[6].as_f64()), (Some(1.0), Some(6.0)));
+        assert!(lines[0].get("covariance").is_none());
         assert_eq!(lines[1]["renders"], 1);
         assert_eq!(lines[0]["renders"], 0);
         assert_eq!(lines[1]["keyframe"]["id"], 4);

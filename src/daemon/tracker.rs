@@ -1,9 +1,9 @@
 //! The tracker: the first frame relocalizes from the prior; after it each frame is tracked
 //! against a keyframe (a render of the map made between frames, [`crate::loc::keyframe`])
-//! from a constant-velocity prediction on SE(3), and the measured pose is fused with the
-//! prediction by the motion model ([`super::motion`]). A frame with too few inliers, too low
-//! an NCC or too big a jump from the prediction fails; after `lost_after` failures in a row
-//! the tracker searches around its prediction. Submaps around the moving pose are selected
+//! from the motion filter's prediction, and the measured pose, with its covariance, updates
+//! the filter ([`super::motion`]). A frame with too few inliers, or whose pose the filter's
+//! chi-square test refuses, fails and the track coasts on the prediction; after `lost_after`
+//! failures in a row the tracker searches around its prediction. Submaps around the moving pose are selected
 //! on a streamer thread and swapped in between frames, and keyframes are made there too.
 
 use std::sync::Arc;
@@ -11,15 +11,13 @@ use std::time::Instant;
 
 use crossbeam::channel::{Receiver, Sender};
 
-use nalgebra::Vector6;
-
 use super::budget::Level;
 use super::config::{SearchBox, TrackConfig};
-use super::motion::{Motion, MotionConfig};
+use super::motion::{in_world_axes, Measurement, ModelError, MotionModel, PoseCovariance, Rig};
+use super::motion::{Platform, State as Filter};
 use super::{BetweenFrames, Frame, FrameTracker, TrackOutput, TrackStatus};
 use crate::features::{extractor, FeatureKind};
-use crate::geom::pose::pose_delta;
-use crate::geom::CameraToWorld;
+use crate::geom::{CameraToWorld, Se3};
 use crate::gpu::Gpu;
 use crate::loc::align::AlignConfig;
 use crate::loc::keyframe::Keyframe;
@@ -36,35 +34,54 @@ use crate::splat::Gaussian;
 // would allocate in the frame loop, which must not.
 #[allow(clippy::large_enum_variant)]
 enum State {
-    /// No pose yet, or the track was lost: search around `around` (at `at` seconds) carried
-    /// on by the last known velocity to the frame's time (not its acceleration: coasting for
-    /// up to `max_coast_s`, a braking estimate would stop the car or turn it back).
+    /// No pose yet, or the track was lost: search around `around` (at `at` seconds), or
+    /// around the filter that lost it (`coast`) carried on to the frame's time (not its
+    /// acceleration: coasting for up to `max_coast_s`, a braking estimate would stop the car
+    /// or turn it back).
     Searching {
         around: CameraToWorld,
         at: f64,
-        velocity: Option<Vector6<f64>>,
+        coast: Option<Filter>,
         first: bool,
     },
-    /// `last` at `last_t` (its frame arrived at `last_arrived`), moving at `motion` (none
-    /// until a second pose).
+    /// The filter at `last_t` (its frame arrived at `last_arrived`).
     Tracking {
-        last: CameraToWorld,
+        filter: Filter,
         last_t: f64,
         last_arrived: Instant,
-        motion: Option<Motion>,
         failures: u32,
     },
 }
 
-/// The prediction for a frame: from `last`, moving at `motion` (none until two poses, or
-/// when the clock jumped), `dt` seconds later.
+/// The prediction for a frame: the filter `dt` seconds on, and the camera's pose in it.
 struct Prior {
-    last: CameraToWorld,
+    filter: Filter,
     pose: CameraToWorld,
-    motion: Option<Motion>,
     dt: f64,
-    clock_ok: bool,
     failures: u32,
+}
+
+impl Prior {
+    /// Whether the filter has measured the motion (the prediction is more than the last pose).
+    fn moving(&self) -> bool {
+        self.filter.updates > 0
+    }
+}
+
+/// The covariance a relocalization starts the filter with when its fit left a direction
+/// unconstrained: the refinement's convergence region, 10 cm and 0.5 degrees a sigma.
+const UNCONSTRAINED_START: [f64; 2] = [0.1, 0.5];
+
+fn unconstrained_start() -> PoseCovariance {
+    let (t, r) = (UNCONSTRAINED_START[0], UNCONSTRAINED_START[1].to_radians());
+    PoseCovariance::from_diagonal(&nalgebra::Vector6::new(
+        t * t,
+        t * t,
+        t * t,
+        r * r,
+        r * r,
+        r * r,
+    ))
 }
 
 /// A submap selected off the tracking thread, and its road.
@@ -83,6 +100,20 @@ fn road_of(gaussians: &[Gaussian], held: bool) -> RoadGrid {
         RoadGrid::from_gaussians(gaussians, crate::map::road::CELL_M)
     } else {
         RoadGrid::default()
+    }
+}
+
+/// The rig the tracker's motion filter models: a hand-held camera for a map from one (the
+/// camera is the vehicle), else a car, its vehicle frame the calibration's
+/// (`camera_to_vehicle`; the camera's own without one) at `rig.camera_height_m`.
+pub fn rig_of(set: &TileSet, cfg: &TrackConfig, camera_to_vehicle: Option<Se3>) -> Rig {
+    if set.manifest.source.is_handheld() {
+        return Rig::handheld();
+    }
+    Rig {
+        camera_to_vehicle: camera_to_vehicle.unwrap_or_else(Se3::identity),
+        platform: Platform::Car,
+        camera_height_m: cfg.rig.camera_height_m,
     }
 }
 
@@ -108,6 +139,10 @@ pub struct Tracker {
     keyframe_due: Option<(CameraToWorld, u32)>,
     keyframes_made: u64,
     reopen: Option<MapOpener>,
+    model: MotionModel,
+    /// The filter's learned factors on the fits' covariances: the map's, kept across
+    /// relocalizations.
+    model_error: ModelError,
 }
 
 /// Opens the tracker's map again for a reload: the same folder, checked as at the start.
@@ -236,14 +271,17 @@ impl Tracker {
     /// The streamer thread starts here; it selects submaps until the tracker is dropped.
     /// `reloc` should be double-buffered (`RelocConfig::double_buffered`): without a second
     /// GPU half the tracker keeps its first submap.
+    /// `camera_to_vehicle` is the rig's calibration (None: the camera is the vehicle).
     pub fn new(
         reloc: Relocalizer,
         set: Arc<TileSet>,
         cfg: TrackConfig,
+        camera_to_vehicle: Option<Se3>,
         prior: CameraToWorld,
     ) -> Tracker {
         let capacity = reloc.config().max_gaussians;
-        let held = cfg.motion.camera_height_m > 0.0;
+        let rig = rig_of(&set, &cfg, camera_to_vehicle);
+        let held = rig.camera_height_m > 0.0;
         let c = prior.centre();
         // The first submap is the one the first search loads, around the prior.
         let roads = Roads::of(&set, held, || {
@@ -264,7 +302,7 @@ impl Tracker {
             state: State::Searching {
                 around: prior,
                 at: f64::NAN,
-                velocity: None,
+                coast: None,
                 first: true,
             },
             submap_centre: None,
@@ -277,6 +315,8 @@ impl Tracker {
             keyframe_due: None,
             keyframes_made: 0,
             reopen: None,
+            model: MotionModel::new(rig),
+            model_error: ModelError::default(),
         }
     }
 
@@ -293,12 +333,13 @@ impl Tracker {
         gpu: &Gpu,
         set: Arc<TileSet>,
         cfg: TrackConfig,
+        camera_to_vehicle: Option<Se3>,
         prior: CameraToWorld,
     ) -> Result<Tracker, RelocError> {
         let kind: FeatureKind = cfg.features.parse()?;
         let features = extractor(kind, cfg.max_keypoints, Some(&cfg.model))?;
         let reloc = Relocalizer::new(gpu, set.camera()?, cfg.reloc_config(&set), features)?;
-        Ok(Tracker::new(reloc, set, cfg, prior))
+        Ok(Tracker::new(reloc, set, cfg, camera_to_vehicle, prior))
     }
 
     /// A keyframe at `pose` replaces the current one.
@@ -347,14 +388,22 @@ impl Tracker {
             (Status::Success, Some(p)) => {
                 let downsample = self.cfg.budget.levels.first().map_or(1, |l| l.downsample);
                 self.keyframe_due = Some((p, downsample));
+                let m = Measurement {
+                    pose: p,
+                    covariance: r.pose_covariance.unwrap_or_else(unconstrained_start),
+                    road_z: None,
+                };
+                let filter = self.model.start(&m, &self.model_error);
                 self.state = State::Tracking {
-                    last: p,
+                    filter,
                     last_t: frame.timestamp,
                     last_arrived: frame.arrived,
-                    motion: None,
                     failures: 0,
                 };
-                Self::output(frame, TrackStatus::Relocalizing, Some(p), String::new())
+                let mut out =
+                    Self::output(frame, TrackStatus::Relocalizing, Some(p), String::new());
+                out.covariance = Some(self.world_covariance(&filter));
+                out
             }
             _ => Self::output(
                 frame,
@@ -372,8 +421,8 @@ impl Tracker {
     }
 
     /// One tracked frame, as the algorithm reads: predict, pick the keyframe, match and
-    /// solve against it, check the measurement, fuse it with the prediction, and schedule
-    /// the next keyframe. Nothing here renders unless no keyframe is ready at all.
+    /// solve against it, check the measurement, update the filter with it, and schedule the
+    /// next keyframe. Nothing here renders unless no keyframe is ready at all.
     fn register_frame(&mut self, frame: &Frame, level: Level) -> Result<TrackOutput, RelocError> {
         let prior = self.predict(frame.timestamp, frame.arrived);
         let downsample = level.downsample.max(1);
@@ -383,22 +432,12 @@ impl Tracker {
         };
         let s = self
             .reloc
-            .track_keyframe(&frame.image, &prior.pose, kf, prior.motion.is_some())?;
+            .track_keyframe(&frame.image, &prior.pose, kf, prior.moving())?;
         let used = s.pose.map(|p| kf.used_from(&p));
         let resized = kf.downsample != downsample;
-        let model = self
-            .cfg
-            .motion
-            .for_measurement(s.inliers, s.ncc as f64, s.step_scatter_m);
-        let checked = s.pose.ok_or_else(|| s.reason.clone()).and_then(|p| {
-            self.check(&s, &prior, &p)?;
-            let c = p.centre();
-            Ok(match self.road.height_at(c.x, c.y) {
-                Some(z) => model.held_to_road(&p, z),
-                None => p,
-            })
-        });
-        let fused = checked.map(|p| self.fuse(&model, &prior, p));
+        let fused = self
+            .measurement(&s, &prior)
+            .and_then(|m| self.update(&prior, &m));
         self.schedule_keyframe(&fused, &prior, s.inliers, resized, downsample);
         let mut out = self.advance(frame, &prior, fused);
         out.renders = renders;
@@ -411,14 +450,12 @@ impl Tracker {
         Ok(out)
     }
 
-    /// The constant-velocity prediction for a frame at `t` (arrived at `arrived`) from the
-    /// last tracked pose.
+    /// The filter's prediction for a frame at `t` (arrived at `arrived`).
     fn predict(&self, t: f64, arrived: Instant) -> Prior {
         let State::Tracking {
-            last,
+            filter,
             last_t,
             last_arrived,
-            motion,
             failures,
         } = self.state
         else {
@@ -426,29 +463,86 @@ impl Tracker {
         };
         let dt = t - last_t;
         // A clock that stands still, runs back or jumps further than coasting may go says
-        // nothing about the motion: the velocity is learned again. A longer interval that
-        // passed as long on the wall clock is frames dropped behind a relocalization
-        // (seconds on this machine): the velocity then carries the track over it.
+        // nothing about the motion: the twist is learned again, and the pose spreads as an
+        // unknown speed over the interval would move it. A longer interval that passed as
+        // long on the wall clock is frames dropped behind a relocalization (seconds on this
+        // machine): the twist then carries the track over it.
         let waited = arrived
             .saturating_duration_since(last_arrived)
             .as_secs_f64();
         let dropped = failures == 0 && (dt - waited).abs() <= CLOCK_SLACK * dt;
         let clock_ok = dt > 0.0 && (dt <= self.cfg.max_coast_s || dropped);
-        let motion = motion.filter(|_| clock_ok);
-        // A velocity needs two poses; the first interval predicts standing still, with no
-        // gating on it.
-        let pose = match &motion {
-            Some(m) => self.cfg.motion.predict(&last, m, dt),
-            None => last,
+        let filter = if clock_ok {
+            self.model.predict(&filter, dt)
+        } else {
+            let unknown = self.model.forget_motion(&filter);
+            self.model
+                .predict(&unknown, dt.clamp(0.0, self.cfg.max_coast_s))
         };
         Prior {
-            last,
-            pose,
-            motion,
+            pose: self.model.camera(&filter),
+            filter,
             dt,
-            clock_ok,
             failures,
         }
+    }
+
+    /// The tracked pose as the filter's measurement, or why it is none: too few inliers, or
+    /// a fit that left a direction free.
+    fn measurement(&self, s: &TrackStep, prior: &Prior) -> Result<Measurement, String> {
+        let p = s.pose.ok_or_else(|| s.reason.clone())?;
+        // The raw measurement before the filter: what a corner that misleads the
+        // refinement looks like (GSRELOC_LOG=gsreloc::daemon::tracker=debug).
+        if tracing::enabled!(tracing::Level::DEBUG) {
+            let off = prior.pose.0.inverse().compose(&p.0).translation();
+            tracing::debug!(
+                inliers = s.inliers,
+                ncc = s.ncc,
+                "measured {:+.3} {:+.3} {:+.3} m from the prediction (camera x, y, z)",
+                off.x,
+                off.y,
+                off.z
+            );
+        }
+        if s.inliers < self.cfg.min_inliers {
+            return Err(format!(
+                "{} inliers, fewer than {}",
+                s.inliers, self.cfg.min_inliers
+            ));
+        }
+        let covariance = s
+            .pose_covariance
+            .ok_or("the fit left a direction of the pose unconstrained")?;
+        let c = p.centre();
+        let road_z = (self.model.rig.camera_height_m > 0.0)
+            .then(|| self.road.height_at(c.x, c.y))
+            .flatten();
+        Ok(Measurement {
+            pose: p,
+            covariance,
+            road_z,
+        })
+    }
+
+    /// The filter updated by the measurement, or why its chi-square test refused it.
+    fn update(&mut self, prior: &Prior, m: &Measurement) -> Result<Filter, String> {
+        let (filter, v) = self.model.update(&prior.filter, m, &mut self.model_error);
+        if v.accepted {
+            Ok(filter)
+        } else {
+            Err(format!(
+                "the filter refused the pose: NIS {:.1} over the {}-degree-of-freedom gate \
+                 (translation {:.1}, rotation {:.1}, road {:.1}; {:.2} s ahead)",
+                v.nis, v.dof, v.parts[0], v.parts[1], v.parts[2], prior.dt
+            ))
+        }
+    }
+
+    /// The camera pose's covariance in the filter, in world axes (position, then rotation
+    /// about x, y, z: ROS's `PoseWithCovariance`).
+    fn world_covariance(&self, filter: &Filter) -> PoseCovariance {
+        let camera = self.model.camera(filter);
+        in_world_axes(&camera.0, &self.model.camera_covariance(filter))
     }
 
     /// Renders a keyframe on the live path only when there is none (a relocalization's
@@ -470,96 +564,25 @@ impl Tracker {
         Ok(1)
     }
 
-    /// Why the measured pose `p` is not to be trusted: too few inliers, or too far from the
-    /// prediction. (Not its NCC: under the drive's other sun correct poses score 0.1 against
-    /// their keyframe, 3 cm away, so a threshold rejected good frames.)
-    fn check(&self, s: &TrackStep, prior: &Prior, p: &CameraToWorld) -> Result<(), String> {
-        let (dt_m, dr_deg) = pose_delta(&prior.pose, p);
-        // The raw measurement before the filter: what a corner that misleads the
-        // refinement looks like (GSRELOC_LOG=gsreloc::daemon::tracker=debug).
-        if tracing::enabled!(tracing::Level::DEBUG) {
-            let off = prior.pose.0.inverse().compose(&p.0).translation();
-            tracing::debug!(
-                inliers = s.inliers,
-                ncc = s.ncc,
-                "measured {:+.3} {:+.3} {:+.3} m from the prediction (camera x, y, z)",
-                off.x,
-                off.y,
-                off.z
-            );
-        }
-        if s.inliers < self.cfg.min_inliers {
-            return Err(format!(
-                "{} inliers, fewer than {}",
-                s.inliers, self.cfg.min_inliers
-            ));
-        }
-        // The gates hold for one frame interval; over a longer one (frames dropped while
-        // the tracker was busy) the prediction's error grows with it, and so do they.
-        // Without a velocity (the frame after a relocalization) the prediction is the last
-        // pose, and only a PnP that ran off (the refinement's own bounds) is refused.
-        let widen = super::motion::gate_widening(prior.dt);
-        let (max_m, max_deg) = match prior.motion {
-            Some(_) => (self.cfg.max_jump_m, self.cfg.max_jump_deg),
-            None => {
-                let r = &self.reloc.config().refine;
-                (r.max_shift, r.max_turn_deg)
-            }
-        };
-        let (max_m, max_deg) = (max_m * widen, max_deg * widen);
-        if dt_m > max_m || dr_deg > max_deg {
-            return Err(format!(
-                "{dt_m:.2} m and {dr_deg:.1} degrees from the prediction ({:.2} s ahead)",
-                prior.dt
-            ));
-        }
-        Ok(())
-    }
-
-    /// The measurement fused with the prediction. With a velocity the prediction carries
-    /// information of its own; without one, the measurement is the pose and the first
-    /// interval the velocity.
-    fn fuse(
-        &self,
-        model: &MotionConfig,
-        prior: &Prior,
-        p: CameraToWorld,
-    ) -> (CameraToWorld, Option<Motion>) {
-        match &prior.motion {
-            Some(m) => {
-                let (p, m) = model.update(&prior.pose, m, &p, prior.dt);
-                (p, Some(m))
-            }
-            None => {
-                let first = prior.clock_ok.then(|| {
-                    let v = self.cfg.motion.first_velocity(&prior.last, &p, prior.dt);
-                    model.start(v, prior.dt)
-                });
-                (p, first)
-            }
-        }
-    }
-
     /// The next keyframe, at the pose predicted for the next frame (rendered between
     /// frames, ready when that frame comes), when the current one would be too far from
     /// that frame, has lost its inliers, has another size than the budget's, or failed.
     fn schedule_keyframe(
         &mut self,
-        fused: &Result<(CameraToWorld, Option<Motion>), String>,
+        fused: &Result<Filter, String>,
         prior: &Prior,
         inliers: usize,
         resized: bool,
         downsample: u32,
     ) {
         let due = match fused {
-            Ok((p, m)) => {
+            Ok(filter) => {
                 if let Some(k) = self.keyframe.as_mut() {
                     k.first_inliers.get_or_insert(inliers);
                 }
-                let next = match m {
-                    Some(m) => self.cfg.motion.predict(p, m, prior.dt),
-                    None => *p,
-                };
+                let next = self
+                    .model
+                    .camera(&self.model.predict(filter, prior.dt.max(0.0)));
                 let kf = self.keyframe.as_ref();
                 let why = kf.and_then(|k| self.cfg.keyframe.due(k, &next, inliers));
                 let why = why.or_else(|| resized.then(|| "the budget's size changed".into()));
@@ -575,46 +598,42 @@ impl Tracker {
         }
     }
 
-    /// The tracker's next state and the frame's output: tracking on, or a failure counted
-    /// (and after `lost_after` of them, a search around the prediction).
+    /// The tracker's next state and the frame's output: tracking on, or a failure counted,
+    /// the track coasting on the prediction (and after `lost_after` of them, a search around
+    /// it).
     fn advance(
         &mut self,
         frame: &Frame,
         prior: &Prior,
-        fused: Result<(CameraToWorld, Option<Motion>), String>,
+        fused: Result<Filter, String>,
     ) -> TrackOutput {
-        match fused {
-            Ok((p, m)) => {
-                self.state = State::Tracking {
-                    last: p,
-                    last_t: frame.timestamp,
-                    last_arrived: frame.arrived,
-                    motion: m,
-                    failures: 0,
-                };
-                Self::output(frame, TrackStatus::Tracking, Some(p), String::new())
+        let (filter, status, reason) = match fused {
+            Ok(filter) => (filter, TrackStatus::Tracking, String::new()),
+            Err(reason) => (prior.filter, TrackStatus::Lost, reason),
+        };
+        let failures = match status {
+            TrackStatus::Tracking => 0,
+            _ => prior.failures + 1,
+        };
+        self.state = if failures >= self.cfg.lost_after {
+            State::Searching {
+                around: prior.pose,
+                at: frame.timestamp,
+                coast: Some(prior.filter),
+                first: false,
             }
-            Err(reason) => {
-                let failures = prior.failures + 1;
-                self.state = if failures >= self.cfg.lost_after {
-                    State::Searching {
-                        around: prior.pose,
-                        at: frame.timestamp,
-                        velocity: prior.motion.map(|m| m.velocity),
-                        first: false,
-                    }
-                } else {
-                    State::Tracking {
-                        last: prior.pose,
-                        last_t: frame.timestamp,
-                        last_arrived: frame.arrived,
-                        motion: prior.motion.map(|m| self.cfg.motion.coasted(&m, prior.dt)),
-                        failures,
-                    }
-                };
-                Self::output(frame, TrackStatus::Lost, Some(prior.pose), reason)
+        } else {
+            State::Tracking {
+                filter,
+                last_t: frame.timestamp,
+                last_arrived: frame.arrived,
+                failures,
             }
-        }
+        };
+        let pose = self.model.camera(&filter);
+        let mut out = Self::output(frame, status, Some(pose), reason);
+        out.covariance = Some(self.world_covariance(&filter));
+        out
     }
 
     /// Asks the streamer for the submap around `pose` when it has moved far enough.
@@ -647,13 +666,14 @@ impl FrameTracker for Tracker {
             State::Searching {
                 around,
                 at,
-                velocity,
+                coast,
                 first,
             } => {
                 let dt = (frame.timestamp - at).clamp(0.0, self.cfg.max_coast_s);
-                let centre = match &velocity {
-                    Some(v) if dt.is_finite() => {
-                        self.cfg.motion.predict(&around, &Motion::steady(*v), dt)
+                let centre = match coast {
+                    Some(mut f) if dt.is_finite() => {
+                        f.accel_along = 0.0;
+                        self.model.camera(&self.model.predict(&f, dt))
                     }
                     _ => around,
                 };
@@ -727,7 +747,7 @@ impl Tracker {
             ));
         }
         let here = match &self.state {
-            State::Tracking { last, .. } => *last,
+            State::Tracking { filter, .. } => self.model.camera(filter),
             State::Searching { around, .. } => *around,
         }
         .centre();
@@ -746,7 +766,7 @@ impl Tracker {
             .swap_in_submap(&s.gaussians)
             .map_err(|e| e.to_string())?;
         let set = Arc::new(set);
-        let held = self.cfg.motion.camera_height_m > 0.0;
+        let held = self.model.rig.camera_height_m > 0.0;
         let roads = Roads::of(&set, held, || road_of(&s.gaussians, true));
         // Dropping the old request channel ends the old streamer.
         (self.requests, self.ready) =

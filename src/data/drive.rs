@@ -9,7 +9,7 @@ use super::kitti360::Kitti360;
 use super::manifest::{parse_range, Manifest};
 use super::rgbd::RgbdDataset;
 use super::{DataError, DataResult};
-use crate::geom::{CameraToWorld, PinholeCamera};
+use crate::geom::{CameraToWorld, PinholeCamera, Se3};
 
 /// 7-Scenes was recorded at 30 Hz and its frames carry no time stamps.
 pub const RGBD_RATE_HZ: f64 = 30.0;
@@ -62,6 +62,15 @@ impl Drive {
     }
 
     /// Each posed frame, in order.
+    /// The rig's rectified camera 0 to its vehicle frame, where the dataset has a rig
+    /// (KITTI-360's `calib_cam_to_pose.txt`; a hand-held RGB-D camera has none).
+    pub fn camera_to_vehicle(&self) -> Option<Se3> {
+        match self {
+            Drive::Kitti(k) => Some(k.calibration.camera_to_vehicle()),
+            Drive::Rgbd(_) => None,
+        }
+    }
+
     pub fn frames(&self) -> Vec<DriveFrame> {
         match self {
             Drive::Kitti(d) => d

@@ -88,6 +88,20 @@ impl Calibration {
         PinholeCamera::from_opencv(&k, self.image_size.0, self.image_size.1)
     }
 
+    /// Rectified camera 0 to the vehicle: the IMU/GPS frame (the point the car turns
+    /// about), its axes turned to the camera's convention (x right, y down, z forward; the
+    /// IMU's are x forward, y left, z up).
+    pub fn camera_to_vehicle(&self) -> Se3 {
+        let imu_to_vehicle = Se3::from_rt(
+            Matrix3::new(0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0),
+            nalgebra::Vector3::zeros(),
+        );
+        let unrect_from_rect = Se3::from_rt(self.r_rect_00.transpose(), nalgebra::Vector3::zeros());
+        imu_to_vehicle
+            .compose(&self.cam_to_pose)
+            .compose(&unrect_from_rect)
+    }
+
     /// LiDAR to rectified camera 0.
     pub fn velo_to_cam(&self) -> Se3 {
         velo_to_rect_cam0(&self.cam_to_velo, &self.r_rect_00)

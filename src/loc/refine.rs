@@ -128,8 +128,8 @@ pub struct PnpStep {
     /// Matches with a usable rendered depth.
     pub lifted: usize,
     pub inliers: usize,
-    /// The spread of the pose's position in its own camera's axes: see [`position_spread`].
-    pub spread: Option<Vector3<f64>>,
+    /// The covariance of the pose in its own camera's axes: see [`pose_covariance`].
+    pub covariance: Option<Matrix6<f64>>,
 }
 
 /// What the solve over every step's evidence found.
@@ -138,8 +138,8 @@ pub struct Joint {
     pub pose: CameraToWorld,
     /// Correspondences it reprojects within `joint_px`.
     pub agree: usize,
-    /// The spread of its position in its own camera's axes: see [`position_spread`].
-    pub spread: Option<Vector3<f64>>,
+    /// The covariance of its pose in its own camera's axes: see [`pose_covariance`].
+    pub covariance: Option<Matrix6<f64>>,
     /// How far the steps' poses scatter about it: see [`Evidence::step_scatter`].
     pub scatter: Option<Vector3<f64>>,
 }
@@ -284,7 +284,7 @@ pub fn pnp_step_from(
         matches: matches.len(),
         lifted: object.len(),
         inliers: solved.object.len(),
-        spread: position_spread(cam, &solved.object, &solved.image, &solved.r, &solved.t),
+        covariance: pose_covariance(cam, &solved.object, &solved.image, &solved.r, &solved.t),
     })
 }
 
@@ -443,24 +443,24 @@ pub fn pnp_joint(
     Ok(Joint {
         pose: joint,
         agree,
-        spread: position_spread(cam, &object, &image, &r, &t),
+        covariance: pose_covariance(cam, &object, &image, &r, &t),
         scatter: evidence.step_scatter(&joint),
     })
 }
 
-/// The 1-sigma spread (metres) of the query camera's position along its own x, y and z
-/// axes, from the correspondences that the motion (`r`, `t`) fits: the translation block of
-/// `s^2 (J^T J)^-1`, J the reprojection's Jacobian in the camera's pose and s^2 the
-/// residuals' variance. Far points pin the camera across its view far better than along
+/// The covariance of the query camera's pose, from the correspondences that the motion
+/// (`r`, `t`) fits: `s^2 (J^T J)^-1`, J the reprojection's Jacobian in the camera's pose (a
+/// right perturbation in the camera's own frame, translation first, as [`Se3::exp`] takes a
+/// twist) and s^2 the residuals' variance. Far points pin the camera across its view far better than along
 /// it, and a scene of one depth trades a sideways shift against a turn; this says how much
 /// per axis. `None` where the geometry leaves a direction unconstrained.
-pub fn position_spread(
+pub fn pose_covariance(
     cam: &PinholeCamera,
     object: &Vector<Point3d>,
     image: &Vector<Point2d>,
     r: &Matrix3<f64>,
     t: &Vector3<f64>,
-) -> Option<Vector3<f64>> {
+) -> Option<Matrix6<f64>> {
     let mut info = Matrix6::<f64>::zeros();
     let mut sq = 0.0;
     let mut n = 0usize;
@@ -490,8 +490,14 @@ pub fn position_spread(
     }
     let variance = sq / (2 * n - 6) as f64;
     let cov = info.try_inverse()? * variance;
-    let spread = Vector3::from_fn(|k, _| cov[(k, k)].max(0.0).sqrt());
-    spread.iter().all(|s| s.is_finite()).then_some(spread)
+    let cov = (cov + cov.transpose()) * 0.5;
+    (cov.iter().all(|v| v.is_finite()) && cov.cholesky().is_some()).then_some(cov)
+}
+
+/// The 1-sigma spread (metres) of a pose's position along its camera's x, y and z axes, from
+/// its covariance ([`pose_covariance`]).
+pub fn position_spread(cov: &Matrix6<f64>) -> Vector3<f64> {
+    Vector3::from_fn(|k, _| cov[(k, k)].max(0.0).sqrt())
 }
 
 fn opencv_k(cam: &PinholeCamera) -> Result<Mat, RefineError> {
@@ -885,6 +891,16 @@ mod tests {
             .collect()
     }
 
+    fn spread_at(
+        cam: &PinholeCamera,
+        object: &Vector<Point3d>,
+        image: &Vector<Point2d>,
+        r: &Matrix3<f64>,
+        t: &Vector3<f64>,
+    ) -> Option<Vector3<f64>> {
+        pose_covariance(cam, object, image, r, t).map(|c| position_spread(&c))
+    }
+
     #[test]
     fn the_position_spread_matches_the_solves_spread_and_is_widest_along_a_far_view() {
         let cam = vga();
@@ -915,7 +931,7 @@ mod tests {
         let object: Vector<Point3d> = points.iter().map(|p| Point3d::new(p.x, p.y, p.z)).collect();
         let mut rng = rand_pcg::Pcg64::seed_from_u64(12);
         let image = noisy_pixels(&cam, &points, px, &mut rng);
-        let spread = position_spread(
+        let spread = spread_at(
             &cam,
             &object,
             &image,
@@ -944,7 +960,7 @@ mod tests {
                 Point2d::new(2.0 * i.x - (uv.x - 0.5), 2.0 * i.y - (uv.y - 0.5))
             })
             .collect();
-        let wider = position_spread(
+        let wider = spread_at(
             &cam,
             &object,
             &doubled,
@@ -959,7 +975,7 @@ mod tests {
         // Three points cannot pin six degrees of freedom.
         let three: Vector<Point3d> = object.iter().take(3).collect();
         let three_px: Vector<Point2d> = image.iter().take(3).collect();
-        assert!(position_spread(
+        assert!(spread_at(
             &cam,
             &three,
             &three_px,

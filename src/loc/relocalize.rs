@@ -14,7 +14,7 @@ use serde::Serialize;
 
 use super::align::{align, leave_out_low, AlignConfig, Reference};
 use super::ncc::ShiftedNcc;
-use super::refine::{depth_at, pnp_joint, pnp_step, Evidence, RefineConfig};
+use super::refine::{depth_at, pnp_joint, pnp_step, position_spread, Evidence, RefineConfig};
 pub use super::search::{yaw_shift_px, SearchArea, SearchConfig};
 pub use super::RefineLevel;
 use crate::data::image::{GrayImage, RgbImage};
@@ -27,7 +27,7 @@ use crate::gpu::{Arena, ArenaCapacities, Gpu};
 use crate::map::submap;
 use crate::map::TileSet;
 use crate::splat::gpu::{GpuSplatter, SplatCapacities};
-use nalgebra::Vector3;
+use nalgebra::{Matrix6, Vector3};
 
 #[derive(Debug, Clone)]
 pub struct RelocConfig {
@@ -91,9 +91,10 @@ pub struct Report {
     /// The 1-sigma spread (metres) of the refined position along the camera's x, y and z
     /// from the PnP evidence (`refine::position_spread`), when it pins all three.
     pub position_spread_m: Option<[f64; 3]>,
-    /// How far the refinement's steps scattered about its pose (RMS metres along the
-    /// camera's x, y, z; `refine::Evidence::step_scatter`), when the joint solve ran.
-    pub step_scatter_m: Option<[f64; 3]>,
+    /// The refined pose's covariance from that evidence (`refine::pose_covariance`: a right
+    /// perturbation in the camera's frame, translation first).
+    #[serde(skip)]
+    pub pose_covariance: Option<Matrix6<f64>>,
     /// Pixels the photometric alignment used (0: it did not run or was not trusted).
     pub align_pixels: usize,
     pub gaussians: usize,
@@ -103,6 +104,12 @@ pub struct Report {
 }
 
 impl Report {
+    /// The refined pose's covariance, and the position spread it implies.
+    pub(super) fn set_covariance(&mut self, cov: Option<Matrix6<f64>>) {
+        self.pose_covariance = cov;
+        self.position_spread_m = cov.map(|c| position_spread(&c).into());
+    }
+
     /// The pose found, as a camera-to-world transform.
     pub fn camera_to_world(&self) -> Option<CameraToWorld> {
         self.pose.map(|m| {
@@ -128,7 +135,7 @@ impl Report {
             inliers: 0,
             iterations: 0,
             position_spread_m: None,
-            step_scatter_m: None,
+            pose_covariance: None,
             align_pixels: 0,
             gaussians: 0,
             seconds: StageTimes::default(),
@@ -581,7 +588,7 @@ impl Relocalizer {
     ) -> Result<(Option<CameraToWorld>, f32), RelocError> {
         let query = &query_at.features;
         report.position_spread_m = None;
-        report.step_scatter_m = None;
+        report.pose_covariance = None;
         let cam = self.cam.box_filtered(level.downsample.max(1));
         let mut pose = start;
         let mut ncc = f32::NAN;
@@ -610,7 +617,7 @@ impl Relocalizer {
             ) {
                 Ok(step) => {
                     report.inliers = step.inliers;
-                    report.position_spread_m = step.spread.map(|s| s.into());
+                    report.set_covariance(step.covariance);
                     let (dt, dr) = pose_delta(&pose, &step.pose);
                     let (st, sr) = pose_delta(&start, &step.pose);
                     if st > self.cfg.refine.max_shift || sr > self.cfg.refine.max_turn_deg {
@@ -646,12 +653,11 @@ impl Relocalizer {
                         "joint: {} of {} agree, {dt:.4} m {dr:.3} deg from the last step, spread {:?} m, steps scatter {:?} m",
                         joint.agree,
                         self.evidence.len(),
-                        joint.spread.map(|s| [s.x, s.y, s.z]),
+                        joint.covariance.map(|c| <[f64; 3]>::from(position_spread(&c))),
                         joint.scatter.map(|s| [s.x, s.y, s.z])
                     );
                     pose = joint.pose;
-                    report.position_spread_m = joint.spread.map(|s| s.into());
-                    report.step_scatter_m = joint.scatter.map(|s| s.into());
+                    report.set_covariance(joint.covariance);
                 }
                 Err(e) => {
                     report.reason = e.to_string();

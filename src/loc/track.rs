@@ -28,9 +28,10 @@ pub struct TrackStep {
     pub matches: usize,
     pub inliers: usize,
     pub iterations: u32,
-    /// As in [`Report::position_spread_m`] and [`Report::step_scatter_m`].
+    /// As in [`Report::position_spread_m`].
     pub position_spread_m: Option<[f64; 3]>,
-    pub step_scatter_m: Option<[f64; 3]>,
+    /// As in [`Report::pose_covariance`].
+    pub pose_covariance: Option<nalgebra::Matrix6<f64>>,
     /// Why it failed (empty when it converged).
     pub reason: String,
 }
@@ -129,7 +130,7 @@ impl Relocalizer {
         let pose = match step {
             Ok(step) => {
                 report.inliers = step.inliers;
-                report.position_spread_m = step.spread.map(|s| s.into());
+                report.set_covariance(step.covariance);
                 // How far the pose may be from the prediction is the tracker's to judge (its
                 // jump gates widen with the frame interval; a fixed 15 degrees rejected the
                 // turn's exit at 10 Hz, 0.5 s after the last frame, 17.9 degrees on).
@@ -170,7 +171,7 @@ impl Relocalizer {
             inliers: report.inliers,
             iterations: report.iterations,
             position_spread_m: report.position_spread_m,
-            step_scatter_m: None,
+            pose_covariance: report.pose_covariance,
             reason: report.reason,
         })
     }
