@@ -180,7 +180,12 @@ fn covariance_is_published(o: &TrackOutput) {
         .collect();
     assert_eq!(values.len(), 36);
     let c = nalgebra::Matrix6::from_row_slice(&values);
-    assert_eq!(c, o.covariance.unwrap(), "row-major");
+    // Row-major, to the last bits that JSON's shortest decimals keep.
+    let published = o.covariance.unwrap();
+    assert!(
+        (c - published).norm() <= 1e-12 * published.norm(),
+        "{c} against {published}"
+    );
     assert!((c - c.transpose()).norm() <= 1e-12 * c.norm(), "{c}");
     assert!(
         c.cholesky().is_some(),

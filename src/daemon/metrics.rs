@@ -74,6 +74,8 @@ pub struct Counts {
     pub deadline_misses: u64,
     pub tracking: u64,
     pub relocalizing: u64,
+    /// Frames whose measurement failed or was refused, the pose the filter's prediction.
+    pub coasting: u64,
     pub lost: u64,
     /// Outputs the publisher could not take in time (its queue was full).
     pub unpublished: u64,
@@ -126,6 +128,7 @@ impl Metrics {
         match s {
             TrackStatus::Tracking => c.tracking += 1,
             TrackStatus::Relocalizing => c.relocalizing += 1,
+            TrackStatus::Coasting => c.coasting += 1,
             TrackStatus::Lost => c.lost += 1,
             TrackStatus::Rejected => c.rejected += 1,
         }
@@ -159,7 +162,7 @@ impl std::fmt::Display for Summary {
         write!(
             f,
             "frames {} received, {} processed, {} dropped, {} rejected; {} deadline misses; \
-             tracking {}, relocalizing {}, lost {}; latency p50 {:.1} ms, p95 {:.1} ms, p99 {:.1} ms, max {:.1} ms; \
+             tracking {}, relocalizing {}, coasting {}, lost {}; latency p50 {:.1} ms, p95 {:.1} ms, p99 {:.1} ms, max {:.1} ms; \
              live path p50 {:.1} ms, p95 {:.1} ms; {} keyframes, {:.1} s ({:.0} ms each); \
              renders a frame {:.2} live, {:.2} with the keyframes; submaps {} swapped in, {} \
              refused; map reloads {}, {} refused",
@@ -170,6 +173,7 @@ impl std::fmt::Display for Summary {
             self.counts.deadline_misses,
             self.counts.tracking,
             self.counts.relocalizing,
+            self.counts.coasting,
             self.counts.lost,
             self.latency_ms_p50,
             self.latency_ms_p95,

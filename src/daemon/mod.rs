@@ -42,7 +42,11 @@ pub enum TrackStatus {
     Tracking,
     /// Found by a search (the first frame, or after the track was lost).
     Relocalizing,
-    /// No pose the tracker stands behind; the pose given, if any, is the prediction.
+    /// The frame's measurement failed or the filter refused it: the pose given is the
+    /// filter's prediction, with its grown covariance, and the track goes on.
+    Coasting,
+    /// No pose the tracker stands behind (the next frame searches); the pose given, if any,
+    /// is the prediction.
     Lost,
     /// The frame itself was bad (malformed, truncated, wrong size).
     Rejected,

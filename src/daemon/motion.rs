@@ -35,6 +35,10 @@ const ACCEL: usize = 12;
 /// a thousand consistent measurements is refused.
 pub const GATE_PROBABILITY: f64 = 0.999;
 
+/// The degrees of freedom of the Student-t distribution the measurement noise is taken to
+/// follow (heavy tails, with a finite variance and kurtosis).
+pub const STUDENT_NU: f64 = 4.0;
+
 /// The spread (1 sigma, metres) of the map's road height under the camera against the
 /// camera's calibrated height: the road grid's own error and the car's heave on its springs.
 pub const ROAD_NOISE_M: f64 = 0.02;
@@ -517,6 +521,14 @@ impl MotionModel {
         if !accepted {
             return (*s, verdict);
         }
+        // The map's errors are heavy-tailed (a frame at a corner tens of centimetres off
+        // among frames of a few): the measurement's noise is a Student-t's, whose update
+        // widens R by (nu + NIS) / (nu + dof) for an innovation larger than its dof.
+        let widen = ((STUDENT_NU + nis) / (STUDENT_NU + dof as f64)).max(1.0);
+        let r = r * widen;
+        let Some(s_inv) = symmetric(&(h * ph + r)).try_inverse() else {
+            return (*s, verdict);
+        };
         let k = ph * s_inv;
         let dx = k * y;
         let i_kh = Covariance::identity() - k * h;
@@ -811,6 +823,34 @@ mod tests {
         };
         let (_, verdict) = model.update(&predicted, &good, &mut model_error);
         assert!(verdict.accepted && verdict.nis < 10.0, "{verdict:?}");
+    }
+
+    #[test]
+    fn a_large_innovation_inside_the_gate_moves_the_track_less_than_in_proportion() {
+        // A Gaussian filter's step is linear in the innovation; a Student-t's shrinks for an
+        // innovation larger than its degrees of freedom say.
+        let model = MotionModel::new(synthetic_rig());
+        let fit = diag(0.05, 0.003);
+        let mut model_error = ModelError::default();
+        let start = Measurement {
+            pose: CameraToWorld(Se3::identity()),
+            covariance: fit,
+            road_z: None,
+        };
+        let state = model.start(&start, &model_error);
+        let sideways = |x: f64| Measurement {
+            pose: CameraToWorld(Se3::exp(&Vector6::new(x, 0.0, 0.0, 0.0, 0.0, 0.0))),
+            ..start
+        };
+        let moved = |m: &Measurement, e: &mut ModelError| {
+            let (after, v) = model.update(&state, m, e);
+            assert!(v.accepted, "{v:?}");
+            model.camera(&after).centre().x / m.pose.centre().x
+        };
+        // The spread across: the fit's and the start's, 7 cm; 1 and 4.5 sigmas.
+        let near = moved(&sideways(0.07), &mut model_error.clone());
+        let far = moved(&sideways(0.31), &mut model_error);
+        assert!(far < 0.8 * near, "{far} against {near}");
     }
 
     #[test]

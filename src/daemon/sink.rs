@@ -112,8 +112,10 @@ impl Sink {
     pub fn write(&mut self, o: &TrackOutput) -> Result<(), String> {
         match self {
             Sink::Tum { path, out } => {
-                if let (Some(pose), TrackStatus::Tracking | TrackStatus::Relocalizing) =
-                    (&o.pose, o.status)
+                if let (
+                    Some(pose),
+                    TrackStatus::Tracking | TrackStatus::Relocalizing | TrackStatus::Coasting,
+                ) = (&o.pose, o.status)
                 {
                     let line = crate::data::tum::format_line(&crate::data::tum::Stamped {
                         timestamp: o.timestamp,
@@ -221,6 +223,7 @@ mod tests {
         let statuses = [
             TrackStatus::Relocalizing,
             TrackStatus::Tracking,
+            TrackStatus::Coasting,
             TrackStatus::Lost,
             TrackStatus::Rejected,
         ];
@@ -246,16 +249,17 @@ mod tests {
         let poses = crate::data::tum::read(&tum_path).unwrap();
         assert_eq!(
             poses.len(),
-            2,
-            "lost and rejected frames are not in the trajectory"
+            3,
+            "coasted frames are in the trajectory, lost and rejected ones are not"
         );
         let lines: Vec<serde_json::Value> = std::io::BufReader::new(client)
             .lines()
             .map(|l| serde_json::from_str(&l.unwrap()).unwrap())
             .collect();
-        assert_eq!(lines.len(), 4);
-        assert_eq!(lines[2]["status"], "lost");
-        assert_eq!(lines[3]["seq"], 3);
+        assert_eq!(lines.len(), 5);
+        assert_eq!(lines[2]["status"], "coasting");
+        assert_eq!(lines[3]["status"], "lost");
+        assert_eq!(lines[4]["seq"], 4);
         assert_eq!(lines[0]["q"][3], 1.0);
         assert_eq!(lines[1]["position_spread_m"][2], 0.03);
         assert!(lines[0].get("position_spread_m").is_none());

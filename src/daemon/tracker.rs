@@ -495,13 +495,18 @@ impl Tracker {
         // refinement looks like (GSRELOC_LOG=gsreloc::daemon::tracker=debug).
         if tracing::enabled!(tracing::Level::DEBUG) {
             let off = prior.pose.0.inverse().compose(&p.0).translation();
+            let c = p.centre();
             tracing::debug!(
                 inliers = s.inliers,
                 ncc = s.ncc,
-                "measured {:+.3} {:+.3} {:+.3} m from the prediction (camera x, y, z)",
+                "measured {:+.3} {:+.3} {:+.3} m from the prediction (camera x, y, z), at \
+                 ({:.3}, {:.3}, {:.3})",
                 off.x,
                 off.y,
-                off.z
+                off.z,
+                c.x,
+                c.y,
+                c.z
             );
         }
         if s.inliers < self.cfg.min_inliers {
@@ -607,13 +612,14 @@ impl Tracker {
         prior: &Prior,
         fused: Result<Filter, String>,
     ) -> TrackOutput {
-        let (filter, status, reason) = match fused {
-            Ok(filter) => (filter, TrackStatus::Tracking, String::new()),
-            Err(reason) => (prior.filter, TrackStatus::Lost, reason),
+        let (filter, failures, reason) = match fused {
+            Ok(filter) => (filter, 0, String::new()),
+            Err(reason) => (prior.filter, prior.failures + 1, reason),
         };
-        let failures = match status {
-            TrackStatus::Tracking => 0,
-            _ => prior.failures + 1,
+        let status = match failures {
+            0 => TrackStatus::Tracking,
+            n if n < self.cfg.lost_after => TrackStatus::Coasting,
+            _ => TrackStatus::Lost,
         };
         self.state = if failures >= self.cfg.lost_after {
             State::Searching {
