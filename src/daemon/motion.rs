@@ -67,6 +67,11 @@ struct Physics {
     /// The twist's spread before any measurement of it: m/s (a car's speed is anything up
     /// to 20 m/s along its road, well under 1 m/s across and up), then rad/s.
     start_twist: [f64; 6],
+    /// A car's wheels roll, they do not slide: its velocity across (x) and up and down (y)
+    /// in its own frame is zero but for tyre slip and the springs' heave (m/s, 1 sigma), a
+    /// pseudo-measurement at every prediction (the non-holonomic constraint of vehicle
+    /// navigation). None for a platform that moves every way.
+    sideslip: Option<[f64; 2]>,
 }
 
 impl Platform {
@@ -77,12 +82,14 @@ impl Platform {
                 angular: [0.5, 4.0, 0.5],
                 jerk_along: 5.0,
                 start_twist: [0.5, 0.5, 20.0, 0.2, 0.7, 0.2],
+                sideslip: Some([0.1, 0.05]),
             },
             Platform::Handheld => Physics {
                 accel: [1.0; 3],
                 angular: [2.0; 3],
                 jerk_along: 0.0,
                 start_twist: [0.5, 0.5, 0.5, 1.0, 1.0, 1.0],
+                sideslip: None,
             },
         }
     }
@@ -421,12 +428,16 @@ impl MotionModel {
         }
         let mut twist = s.twist;
         twist[2] += s.accel_along * dt;
-        State {
+        let predicted = State {
             pose: s.pose.compose(&Se3::exp(&u)),
             twist,
             accel_along: s.accel_along,
             cov: symmetric(&cov),
             updates: s.updates,
+        };
+        match p.sideslip {
+            Some(sigma) => rolling(&predicted, sigma),
+            None => predicted,
         }
     }
 
@@ -544,6 +555,36 @@ impl MotionModel {
             updates: s.updates + 1,
         };
         (state, verdict)
+    }
+}
+
+/// `s` with its velocity across and up and down measured as zero, of spread `sigma` (m/s):
+/// the wheels roll ([`Physics::sideslip`]).
+fn rolling(s: &State, sigma: [f64; 2]) -> State {
+    let mut h = SMatrix::<f64, 2, STATE>::zeros();
+    h[(0, 6)] = 1.0;
+    h[(1, 7)] = 1.0;
+    let r = SMatrix::<f64, 2, 2>::from_diagonal(&nalgebra::Vector2::new(
+        sigma[0] * sigma[0],
+        sigma[1] * sigma[1],
+    ));
+    let ph = s.cov * h.transpose();
+    let Some(s_inv) = (h * ph + r).try_inverse() else {
+        return *s;
+    };
+    let k = ph * s_inv;
+    let y = -nalgebra::Vector2::new(s.twist[0], s.twist[1]);
+    let dx = k * y;
+    let i_kh = Covariance::identity() - k * h;
+    let cov = i_kh * s.cov * i_kh.transpose() + k * r * k.transpose();
+    State {
+        pose: s
+            .pose
+            .compose(&Se3::exp(&dx.fixed_rows::<6>(0).into_owned())),
+        twist: s.twist + dx.fixed_rows::<6>(6),
+        accel_along: s.accel_along + dx[ACCEL],
+        cov: symmetric(&cov),
+        updates: s.updates,
     }
 }
 
@@ -927,6 +968,28 @@ mod tests {
             assert!(c.cholesky().is_some());
         }
         assert!(b.cov.trace() > a.cov.trace() && a.cov.trace() > state.cov.trace());
+    }
+
+    #[test]
+    fn a_car_rolls_where_a_hand_held_camera_may_slide() {
+        let start = Measurement {
+            pose: CameraToWorld(Se3::identity()),
+            covariance: diag(0.05, 0.003),
+            road_z: None,
+        };
+        for (platform, slides) in [(Platform::Car, false), (Platform::Handheld, true)] {
+            let model = MotionModel::new(Rig {
+                platform,
+                ..synthetic_rig()
+            });
+            let mut s = model.start(&start, &ModelError::default());
+            // A sideways and a vertical velocity, as two noisy poses would suggest.
+            s.twist = Vector6::new(0.8, 0.4, 12.0, 0.0, 0.0, 0.0);
+            let p = model.predict(&s, 0.1);
+            let across = p.twist[0].hypot(p.twist[1]);
+            assert_eq!(across > 0.5, slides, "{platform:?}: {}", p.twist);
+            assert!((p.twist[2] - 12.0).abs() < 0.5, "{}", p.twist);
+        }
     }
 
     #[test]
