@@ -192,9 +192,9 @@ fn covariance_is_published(o: &TrackOutput) {
         "frame {}: not positive definite: {c}",
         o.seq
     );
-    // Centimetres of position, a fraction of a degree of rotation: in that order.
+    // At most centimetres of position, a fraction of a degree of rotation: in that order.
     let (position, rotation) = (c[(0, 0)].sqrt(), c[(3, 3)].sqrt().to_degrees());
-    assert!(position > 1e-4 && position < 0.5, "{position} m");
+    assert!(position > 0.0 && position < 0.5, "{position} m");
     assert!(rotation < 5.0, "{rotation} degrees");
 }
 

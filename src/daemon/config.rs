@@ -28,10 +28,10 @@ pub struct TrackConfig {
     /// what lies within [`ROAD_CLEARANCE_M`] of the road: another sun casts the facades'
     /// shadows elsewhere on it.
     pub align_renders: u32,
-    /// Consecutive failed frames before the tracker relocalizes around its prediction.
-    pub lost_after: u32,
-    /// While lost, the last motion is carried on for at most this long (seconds): a
-    /// prediction coasting further would leave the map.
+    /// How long the track coasts on the filter's prediction without a measurement before it
+    /// counts as lost and the tracker searches (seconds); a search's centre is the
+    /// prediction carried on for at most this long: a prediction coasting further would
+    /// leave the map.
     pub max_coast_s: f64,
     /// The rig's physical facts that no calibration file holds.
     pub rig: RigConfig,
@@ -131,7 +131,6 @@ impl Default for TrackConfig {
             // On the whole revisit drive, seeds 1-3: APE 0.0966, 0.0624, 0.0945 m with one
             // alignment, 0.0972, 0.0865, 0.1083 m with PnP alone (docs/experiments.md).
             align_renders: 1,
-            lost_after: 2,
             max_coast_s: 1.0,
             rig: RigConfig::default(),
             keyframe: KeyframeTrigger::default(),

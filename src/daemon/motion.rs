@@ -510,6 +510,9 @@ impl MotionModel {
         let nis = (y.transpose() * s_inv * y)[(0, 0)];
         // The pose's innovation and predicted spread in the camera's frame, for the model
         // error, whose axes are the camera's.
+        // The gate needs a calibrated innovation spread: while the model error is still its
+        // first samples' mean, every measurement is taken (and weighed as a Student-t's).
+        let calibrated = model_error.samples as f64 >= 1.0 / LEARNING_RATE;
         let to_camera = adjoint(&self.vehicle_to_camera());
         let y_camera = to_camera * y.fixed_rows::<6>(0);
         let hph = (h * ph).fixed_view::<6, 6>(0, 0).into_owned();
@@ -522,7 +525,8 @@ impl MotionModel {
                 .map_or(f64::NAN, |i| (yb.transpose() * i * yb)[(0, 0)])
         };
         let road = y[6] * y[6] / innovation_cov[(6, 6)];
-        let accepted = nis.is_finite() && nis <= chi_square_quantile(GATE_PROBABILITY, dof);
+        let accepted =
+            nis.is_finite() && (!calibrated || nis <= chi_square_quantile(GATE_PROBABILITY, dof));
         let verdict = Verdict {
             nis,
             dof,

@@ -56,11 +56,13 @@ pub fn gaussians(columns: usize) -> Vec<Gaussian> {
     out
 }
 
-/// The camera `t` seconds into the drive.
+/// The camera `t` seconds into the drive: a car's, weaving gently across its lane, its view
+/// along its path (a car's wheels roll: it does not move sideways in its own frame).
 pub fn pose_at(t: f64) -> CameraToWorld {
+    let sideways = 0.15 * (0.5 * t).cos();
     level_camera(
         Vector3::new(SPEED * t, 0.3 * (0.5 * t).sin(), 1.5),
-        0.02 * t,
+        sideways.atan2(SPEED),
     )
 }
 

@@ -2,8 +2,8 @@
 //! against a keyframe (a render of the map made between frames, [`crate::loc::keyframe`])
 //! from the motion filter's prediction, and the measured pose, with its covariance, updates
 //! the filter ([`super::motion`]). A frame with too few inliers, or whose pose the filter's
-//! chi-square test refuses, fails and the track coasts on the prediction; after `lost_after`
-//! failures in a row the tracker searches around its prediction. Submaps around the moving pose are selected
+//! chi-square test refuses, fails and the track coasts on the prediction; once no frame has
+//! been measured for `max_coast_s` the tracker searches around its prediction. Submaps around the moving pose are selected
 //! on a streamer thread and swapped in between frames, and keyframes are made there too.
 
 use std::sync::Arc;
@@ -44,10 +44,12 @@ enum State {
         coast: Option<Filter>,
         first: bool,
     },
-    /// The filter at `last_t` (its frame arrived at `last_arrived`).
+    /// The filter at `last_t` (its frame arrived at `last_arrived`), last measured at
+    /// `measured_t`.
     Tracking {
         filter: Filter,
         last_t: f64,
+        measured_t: f64,
         last_arrived: Instant,
         failures: u32,
     },
@@ -58,6 +60,7 @@ struct Prior {
     filter: Filter,
     pose: CameraToWorld,
     dt: f64,
+    measured_t: f64,
     failures: u32,
 }
 
@@ -397,6 +400,7 @@ impl Tracker {
                 self.state = State::Tracking {
                     filter,
                     last_t: frame.timestamp,
+                    measured_t: frame.timestamp,
                     last_arrived: frame.arrived,
                     failures: 0,
                 };
@@ -455,6 +459,7 @@ impl Tracker {
         let State::Tracking {
             filter,
             last_t,
+            measured_t,
             last_arrived,
             failures,
         } = self.state
@@ -483,6 +488,7 @@ impl Tracker {
             pose: self.model.camera(&filter),
             filter,
             dt,
+            measured_t,
             failures,
         }
     }
@@ -604,24 +610,26 @@ impl Tracker {
     }
 
     /// The tracker's next state and the frame's output: tracking on, or a failure counted,
-    /// the track coasting on the prediction (and after `lost_after` of them, a search around
-    /// it).
+    /// the track coasting on the prediction (and once nothing has been measured for
+    /// `max_coast_s`, a search around it: the filter's covariance, grown frame by frame,
+    /// widens its gate until a measurement that is right passes it again).
     fn advance(
         &mut self,
         frame: &Frame,
         prior: &Prior,
         fused: Result<Filter, String>,
     ) -> TrackOutput {
-        let (filter, failures, reason) = match fused {
-            Ok(filter) => (filter, 0, String::new()),
-            Err(reason) => (prior.filter, prior.failures + 1, reason),
+        let (filter, failures, measured_t, reason) = match fused {
+            Ok(filter) => (filter, 0, frame.timestamp, String::new()),
+            Err(reason) => (prior.filter, prior.failures + 1, prior.measured_t, reason),
         };
-        let status = match failures {
-            0 => TrackStatus::Tracking,
-            n if n < self.cfg.lost_after => TrackStatus::Coasting,
-            _ => TrackStatus::Lost,
+        let lost = failures > 0 && frame.timestamp - measured_t > self.cfg.max_coast_s;
+        let status = match (failures, lost) {
+            (0, _) => TrackStatus::Tracking,
+            (_, false) => TrackStatus::Coasting,
+            (_, true) => TrackStatus::Lost,
         };
-        self.state = if failures >= self.cfg.lost_after {
+        self.state = if lost {
             State::Searching {
                 around: prior.pose,
                 at: frame.timestamp,
@@ -632,6 +640,7 @@ impl Tracker {
             State::Tracking {
                 filter,
                 last_t: frame.timestamp,
+                measured_t,
                 last_arrived: frame.arrived,
                 failures,
             }
