@@ -293,6 +293,44 @@ pub fn adjoint(t: &Se3) -> PoseCovariance {
     ad
 }
 
+/// The right Jacobian of SE(3) at twist `xi` (translation first): `exp(xi + d) ~ exp(xi)
+/// exp(J_r(xi) d)`; `J_r(xi) = J_l(-xi)`, the left one in Barfoot's closed form.
+pub fn right_jacobian(xi: &Vector6<f64>) -> PoseCovariance {
+    let rho = -Vector3::new(xi[0], xi[1], xi[2]);
+    let phi = -Vector3::new(xi[3], xi[4], xi[5]);
+    let (r, p) = (hat(&rho), hat(&phi));
+    let theta = phi.norm();
+    let (a, b, c, d) = if theta < 1e-4 {
+        // The series' first terms.
+        (0.5, 1.0 / 6.0, 1.0 / 24.0, 1.0 / 120.0)
+    } else {
+        let (t2, s, co) = (theta * theta, theta.sin(), theta.cos());
+        (
+            0.5,
+            (theta - s) / (t2 * theta),
+            (t2 + 2.0 * co - 2.0) / (2.0 * t2 * t2),
+            (2.0 * theta - 3.0 * s + theta * co) / (2.0 * t2 * t2 * theta),
+        )
+    };
+    let q = a * r
+        + b * (p * r + r * p + p * r * p)
+        + c * (p * p * r + r * p * p - 3.0 * p * r * p)
+        + d * (p * r * p * p + p * p * r * p);
+    let jl = if theta < 1e-8 {
+        Matrix3::identity() + 0.5 * p
+    } else {
+        let t2 = theta * theta;
+        Matrix3::identity()
+            + (1.0 - theta.cos()) / t2 * p
+            + (theta - theta.sin()) / (t2 * theta) * p * p
+    };
+    let mut j = PoseCovariance::zeros();
+    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&jl);
+    j.fixed_view_mut::<3, 3>(3, 3).copy_from(&jl);
+    j.fixed_view_mut::<3, 3>(0, 3).copy_from(&q);
+    j
+}
+
 /// A right-perturbation covariance of a pose `t`, translation first, as the covariance of its
 /// position (world axes, metres) and of a rotation about the world's axes (radians): the
 /// order and frame of ROS's `geometry_msgs/PoseWithCovariance`.
@@ -402,9 +440,10 @@ impl MotionModel {
         let mut f = Covariance::identity();
         f.fixed_view_mut::<6, 6>(0, 0)
             .copy_from(&adjoint(&Se3::exp(&-u)));
-        for k in 0..6 {
-            f[(k, 6 + k)] = dt;
-        }
+        // A twist's error moves the pose by the right Jacobian of the step: over a long
+        // interval a pitch rate's error bends a fast car's path up or down by v w dt^2 / 2.
+        f.fixed_view_mut::<6, 6>(0, 6)
+            .copy_from(&(right_jacobian(&u) * dt));
         if p.jerk_along > 0.0 {
             f[(2, ACCEL)] = dt * dt / 2.0;
             f[(8, ACCEL)] = dt;
@@ -993,6 +1032,24 @@ mod tests {
             let across = p.twist[0].hypot(p.twist[1]);
             assert_eq!(across > 0.5, slides, "{platform:?}: {}", p.twist);
             assert!((p.twist[2] - 12.0).abs() < 0.5, "{}", p.twist);
+        }
+    }
+
+    #[test]
+    fn the_right_jacobian_matches_finite_differences() {
+        let xi = Vector6::new(1.6, -0.02, 0.3, 0.05, -0.3, 0.02);
+        let j = right_jacobian(&xi);
+        let base = Se3::exp(&xi);
+        let h = 1e-6;
+        for k in 0..6 {
+            let mut d = Vector6::zeros();
+            d[k] = h;
+            let moved = base.inverse().compose(&Se3::exp(&(xi + d))).log() / h;
+            let col = j.column(k).into_owned();
+            assert!(
+                (moved - col).norm() < 1e-4,
+                "column {k}: {moved} against {col}"
+            );
         }
     }
 
