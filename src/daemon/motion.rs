@@ -583,20 +583,8 @@ impl MotionModel {
         let Some(s_inv) = symmetric(&(h * ph + r)).try_inverse() else {
             return (*s, verdict);
         };
-        let k = ph * s_inv;
-        let dx = k * y;
-        let i_kh = Covariance::identity() - k * h;
-        // Joseph's form: positive definite whatever the rounding.
-        let cov = i_kh * s.cov * i_kh.transpose() + k * r * k.transpose();
-        let state = State {
-            pose: s
-                .pose
-                .compose(&Se3::exp(&dx.fixed_rows::<6>(0).into_owned())),
-            twist: s.twist + dx.fixed_rows::<6>(6),
-            accel_along: s.accel_along + dx[ACCEL],
-            cov: symmetric(&cov),
-            updates: s.updates + 1,
-        };
+        let mut state = corrected(s, &(ph * s_inv), &h, &r, &y);
+        state.updates += 1;
         (state, verdict)
     }
 }
@@ -615,8 +603,20 @@ fn rolling(s: &State, sigma: [f64; 2]) -> State {
     let Some(s_inv) = (h * ph + r).try_inverse() else {
         return *s;
     };
-    let k = ph * s_inv;
     let y = -nalgebra::Vector2::new(s.twist[0], s.twist[1]);
+    corrected(s, &(ph * s_inv), &h, &r, &y)
+}
+
+/// `s` corrected by gain `k` on innovation `y` of a measurement `h` of noise `r`: the error
+/// state's step folded into the state, the covariance in Joseph's form (positive definite
+/// whatever the rounding).
+fn corrected<const M: usize>(
+    s: &State,
+    k: &SMatrix<f64, STATE, M>,
+    h: &SMatrix<f64, M, STATE>,
+    r: &SMatrix<f64, M, M>,
+    y: &SVector<f64, M>,
+) -> State {
     let dx = k * y;
     let i_kh = Covariance::identity() - k * h;
     let cov = i_kh * s.cov * i_kh.transpose() + k * r * k.transpose();
