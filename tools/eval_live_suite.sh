@@ -87,16 +87,16 @@ for line in open(sys.argv[1]):
     name, rest = line.split(" seed ", 1)
     seed, figs = rest.split(": ", 1)
     runs.setdefault(name, []).append([float(x) for x in figs.split()])
-def ms(xs):
+def ms(xs, digits=4):
     xs = [x for x in xs if not math.isnan(x)]
     if not xs:
         return "n/a"
     m = sum(xs) / len(xs)
     sd = math.sqrt(sum((x - m) ** 2 for x in xs) / (len(xs) - 1)) if len(xs) > 1 else 0.0
-    return f"{m:.4f} sd {sd:.4f}"
+    return f"{m:.{digits}f} sd {sd:.{digits}f}"
 print("drive      runs  with a pose          APE RMSE (m)         RPE RMSE (m)         NEES position      NEES rotation      wall (s)")
 for name, rs in runs.items():
     posed = " ".join(f"{int(r[0])}/{int(r[1])}" for r in rs)
     print(f"{name:10s} {len(rs):4d}  {posed:20s} {ms([r[2] for r in rs]):20s} {ms([r[3] for r in rs]):20s} "
-          f"{ms([r[4] for r in rs]):18s} {ms([r[5] for r in rs]):18s} {ms([r[6] for r in rs])}")
+          f"{ms([r[4] for r in rs]):18s} {ms([r[5] for r in rs]):18s} {ms([r[6] for r in rs], 0)}")
 EOF

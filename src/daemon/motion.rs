@@ -12,11 +12,13 @@
 //! platform's physics says ([`Platform`]).
 //!
 //! Each measured camera pose brings its own 6 x 6 covariance, the PnP fit's `s^2 (J^T J)^-1`.
-//! The map's own errors are far larger than the fit's residuals imply, so the filter learns
-//! a factor on each block (translation, rotation) online from its normalised innovations
-//! ([`ModelError`]). The road's height under the camera is a seventh, scalar measurement in the
-//! same update. One chi-square test of the innovation against `H P H^T + R` gates the update:
-//! a rejected measurement leaves the prediction, which the tracker coasts on.
+//! The map's own errors are far larger than the fit's residuals imply, so the filter adds a
+//! variance per camera axis that it learns online from its innovations ([`ModelError`]); the
+//! noise is taken as a Student-t's, and a car's wheels roll (its velocity across and up and
+//! down is measured as zero at every prediction). The road's height under the camera is a
+//! seventh, scalar measurement in the same update. One chi-square test of the innovation
+//! against `H P H^T + R` gates the update: a rejected measurement leaves the prediction,
+//! which the tracker coasts on.
 
 use nalgebra::{Matrix3, SMatrix, SVector, Vector3, Vector6};
 
@@ -178,18 +180,6 @@ impl ModelError {
     /// The fit's covariance `cov` with the model error added.
     fn apply(&self, cov: &PoseCovariance) -> PoseCovariance {
         cov + PoseCovariance::from_diagonal(&Vector6::from(self.variance))
-    }
-
-    /// The model error's 1-sigma spreads: metres along the camera's axes, then degrees.
-    pub fn sigmas(&self) -> [f64; 6] {
-        std::array::from_fn(|k| {
-            let s = self.variance[k].max(0.0).sqrt();
-            if k < 3 {
-                s
-            } else {
-                s.to_degrees()
-            }
-        })
     }
 }
 
@@ -385,7 +375,7 @@ impl MotionModel {
         symmetric(&(ad * p * ad.transpose()))
     }
 
-    /// The filter started at a first measured pose, inflated by `model_error`: its twist
+    /// The filter started at a first measured pose, its covariance with `model_error`: its twist
     /// unknown but for the platform's spread.
     pub fn start(&self, m: &Measurement, model_error: &ModelError) -> State {
         let p = self.physics();

@@ -3,8 +3,9 @@
 //! from the motion filter's prediction, and the measured pose, with its covariance, updates
 //! the filter ([`super::motion`]). A frame with too few inliers, or whose pose the filter's
 //! chi-square test refuses, fails and the track coasts on the prediction; once no frame has
-//! been measured for `max_coast_s` the tracker searches around its prediction. Submaps around the moving pose are selected
-//! on a streamer thread and swapped in between frames, and keyframes are made there too.
+//! been measured for `max_coast_s` the tracker searches around its prediction. Submaps
+//! around the moving pose are selected on a streamer thread and swapped in between frames,
+//! and keyframes are made there too.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -143,8 +144,8 @@ pub struct Tracker {
     keyframes_made: u64,
     reopen: Option<MapOpener>,
     model: MotionModel,
-    /// The filter's learned factors on the fits' covariances: the map's, kept across
-    /// relocalizations.
+    /// The map's error beside the fits' covariances, learned by the filter and kept across
+    /// relocalizations (it is the map's, not the track's).
     model_error: ModelError,
 }
 

@@ -12,6 +12,7 @@ use serde::Serialize;
 use crate::daemon::motion::{chi_square_quantile, nees};
 use crate::data::tum::Stamped;
 use crate::data::{read_text, DataError, DataResult};
+use crate::eval::trajectory::nearest;
 use crate::geom::{CameraToWorld, Se3};
 
 /// One tracked frame's pose and its published covariance (world axes, position first).
@@ -92,18 +93,13 @@ pub struct Consistency {
     pub per_frame: Vec<FrameNees>,
 }
 
-/// The NEES of each published frame with a ground-truth pose within `max_dt` seconds.
+/// The NEES of each published frame with a ground-truth pose within `max_dt` seconds (the
+/// nearest, as evo associates them).
 pub fn consistency(gt: &[Stamped], published: &[Published], max_dt: f64) -> Option<Consistency> {
     let per_frame: Vec<FrameNees> = published
         .iter()
         .filter_map(|p| {
-            let truth = gt
-                .iter()
-                .min_by(|a, b| {
-                    let da = (a.timestamp - p.timestamp).abs();
-                    da.total_cmp(&(b.timestamp - p.timestamp).abs())
-                })
-                .filter(|g| (g.timestamp - p.timestamp).abs() <= max_dt)?;
+            let truth = nearest(gt, p.timestamp, max_dt)?;
             let (position, rotation) = nees(&p.pose, &truth.pose, &p.covariance)?;
             Some(FrameNees {
                 timestamp: p.timestamp,

@@ -59,21 +59,36 @@ impl ErrorStats {
 pub fn associate(gt: &[Stamped], est: &[Stamped], max_dt: f64) -> Vec<(Stamped, Stamped)> {
     let est_longer = est.len() > gt.len();
     let (short, long) = if est_longer { (gt, est) } else { (est, gt) };
-    let sorted = long.windows(2).all(|w| w[0].timestamp <= w[1].timestamp);
+    let sorted = is_sorted(long);
     let mut out = Vec::with_capacity(short.len());
     for s in short {
-        let nearest = if sorted {
-            nearest_sorted(long, s.timestamp)
-        } else {
-            long.iter()
-                .map(|l| (l, (l.timestamp - s.timestamp).abs()))
-                .reduce(|a, b| if b.1 < a.1 { b } else { a })
-        };
-        if let Some((l, _)) = nearest.filter(|n| n.1 <= max_dt) {
+        if let Some(l) = nearest_within(long, sorted, s.timestamp, max_dt) {
             out.push(if est_longer { (*s, *l) } else { (*l, *s) });
         }
     }
     out
+}
+
+/// The pose of `poses` closest to `t` (the earlier on a tie), if within `max_dt`: as
+/// [`associate`] pairs a pose.
+pub fn nearest(poses: &[Stamped], t: f64, max_dt: f64) -> Option<&Stamped> {
+    nearest_within(poses, is_sorted(poses), t, max_dt)
+}
+
+fn is_sorted(poses: &[Stamped]) -> bool {
+    poses.windows(2).all(|w| w[0].timestamp <= w[1].timestamp)
+}
+
+fn nearest_within(poses: &[Stamped], sorted: bool, t: f64, max_dt: f64) -> Option<&Stamped> {
+    let nearest = if sorted {
+        nearest_sorted(poses, t)
+    } else {
+        poses
+            .iter()
+            .map(|l| (l, (l.timestamp - t).abs()))
+            .reduce(|a, b| if b.1 < a.1 { b } else { a })
+    };
+    nearest.filter(|n| n.1 <= max_dt).map(|n| n.0)
 }
 
 /// The pose of time-sorted `poses` closest to `t` (the earlier on a tie), by bisection.

@@ -132,8 +132,9 @@ impl Relocalizer {
                 report.inliers = step.inliers;
                 report.set_covariance(step.covariance);
                 // How far the pose may be from the prediction is the tracker's to judge (its
-                // jump gates widen with the frame interval; a fixed 15 degrees rejected the
-                // turn's exit at 10 Hz, 0.5 s after the last frame, 17.9 degrees on).
+                // filter's gate grows with the prediction's covariance over the interval; a
+                // fixed 15 degrees rejected the turn's exit at 10 Hz, 0.5 s after the last
+                // frame, 17.9 degrees on).
                 let mut pose = step.pose;
                 if self.cfg.align.renders > 0 {
                     let reference = Reference {
