@@ -36,7 +36,9 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
     use std::sync::Arc;
     use std::time::Duration;
 
-    use gsreloc::daemon::config::{SearchBox, TrackConfig};
+    use gsreloc::daemon::config::{PriorConfig, SearchBox, TrackConfig};
+    use gsreloc::daemon::method::Method;
+    use gsreloc::daemon::motion::Platform;
     use gsreloc::daemon::protocol::{encode_frame, FrameReader, PixelFormat};
     use gsreloc::daemon::sink::Sink;
     use gsreloc::daemon::source::read_stream;
@@ -67,33 +69,26 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
         .iter()
         .map(|(ts, _, img)| encode_frame(*ts, img.width, img.height, PixelFormat::Rgb8, &img.data))
         .collect();
-    let still = SearchBox {
-        range_m: 0.0,
-        step_m: 1.0,
-        yaw_range_deg: 0.0,
-        step_yaw_deg: 5.0,
-    };
-    let level = |downsample| gsreloc::daemon::budget::Level { downsample };
     let cfg = TrackConfig {
         deadline_ms: a.deadline_ms,
-        // Levels for frames a few hundred pixels wide: smaller renders than half size leave
-        // too few features.
-        budget: gsreloc::daemon::budget::BudgetConfig {
-            levels: vec![level(1), level(2)],
-            ..Default::default()
-        },
         features: a.features.clone(),
-        init_search: still,
-        // A lost track searches ±1 m around its prediction.
+        // The first frame starts at its true pose.
+        prior: PriorConfig::EXACT,
+        metrics_every_s: 0.0,
+        ..TrackConfig::default()
+    };
+    // The street is a car's, smaller than a town: a lost track searches ±1 m around its
+    // prediction in half-metre steps, and submaps are a street's length.
+    let method = Method {
         recover_search: SearchBox {
             range_m: 1.0,
             step_m: 0.5,
-            ..still
+            yaw_range_deg: 0.0,
+            step_yaw_deg: 5.0,
         },
         submap_radius: 60.0,
         reselect_distance: 8.0,
-        metrics_every_s: 0.0,
-        ..TrackConfig::default()
+        ..Method::of(Platform::Car)
     };
     println!(
         "street of {} Gaussians, {} frames of {}x{} at {} Hz, deadline {} ms, {} features",
@@ -114,12 +109,12 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
             },
             // The tracker's inlier threshold for the relocalizer's refinement too.
             refine: RefineConfig {
-                min_inliers: cfg.min_inliers,
+                min_inliers: method.min_inliers,
                 ..RefineConfig::default()
             },
-            submap_radius: cfg.submap_radius,
+            submap_radius: method.submap_radius,
             max_gaussians: gaussians.len(),
-            refine_downsample: cfg.budget.levels[0].downsample,
+            refine_downsample: method.budget.levels[0].downsample,
             background: street::SKY,
             double_buffered: true,
             ..RelocConfig::default()
@@ -130,6 +125,7 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
             reloc,
             Arc::clone(&set),
             cfg.clone(),
+            method.clone(),
             None,
             street::pose_at(0.0),
         );
@@ -148,13 +144,7 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
             }
             Ok(())
         });
-        let lc = LoopConfig {
-            deadline: Duration::from_secs_f64(a.deadline_ms / 1e3),
-            budget: cfg.budget.clone(),
-            publish_queue: cfg.publish_queue,
-            metrics_every: None,
-            every_frame,
-        };
+        let lc = LoopConfig::new(&cfg, &method, every_frame);
         let allocations = gpu.memory_allocations();
         let summary = run_loop(&mut tracker, source, vec![Sink::Channel(tx)], &lc)
             .map_err(anyhow::Error::msg)?;

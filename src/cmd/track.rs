@@ -75,7 +75,6 @@ pub fn config(a: &TrackArgs) -> anyhow::Result<TrackConfig> {
 mod imp {
     use super::*;
     use std::sync::Arc;
-    use std::time::Duration;
 
     use anyhow::Context;
     use gsreloc::daemon::sink::Sink;
@@ -117,7 +116,7 @@ mod imp {
                 let first = frames.first().context("the replay has no frames")?;
                 if prior.is_none() {
                     let mut rng = rand_pcg::Pcg64::seed_from_u64(cfg.replay.seed);
-                    let (n, d) = (cfg.replay.prior_noise_m, cfg.replay.prior_noise_deg);
+                    let (n, d) = (cfg.prior.error_m, cfg.prior.error_deg);
                     prior = Some(perturb(
                         &first.cam_to_world,
                         rng.random_range(-n..=n),
@@ -151,14 +150,6 @@ mod imp {
             .map(|s| Sink::open(s, &cfg.socket))
             .collect::<Result<Vec<_>, _>>()
             .map_err(anyhow::Error::msg)?;
-        let loop_cfg = LoopConfig {
-            deadline: Duration::from_secs_f64(cfg.deadline_ms / 1e3),
-            budget: cfg.budget.clone(),
-            publish_queue: cfg.publish_queue,
-            metrics_every: (cfg.metrics_every_s > 0.0)
-                .then(|| Duration::from_secs_f64(cfg.metrics_every_s)),
-            every_frame: a.every_frame,
-        };
         tracing::info!(
             "tracking {}x{} frames on {}",
             cam.width,
@@ -172,8 +163,15 @@ mod imp {
             crate::cmd::keys::check_trusted(&dir, key.as_ref()).map_err(|e| format!("{e:#}"))?;
             TileSet::open(&dir).map_err(|e| e.to_string())
         };
-        let mut tracker = Tracker::open(&gpu, Arc::clone(&set), cfg, camera_to_vehicle, prior)?
-            .with_reopen(Box::new(reopen));
+        let mut tracker = Tracker::open(
+            &gpu,
+            Arc::clone(&set),
+            cfg.clone(),
+            camera_to_vehicle,
+            prior,
+        )?
+        .with_reopen(Box::new(reopen));
+        let loop_cfg = LoopConfig::new(&cfg, tracker.method(), a.every_frame);
         install_signal_handlers().context("installing the SIGINT, SIGTERM and SIGHUP handlers")?;
         let allocations = gpu.memory_allocations();
         let summary =

@@ -14,8 +14,8 @@ pub struct Level {
     pub downsample: u32,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+/// The budget's levels and thresholds: fixed ([`super::method`]), not configured.
+#[derive(Debug, Clone)]
 pub struct BudgetConfig {
     /// Levels, best first.
     pub levels: Vec<Level>,

@@ -11,6 +11,7 @@
 
 pub mod budget;
 pub mod config;
+pub mod method;
 pub mod metrics;
 pub mod motion;
 pub mod protocol;
@@ -366,6 +367,20 @@ pub struct LoopConfig {
     pub metrics_every: Option<Duration>,
     /// Wait for the tracker instead of dropping (evaluation replays).
     pub every_frame: bool,
+}
+
+impl LoopConfig {
+    /// The loop of `cfg`'s deadline and publishing, on the budget of `method`.
+    pub fn new(cfg: &config::TrackConfig, method: &method::Method, every_frame: bool) -> Self {
+        LoopConfig {
+            deadline: Duration::from_secs_f64(cfg.deadline_ms / 1e3),
+            budget: method.budget.clone(),
+            publish_queue: cfg.publish_queue,
+            metrics_every: (cfg.metrics_every_s > 0.0)
+                .then(|| Duration::from_secs_f64(cfg.metrics_every_s)),
+            every_frame,
+        }
+    }
 }
 
 /// The ingest side of the loop: runs on its own thread until the source ends or a stop.

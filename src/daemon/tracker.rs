@@ -14,6 +14,7 @@ use crossbeam::channel::{Receiver, Sender};
 
 use super::budget::Level;
 use super::config::{SearchBox, TrackConfig};
+use super::method::Method;
 use super::motion::{in_world_axes, Measurement, ModelError, MotionModel, PoseCovariance, Rig};
 use super::motion::{Platform, State as Filter};
 use super::{BetweenFrames, Frame, FrameTracker, TrackOutput, TrackStatus};
@@ -129,6 +130,7 @@ pub struct Tracker {
     reloc: Relocalizer,
     set: Arc<TileSet>,
     cfg: TrackConfig,
+    method: Method,
     state: State,
     submap_centre: Option<(f64, f64)>,
     requests: Sender<(f64, f64)>,
@@ -237,16 +239,16 @@ impl SearchBox {
     }
 }
 
-impl TrackConfig {
-    /// The relocalizer a tracker of this configuration needs on `set`: the first search's
-    /// area, the searches' and the levels' sizes, the inlier threshold and the alignment.
-    pub fn reloc_config(&self, set: &TileSet) -> RelocConfig {
+impl Method {
+    /// The relocalizer a tracker of `cfg` needs on `set`: the first search's area, the
+    /// searches' and the levels' sizes, the inlier threshold and the alignment.
+    pub fn reloc_config(&self, cfg: &TrackConfig, set: &TileSet) -> RelocConfig {
         let d = RelocConfig::default();
-        let area = self.init_search.area();
+        let area = self.init_search(&cfg.prior).area();
         RelocConfig {
             search: SearchConfig {
                 downsample: self.search_downsample.max(1),
-                seed: self.replay.seed,
+                seed: cfg.replay.seed,
                 ..d.search.over(area)
             },
             refine: RefineConfig {
@@ -255,7 +257,7 @@ impl TrackConfig {
             },
             align: AlignConfig {
                 renders: self.align_renders,
-                max_drop_m: self.align_max_drop_m(),
+                max_drop_m: cfg.align_max_drop_m(),
                 ..d.align
             },
             submap_radius: self.submap_radius,
@@ -275,11 +277,13 @@ impl Tracker {
     /// The streamer thread starts here; it selects submaps until the tracker is dropped.
     /// `reloc` should be double-buffered (`RelocConfig::double_buffered`): without a second
     /// GPU half the tracker keeps its first submap.
-    /// `camera_to_vehicle` is the rig's calibration (None: the camera is the vehicle).
+    /// `camera_to_vehicle` is the rig's calibration (None: the camera is the vehicle);
+    /// `method` is normally [`Method::of`] the rig's platform ([`Tracker::open`]).
     pub fn new(
         reloc: Relocalizer,
         set: Arc<TileSet>,
         cfg: TrackConfig,
+        method: Method,
         camera_to_vehicle: Option<Se3>,
         prior: CameraToWorld,
     ) -> Tracker {
@@ -289,13 +293,13 @@ impl Tracker {
         let c = prior.centre();
         // The first submap is the one the first search loads, around the prior.
         let roads = Roads::of(&set, held, || {
-            submap::select(&set, c.x, c.y, cfg.submap_radius, capacity)
+            submap::select(&set, c.x, c.y, method.submap_radius, capacity)
                 .map(|s| road_of(&s.gaussians, true))
                 .unwrap_or_default()
         });
         let (req_tx, ready_rx) = spawn_streamer(
             Arc::clone(&set),
-            cfg.submap_radius,
+            method.submap_radius,
             capacity,
             roads.per_submap,
         );
@@ -303,6 +307,7 @@ impl Tracker {
             reloc,
             set,
             cfg,
+            method,
             state: State::Searching {
                 around: prior,
                 at: f64::NAN,
@@ -331,8 +336,8 @@ impl Tracker {
         self
     }
 
-    /// The tracker of `cfg` on `set`, from `prior`: its feature extractor and its
-    /// relocalizer ([`TrackConfig::reloc_config`]) on `gpu`.
+    /// The tracker of `cfg` on `set`, from `prior`, with the method of its platform: its
+    /// feature extractor and its relocalizer ([`Method::reloc_config`]) on `gpu`.
     pub fn open(
         gpu: &Gpu,
         set: Arc<TileSet>,
@@ -340,10 +345,24 @@ impl Tracker {
         camera_to_vehicle: Option<Se3>,
         prior: CameraToWorld,
     ) -> Result<Tracker, RelocError> {
+        let method = Method::of(rig_of(&set, &cfg, camera_to_vehicle).platform);
         let kind: FeatureKind = cfg.features.parse()?;
-        let features = extractor(kind, cfg.max_keypoints, Some(&cfg.model))?;
-        let reloc = Relocalizer::new(gpu, set.camera()?, cfg.reloc_config(&set), features)?;
-        Ok(Tracker::new(reloc, set, cfg, camera_to_vehicle, prior))
+        let features = extractor(kind, method.max_keypoints, Some(&cfg.model))?;
+        let reloc_cfg = method.reloc_config(&cfg, &set);
+        let reloc = Relocalizer::new(gpu, set.camera()?, reloc_cfg, features)?;
+        Ok(Tracker::new(
+            reloc,
+            set,
+            cfg,
+            method,
+            camera_to_vehicle,
+            prior,
+        ))
+    }
+
+    /// How this tracker works (its platform's, [`Method::of`]).
+    pub fn method(&self) -> &Method {
+        &self.method
     }
 
     /// A keyframe at `pose` replaces the current one.
@@ -379,9 +398,9 @@ impl Tracker {
         first: bool,
     ) -> Result<TrackOutput, RelocError> {
         let b = if first {
-            self.cfg.init_search
+            self.method.init_search(&self.cfg.prior)
         } else {
-            self.cfg.recover_search
+            self.method.recover_search
         };
         let r = self
             .reloc
@@ -390,7 +409,12 @@ impl Tracker {
         self.submap_centre = Some((c.x, c.y));
         let mut out = match (r.status, r.camera_to_world()) {
             (Status::Success, Some(p)) => {
-                let downsample = self.cfg.budget.levels.first().map_or(1, |l| l.downsample);
+                let downsample = self
+                    .method
+                    .budget
+                    .levels
+                    .first()
+                    .map_or(1, |l| l.downsample);
                 self.keyframe_due = Some((p, downsample));
                 let m = Measurement {
                     pose: p,
@@ -477,13 +501,13 @@ impl Tracker {
             .saturating_duration_since(last_arrived)
             .as_secs_f64();
         let dropped = failures == 0 && (dt - waited).abs() <= CLOCK_SLACK * dt;
-        let clock_ok = dt > 0.0 && (dt <= self.cfg.max_coast_s || dropped);
+        let clock_ok = dt > 0.0 && (dt <= self.method.max_coast_s || dropped);
         let filter = if clock_ok {
             self.model.predict(&filter, dt)
         } else {
             let unknown = self.model.forget_motion(&filter);
             self.model
-                .predict(&unknown, dt.clamp(0.0, self.cfg.max_coast_s))
+                .predict(&unknown, dt.clamp(0.0, self.method.max_coast_s))
         };
         Prior {
             pose: self.model.camera(&filter),
@@ -516,10 +540,10 @@ impl Tracker {
                 c.z
             );
         }
-        if s.inliers < self.cfg.min_inliers {
+        if s.inliers < self.method.min_inliers {
             return Err(format!(
                 "{} inliers, fewer than {}",
-                s.inliers, self.cfg.min_inliers
+                s.inliers, self.method.min_inliers
             ));
         }
         let covariance = s
@@ -566,7 +590,7 @@ impl Tracker {
         let far = self
             .keyframe
             .as_ref()
-            .map(|k| self.cfg.keyframe.too_far(k, at));
+            .map(|k| self.method.keyframe.too_far(k, at));
         match far {
             Some(None) => return Ok(0),
             Some(Some(why)) => tracing::debug!("keyframe rendered on the live path: {why}"),
@@ -596,7 +620,7 @@ impl Tracker {
                     .model
                     .camera(&self.model.predict(filter, prior.dt.max(0.0)));
                 let kf = self.keyframe.as_ref();
-                let why = kf.and_then(|k| self.cfg.keyframe.due(k, &next, inliers));
+                let why = kf.and_then(|k| self.method.keyframe.due(k, &next, inliers));
                 let why = why.or_else(|| resized.then(|| "the budget's size changed".into()));
                 why.map(|why| {
                     tracing::debug!("keyframe due: {why}");
@@ -624,7 +648,7 @@ impl Tracker {
             Ok(filter) => (filter, 0, frame.timestamp, String::new()),
             Err(reason) => (prior.filter, prior.failures + 1, prior.measured_t, reason),
         };
-        let lost = failures > 0 && frame.timestamp - measured_t > self.cfg.max_coast_s;
+        let lost = failures > 0 && frame.timestamp - measured_t > self.method.max_coast_s;
         let status = match (failures, lost) {
             (0, _) => TrackStatus::Tracking,
             (_, false) => TrackStatus::Coasting,
@@ -657,7 +681,7 @@ impl Tracker {
         let c = pose.centre();
         let far = match self.submap_centre {
             Some((x, y)) => {
-                ((c.x - x).powi(2) + (c.y - y).powi(2)).sqrt() > self.cfg.reselect_distance
+                ((c.x - x).powi(2) + (c.y - y).powi(2)).sqrt() > self.method.reselect_distance
             }
             None => true,
         };
@@ -685,7 +709,7 @@ impl FrameTracker for Tracker {
                 coast,
                 first,
             } => {
-                let dt = (frame.timestamp - at).clamp(0.0, self.cfg.max_coast_s);
+                let dt = (frame.timestamp - at).clamp(0.0, self.method.max_coast_s);
                 let centre = match coast {
                     Some(mut f) if dt.is_finite() => {
                         f.accel_along = 0.0;
@@ -767,7 +791,7 @@ impl Tracker {
             State::Searching { around, .. } => *around,
         }
         .centre();
-        let (radius, capacity) = (self.cfg.submap_radius, self.reloc.config().max_gaussians);
+        let (radius, capacity) = (self.method.submap_radius, self.reloc.config().max_gaussians);
         let s =
             submap::select(&set, here.x, here.y, radius, capacity).map_err(|e| e.to_string())?;
         if s.gaussians.is_empty() {
@@ -829,7 +853,7 @@ impl Tracker {
         if s.gaussians.is_empty() {
             tracing::warn!(
                 "no map within {} m of ({:.1}, {:.1})",
-                self.cfg.submap_radius,
+                self.method.submap_radius,
                 s.x,
                 s.y
             );

@@ -85,8 +85,7 @@ impl Keyframe {
 /// When a new keyframe is due: the pose predicted for the next frame is this far from the
 /// keyframe, or the last frame's PnP inliers have fallen to this fraction of the keyframe's
 /// first frame's.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default, deny_unknown_fields)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct KeyframeTrigger {
     pub max_distance_m: f64,
     pub max_angle_deg: f64,
