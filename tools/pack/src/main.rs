@@ -6,6 +6,7 @@
 //! (optionally) range-sensor depth losses over static pixels, backward and Adam on the GPU,
 //! 3DGS densification.
 
+mod shard;
 mod train;
 
 use std::path::PathBuf;
@@ -23,7 +24,7 @@ use gsreloc::gpu::{Arena, Gpu, GpuConfig};
 use gsreloc::map::cloud::{kitti360_cloud, rgbd_cloud, CloudConfig};
 use gsreloc::map::init::{gaussians_from_points, InitConfig};
 use gsreloc::map::road::{kitti360_road, RoadGrid};
-use gsreloc::map::signature;
+use gsreloc::map::signature::{self, SigningKey};
 use gsreloc::map::tileset::{stage_tileset, write_road, Source, Staged, TileSet};
 use gsreloc::progress::Progress;
 use gsreloc::splat::gpu::{GpuSplatter, SplatCapacities};
@@ -32,11 +33,15 @@ use gsreloc::train::adam::AdamConfig;
 use gsreloc::train::densify::DensifyConfig;
 use gsreloc::train::depth::nearest_per_pixel;
 use gsreloc::train::exposure::Exposure;
+use train::DriveIndex;
 
-#[derive(Parser)]
+#[derive(Parser, Clone, serde::Serialize, serde::Deserialize)]
 #[command(
     name = "gsreloc-pack",
-    about = "Builds a gsreloc map from a drive and bakes its tiles"
+    about = "Builds a gsreloc map from a drive and bakes its tiles",
+    after_help = "The same bake as a job array: `gsreloc-pack plan ARGS --out PLAN.json`, \
+`gsreloc-pack train --plan PLAN.json --job I --out shards/I` for each job, then \
+`gsreloc-pack merge --plan PLAN.json shards/* --out DIR` (see tools/slurm/)."
 )]
 struct Args {
     /// Dataset root: KITTI-360 layout (or 7-Scenes with --rgbd).
@@ -317,12 +322,12 @@ fn sky_colour(data: &Data, frames: &[u32]) -> anyhow::Result<Option<[f32; 3]>> {
 /// The training frames at 1/`f` size, in drive order, with their static-pixel masks (and,
 /// `with_range`, the range sensor's depths).
 fn load_training_frames(
-    data: &Data,
-    used: &[u32],
+    drive: &Drive,
     cam: &PinholeCamera,
     f: u32,
     with_range: bool,
 ) -> anyhow::Result<Vec<train::TrainFrame>> {
+    let (data, used) = (&drive.data, &drive.used);
     let load_bar = bar("training images");
     load_bar.set_length(used.len() as u64);
     let mut frames = Vec::new();
@@ -426,183 +431,277 @@ fn median(v: &mut [f64]) -> f64 {
 }
 
 fn main() -> anyhow::Result<()> {
-    let a = Args::parse();
-    let cfg = CloudConfig {
-        voxel: a.voxel,
-        scan_stride: a.scan_stride,
-        max_range: a.max_range,
-        min_range: a.min_range.unwrap_or(if a.rgbd { 0.3 } else { 2.0 }),
-        facade_voxel: a.facade_voxel,
-        ..CloudConfig::default()
-    };
+    let mut argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
+    let command = argv.get(1).and_then(|a| a.to_str()).map(str::to_owned);
+    match command.as_deref() {
+        Some(c @ ("plan" | "train" | "merge" | "compare")) => {
+            argv.remove(1);
+            argv[0] = format!("gsreloc-pack {c}").into();
+            match c {
+                "plan" => shard::plan(Args::parse_from(argv)),
+                "train" => shard::train(shard::TrainArgs::parse_from(argv)),
+                "merge" => shard::merge(shard::MergeArgs::parse_from(argv)),
+                _ => shard::compare(shard::CompareArgs::parse_from(argv)),
+            }
+        }
+        _ => bake(Args::parse()),
+    }
+}
+
+/// The whole bake in one process: every stretch of the drive trained, one after another,
+/// then the tile set written and the held-out frames scored. The sharded bake (`plan`,
+/// `train` for each job, `merge`) does the same work, a job per stretch.
+fn bake(a: Args) -> anyhow::Result<()> {
     // The key is read first: a bad key file fails now, not after the training.
-    let signing_key = a
-        .sign
+    let signing_key = read_signing_key(&a)?;
+    let drive = Drive::open(&a)?;
+    if a.road_only {
+        return road_only(&a, &drive, signing_key.as_ref());
+    }
+    let start = initial_gaussians(&a, &drive)?;
+    let gpu = Gpu::new(&GpuConfig::default())?;
+    let index = DriveIndex::new(&drive.poses()?);
+    let stretches = index.stretches(a.submap_length);
+    let jobs = train_stretches(&gpu, &a, &drive, &start.gaussians, &index, &stretches)?;
+    let start_s = [start.cloud_s, start.init_s];
+    write_map(
+        &gpu,
+        &a,
+        &a.out,
+        &drive,
+        &jobs,
+        start_s,
+        signing_key.as_ref(),
+    )
+}
+
+fn read_signing_key(a: &Args) -> anyhow::Result<Option<SigningKey>> {
+    a.sign
         .as_deref()
         .map(signature::read_signing_key)
         .transpose()
-        .map_err(anyhow::Error::msg)?;
-    let t0 = Instant::now();
-    let progress_bar = bar("point cloud");
-    let progress = |stage: &str, pos: u64, len: u64| progress_bar.report(stage, pos, len);
+        .map_err(anyhow::Error::msg)
+}
 
-    // The drive, its frames, and what is held out.
-    let (data, source) = if a.rgbd {
-        let range = a
-            .frames
-            .as_deref()
-            .map(parse_range)
-            .transpose()
-            .map_err(anyhow::Error::msg)?;
-        let d = RgbdDataset::open(&a.dataset, range)?;
-        let frames = a.frames.clone().unwrap_or_else(|| {
-            format!(
-                "{}-{}",
-                d.frames.first().map(|f| f.index).unwrap_or(0),
-                d.frames.last().map(|f| f.index).unwrap_or(0)
-            )
-        });
-        (
-            Data::Rgbd(d),
-            Source {
+/// The drive a bake reads: its frames, those used for the map and those held out.
+struct Drive {
+    data: Data,
+    source: Source,
+    used: Vec<u32>,
+    held: Vec<u32>,
+    cloud: CloudConfig,
+}
+
+impl Drive {
+    fn open(a: &Args) -> anyhow::Result<Drive> {
+        let cloud = CloudConfig {
+            voxel: a.voxel,
+            scan_stride: a.scan_stride,
+            max_range: a.max_range,
+            min_range: a.min_range.unwrap_or(if a.rgbd { 0.3 } else { 2.0 }),
+            facade_voxel: a.facade_voxel,
+            ..CloudConfig::default()
+        };
+        let (data, source) = if a.rgbd {
+            let range = a
+                .frames
+                .as_deref()
+                .map(parse_range)
+                .transpose()
+                .map_err(anyhow::Error::msg)?;
+            let d = RgbdDataset::open(&a.dataset, range)?;
+            let frames = a.frames.clone().unwrap_or_else(|| {
+                format!(
+                    "{}-{}",
+                    d.frames.first().map(|f| f.index).unwrap_or(0),
+                    d.frames.last().map(|f| f.index).unwrap_or(0)
+                )
+            });
+            let source = Source {
                 dataset: a.dataset.display().to_string(),
                 sequence: gsreloc::map::tileset::HANDHELD_SEQUENCE.into(),
                 frames,
                 camera: None,
                 background: None,
-            },
-        )
-    } else {
-        let manifest = Manifest::read(&a.dataset).ok();
-        let seq = a
-            .seq
-            .clone()
-            .or_else(|| manifest.as_ref().map(|m| m.sequence.clone()))
-            .context("--seq is needed: the dataset has no gsreloc_dataset.toml")?;
-        let frames = a
-            .frames
-            .clone()
-            .or_else(|| {
-                manifest
-                    .as_ref()
-                    .and_then(|m| m.drives.get("map").map(|d| d.frames.clone()))
-            })
-            .context("--frames is needed: the manifest names no map drive")?;
-        let d = Kitti360::open(
-            &a.dataset,
-            &seq,
-            Some(parse_range(&frames).map_err(anyhow::Error::msg)?),
-        )?;
-        (
-            Data::Kitti(Box::new(d)),
-            Source {
+            };
+            (Data::Rgbd(d), source)
+        } else {
+            let manifest = Manifest::read(&a.dataset).ok();
+            let seq = a
+                .seq
+                .clone()
+                .or_else(|| manifest.as_ref().map(|m| m.sequence.clone()))
+                .context("--seq is needed: the dataset has no gsreloc_dataset.toml")?;
+            let frames = a
+                .frames
+                .clone()
+                .or_else(|| {
+                    manifest
+                        .as_ref()
+                        .and_then(|m| m.drives.get("map").map(|d| d.frames.clone()))
+                })
+                .context("--frames is needed: the manifest names no map drive")?;
+            let range = parse_range(&frames).map_err(anyhow::Error::msg)?;
+            let d = Kitti360::open(&a.dataset, &seq, Some(range))?;
+            let source = Source {
                 dataset: a.dataset.display().to_string(),
                 sequence: seq,
                 frames,
                 camera: None,
                 background: None,
-            },
-        )
-    };
-    let all: Vec<u32> = match &data {
-        Data::Kitti(d) => d.frames.iter().map(|f| f.index).collect(),
-        Data::Rgbd(d) => d.frames.iter().map(|f| f.index).collect(),
-    };
-    anyhow::ensure!(
-        all.len() >= 2,
-        "{}: fewer than two posed frames in {}",
-        a.dataset.display(),
-        source.frames
-    );
-    let (used, held) = split(&all, a.holdout);
-    if a.road_only {
-        let Data::Kitti(d) = &data else {
-            anyhow::bail!("--road-only: an RGB-D map has no road (the camera is not on a car)");
+            };
+            (Data::Kitti(Box::new(d)), source)
         };
-        let map = TileSet::open(&a.out).with_context(|| format!("--out {}", a.out.display()))?;
-        same_drive(&map.manifest.source, &source.sequence, &d.camera())
-            .with_context(|| format!("--out {}", a.out.display()))?;
-        drop(map);
-    }
-    // The road from the LiDAR, not from the trained Gaussians: a plain road's height barely
-    // changes a render, so training leaves its Gaussians free to sink or rise.
-    let road = match &data {
-        Data::Kitti(d) => Some(kitti360_road(d, &used, &cfg, &progress)?),
-        Data::Rgbd(_) => None,
-    };
-    if let (true, Some(road)) = (a.road_only, &road) {
-        progress_bar.finish();
-        // The road goes into a staged copy of the set, put in place in one rename. A
-        // signature over the old files no longer holds: signed again, or removed.
-        let staged = Staged::copy_of(&a.out)?;
-        write_road(staged.path(), road)?;
-        let old_signature = staged.path().join(signature::SIGNATURE_FILE);
-        match &signing_key {
-            Some(key) => signature::sign(staged.path(), key).map_err(anyhow::Error::msg)?,
-            None if old_signature.exists() => {
-                std::fs::remove_file(&old_signature)?;
-                eprintln!(
-                    "warning: the road changes {}: its signature was removed (sign it again with --sign)",
-                    a.out.display()
-                );
-            }
-            None => {}
-        }
-        staged.commit()?;
-        println!("{}", road_summary(&a.out, road));
-        return Ok(());
+        let all: Vec<u32> = match &data {
+            Data::Kitti(d) => d.frames.iter().map(|f| f.index).collect(),
+            Data::Rgbd(d) => d.frames.iter().map(|f| f.index).collect(),
+        };
+        anyhow::ensure!(
+            all.len() >= 2,
+            "{}: fewer than two posed frames in {}",
+            a.dataset.display(),
+            source.frames
+        );
+        let (used, held) = split(&all, a.holdout);
+        Ok(Drive {
+            data,
+            source,
+            used,
+            held,
+            cloud,
+        })
     }
 
-    let cam_full = match &data {
-        Data::Kitti(d) => d.camera(),
-        Data::Rgbd(d) => d.camera,
-    };
-    let (gaussians, t_cloud, t_init) = match &a.from_map {
-        Some(dir) => {
-            let t1 = Instant::now();
-            let map =
-                TileSet::open(dir).with_context(|| format!("--from-map {}", dir.display()))?;
-            same_drive(&map.manifest.source, &source.sequence, &cam_full)
-                .with_context(|| format!("--from-map {}", dir.display()))?;
-            let g = map.read_all()?;
-            (g, 0.0, t1.elapsed().as_secs_f64())
+    fn camera(&self) -> PinholeCamera {
+        match &self.data {
+            Data::Kitti(d) => d.camera(),
+            Data::Rgbd(d) => d.camera,
         }
-        None => {
-            let cloud = match &data {
-                Data::Kitti(d) => kitti360_cloud(d, &used, &used, &cfg, &progress)?,
-                Data::Rgbd(d) => rgbd_cloud(d, &used, &used, &cfg, &progress)?,
-            };
-            let t_cloud = t0.elapsed().as_secs_f64();
-            anyhow::ensure!(!cloud.is_empty(), "no point of the drive could be coloured");
-            let t1 = Instant::now();
-            let init = InitConfig {
-                opacity: a.init_opacity,
-                flatness: a.init_flatness,
-            };
-            let g = gaussians_from_points(&cloud, &init);
-            (g, t_cloud, t1.elapsed().as_secs_f64())
-        }
-    };
-    progress_bar.finish();
+    }
 
-    let source = Source {
-        camera: Some(cam_full),
-        background: sky_colour(&data, &used)?,
-        ..source
+    /// The poses of the frames the map is made from, in order.
+    fn poses(&self) -> anyhow::Result<Vec<CameraToWorld>> {
+        self.used
+            .iter()
+            .map(|&i| {
+                let pose = match &self.data {
+                    Data::Kitti(d) => d.frame(i).map(|f| f.cam_to_world),
+                    Data::Rgbd(d) => d
+                        .frames
+                        .iter()
+                        .find(|x| x.index == i)
+                        .map(|f| f.cam_to_world),
+                };
+                pose.with_context(|| format!("frame {i} has no pose"))
+            })
+            .collect()
+    }
+
+    /// The road from the LiDAR, not from the trained Gaussians: a plain road's height barely
+    /// changes a render, so training leaves its Gaussians free to sink or rise.
+    fn road(&self) -> anyhow::Result<Option<RoadGrid>> {
+        let Data::Kitti(d) = &self.data else {
+            return Ok(None);
+        };
+        let b = bar("road");
+        let progress = |stage: &str, pos: u64, len: u64| b.report(stage, pos, len);
+        let road = kitti360_road(d, &self.used, &self.cloud, &progress)?;
+        b.finish();
+        Ok(Some(road))
+    }
+}
+
+/// `--road-only`: the road's height grid from the drive's LiDAR, added to the map already
+/// at `--out`, its Gaussians left as they are.
+fn road_only(a: &Args, drive: &Drive, signing_key: Option<&SigningKey>) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        matches!(drive.data, Data::Kitti(_)),
+        "--road-only: an RGB-D map has no road (the camera is not on a car)"
+    );
+    let map = TileSet::open(&a.out).with_context(|| format!("--out {}", a.out.display()))?;
+    same_drive(
+        &map.manifest.source,
+        &drive.source.sequence,
+        &drive.camera(),
+    )
+    .with_context(|| format!("--out {}", a.out.display()))?;
+    drop(map);
+    let Some(road) = drive.road()? else {
+        unreachable!("a KITTI-360 drive has a road")
     };
-    let gpu = Gpu::new(&GpuConfig::default())?;
-    let t_train_start = Instant::now();
-    let mut submaps = Vec::new();
-    let coarse_factor = a.train_downsample.max(1);
-    let fine_factor = a.fine_downsample.max(1);
-    // The held-out frames are also scored at the size of the last training pass.
-    let train_factor = if a.fine_iterations > 0 {
-        fine_factor
-    } else {
-        coarse_factor
+    // The road goes into a staged copy of the set, put in place in one rename. A signature
+    // over the old files no longer holds: signed again, or removed.
+    let staged = Staged::copy_of(&a.out)?;
+    write_road(staged.path(), &road)?;
+    let old_signature = staged.path().join(signature::SIGNATURE_FILE);
+    match signing_key {
+        Some(key) => signature::sign(staged.path(), key).map_err(anyhow::Error::msg)?,
+        None if old_signature.exists() => {
+            std::fs::remove_file(&old_signature)?;
+            eprintln!(
+                "warning: the road changes {}: its signature was removed (sign it again with --sign)",
+                a.out.display()
+            );
+        }
+        None => {}
+    }
+    staged.commit()?;
+    println!("{}", road_summary(&a.out, &road));
+    Ok(())
+}
+
+/// The Gaussians every stretch starts from, and the seconds their cloud and their
+/// initialisation took.
+struct Start {
+    gaussians: Vec<Gaussian>,
+    cloud_s: f64,
+    init_s: f64,
+}
+
+/// The drive's coloured point cloud made Gaussians, or a baked map's (`--from-map`).
+fn initial_gaussians(a: &Args, drive: &Drive) -> anyhow::Result<Start> {
+    let t0 = Instant::now();
+    if let Some(dir) = &a.from_map {
+        let map = TileSet::open(dir).with_context(|| format!("--from-map {}", dir.display()))?;
+        same_drive(
+            &map.manifest.source,
+            &drive.source.sequence,
+            &drive.camera(),
+        )
+        .with_context(|| format!("--from-map {}", dir.display()))?;
+        let gaussians = map.read_all()?;
+        return Ok(Start {
+            gaussians,
+            cloud_s: 0.0,
+            init_s: t0.elapsed().as_secs_f64(),
+        });
+    }
+    let b = bar("point cloud");
+    let progress = |stage: &str, pos: u64, len: u64| b.report(stage, pos, len);
+    let (used, cfg) = (&drive.used, &drive.cloud);
+    let cloud = match &drive.data {
+        Data::Kitti(d) => kitti360_cloud(d, used, used, cfg, &progress)?,
+        Data::Rgbd(d) => rgbd_cloud(d, used, used, cfg, &progress)?,
     };
-    let cam_train = cam_full.box_filtered(train_factor);
-    let mut fine_submaps = Vec::new();
+    b.finish();
+    let cloud_s = t0.elapsed().as_secs_f64();
+    anyhow::ensure!(!cloud.is_empty(), "no point of the drive could be coloured");
+    let t1 = Instant::now();
+    let init = InitConfig {
+        opacity: a.init_opacity,
+        flatness: a.init_flatness,
+    };
+    let gaussians = gaussians_from_points(&cloud, &init);
+    Ok(Start {
+        gaussians,
+        cloud_s,
+        init_s: t1.elapsed().as_secs_f64(),
+    })
+}
+
+/// The first pass's training configuration and the second's (without densification, with
+/// the means' final rate).
+fn train_configs(a: &Args) -> (train::TrainConfig, train::TrainConfig) {
     let cfg = train::TrainConfig {
         iterations: a.iterations,
         lambda: a.lambda,
@@ -626,70 +725,133 @@ fn main() -> anyhow::Result<()> {
             ..AdamConfig::default()
         },
         mean_lr_final: 0.01,
-        submap_length: a.submap_length,
-        overlap: a.overlap,
         growth: a.growth,
         seed: a.seed,
     };
-    let mut trained = gaussians;
-    // One exposure per training frame, learned in the first pass and refined in the second.
-    let mut exposures = vec![Exposure::default(); used.len()];
-    if a.iterations > 0 {
-        let cam = cam_full.box_filtered(coarse_factor);
-        let frames = load_training_frames(&data, &used, &cam, coarse_factor, a.w_depth > 0.0)?;
-        let b = bar("training");
-        let (t, reports) =
-            train::train_submaps(&gpu, trained, &frames, &mut exposures, &cam, &cfg, &b)?;
-        b.finish();
-        drop(frames);
-        trained = t;
-        submaps = reports;
-    }
-    let t_coarse = t_train_start.elapsed().as_secs_f64();
-    if a.fine_iterations > 0 {
-        let fine_cfg = train::TrainConfig {
-            iterations: a.fine_iterations,
-            densify: DensifyConfig {
-                start: u32::MAX,
-                reset_every: 0,
-                ..cfg.densify.clone()
-            },
-            adam: AdamConfig {
-                lr_mean: cfg.adam.lr_mean * cfg.mean_lr_final,
-                lr_scale: a.fine_lr_scale.unwrap_or(cfg.adam.lr_scale),
-                ..cfg.adam
-            },
-            mean_lr_final: 1.0,
-            ..cfg.clone()
-        };
-        let frames = load_training_frames(&data, &used, &cam_train, fine_factor, a.w_depth > 0.0)?;
-        let b = bar("training at the fine size");
-        let (t, reports) = train::train_submaps(
-            &gpu,
-            trained,
-            &frames,
-            &mut exposures,
-            &cam_train,
-            &fine_cfg,
-            &b,
-        )?;
-        b.finish();
-        trained = t;
-        fine_submaps = reports;
-    }
-    let gaussians = trained;
-    let t_train = t_train_start.elapsed().as_secs_f64();
-    let mut r = Renderer::new(&gpu, &gaussians, &cam_full)?;
+    let fine = train::TrainConfig {
+        iterations: a.fine_iterations,
+        densify: DensifyConfig {
+            start: u32::MAX,
+            reset_every: 0,
+            ..cfg.densify.clone()
+        },
+        adam: AdamConfig {
+            lr_mean: cfg.adam.lr_mean * cfg.mean_lr_final,
+            lr_scale: a.fine_lr_scale.unwrap_or(cfg.adam.lr_scale),
+            ..cfg.adam
+        },
+        mean_lr_final: 1.0,
+        ..cfg.clone()
+    };
+    (cfg, fine)
+}
 
+/// One stretch trained: the Gaussians it owns and each pass's report.
+pub struct Trained {
+    pub stretch: usize,
+    pub gaussians: Vec<Gaussian>,
+    pub coarse: Option<train::SubmapReport>,
+    pub fine: Option<train::SubmapReport>,
+}
+
+/// The size factors of the two passes (training renders at 1/n of the camera's size).
+fn factors(a: &Args) -> (u32, u32) {
+    (a.train_downsample.max(1), a.fine_downsample.max(1))
+}
+
+/// Each stretch's two passes. Every stretch starts from `initial` and needs nothing of
+/// another, so the result is the same whether one process trains them all or each is a
+/// job of its own (the second pass starts from the stretch's own first pass).
+fn train_stretches(
+    gpu: &Gpu,
+    a: &Args,
+    drive: &Drive,
+    initial: &[Gaussian],
+    index: &DriveIndex,
+    stretches: &[train::Stretch],
+) -> anyhow::Result<Vec<Trained>> {
+    let (cfg, fine_cfg) = train_configs(a);
+    let (coarse_f, fine_f) = factors(a);
+    let cam_full = drive.camera();
+    let mut windows: Vec<_> = stretches
+        .iter()
+        .map(|st| index.window(initial, st, a.overlap))
+        .collect();
+    let mut reports: Vec<[Option<train::SubmapReport>; 2]> = vec![[None, None]; stretches.len()];
+    // One exposure per training frame, learned in the first pass and refined in the second;
+    // a frame belongs to one stretch.
+    let mut exposures = vec![Exposure::default(); drive.used.len()];
+    for (pass, (cfg, f)) in [(&cfg, coarse_f), (&fine_cfg, fine_f)]
+        .into_iter()
+        .enumerate()
+    {
+        if cfg.iterations == 0 {
+            continue;
+        }
+        let cam = cam_full.box_filtered(f);
+        let frames = load_training_frames(drive, &cam, f, a.w_depth > 0.0)?;
+        let b = bar(if pass == 0 {
+            "training"
+        } else {
+            "training at the fine size"
+        });
+        for ((st, w), r) in stretches.iter().zip(&mut windows).zip(&mut reports) {
+            b.set_stage(
+                &format!("training {}/{}", st.index + 1, stretches.len()),
+                cfg.iterations as u64,
+            );
+            let window = std::mem::take(w);
+            let (g, owner, report) =
+                train::train_stretch(gpu, window, st, &frames, &mut exposures, &cam, cfg, &b)?;
+            *w = (g, owner);
+            r[pass] = Some(report);
+        }
+        b.finish();
+    }
+    Ok(stretches
+        .iter()
+        .zip(windows)
+        .zip(reports)
+        .map(|((st, (g, owner)), [coarse, fine])| Trained {
+            stretch: st.index,
+            gaussians: train::owned(&g, &owner),
+            coarse,
+            fine,
+        })
+        .collect())
+}
+
+/// The stretches' Gaussians as one tile set at `out` (with the road, signed where asked,
+/// put in place in one rename), then the held-out frames rendered and scored.
+fn write_map(
+    gpu: &Gpu,
+    a: &Args,
+    out: &std::path::Path,
+    drive: &Drive,
+    jobs: &[Trained],
+    [t_cloud, t_init]: [f64; 2],
+    signing_key: Option<&SigningKey>,
+) -> anyhow::Result<()> {
+    let cam_full = drive.camera();
+    let source = Source {
+        camera: Some(cam_full),
+        background: sky_colour(&drive.data, &drive.used)?,
+        ..drive.source.clone()
+    };
+    let road = drive.road()?;
+    let gaussians: Vec<Gaussian> = jobs
+        .iter()
+        .flat_map(|j| j.gaussians.iter().copied())
+        .collect();
     let t2 = Instant::now();
-    // The whole set (tiles, road, signature) is written beside --out and put in place in
-    // one rename: a bake killed or out of disk leaves the old map as it was.
-    eprintln!("writing the tile set {}", a.out.display());
-    let staged = stage_tileset(&a.out, &gaussians, 1.0, source)?;
+    // The whole set (tiles, road, signature) is written beside `out` and put in place in one
+    // rename: a bake killed or out of disk leaves the old map as it was.
+    eprintln!("writing the tile set {}", out.display());
+    let staged = stage_tileset(out, &gaussians, 1.0, source)?;
     if let Some(road) = &road {
         write_road(staged.path(), road)?;
     }
-    if let Some(key) = &signing_key {
+    if let Some(key) = signing_key {
         signature::sign(staged.path(), key).map_err(anyhow::Error::msg)?;
     }
     let manifest = staged.commit()?;
@@ -697,8 +859,26 @@ fn main() -> anyhow::Result<()> {
         ply::write_ply(p, &gaussians)?;
     }
     let t_write = t2.elapsed().as_secs_f64();
-
     let t3 = Instant::now();
+    let eval = score_held_out(gpu, a, drive, &gaussians)?;
+    let t_eval = t3.elapsed().as_secs_f64();
+    let times = [t_cloud, t_init, t_write, t_eval];
+    print_summary(a, out, drive, jobs, &manifest, road.as_ref(), eval, times);
+    Ok(())
+}
+
+/// The held-out frames rendered from the map and scored against the real ones.
+fn score_held_out(
+    gpu: &Gpu,
+    a: &Args,
+    drive: &Drive,
+    gaussians: &[Gaussian],
+) -> anyhow::Result<Eval> {
+    let cam_full = drive.camera();
+    let mut r = Renderer::new(gpu, gaussians, &cam_full)?;
+    // The held-out frames are also scored at the size of the last training pass.
+    let train_factor = train_factor(a);
+    let cam_train = cam_full.box_filtered(train_factor);
     let mut eval = Eval {
         psnr: Vec::new(),
         psnr_exposed: Vec::new(),
@@ -706,12 +886,12 @@ fn main() -> anyhow::Result<()> {
         depth: Vec::new(),
     };
     let bar_eval = bar("held-out frames");
-    bar_eval.set_length(held.len() as u64);
-    match &data {
+    bar_eval.set_length(drive.held.len() as u64);
+    match &drive.data {
         Data::Kitti(d) => {
             let cam = d.camera();
             let velo_to_cam = d.calibration.velo_to_cam();
-            for &f in &held {
+            for &f in &drive.held {
                 let frame = d.frame(f).context("held-out frame")?;
                 let img = r.render(&cam, &frame.cam_to_world)?;
                 let real = d.load_image(f)?;
@@ -756,7 +936,7 @@ fn main() -> anyhow::Result<()> {
         }
         Data::Rgbd(d) => {
             let cam = d.camera;
-            for &f in &held {
+            for &f in &drive.held {
                 let frame = d
                     .frames
                     .iter()
@@ -794,16 +974,47 @@ fn main() -> anyhow::Result<()> {
         }
     }
     bar_eval.finish();
-    let t_eval = t3.elapsed().as_secs_f64();
+    Ok(eval)
+}
 
+/// The size of the last training pass (1/n).
+fn train_factor(a: &Args) -> u32 {
+    let (coarse, fine) = factors(a);
+    if a.fine_iterations > 0 {
+        fine
+    } else {
+        coarse
+    }
+}
+
+/// What the bake made, how long it took and how the held-out frames score.
+#[allow(clippy::too_many_arguments)]
+fn print_summary(
+    a: &Args,
+    out: &std::path::Path,
+    drive: &Drive,
+    jobs: &[Trained],
+    manifest: &gsreloc::map::tileset::Manifest,
+    road: Option<&RoadGrid>,
+    mut eval: Eval,
+    [t_cloud, t_init, t_write, t_eval]: [f64; 4],
+) {
+    let submaps: Vec<train::SubmapReport> = jobs.iter().filter_map(|j| j.coarse.clone()).collect();
+    let fine_submaps: Vec<train::SubmapReport> =
+        jobs.iter().filter_map(|j| j.fine.clone()).collect();
+    let seconds = |r: &[train::SubmapReport]| r.iter().map(|s| s.seconds).sum::<f64>();
+    let (t_coarse, t_fine) = (seconds(&submaps), seconds(&fine_submaps));
+    let t_train = t_coarse + t_fine;
+    let (coarse_factor, fine_factor) = factors(a);
+    let train_factor = train_factor(a);
     let bytes = manifest.voxel_file.bytes + manifest.gaussian_file.bytes;
     if let Some(from) = &a.from_map {
-        println!("map: {} (from the map {})", a.out.display(), from.display());
+        println!("map: {} (from the map {})", out.display(), from.display());
     }
     if a.iterations > 0 {
         println!(
             "map: {} ({} submaps of {} m, {} iterations each at 1/{} size, w1 {}, w2 {}, w3 {})",
-            a.out.display(),
+            out.display(),
             submaps.len(),
             a.submap_length,
             a.iterations,
@@ -824,7 +1035,7 @@ fn main() -> anyhow::Result<()> {
     if a.iterations == 0 && a.fine_iterations == 0 && a.from_map.is_none() {
         println!(
             "map: {} (untrained: the LiDAR initialisation)",
-            a.out.display()
+            out.display()
         );
     }
     println!(
@@ -835,12 +1046,12 @@ fn main() -> anyhow::Result<()> {
         bytes as f64 / (1u64 << 20) as f64
     );
     if let Some(road) = &road {
-        println!("  {}", road_summary(&a.out, road));
+        println!("  {}", road_summary(out, road));
     }
     println!(
         "  frames: {} used, {} held out (every {}th)",
-        used.len(),
-        held.len(),
+        drive.used.len(),
+        drive.held.len(),
         a.holdout
     );
     println!(
@@ -875,7 +1086,6 @@ fn main() -> anyhow::Result<()> {
         median(&mut eval.psnr_train_size.clone()),
         eval.psnr_train_size.iter().cloned().fold(f64::INFINITY, f64::min),
     );
-    Ok(())
 }
 
 /// "iterations/s: 0.94 at 1/4, 0.56 at 1/2" over the passes that ran: (iterations,

@@ -2,8 +2,9 @@
 //! each is trained on its own frames with the Gaussians of the stretch and of `overlap`
 //! metres either side, so that a Gaussian at a cut is trained with its neighbours present
 //! and no seam shows; afterwards the stretch keeps the Gaussians it owns (nearest frame
-//! in the stretch). Stretches are trained one after another, each starting from what the
-//! previous one left in its margin.
+//! in the stretch). Each stretch starts from the initial Gaussians, its margins too, and
+//! needs nothing of another: the stretches are independent jobs, trained one after another
+//! in one process or as a job array (`gsreloc-pack plan`, `train`, `merge`).
 //!
 //! An iteration renders one frame t at training size on the GPU and takes
 //! `L = w1 ((1 - λ) L1 + λ D-SSIM) + w2 L_reproj + w3 L_depth` over its static pixels, where
@@ -54,8 +55,6 @@ pub struct TrainConfig {
     pub adam: AdamConfig,
     /// The mean's learning rate decays exponentially to this fraction by the last iteration.
     pub mean_lr_final: f32,
-    pub submap_length: f64,
-    pub overlap: f64,
     /// Room for densification: the renderer holds this many times a submap's Gaussians.
     pub growth: f64,
     pub seed: u64,
@@ -88,105 +87,133 @@ impl SubmapReport {
     }
 }
 
-/// Arc length along the drive of each frame's camera centre.
-fn arc_lengths(frames: &[TrainFrame]) -> Vec<f64> {
-    let mut s = vec![0.0; frames.len()];
-    for i in 1..frames.len() {
-        s[i] = s[i - 1] + (frames[i].pose.centre() - frames[i - 1].pose.centre()).norm();
-    }
-    s
+/// The drive's frames as the stretches see them: each frame's arc length along the drive,
+/// and a KD-tree over the frames' centres that finds a Gaussian's nearest frame.
+pub struct DriveIndex {
+    arc: Vec<f64>,
+    tree: KdTree<f64, 3>,
 }
 
-/// The arc length of the frame nearest each Gaussian.
-fn gaussian_arc(gaussians: &[Gaussian], tree: &KdTree<f64, 3>, s: &[f64]) -> Vec<f64> {
+impl DriveIndex {
+    pub fn new(poses: &[CameraToWorld]) -> DriveIndex {
+        let mut arc = vec![0.0; poses.len()];
+        for i in 1..poses.len() {
+            arc[i] = arc[i - 1] + (poses[i].centre() - poses[i - 1].centre()).norm();
+        }
+        let mut tree: KdTree<f64, 3> = KdTree::with_capacity(poses.len().max(1));
+        for (i, p) in poses.iter().enumerate() {
+            let c = p.centre();
+            tree.add(&[c.x, c.y, c.z], i as u64);
+        }
+        DriveIndex { arc, tree }
+    }
+
+    /// The arc length of the frame nearest `g`.
+    fn arc_of(&self, g: &Gaussian) -> f64 {
+        let m = g.mean.map(|v| v as f64);
+        self.arc[self.tree.nearest_one::<SquaredEuclidean>(&m).item as usize]
+    }
+
+    /// The stretches of `submap_length` metres that hold a frame, in order along the drive.
+    pub fn stretches(&self, submap_length: f64) -> Vec<Stretch> {
+        let total = self.arc.last().copied().unwrap_or(0.0);
+        let n = ((total / submap_length).ceil() as usize).max(1);
+        (0..n)
+            .map(|k| {
+                let lo = k as f64 * submap_length;
+                let hi = if k + 1 == n {
+                    f64::INFINITY
+                } else {
+                    (k + 1) as f64 * submap_length
+                };
+                let frames = (0..self.arc.len())
+                    .filter(|&i| self.arc[i] >= lo && self.arc[i] < hi)
+                    .collect();
+                Stretch {
+                    index: k,
+                    lo,
+                    hi,
+                    frames,
+                }
+            })
+            .filter(|st| !st.frames.is_empty())
+            .collect()
+    }
+
+    /// The Gaussians a stretch trains: those it owns (arc in `[lo, hi)`, owner 1) and those of
+    /// `overlap` metres either side (owner 0), in the order of `gaussians`.
+    pub fn window(
+        &self,
+        gaussians: &[Gaussian],
+        st: &Stretch,
+        overlap: f64,
+    ) -> (Vec<Gaussian>, Vec<u32>) {
+        let (mut inside, mut owner) = (Vec::new(), Vec::new());
+        for g in gaussians {
+            let a = self.arc_of(g);
+            if a >= st.lo && a < st.hi {
+                inside.push(*g);
+                owner.push(1);
+            } else if a >= st.lo - overlap && a < st.hi + overlap {
+                inside.push(*g);
+                owner.push(0);
+            }
+        }
+        (inside, owner)
+    }
+}
+
+/// The seed of stretch `index`'s training, from the bake's.
+pub fn stretch_seed(seed: u64, index: usize) -> u64 {
+    seed ^ (index as u64) << 32
+}
+
+/// One submap's stretch of the drive: its index along it, its arc lengths and its frames
+/// (indices into the training frames).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Stretch {
+    pub index: usize,
+    pub lo: f64,
+    pub hi: f64,
+    pub frames: Vec<usize>,
+}
+
+/// The Gaussians a stretch keeps: those it owns. Ownership is decided before training and
+/// inherited through densification, so that no Gaussian is lost or doubled by moving
+/// across a cut while it trains.
+pub fn owned(gaussians: &[Gaussian], owner: &[u32]) -> Vec<Gaussian> {
     gaussians
         .iter()
-        .map(|g| {
-            let m = g.mean.map(|v| v as f64);
-            s[tree.nearest_one::<SquaredEuclidean>(&m).item as usize]
-        })
+        .zip(owner)
+        .filter(|(_, &o)| o == 1)
+        .map(|(g, _)| *g)
         .collect()
 }
 
-/// `exposures` holds one per frame, carried from pass to pass.
-pub fn train_submaps(
+/// One pass of training over a stretch's window (`window`, `owner` from
+/// [`DriveIndex::window`]); `exposures` holds one per training frame, carried from pass to
+/// pass. Returns the trained window with its owners.
+#[allow(clippy::too_many_arguments)]
+pub fn train_stretch(
     gpu: &Gpu,
-    gaussians: Vec<Gaussian>,
+    (window, owner): (Vec<Gaussian>, Vec<u32>),
+    st: &Stretch,
     frames: &[TrainFrame],
     exposures: &mut [Exposure],
     cam: &PinholeCamera,
     cfg: &TrainConfig,
     bar: &gsreloc::progress::Progress,
-) -> anyhow::Result<(Vec<Gaussian>, Vec<SubmapReport>)> {
-    let s = arc_lengths(frames);
-    let mut tree: KdTree<f64, 3> = KdTree::with_capacity(frames.len().max(1));
-    for (i, f) in frames.iter().enumerate() {
-        let c = f.pose.centre();
-        tree.add(&[c.x, c.y, c.z], i as u64);
-    }
-    let total = s.last().copied().unwrap_or(0.0);
-    let n_sub = ((total / cfg.submap_length).ceil() as usize).max(1);
-    let mut current = gaussians;
-    let mut reports = Vec::new();
-    for k in 0..n_sub {
-        let (lo, hi) = (
-            k as f64 * cfg.submap_length,
-            if k + 1 == n_sub {
-                f64::INFINITY
-            } else {
-                (k + 1) as f64 * cfg.submap_length
-            },
-        );
-        let frame_ids: Vec<usize> = (0..frames.len())
-            .filter(|&i| s[i] >= lo && s[i] < hi)
-            .collect();
-        if frame_ids.is_empty() {
-            continue;
-        }
-        // Ownership is decided before training and inherited through densification, so that
-        // no Gaussian is lost or doubled by moving across a cut while it trains.
-        let arc = gaussian_arc(&current, &tree, &s);
-        let (mut inside, mut owner, mut outside) = (Vec::new(), Vec::new(), Vec::new());
-        let mut margins = Vec::new();
-        for (g, a) in current.iter().zip(&arc) {
-            if *a >= lo && *a < hi {
-                inside.push(*g);
-                owner.push(1);
-            } else if *a >= lo - cfg.overlap && *a < hi + cfg.overlap {
-                inside.push(*g);
-                owner.push(0);
-                // The left margin as the previous stretch trained it, the right one for the
-                // next stretch to train: this stretch's changes to them are not kept.
-                margins.push(*g);
-            } else {
-                outside.push(*g);
-            }
-        }
-        bar.set_stage(
-            &format!("training {}/{}", k + 1, n_sub),
-            cfg.iterations as u64,
-        );
-        let start = std::time::Instant::now();
-        let gaussians_in = inside.len();
-        let (trained, owner, mut report) = train_one(
-            gpu, inside, owner, frames, exposures, &frame_ids, cam, cfg, k, bar,
-        )?;
-        report.frames = frame_ids.len();
-        report.gaussians_in = gaussians_in;
-        let owned: Vec<Gaussian> = trained
-            .iter()
-            .zip(&owner)
-            .filter(|(_, &o)| o == 1)
-            .map(|(g, _)| *g)
-            .collect();
-        report.gaussians_out = owned.len();
-        report.seconds = start.elapsed().as_secs_f64();
-        current = outside;
-        current.extend(margins);
-        current.extend(owned);
-        reports.push(report);
-    }
-    Ok((current, reports))
+) -> anyhow::Result<(Vec<Gaussian>, Vec<u32>, SubmapReport)> {
+    let start = std::time::Instant::now();
+    let gaussians_in = window.len();
+    let (trained, owner, mut report) = train_one(
+        gpu, window, owner, frames, exposures, &st.frames, cam, cfg, st.index, bar,
+    )?;
+    report.frames = st.frames.len();
+    report.gaussians_in = gaussians_in;
+    report.gaussians_out = owner.iter().filter(|&&o| o == 1).count();
+    report.seconds = start.elapsed().as_secs_f64();
+    Ok((trained, owner, report))
 }
 
 /// The GPU state of one submap's training.
@@ -228,7 +255,7 @@ fn train_one(
     };
     let centres: Vec<_> = ids.iter().map(|&i| frames[i].pose.centre()).collect();
     let extent = camera_extent(&centres);
-    let mut rng = rand_pcg::Pcg64::seed_from_u64(cfg.seed ^ (submap as u64) << 32);
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(stretch_seed(cfg.seed, submap));
     let px = (cam.width * cam.height) as usize;
     let mut d_colour = vec![0.0f32; 3 * px];
     let (mut d_depth, mut d_alpha) = (vec![0.0f32; px], vec![0.0f32; px]);

@@ -367,3 +367,127 @@ fn a_pack_onto_a_full_disk_fails_clearly_and_leaves_the_old_map() {
     assert_eq!(whole_map(&out), old);
     assert!(staged_beside(&out).is_empty(), "{:?}", staged_beside(&out));
 }
+
+fn pack(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_gsreloc-pack"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn failed_naming(run: &std::process::Output, names: &[&str]) {
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success(), "it succeeded: {err}");
+    for n in names {
+        assert!(err.contains(n), "{n:?} not in: {err}");
+    }
+}
+
+/// The bake as a job array: plan, one `train` per job (the index from Slurm's variable for
+/// one of them), merge. The merged map is the one-process bake's within the float
+/// tolerance of two runs of one bake (`gsreloc-pack compare`), and merge refuses a
+/// missing, duplicated or foreign shard, naming it.
+#[test]
+fn a_sharded_bake_merges_to_the_unsharded_map_and_refuses_bad_shards() {
+    let root = std::env::temp_dir().join(format!("gsreloc-pack-shards-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&root).unwrap();
+    let p = |n: &str| root.join(n).to_str().unwrap().to_string();
+    let data = dataset().to_str().unwrap().to_string();
+    let bake = |seed: &str| {
+        vec![
+            "--dataset".to_string(),
+            data.clone(),
+            "--voxel".into(),
+            "0.15".into(),
+            "--train-downsample".into(),
+            "4".into(),
+            "--iterations".into(),
+            "10".into(),
+            "--submap-length".into(),
+            "20".into(),
+            "--overlap".into(),
+            "4".into(),
+            "--seed".into(),
+            seed.into(),
+        ]
+    };
+    let with = |head: &[&str], args: Vec<String>, tail: &[&str]| {
+        let mut v: Vec<String> = head.iter().map(|s| s.to_string()).collect();
+        v.extend(args);
+        v.extend(tail.iter().map(|s| s.to_string()));
+        v
+    };
+    let run = |v: Vec<String>| pack(&v.iter().map(String::as_str).collect::<Vec<_>>());
+    let whole = p("whole");
+    succeeded(&run(with(&[], bake("7"), &["--out", &whole])));
+    let plan = p("plan.json");
+    let text = succeeded(&run(with(&["plan"], bake("7"), &["--out", &plan])));
+    let jobs = text
+        .lines()
+        .filter(|l| l.trim_start().starts_with("job "))
+        .count();
+    assert!(jobs >= 3, "{text}");
+    let shard = |i: usize| p(&format!("shards/{i}"));
+    std::fs::create_dir_all(root.join("shards")).unwrap();
+    for i in 0..jobs {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_gsreloc-pack"));
+        c.args(["train", "--plan", &plan, "--out", &shard(i)]);
+        if i == 0 {
+            c.env("SLURM_ARRAY_TASK_ID", "0");
+        } else {
+            c.args(["--job", &i.to_string()]);
+        }
+        let text = succeeded(&c.output().unwrap());
+        assert!(text.contains(&format!("job {i} of plan")), "{text}");
+    }
+    let shards: Vec<String> = (0..jobs).map(shard).collect();
+    let merged = p("merged");
+    let merge = |out: &str, dirs: &[String]| {
+        let mut v = vec![
+            "merge".to_string(),
+            "--plan".into(),
+            plan.clone(),
+            "--out".into(),
+        ];
+        v.push(out.into());
+        v.extend(dirs.iter().cloned());
+        run(v)
+    };
+    let text = succeeded(&merge(&merged, &shards));
+    assert!(text.contains("PSNR median"), "{text}");
+    let text = succeeded(&pack(&["compare", &whole, &merged]));
+    assert!(text.contains("within the tolerance"), "{text}");
+    // A missing shard, a shard twice, a shard of another plan: refused, named, nothing written.
+    let refused = p("refused");
+    failed_naming(&merge(&refused, &shards[1..]), &["job 0"]);
+    let mut twice = shards.clone();
+    twice.push(shards[1].clone());
+    failed_naming(&merge(&refused, &twice), &[&shards[1], "both job 1"]);
+    let other_plan = p("other.json");
+    succeeded(&run(with(&["plan"], bake("8"), &["--out", &other_plan])));
+    let foreign = p("foreign");
+    let mut c = Command::new(env!("CARGO_BIN_EXE_gsreloc-pack"));
+    c.args([
+        "train",
+        "--plan",
+        &other_plan,
+        "--job",
+        "1",
+        "--out",
+        &foreign,
+    ]);
+    succeeded(&c.output().unwrap());
+    let mut mixed = shards.clone();
+    mixed[1] = foreign.clone();
+    failed_naming(&merge(&refused, &mixed), &[&foreign, "not of"]);
+    assert!(!root.join("refused").exists());
+    // Another seed trains another map: compare tells them apart.
+    let seeded = p("seed8");
+    succeeded(&run(with(&[], bake("8"), &["--out", &seeded])));
+    failed_naming(
+        &pack(&["compare", &whole, &seeded]),
+        &["beyond the tolerance"],
+    );
+    let _ = std::fs::remove_dir_all(&root);
+}
