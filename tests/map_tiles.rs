@@ -88,11 +88,27 @@ fn a_tile_set_round_trips_through_the_mapped_reader() {
         .collect();
     all.sort();
     assert_eq!(all, a);
-    // Radius queries: nearest first, all within the radius.
-    let hits = set.within(60.0, 0.0, 10.0);
-    assert!(!hits.is_empty());
-    assert!(hits.windows(2).all(|w| w[0].1 <= w[1].1));
-    assert!(hits.iter().all(|h| h.1 <= 10.0));
+    // Radius queries, across the regions' edges (x 100, y 0): nearest first, and exactly
+    // the voxels a scan of the whole table finds.
+    assert!(set.regions().len() >= 4, "{} regions", set.regions().len());
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+    for _ in 0..100 {
+        let (x, y, r) = (
+            rng.random_range(-20.0..140.0),
+            rng.random_range(-30.0..30.0),
+            rng.random_range(0.5..150.0),
+        );
+        let hits = set.within(x, y, r).unwrap();
+        let mut scan: Vec<(usize, f64)> = set
+            .voxels()
+            .iter()
+            .enumerate()
+            .map(|(i, v)| (i, (v.centre[0] as f64 - x).hypot(v.centre[1] as f64 - y)))
+            .filter(|(_, d)| *d <= r)
+            .collect();
+        scan.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+        assert_eq!(hits, scan, "query ({x}, {y}) r {r}");
+    }
     set.verify_all().unwrap();
     // Writing again over it replaces it whole and leaves no temporary folder.
     write_tileset(&dir, &gaussians[..1000], 1.0, source()).unwrap();
@@ -167,10 +183,24 @@ fn corrupted_files_are_refused_by_name() {
     let dir = folder("bad");
     write_tileset(&dir, &street(5000, 2), 1.0, source()).unwrap();
 
-    flip_byte(&dir.join("voxels.bin"), 100);
+    // A damaged voxel record is found when a query first touches its region, not at open:
+    // voxel 2 is in the first region (x 0-100, y under 0), a query at (110, 5) reads only
+    // the last (x 100-200, y over 0).
+    flip_byte(&dir.join("voxels.bin"), 32 + 32 * 2 + 4);
+    let set = TileSet::open(&dir).unwrap();
+    assert!(!set.within(110.0, 5.0, 4.0).unwrap().is_empty());
+    let err = set.within(5.0, -5.0, 4.0).err().unwrap().to_string();
+    assert!(
+        err.contains("voxels.bin") && err.contains("region 0") && err.contains("checksum"),
+        "{err}"
+    );
+    assert!(set.verify_all().is_err());
+    drop(set);
+    write_tileset(&dir, &street(5000, 2), 1.0, source()).unwrap();
+    flip_byte(&dir.join("regions.bin"), 40);
     let err = TileSet::open(&dir).err().unwrap().to_string();
     assert!(
-        err.contains("voxels.bin") && err.contains("checksum"),
+        err.contains("regions.bin") && err.contains("checksum"),
         "{err}"
     );
 
@@ -217,7 +247,7 @@ fn corrupted_files_are_refused_by_name() {
     let m = dir.join("manifest.toml");
     let text = std::fs::read_to_string(&m)
         .unwrap()
-        .replace("version = 1", "version = 9");
+        .replace("version = 2", "version = 9");
     std::fs::write(&m, text).unwrap();
     let err = TileSet::open(&dir).err().unwrap().to_string();
     assert!(

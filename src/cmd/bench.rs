@@ -17,8 +17,9 @@ pub enum BenchCommand {
     Ncc(NccBenchArgs),
     /// Gaussian splatting forward and forward+backward, GPU kernels and CPU reference.
     Render(RenderBenchArgs),
-    /// Opening a tile set through mmap against reading its files whole.
-    Map(MapBenchArgs),
+    /// Opening a tile set, the memory it holds and a submap's gather; with
+    /// `--synthetic-km`, the same for a city made of its copies.
+    Map(super::bench_tiles::MapBenchArgs),
     /// The pose search: candidates rendered at reduced size and scored by NCC, per second,
     /// GPU kernels against the CPU reference.
     Search(SearchBenchArgs),
@@ -61,7 +62,7 @@ fn search_candidates(
         (m.bounds_min[1] + m.bounds_max[1]) / 2.0,
     );
     let mut z: Vec<f32> = Vec::new();
-    for (i, _) in set.within(x, y, 10.0) {
+    for (i, _) in set.within(x, y, 10.0)? {
         z.extend(set.gaussians_of(i)?.iter().map(|g| g.mean[2]));
     }
     z.sort_by(f32::total_cmp);
@@ -177,81 +178,6 @@ fn bench_search(a: &SearchBenchArgs) -> anyhow::Result<()> {
 }
 
 #[derive(clap::Args, Debug)]
-pub struct MapBenchArgs {
-    /// The tile set.
-    #[arg(long)]
-    pub map: std::path::PathBuf,
-    #[arg(long, default_value_t = 20)]
-    pub repeats: u32,
-    /// Radius of the submap gathered after opening, metres.
-    #[arg(long, default_value_t = 150.0)]
-    pub radius: f64,
-}
-
-fn bench_map(a: &MapBenchArgs) -> anyhow::Result<()> {
-    use gsreloc::map::TileSet;
-    anyhow::ensure!(a.repeats > 0, "--repeats must be positive");
-    let probe = TileSet::open(&a.map)?;
-    let m = probe.manifest.clone();
-    let centre = [
-        (m.bounds_min[0] + m.bounds_max[0]) / 2.0,
-        (m.bounds_min[1] + m.bounds_max[1]) / 2.0,
-    ];
-    drop(probe);
-    println!(
-        "map: {} ({} Gaussians in {} voxels)",
-        a.map.display(),
-        m.gaussians,
-        m.voxels
-    );
-    let start = Instant::now();
-    let mut gathered = 0usize;
-    for _ in 0..a.repeats {
-        let set = TileSet::open(&a.map)?;
-        let voxels: Vec<usize> = set
-            .within(centre[0], centre[1], a.radius)
-            .into_iter()
-            .map(|(v, _)| v)
-            .collect();
-        gathered = set
-            .gaussians_of_each(&voxels)?
-            .iter()
-            .map(|g| g.len())
-            .sum();
-    }
-    let mmap_s = start.elapsed().as_secs_f64() / a.repeats as f64;
-    let start = Instant::now();
-    for _ in 0..a.repeats {
-        let mut bytes = 0usize;
-        for f in [&m.voxel_file.name, &m.gaussian_file.name] {
-            bytes += std::fs::read(a.map.join(f))?.len();
-        }
-        anyhow::ensure!(
-            bytes as u64 == m.voxel_file.bytes + m.gaussian_file.bytes,
-            "the files changed while measuring"
-        );
-    }
-    let read_s = start.elapsed().as_secs_f64() / a.repeats as f64;
-    let start = Instant::now();
-    for _ in 0..a.repeats {
-        let _ = TileSet::open(&a.map)?;
-    }
-    let open_s = start.elapsed().as_secs_f64() / a.repeats as f64;
-    println!(
-        "open through mmap (manifest, voxel table, KD-tree): {:.2} ms",
-        1e3 * open_s
-    );
-    println!(
-        "open and gather {gathered} Gaussians within {} m (CRC-checked): {:.2} ms",
-        a.radius,
-        1e3 * mmap_s
-    );
-    println!("read both files whole: {:.2} ms", 1e3 * read_s);
-    println!("ratio read-whole/open-mmap: {:.1}", read_s / open_s);
-    Ok(())
-}
-
-#[derive(clap::Args, Debug)]
 pub struct RenderBenchArgs {
     /// Scene sizes, comma-separated.
     #[arg(long, default_value = "100000,1000000")]
@@ -322,7 +248,7 @@ pub fn run(cmd: &BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Ncc(args) => bench_ncc(args),
         BenchCommand::Render(args) => bench_render(args),
-        BenchCommand::Map(args) => bench_map(args),
+        BenchCommand::Map(args) => super::bench_tiles::run(args),
         BenchCommand::Search(args) => bench_search(args),
         BenchCommand::Match(args) => bench_match(args),
         BenchCommand::Track(args) => super::bench_track::bench_track(args),

@@ -245,7 +245,7 @@ mod imp {
     /// The height of the lowest map points within 5 m of (x, y) (the road), plus `above`.
     fn camera_z(set: &TileSet, x: f64, y: f64, above: f64) -> anyhow::Result<f64> {
         let mut z: Vec<f32> = Vec::new();
-        for (i, _) in set.within(x, y, 5.0) {
+        for (i, _) in set.within(x, y, 5.0)? {
             z.extend(set.gaussians_of(i)?.iter().map(|g| g.mean[2]));
         }
         anyhow::ensure!(

@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod bench_render_map;
+pub mod bench_tiles;
 pub mod bench_track;
 pub mod demo;
 pub mod eval;

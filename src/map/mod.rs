@@ -10,5 +10,5 @@ pub mod signature;
 pub mod submap;
 pub mod tileset;
 
-pub use grid::{VoxelGrid, VoxelKey};
+pub use grid::VoxelKey;
 pub use tileset::{TileSet, TileSetError, VoxelRecord};

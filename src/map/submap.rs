@@ -27,7 +27,7 @@ pub fn select(
 ) -> Result<Submap, TileSetError> {
     let mut out = Submap::default();
     let (mut full, mut taken, mut total) = (false, Vec::new(), 0usize);
-    for (index, distance) in set.within(x, y, radius) {
+    for (index, distance) in set.within(x, y, radius)? {
         let count = set.voxels()[index].count as usize;
         full |= total + count > capacity;
         if full {

@@ -2,18 +2,25 @@
 //! reader casts memory-mapped bytes without copying:
 //!
 //! ```text
-//! manifest.toml   format, version, voxel size, bounds, counts, per-file sizes and CRC-32s, source
+//! manifest.toml   format, version, voxel and region sizes, bounds, counts, per-file sizes
+//!                 and CRC-32s, source
+//! regions.bin     32-byte header (b"GSRREG\0\0", version, count, region size, record size),
+//!                 then RegionRecord x count, sorted by key: each region's voxels and
+//!                 Gaussians, and the CRC of its voxel records
 //! voxels.bin      32-byte header (b"GSRVOX\0\0", version, count, voxel size, record size),
-//!                 then VoxelRecord x count, sorted by key
+//!                 then VoxelRecord x count, grouped by region, sorted by key within it
 //! gaussians.bin   32-byte header (b"GSRGAU\0\0", version, count, record size),
-//!                 then Gaussian (56 bytes) x count, grouped by voxel
+//!                 then Gaussian (56 bytes) x count, grouped by region and voxel
 //! road.bin        optional: 32-byte header (b"GSRROAD\0", version, cells, columns, rows),
 //!                 then the road's height (f32, NaN where none) x cells, row-major in y;
 //!                 the grid's origin and cell size are in the manifest's [road]
 //! ```
-//! Opening checks the manifest, the voxel table (size and CRC) and the Gaussian file's header
-//! and size, and reads no Gaussian: each voxel's range carries its own CRC, checked when the
-//! range is taken. `verify_all` reads everything. Writing goes to a temporary folder whose
+//! Voxels are grouped into regions (`REGION_M` squares) so that a set of a whole city opens
+//! in milliseconds: opening reads the manifest and the region index (its CRC), checks the
+//! other files' headers and sizes, and reads no voxel and no Gaussian. A region's voxel
+//! records are checked against the region's CRC the first time a query touches it, and
+//! each voxel's Gaussians against the voxel's CRC when they are taken. `verify_all` reads
+//! everything. Writing goes to a temporary folder whose
 //! files are synced before it is renamed into place, so a crash never leaves a half map under
 //! the real name.
 
@@ -22,13 +29,21 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use super::grid::{VoxelGrid, VoxelKey};
+use std::collections::HashMap;
+use std::sync::OnceLock;
+
+use super::grid::VoxelKey;
 use super::road::RoadGrid;
 use crate::splat::gaussian::GAUSSIAN_BYTES;
 use crate::splat::Gaussian;
 
 pub const FORMAT: &str = "gsreloc-tiles";
-pub const VERSION: u32 = 1;
+/// 2: voxels grouped into regions (1: one voxel table and a KD-tree built over it at open).
+pub const VERSION: u32 = 2;
+/// The edge of a region, metres: a 150 m submap touches 9-16 of them.
+pub const REGION_M: f64 = 100.0;
+const REGION_MAGIC: &[u8; 8] = b"GSRREG\0\0";
+const REGION_FILE: &str = "regions.bin";
 const VOXEL_MAGIC: &[u8; 8] = b"GSRVOX\0\0";
 const GAUSS_MAGIC: &[u8; 8] = b"GSRGAU\0\0";
 const ROAD_MAGIC: &[u8; 8] = b"GSRROAD\0";
@@ -42,7 +57,7 @@ pub struct VoxelRecord {
     /// `VoxelKey::hash`: sorts like (ix, iy).
     pub key: u64,
     pub centre: [f32; 2],
-    /// First Gaussian of the voxel in gaussians.bin, and how many.
+    /// First Gaussian of the voxel, counted from its region's first, and how many.
     pub first: u32,
     pub count: u32,
     /// CRC-32 of the voxel's Gaussian records.
@@ -51,6 +66,24 @@ pub struct VoxelRecord {
 }
 
 const _: () = assert!(std::mem::size_of::<VoxelRecord>() == 32);
+
+/// One region of the index: a `REGION_M` square's voxels and Gaussians. 32 bytes.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct RegionRecord {
+    /// `VoxelKey::hash` of the region's cell at `REGION_M`.
+    pub key: u64,
+    /// Its first Gaussian in gaussians.bin (64 bits: a city holds billions).
+    pub first_gaussian: u64,
+    /// Its first voxel in voxels.bin, and how many.
+    pub first_voxel: u32,
+    pub voxels: u32,
+    pub gaussians: u32,
+    /// CRC-32 of the region's voxel records.
+    pub voxel_crc32: u32,
+}
+
+const _: () = assert!(std::mem::size_of::<RegionRecord>() == 32);
 
 #[derive(Debug, thiserror::Error)]
 pub enum TileSetError {
@@ -119,8 +152,15 @@ pub struct Manifest {
     pub format: String,
     pub version: u32,
     pub voxel_size: f64,
+    /// The regions' edge and their index (a set of version 1 has neither).
+    #[serde(default)]
+    pub region_size: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub region_file: Option<FileEntry>,
     pub bounds_min: [f64; 3],
     pub bounds_max: [f64; 3],
+    #[serde(default)]
+    pub regions: u64,
     pub voxels: u64,
     pub gaussians: u64,
     pub voxel_file: FileEntry,
@@ -293,40 +333,7 @@ pub fn stage_tileset(
     if gaussians.len() > u32::MAX as usize {
         return Err(format_err(dir, "more than 2^32 Gaussians"));
     }
-    // Group by voxel, keys in order, Gaussians in their original order within a voxel.
-    let mut order: Vec<(u64, usize)> = gaussians
-        .iter()
-        .enumerate()
-        .map(|(i, g)| {
-            (
-                VoxelKey::of(g.mean[0] as f64, g.mean[1] as f64, voxel_size).hash(),
-                i,
-            )
-        })
-        .collect();
-    order.sort();
-    let sorted: Vec<Gaussian> = order.iter().map(|&(_, i)| gaussians[i]).collect();
-    let mut records: Vec<VoxelRecord> = Vec::new();
-    for (pos, &(key, _)) in order.iter().enumerate() {
-        match records.last_mut() {
-            Some(r) if r.key == key => r.count += 1,
-            _ => {
-                let c = VoxelKey::from_hash(key).centre(voxel_size);
-                records.push(VoxelRecord {
-                    key,
-                    centre: [c[0] as f32, c[1] as f32],
-                    first: pos as u32,
-                    count: 1,
-                    crc32: 0,
-                    pad: 0,
-                });
-            }
-        }
-    }
-    for r in &mut records {
-        let range = &sorted[r.first as usize..(r.first + r.count) as usize];
-        r.crc32 = crc32fast::hash(bytemuck::cast_slice(range));
-    }
+    let (sorted, regions, records) = group(gaussians, voxel_size);
     let (mut lo, mut hi) = ([f64::MAX; 3], [f64::MIN; 3]);
     for g in gaussians {
         for k in 0..3 {
@@ -339,6 +346,16 @@ pub fn stage_tileset(
     }
     let staged = Staged::empty_beside(dir)?;
     let tmp = staged.tmp.clone();
+    let rh = header(
+        REGION_MAGIC,
+        regions.len() as u32,
+        (REGION_M as f32).to_bits(),
+        32,
+    );
+    let (rbytes, rcrc) = write_synced(
+        &tmp.join(REGION_FILE),
+        &[&rh, bytemuck::cast_slice(&regions)],
+    )?;
     let vh = header(
         VOXEL_MAGIC,
         records.len() as u32,
@@ -358,8 +375,15 @@ pub fn stage_tileset(
         format: FORMAT.into(),
         version: VERSION,
         voxel_size,
+        region_size: REGION_M,
+        region_file: Some(FileEntry {
+            name: REGION_FILE.into(),
+            bytes: rbytes,
+            crc32: rcrc,
+        }),
         bounds_min: lo,
         bounds_max: hi,
+        regions: regions.len() as u64,
         voxels: records.len() as u64,
         gaussians: sorted.len() as u64,
         voxel_file: FileEntry {
@@ -378,6 +402,66 @@ pub fn stage_tileset(
     let text = toml::to_string_pretty(&manifest).map_err(|e| format_err(&tmp, e.to_string()))?;
     write_synced(&tmp.join("manifest.toml"), &[text.as_bytes()])?;
     Ok(staged)
+}
+
+/// The Gaussians grouped by region, then by voxel (keys in order, Gaussians in their
+/// original order within a voxel), with the region index and the voxel table.
+fn group(
+    gaussians: &[Gaussian],
+    voxel_size: f64,
+) -> (Vec<Gaussian>, Vec<RegionRecord>, Vec<VoxelRecord>) {
+    let key = |g: &Gaussian, size: f64| VoxelKey::of(g.mean[0] as f64, g.mean[1] as f64, size);
+    let mut order: Vec<(u64, u64, usize)> = gaussians
+        .iter()
+        .enumerate()
+        .map(|(i, g)| (key(g, REGION_M).hash(), key(g, voxel_size).hash(), i))
+        .collect();
+    order.sort();
+    let sorted: Vec<Gaussian> = order.iter().map(|&(_, _, i)| gaussians[i]).collect();
+    let (mut regions, mut records): (Vec<RegionRecord>, Vec<VoxelRecord>) = (vec![], vec![]);
+    for (pos, &(region, voxel, _)) in order.iter().enumerate() {
+        if regions.last().is_none_or(|r| r.key != region) {
+            regions.push(RegionRecord {
+                key: region,
+                first_gaussian: pos as u64,
+                first_voxel: records.len() as u32,
+                voxels: 0,
+                gaussians: 0,
+                voxel_crc32: 0,
+            });
+        }
+        let Some(r) = regions.last_mut() else {
+            unreachable!("a region was pushed above")
+        };
+        r.gaussians += 1;
+        match records.last_mut() {
+            Some(v) if v.key == voxel && r.voxels > 0 => v.count += 1,
+            _ => {
+                let c = VoxelKey::from_hash(voxel).centre(voxel_size);
+                records.push(VoxelRecord {
+                    key: voxel,
+                    centre: [c[0] as f32, c[1] as f32],
+                    first: (pos as u64 - r.first_gaussian) as u32,
+                    count: 1,
+                    crc32: 0,
+                    pad: 0,
+                });
+                r.voxels += 1;
+            }
+        }
+    }
+    for r in &regions {
+        let voxels = &mut records[r.first_voxel as usize..(r.first_voxel + r.voxels) as usize];
+        for v in voxels.iter_mut() {
+            let first = (r.first_gaussian + v.first as u64) as usize;
+            v.crc32 = crc32fast::hash(bytemuck::cast_slice(&sorted[first..first + v.count as usize]));
+        }
+    }
+    for r in &mut regions {
+        let voxels = &records[r.first_voxel as usize..(r.first_voxel + r.voxels) as usize];
+        r.voxel_crc32 = crc32fast::hash(bytemuck::cast_slice(voxels));
+    }
+    (sorted, regions, records)
 }
 
 /// Puts the complete set at `tmp` in place of `dir`. Where an old set is there, the two are
@@ -470,10 +554,19 @@ fn read_manifest(mpath: &Path) -> Result<Manifest, TileSetError> {
     let text = std::fs::read_to_string(mpath).map_err(|e| io_err(mpath, e))?;
     let manifest: Manifest = toml::from_str(&text).map_err(|e| format_err(mpath, e.to_string()))?;
     if manifest.format != FORMAT || manifest.version != VERSION {
+        let how = if manifest.format == FORMAT && manifest.version < VERSION {
+            format!(
+                ": convert it with `gsreloc-pack convert --map {dir} --out {dir}` (its \
+                 Gaussians kept as they are), or bake it again with gsreloc-pack",
+                dir = mpath.parent().unwrap_or(Path::new(".")).display()
+            )
+        } else {
+            String::new()
+        };
         return Err(format_err(
             mpath,
             format!(
-                "{} version {}, this build reads {FORMAT} version {VERSION}",
+                "{} version {}, this build reads {FORMAT} version {VERSION}{how}",
                 manifest.format, manifest.version
             ),
         ));
@@ -497,10 +590,15 @@ fn check_whole_file(path: &Path, bytes: &[u8], expected: u32) -> Result<(), Tile
 
 /// The road grid the manifest names, checked against its header, size and CRC.
 fn read_road(dir: &Path, entry: &RoadEntry) -> Result<RoadGrid, TileSetError> {
+    read_road_of(dir, entry, VERSION)
+}
+
+/// [`read_road`] for a set of format version `version`.
+fn read_road_of(dir: &Path, entry: &RoadEntry, version: u32) -> Result<RoadGrid, TileSetError> {
     let path = dir.join(&entry.file.name);
     let bytes = std::fs::read(&path).map_err(|e| io_err(&path, e))?;
     let cells = entry.columns as u64 * entry.rows as u64;
-    check_header(&path, &bytes, ROAD_MAGIC, 4, cells)?;
+    check_header_of(&path, &bytes, (ROAD_MAGIC, version), 4, cells)?;
     let word = |o: usize| u32::from_le_bytes([bytes[o], bytes[o + 1], bytes[o + 2], bytes[o + 3]]);
     if (word(16), word(20)) != (entry.columns, entry.rows) {
         return Err(format_err(
@@ -537,16 +635,149 @@ fn read_road(dir: &Path, entry: &RoadEntry) -> Result<RoadGrid, TileSetError> {
     })
 }
 
-/// An open tile set: the manifest, the mapped voxel table and Gaussian file, the KD-tree.
+/// A set of format version 1, read whole for `gsreloc-pack convert`: its manifest, its
+/// Gaussians (the file's header, size and CRC checked) and its road.
+pub fn read_version_1(dir: &Path) -> Result<Version1, TileSetError> {
+    let mpath = dir.join("manifest.toml");
+    let text = std::fs::read_to_string(&mpath).map_err(|e| io_err(&mpath, e))?;
+    let manifest: Manifest =
+        toml::from_str(&text).map_err(|e| format_err(&mpath, e.to_string()))?;
+    if manifest.format != FORMAT || manifest.version != 1 {
+        return Err(format_err(
+            &mpath,
+            format!(
+                "{} version {}: not a set of {FORMAT} version 1",
+                manifest.format, manifest.version
+            ),
+        ));
+    }
+    let gpath = dir.join(&manifest.gaussian_file.name);
+    let bytes = std::fs::read(&gpath).map_err(|e| io_err(&gpath, e))?;
+    let record = GAUSSIAN_BYTES as usize;
+    check_header_of(&gpath, &bytes, (GAUSS_MAGIC, 1), record, manifest.gaussians)?;
+    check_whole_file(&gpath, &bytes, manifest.gaussian_file.crc32)?;
+    let gaussians = bytemuck::pod_collect_to_vec(&bytes[HEADER..]);
+    let road = match &manifest.road {
+        Some(entry) => Some(read_road_of(dir, entry, 1)?),
+        None => None,
+    };
+    Ok(Version1 {
+        manifest,
+        gaussians,
+        road,
+    })
+}
+
+/// What a set of version 1 holds.
+pub struct Version1 {
+    pub manifest: Manifest,
+    pub gaussians: Vec<Gaussian>,
+    pub road: Option<RoadGrid>,
+}
+
+/// The region index the manifest names, checked: its header, size and CRC, the keys in
+/// order, and its voxels and Gaussians contiguous and summing to the manifest's counts.
+fn read_regions(dir: &Path, manifest: &Manifest) -> Result<Vec<RegionRecord>, TileSetError> {
+    let mpath = dir.join("manifest.toml");
+    let entry = manifest
+        .region_file
+        .as_ref()
+        .ok_or_else(|| format_err(&mpath, "no [region_file]: not a set of this version"))?;
+    if !(manifest.region_size.is_finite() && manifest.region_size >= manifest.voxel_size) {
+        return Err(format_err(
+            &mpath,
+            format!(
+                "region_size = {}: expected at least the voxel size {}",
+                manifest.region_size, manifest.voxel_size
+            ),
+        ));
+    }
+    let path = dir.join(&entry.name);
+    let bytes = std::fs::read(&path).map_err(|e| io_err(&path, e))?;
+    check_header(&path, &bytes, REGION_MAGIC, 32, manifest.regions)?;
+    check_whole_file(&path, &bytes, entry.crc32)?;
+    let regions: Vec<RegionRecord> = bytemuck::pod_collect_to_vec(&bytes[HEADER..]);
+    let (mut voxels, mut gaussians) = (0u64, 0u64);
+    for (i, r) in regions.iter().enumerate() {
+        if i > 0 && regions[i - 1].key >= r.key {
+            return Err(format_err(&path, format!("region {i} is out of key order")));
+        }
+        if r.first_voxel as u64 != voxels || r.first_gaussian != gaussians || r.voxels == 0 {
+            return Err(format_err(
+                &path,
+                format!(
+                    "region {i} starts at voxel {} and Gaussian {}, expected {voxels} and {gaussians}",
+                    r.first_voxel, r.first_gaussian
+                ),
+            ));
+        }
+        voxels += r.voxels as u64;
+        gaussians += r.gaussians as u64;
+    }
+    if (voxels, gaussians) != (manifest.voxels, manifest.gaussians) {
+        return Err(format_err(
+            &path,
+            format!(
+                "the regions cover {voxels} voxels and {gaussians} Gaussians, the manifest says {} and {}",
+                manifest.voxels, manifest.gaussians
+            ),
+        ));
+    }
+    Ok(regions)
+}
+
+/// A region's voxel records against the region: their CRC, keys in order and in the
+/// region's cell, Gaussians contiguous from the region's first and summing to its count.
+fn check_region(r: &RegionRecord, voxels: &[VoxelRecord], m: &Manifest) -> Result<(), String> {
+    let found = crc32fast::hash(bytemuck::cast_slice(voxels));
+    if found != r.voxel_crc32 {
+        return Err(format!(
+            "checksum mismatch (its voxel records: expected {:08x}, found {found:08x}); the file is corrupted",
+            r.voxel_crc32
+        ));
+    }
+    let cell = VoxelKey::from_hash(r.key);
+    let mut end = 0u64;
+    for (k, v) in voxels.iter().enumerate() {
+        if k > 0 && voxels[k - 1].key >= v.key {
+            return Err(format!("voxel {k} is out of key order"));
+        }
+        let c = VoxelKey::of(v.centre[0] as f64, v.centre[1] as f64, m.region_size);
+        let inside = VoxelKey::from_hash(v.key).centre(m.voxel_size);
+        let near = (c.ix - cell.ix).abs() <= 1 && (c.iy - cell.iy).abs() <= 1;
+        if !near || (inside[0] as f32, inside[1] as f32) != (v.centre[0], v.centre[1]) {
+            return Err(format!("voxel {k} at {:?} is not of this region", v.centre));
+        }
+        if v.first as u64 != end || v.count == 0 {
+            return Err(format!(
+                "voxel {k} covers Gaussians {}..{}, expected to start at {end}",
+                v.first,
+                v.first as u64 + v.count as u64
+            ));
+        }
+        end += v.count as u64;
+    }
+    if end != r.gaussians as u64 {
+        return Err(format!("its voxels cover {end} Gaussians, the region says {}", r.gaussians));
+    }
+    Ok(())
+}
+
+/// An open tile set: the manifest, the region index, the mapped voxel table and Gaussian
+/// file.
 pub struct TileSet {
     pub dir: PathBuf,
     pub manifest: Manifest,
+    regions: Vec<RegionRecord>,
+    /// A region's index by its key.
+    region_of_key: HashMap<u64, usize>,
+    /// Whether each region's voxel records passed their checks, once it was first touched.
+    region_checked: Vec<OnceLock<Result<(), String>>>,
     voxels: memmap2::Mmap,
     gaussians: memmap2::Mmap,
     /// The Gaussian file as opened: a read past the end of a mapping of a file truncated
     /// since is SIGBUS, so each gather first checks the file still holds what is mapped.
     gaussian_handle: std::fs::File,
-    grid: VoxelGrid,
     road: Option<RoadGrid>,
 }
 
@@ -571,6 +802,17 @@ fn check_header(
     record: usize,
     expected_count: u64,
 ) -> Result<(), TileSetError> {
+    check_header_of(path, bytes, (magic, VERSION), record, expected_count)
+}
+
+/// [`check_header`] for a file of format version `version`.
+fn check_header_of(
+    path: &Path,
+    bytes: &[u8],
+    (magic, version): (&[u8; 8], u32),
+    record: usize,
+    expected_count: u64,
+) -> Result<(), TileSetError> {
     if bytes.len() < HEADER || &bytes[..8] != magic {
         return Err(format_err(
             path,
@@ -581,13 +823,10 @@ fn check_header(
         ));
     }
     let word = |o: usize| u32::from_le_bytes([bytes[o], bytes[o + 1], bytes[o + 2], bytes[o + 3]]);
-    if word(8) != VERSION {
+    if word(8) != version {
         return Err(format_err(
             path,
-            format!(
-                "format version {}, this build reads version {VERSION}",
-                word(8)
-            ),
+            format!("format version {}, expected version {version}", word(8)),
         ));
     }
     let count = word(12) as u64;
@@ -611,16 +850,19 @@ fn check_header(
 }
 
 impl TileSet {
+    /// Opens a set: the manifest, the region index (its CRC and its sums), the headers and
+    /// sizes of the voxel table and the Gaussian file, and the road. No voxel record and no
+    /// Gaussian is read.
     pub fn open(dir: &Path) -> Result<TileSet, TileSetError> {
         let manifest = read_manifest(&dir.join("manifest.toml"))?;
         let road = match &manifest.road {
             Some(entry) => Some(read_road(dir, entry)?),
             None => None,
         };
+        let regions = read_regions(dir, &manifest)?;
         let vpath = dir.join(&manifest.voxel_file.name);
         let voxels = map_file(&vpath)?;
         check_header(&vpath, &voxels, VOXEL_MAGIC, 32, manifest.voxels)?;
-        check_whole_file(&vpath, &voxels, manifest.voxel_file.crc32)?;
         let gpath = dir.join(&manifest.gaussian_file.name);
         let (gaussian_handle, gaussians) = map_file_kept(&gpath)?;
         check_header(
@@ -630,49 +872,37 @@ impl TileSet {
             GAUSSIAN_BYTES as usize,
             manifest.gaussians,
         )?;
-        let records: &[VoxelRecord] = bytemuck::try_cast_slice(&voxels[HEADER..])
-            .map_err(|e| format_err(&vpath, format!("voxel table not castable: {e}")))?;
-        let mut end = 0u64;
-        for (i, r) in records.iter().enumerate() {
-            if i > 0 && records[i - 1].key >= r.key {
-                return Err(format_err(&vpath, format!("voxel {i} is out of key order")));
-            }
-            if r.first as u64 != end || r.count == 0 {
-                return Err(format_err(
-                    &vpath,
-                    format!(
-                        "voxel {i} covers Gaussians {}..{}, expected to start at {end}",
-                        r.first,
-                        r.first as u64 + r.count as u64
-                    ),
-                ));
-            }
-            end += r.count as u64;
-        }
-        if end != manifest.gaussians {
-            return Err(format_err(
-                &vpath,
-                format!(
-                    "the voxels cover {end} Gaussians, the manifest says {}",
-                    manifest.gaussians
-                ),
-            ));
-        }
-        let grid = VoxelGrid::new(
-            records
-                .iter()
-                .map(|r| [r.centre[0] as f64, r.centre[1] as f64])
-                .collect(),
-        );
+        let region_of_key = regions.iter().enumerate().map(|(i, r)| (r.key, i)).collect();
+        let region_checked = (0..regions.len()).map(|_| OnceLock::new()).collect();
         Ok(TileSet {
             dir: dir.to_path_buf(),
             manifest,
+            regions,
+            region_of_key,
+            region_checked,
             voxels,
             gaussians,
             gaussian_handle,
-            grid,
             road,
         })
+    }
+
+    /// The region index, in key order.
+    pub fn regions(&self) -> &[RegionRecord] {
+        &self.regions
+    }
+
+    /// Region `i`'s voxel records, checked the first time: their CRC, their keys (in order,
+    /// within the region) and their Gaussians (contiguous, the region's count).
+    fn region_voxels(&self, i: usize) -> Result<&[VoxelRecord], TileSetError> {
+        let r = &self.regions[i];
+        let voxels = &self.voxels()[r.first_voxel as usize..(r.first_voxel + r.voxels) as usize];
+        let checked = self.region_checked[i].get_or_init(|| check_region(r, voxels, &self.manifest));
+        checked.clone().map_err(|message| TileSetError::Format {
+            path: self.dir.join(&self.manifest.voxel_file.name).display().to_string(),
+            message: format!("region {i}: {message}"),
+        })?;
+        Ok(voxels)
     }
 
     /// The road's height grid baked with the map, if it has one.
@@ -744,20 +974,26 @@ impl TileSet {
 
     /// One voxel's Gaussians, CRC-checked; the caller has checked the file is intact.
     fn voxel_gaussians(&self, index: usize) -> Result<&[Gaussian], TileSetError> {
-        let r = self
-            .voxels()
-            .get(index)
-            .ok_or_else(|| TileSetError::Format {
-                path: self.gaussian_path(),
-                message: format!("no voxel {index}"),
-            })?;
-        let range = &self.all_gaussians()[r.first as usize..(r.first + r.count) as usize];
+        let no_voxel = || TileSetError::Format {
+            path: self.gaussian_path(),
+            message: format!("no voxel {index}"),
+        };
+        let v = self.voxels().get(index).ok_or_else(no_voxel)?;
+        // The region whose voxels hold `index`: the last to start at or before it.
+        let ri = self
+            .regions
+            .partition_point(|r| r.first_voxel as usize <= index)
+            .checked_sub(1)
+            .ok_or_else(no_voxel)?;
+        self.region_voxels(ri)?;
+        let first = (self.regions[ri].first_gaussian + v.first as u64) as usize;
+        let range = &self.all_gaussians()[first..first + v.count as usize];
         let found = crc32fast::hash(bytemuck::cast_slice(range));
-        if found != r.crc32 {
+        if found != v.crc32 {
             return Err(TileSetError::Checksum {
                 path: self.gaussian_path(),
                 what: format!("voxel {index}"),
-                expected: r.crc32,
+                expected: v.crc32,
                 found,
             });
         }
@@ -771,14 +1007,51 @@ impl TileSet {
         Ok(self.all_gaussians().to_vec())
     }
 
-    /// Voxels within `radius` of `(x, y)`, nearest first, with their distances.
-    pub fn within(&self, x: f64, y: f64, radius: f64) -> Vec<(usize, f64)> {
-        self.grid.within(x, y, radius)
+    /// Voxels within `radius` of `(x, y)` (their centres), nearest first, with their
+    /// distances: only the regions the circle's square overlaps are read.
+    pub fn within(&self, x: f64, y: f64, radius: f64) -> Result<Vec<(usize, f64)>, TileSetError> {
+        let mut hits = Vec::new();
+        if !(radius >= 0.0 && x.is_finite() && y.is_finite()) {
+            return Ok(hits);
+        }
+        for ri in self.regions_within(x, y, radius) {
+            let first = self.regions[ri].first_voxel as usize;
+            for (k, v) in self.region_voxels(ri)?.iter().enumerate() {
+                let d = (v.centre[0] as f64 - x).hypot(v.centre[1] as f64 - y);
+                if d <= radius {
+                    hits.push((first + k, d));
+                }
+            }
+        }
+        hits.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+        Ok(hits)
     }
 
-    /// Reads and checks everything: the Gaussian file's CRC and every voxel's.
+    /// The regions the square around the circle of `radius` at `(x, y)` overlaps (a voxel
+    /// may hang one voxel over its region's edge, so the square grows by a voxel).
+    pub fn regions_within(&self, x: f64, y: f64, radius: f64) -> Vec<usize> {
+        let (size, r) = (self.manifest.region_size, radius + self.manifest.voxel_size);
+        let (lo, hi) = (
+            VoxelKey::of(x - r, y - r, size),
+            VoxelKey::of(x + r, y + r, size),
+        );
+        let mut out = Vec::new();
+        for ix in lo.ix..=hi.ix {
+            for iy in lo.iy..=hi.iy {
+                if let Some(&ri) = self.region_of_key.get(&VoxelKey { ix, iy }.hash()) {
+                    out.push(ri);
+                }
+            }
+        }
+        out
+    }
+
+    /// Reads and checks everything: the voxel table's and the Gaussian file's CRCs, every
+    /// region's and every voxel's.
     pub fn verify_all(&self) -> Result<(), TileSetError> {
         self.check_intact()?;
+        let vpath = self.dir.join(&self.manifest.voxel_file.name);
+        check_whole_file(&vpath, &self.voxels, self.manifest.voxel_file.crc32)?;
         let gpath = self.dir.join(&self.manifest.gaussian_file.name);
         let found = crc32fast::hash(&self.gaussians);
         if found != self.manifest.gaussian_file.crc32 {
@@ -794,4 +1067,174 @@ impl TileSet {
         }
         Ok(())
     }
+}
+
+/// A file written as a stream: its bytes and CRC-32 counted as they go.
+struct Stream {
+    path: PathBuf,
+    out: std::io::BufWriter<std::fs::File>,
+    crc: crc32fast::Hasher,
+    bytes: u64,
+}
+
+impl Stream {
+    fn create(path: PathBuf) -> Result<Stream, TileSetError> {
+        let f = std::fs::File::create(&path).map_err(|e| io_err(&path, e))?;
+        Ok(Stream {
+            out: std::io::BufWriter::with_capacity(1 << 22, f),
+            path,
+            crc: crc32fast::Hasher::new(),
+            bytes: 0,
+        })
+    }
+
+    fn write(&mut self, b: &[u8]) -> Result<(), TileSetError> {
+        self.out.write_all(b).map_err(|e| io_err(&self.path, e))?;
+        self.crc.update(b);
+        self.bytes += b.len() as u64;
+        Ok(())
+    }
+
+    /// Synced; its file entry.
+    fn finish(self) -> Result<FileEntry, TileSetError> {
+        let name = self.path.file_name().map(|n| n.to_string_lossy().into_owned());
+        let f = self.out.into_inner().map_err(|e| io_err(&self.path, e.error()))?;
+        f.sync_all().map_err(|e| io_err(&self.path, e))?;
+        Ok(FileEntry {
+            name: name.unwrap_or_default(),
+            bytes: self.bytes,
+            crc32: self.crc.finalize(),
+        })
+    }
+}
+
+/// A tile set of `copies` copies of `base` laid on a grid of `columns` copies a row, each
+/// `step` metres (whole regions) from the next: the scale test of a city's map without a
+/// city. Each copy's Gaussians, voxels and regions are moved, so every key, offset and
+/// checksum is the copy's own. It streams: memory holds one copy of the base.
+/// `progress(copies done)` is called after each column of copies.
+pub fn write_replicated(
+    dir: &Path,
+    base: &TileSet,
+    (copies, columns): (usize, usize),
+    step: [f64; 2],
+    progress: &dyn Fn(usize),
+) -> Result<Manifest, TileSetError> {
+    base.verify_all()?;
+    let m = &base.manifest;
+    let whole = |metres: f64, unit: f64| {
+        let n = metres / unit;
+        (n.round() - n).abs() < 1e-9
+    };
+    if !(step.iter().all(|&s| s > 0.0 && whole(s, m.region_size) && whole(s, m.voxel_size))) {
+        return Err(format_err(
+            dir,
+            format!("a step of {step:?} m: expected whole regions of {} m", m.region_size),
+        ));
+    }
+    let rows = copies.div_ceil(columns.max(1));
+    let total = copies as u64 * m.gaussians;
+    if total > u32::MAX as u64 || copies as u64 * m.voxels > u32::MAX as u64 {
+        return Err(format_err(dir, format!("{copies} copies hold more than 2^32 records")));
+    }
+    let base_gaussians = base.all_gaussians();
+    let base_voxels = base.voxels();
+    // Copies one column apart never overlap (the step is at least the base's width), so the
+    // key order is: column, then the base's region columns (its regions' ix), then the
+    // copy's row, then the base's regions of that ix in their order.
+    let mut by_ix: Vec<&[RegionRecord]> = Vec::new();
+    for run in base.regions.chunk_by(|a, b| VoxelKey::from_hash(a.key).ix == VoxelKey::from_hash(b.key).ix) {
+        by_ix.push(run);
+    }
+    let staged = Staged::empty_beside(dir)?;
+    let tmp = staged.path().to_path_buf();
+    let mut regions = Stream::create(tmp.join(REGION_FILE))?;
+    let mut voxels = Stream::create(tmp.join("voxels.bin"))?;
+    let mut gaussians = Stream::create(tmp.join("gaussians.bin"))?;
+    let n_regions = copies as u64 * base.regions.len() as u64;
+    regions.write(&header(REGION_MAGIC, n_regions as u32, (m.region_size as f32).to_bits(), 32))?;
+    let n_voxels = copies as u64 * m.voxels;
+    voxels.write(&header(VOXEL_MAGIC, n_voxels as u32, (m.voxel_size as f32).to_bits(), 32))?;
+    gaussians.write(&header(GAUSS_MAGIC, total as u32, GAUSSIAN_BYTES as u32, 0))?;
+    let (mut next_voxel, mut next_gaussian) = (0u64, 0u64);
+    let (mut shifted_voxels, mut shifted) = (Vec::new(), Vec::new());
+    let shift_key = |key: u64, units: [i64; 2]| {
+        let k = VoxelKey::from_hash(key);
+        VoxelKey {
+            ix: (k.ix as i64 + units[0]) as i32,
+            iy: (k.iy as i64 + units[1]) as i32,
+        }
+        .hash()
+    };
+    for col in 0..columns.min(copies) {
+        for run in &by_ix {
+            for row in (0..rows).filter(|r| r * columns + col < copies) {
+                let d = [col as f64 * step[0], row as f64 * step[1]];
+                let units = |size: f64| [(d[0] / size).round() as i64, (d[1] / size).round() as i64];
+                for r in run.iter() {
+                    let vs = &base_voxels[r.first_voxel as usize..(r.first_voxel + r.voxels) as usize];
+                    let gs = &base_gaussians[r.first_gaussian as usize..][..r.gaussians as usize];
+                    shifted.clear();
+                    shifted.extend(gs.iter().map(|g| Gaussian {
+                        mean: [
+                            (g.mean[0] as f64 + d[0]) as f32,
+                            (g.mean[1] as f64 + d[1]) as f32,
+                            g.mean[2],
+                        ],
+                        ..*g
+                    }));
+                    shifted_voxels.clear();
+                    shifted_voxels.extend(vs.iter().map(|v| {
+                        let range = &shifted[v.first as usize..(v.first + v.count) as usize];
+                        VoxelRecord {
+                            key: shift_key(v.key, units(m.voxel_size)),
+                            centre: [
+                                (v.centre[0] as f64 + d[0]) as f32,
+                                (v.centre[1] as f64 + d[1]) as f32,
+                            ],
+                            crc32: crc32fast::hash(bytemuck::cast_slice(range)),
+                            ..*v
+                        }
+                    }));
+                    let record = RegionRecord {
+                        key: shift_key(r.key, units(m.region_size)),
+                        first_gaussian: next_gaussian,
+                        first_voxel: next_voxel as u32,
+                        voxels: r.voxels,
+                        gaussians: r.gaussians,
+                        voxel_crc32: crc32fast::hash(bytemuck::cast_slice(&shifted_voxels)),
+                    };
+                    regions.write(bytemuck::bytes_of(&record))?;
+                    voxels.write(bytemuck::cast_slice(&shifted_voxels))?;
+                    gaussians.write(bytemuck::cast_slice(&shifted))?;
+                    next_voxel += r.voxels as u64;
+                    next_gaussian += r.gaussians as u64;
+                }
+            }
+        }
+        progress(((col + 1) * rows).min(copies));
+    }
+    let span = [(columns.min(copies) - 1) as f64 * step[0], (rows - 1) as f64 * step[1]];
+    let manifest = Manifest {
+        format: FORMAT.into(),
+        version: VERSION,
+        voxel_size: m.voxel_size,
+        region_size: m.region_size,
+        region_file: Some(regions.finish()?),
+        bounds_min: m.bounds_min,
+        bounds_max: [m.bounds_max[0] + span[0], m.bounds_max[1] + span[1], m.bounds_max[2]],
+        regions: n_regions,
+        voxels: n_voxels,
+        gaussians: total,
+        voxel_file: voxels.finish()?,
+        gaussian_file: gaussians.finish()?,
+        source: Source {
+            dataset: format!("{copies} copies of {}", base.dir.display()),
+            ..m.source.clone()
+        },
+        road: None,
+    };
+    let text = toml::to_string_pretty(&manifest).map_err(|e| format_err(&tmp, e.to_string()))?;
+    write_synced(&tmp.join("manifest.toml"), &[text.as_bytes()])?;
+    staged.commit()
 }

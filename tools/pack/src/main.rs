@@ -434,13 +434,14 @@ fn main() -> anyhow::Result<()> {
     let mut argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
     let command = argv.get(1).and_then(|a| a.to_str()).map(str::to_owned);
     match command.as_deref() {
-        Some(c @ ("plan" | "train" | "merge" | "compare")) => {
+        Some(c @ ("plan" | "train" | "merge" | "compare" | "convert")) => {
             argv.remove(1);
             argv[0] = format!("gsreloc-pack {c}").into();
             match c {
                 "plan" => shard::plan(Args::parse_from(argv)),
                 "train" => shard::train(shard::TrainArgs::parse_from(argv)),
                 "merge" => shard::merge(shard::MergeArgs::parse_from(argv)),
+                "convert" => convert(ConvertArgs::parse_from(argv)),
                 _ => shard::compare(shard::CompareArgs::parse_from(argv)),
             }
         }
@@ -473,6 +474,58 @@ fn bake(a: Args) -> anyhow::Result<()> {
         start_s,
         signing_key.as_ref(),
     )
+}
+
+#[derive(Parser)]
+struct ConvertArgs {
+    /// A tile set of format version 1.
+    #[arg(long)]
+    map: PathBuf,
+    /// Where the set of this version goes (the same folder: replaced in one rename).
+    #[arg(long)]
+    out: PathBuf,
+    /// Sign the converted set with this secret key.
+    #[arg(long)]
+    sign: Option<PathBuf>,
+}
+
+/// `gsreloc-pack convert --map OLD --out NEW`: a set of version 1 written as one of this
+/// version (its voxels grouped into regions), its Gaussians, road and source as they were.
+fn convert(c: ConvertArgs) -> anyhow::Result<()> {
+    let key = c
+        .sign
+        .as_deref()
+        .map(signature::read_signing_key)
+        .transpose()
+        .map_err(anyhow::Error::msg)?;
+    let old = gsreloc::map::tileset::read_version_1(&c.map)?;
+    let m = &old.manifest;
+    let staged = stage_tileset(&c.out, &old.gaussians, m.voxel_size, m.source.clone())?;
+    if let Some(road) = &old.road {
+        write_road(staged.path(), road)?;
+    }
+    match &key {
+        Some(key) => signature::sign(staged.path(), key).map_err(anyhow::Error::msg)?,
+        None if c.map.join(signature::SIGNATURE_FILE).exists() => eprintln!(
+            "warning: {}'s signature covers the old files: the converted set is unsigned (sign it with --sign)",
+            c.map.display()
+        ),
+        None => {}
+    }
+    let new = staged.commit()?;
+    println!(
+        "{} (version 1, {} voxels) -> {} (version {}: {} regions of {} m, {} voxels, {} Gaussians{})",
+        c.map.display(),
+        m.voxels,
+        c.out.display(),
+        new.version,
+        new.regions,
+        new.region_size,
+        new.voxels,
+        new.gaussians,
+        if old.road.is_some() { ", its road" } else { "" }
+    );
+    Ok(())
 }
 
 fn read_signing_key(a: &Args) -> anyhow::Result<Option<SigningKey>> {

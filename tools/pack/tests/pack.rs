@@ -491,3 +491,52 @@ fn a_sharded_bake_merges_to_the_unsharded_map_and_refuses_bad_shards() {
     );
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// A set of format version 1 is refused with a message that says how to convert it, and
+/// `gsreloc-pack convert` makes it one of this version with the same Gaussians and road.
+#[test]
+fn a_version_1_set_is_refused_and_converts_with_its_gaussians() {
+    let root = std::env::temp_dir().join(format!("gsreloc-pack-convert-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&root).unwrap();
+    let (new, old, back) = (root.join("new"), root.join("old"), root.join("back"));
+    succeeded(&run_pack(&new, &["--iterations", "0"]));
+    let before = gsreloc::map::TileSet::open(&new).unwrap().read_all().unwrap();
+    // Version 1 as it was: the same Gaussian file but for its header's version word, the
+    // manifest without the region index.
+    std::fs::create_dir_all(&old).unwrap();
+    let mut g = std::fs::read(new.join("gaussians.bin")).unwrap();
+    g[8..12].copy_from_slice(&1u32.to_le_bytes());
+    std::fs::write(old.join("gaussians.bin"), &g).unwrap();
+    let mut road = std::fs::read(new.join("road.bin")).unwrap();
+    road[8..12].copy_from_slice(&1u32.to_le_bytes());
+    std::fs::write(old.join("road.bin"), &road).unwrap();
+    let mut m: toml::Table = std::fs::read_to_string(new.join("manifest.toml"))
+        .unwrap()
+        .parse()
+        .unwrap();
+    m.insert("version".into(), 1.into());
+    for k in ["region_size", "region_file", "regions"] {
+        m.remove(k);
+    }
+    let crc = |b: &[u8]| toml::Value::Integer(crc32fast::hash(b) as i64);
+    m["gaussian_file"]["crc32"] = crc(&g);
+    m["road"]["file"]["crc32"] = crc(&road);
+    std::fs::write(old.join("manifest.toml"), m.to_string()).unwrap();
+    let e = gsreloc::map::TileSet::open(&old).err().unwrap().to_string();
+    assert!(e.contains("version 1") && e.contains("gsreloc-pack convert"), "{e}");
+    let text = succeeded(&pack(&[
+        "convert",
+        "--map",
+        old.to_str().unwrap(),
+        "--out",
+        back.to_str().unwrap(),
+    ]));
+    assert!(text.contains("regions of 100 m") && text.contains("its road"), "{text}");
+    let set = gsreloc::map::TileSet::open(&back).unwrap();
+    assert_eq!(set.read_all().unwrap(), before);
+    assert!(set.road().is_some());
+    // The old set is left as it was.
+    assert_eq!(std::fs::read(old.join("gaussians.bin")).unwrap(), g);
+    let _ = std::fs::remove_dir_all(&root);
+}
