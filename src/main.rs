@@ -50,6 +50,9 @@ fn main() -> std::process::ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
+    if !matches!(cli.command, Command::Track(_)) {
+        gsreloc::progress::end_quietly_on_closed_pipe();
+    }
     let result = match cli.command {
         Command::Info(args) => cmd::info::run(&args),
         Command::Render(args) => cmd::render::run(&args),

@@ -201,6 +201,18 @@ impl State {
     }
 }
 
+/// A command that writes to stdout ends quietly, as other command-line tools do, when the
+/// reader closes the pipe (`gsreloc eval live | head`): SIGPIPE's default action instead of
+/// Rust's, which ignores it and turns the next `println!` into a panic. Not for the tracking
+/// daemon, whose sockets must see EPIPE and drop the client instead of ending.
+pub fn end_quietly_on_closed_pipe() {
+    // SAFETY: signal(2) with SIG_DFL at start-up, before any thread is spawned; it changes
+    // this process's disposition of SIGPIPE and nothing else.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

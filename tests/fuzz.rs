@@ -339,7 +339,8 @@ fn fuzz_kitti360_calibration_and_poses() {
     std::fs::remove_dir_all(&root).ok();
 }
 
-/// The tile set's manifest, voxel table, Gaussians and road grid, one mutated per input;
+/// The tile set's manifest, region index, voxel table, Gaussians and road grid, one mutated
+/// per input;
 /// a set that opens must also verify or refuse each voxel by name.
 #[test]
 fn fuzz_the_tile_set() {
@@ -363,7 +364,13 @@ fn fuzz_the_tile_set() {
         })
         .collect();
     write_road(&good, &RoadGrid::from_points(&points, 2.0)).unwrap();
-    const FILES: [&str; 4] = ["manifest.toml", "voxels.bin", "gaussians.bin", "road.bin"];
+    const FILES: [&str; 5] = [
+        "manifest.toml",
+        "regions.bin",
+        "voxels.bin",
+        "gaussians.bin",
+        "road.bin",
+    ];
     let files = FILES;
     let originals: Vec<Vec<u8>> = files
         .iter()
@@ -383,6 +390,8 @@ fn fuzz_the_tile_set() {
                 Ok(t) => t,
                 Err(e) => return names(Err::<(), _>(e), &set_name),
             };
+            // A query first, so that a region's records are first checked by it.
+            names(t.within(10.0, 10.0, 20.0), &set_name)?;
             names(t.verify_all(), &set_name)?;
             for i in 0..t.voxels().len() {
                 names(t.gaussians_of(i), &set_name)?;

@@ -47,8 +47,13 @@ pub fn run(a: &MapBenchArgs) -> anyhow::Result<()> {
     );
     // A folder not made by this bench is not replaced.
     if out.exists() {
-        let ours = TileSet::open(out).is_ok_and(|s| s.manifest.source.dataset.contains(" copies of "));
-        anyhow::ensure!(ours, "{} exists and is not a synthetic city this bench wrote: left as it is", out.display());
+        let ours =
+            TileSet::open(out).is_ok_and(|s| s.manifest.source.dataset.contains(" copies of "));
+        anyhow::ensure!(
+            ours,
+            "{} exists and is not a synthetic city this bench wrote: left as it is",
+            out.display()
+        );
     }
     let base = TileSet::open(&a.map)?;
     let copies = (km / per_copy).ceil() as usize;
@@ -56,7 +61,8 @@ pub fn run(a: &MapBenchArgs) -> anyhow::Result<()> {
     // Copies on a square grid, as a city's streets lie, not on one 1,000 km line (whose
     // far end would lose centimetres in a 32-bit float coordinate).
     let columns = (copies as f64).sqrt().ceil() as usize;
-    let bytes = copies as u64 * (base.manifest.voxel_file.bytes + base.manifest.gaussian_file.bytes);
+    let bytes =
+        copies as u64 * (base.manifest.voxel_file.bytes + base.manifest.gaussian_file.bytes);
     println!(
         "writing {} ({copies} copies of {}, {km} km of road at {per_copy} km a copy, {columns} a row, {:.1} x {:.1} km; {:.1} GB)",
         out.display(),
@@ -67,7 +73,9 @@ pub fn run(a: &MapBenchArgs) -> anyhow::Result<()> {
     );
     let bar = gsreloc::progress::Progress::new("writing the city", copies as u64);
     let t0 = Instant::now();
-    write_replicated(out, &base, (copies, columns), step, &|done| bar.report("copies", done as u64, copies as u64))?;
+    write_replicated(out, &base, (copies, columns), step, &|done| {
+        bar.report("copies", done as u64, copies as u64)
+    })?;
     bar.finish();
     drop(base);
     println!("written in {:.0} s", t0.elapsed().as_secs_f64());
@@ -75,10 +83,23 @@ pub fn run(a: &MapBenchArgs) -> anyhow::Result<()> {
     for dir in [&a.map, out] {
         let exe = std::env::current_exe().context("finding this binary")?;
         let run = Command::new(exe)
-            .args(["bench", "map", "--repeats", &a.repeats.to_string(), "--radius", &a.radius.to_string(), "--map"])
+            .args([
+                "bench",
+                "map",
+                "--repeats",
+                &a.repeats.to_string(),
+                "--radius",
+                &a.radius.to_string(),
+                "--map",
+            ])
             .arg(dir)
             .output()?;
-        anyhow::ensure!(run.status.success(), "measuring {}: {}", dir.display(), String::from_utf8_lossy(&run.stderr));
+        anyhow::ensure!(
+            run.status.success(),
+            "measuring {}: {}",
+            dir.display(),
+            String::from_utf8_lossy(&run.stderr)
+        );
         print!("{}", String::from_utf8_lossy(&run.stdout));
     }
     Ok(())
@@ -88,9 +109,16 @@ pub fn run(a: &MapBenchArgs) -> anyhow::Result<()> {
 /// shares no region with it.
 fn region_aligned_extent(set: &TileSet) -> [f64; 2] {
     let m = &set.manifest;
-    let size = if m.region_size > 0.0 { m.region_size } else { REGION_M };
+    let size = if m.region_size > 0.0 {
+        m.region_size
+    } else {
+        REGION_M
+    };
     let cells = |lo: f64, hi: f64| ((hi / size).floor() - (lo / size).floor() + 1.0) * size;
-    [cells(m.bounds_min[0], m.bounds_max[0]), cells(m.bounds_min[1], m.bounds_max[1])]
+    [
+        cells(m.bounds_min[0], m.bounds_max[0]),
+        cells(m.bounds_min[1], m.bounds_max[1]),
+    ]
 }
 
 /// Kilobytes resident (VmRSS), or 0 where /proc says nothing.
@@ -134,7 +162,10 @@ fn measure(map: &Path, radius: f64, repeats: u32) -> anyhow::Result<()> {
         TileSet::open(map)?;
     }
     let open_s = t.elapsed().as_secs_f64() / repeats as f64;
-    println!("  open (manifest, region index, file headers): {:.2} ms", 1e3 * open_s);
+    println!(
+        "  open (manifest, region index, file headers): {:.2} ms",
+        1e3 * open_s
+    );
     // The base's centre lies in the first copy; a fresh open each time, so every gather
     // checks its regions' voxel records for the first time.
     let centre = [
@@ -173,9 +204,16 @@ struct Touched {
 fn gather(set: &TileSet, centre: [f64; 2], radius: f64) -> anyhow::Result<Touched> {
     let hits = set.within(centre[0], centre[1], radius)?;
     let voxels: Vec<usize> = hits.iter().map(|&(v, _)| v).collect();
-    let gaussians: usize = set.gaussians_of_each(&voxels)?.iter().map(|g| g.len()).sum();
+    let gaussians: usize = set
+        .gaussians_of_each(&voxels)?
+        .iter()
+        .map(|g| g.len())
+        .sum();
     let regions = set.regions_within(centre[0], centre[1], radius);
-    let records: u64 = regions.iter().map(|&r| set.regions()[r].voxels as u64).sum();
+    let records: u64 = regions
+        .iter()
+        .map(|&r| set.regions()[r].voxels as u64)
+        .sum();
     Ok(Touched {
         regions: regions.len(),
         voxels: voxels.len(),

@@ -346,26 +346,8 @@ pub fn stage_tileset(
     }
     let staged = Staged::empty_beside(dir)?;
     let tmp = staged.tmp.clone();
-    let rh = header(
-        REGION_MAGIC,
-        regions.len() as u32,
-        (REGION_M as f32).to_bits(),
-        32,
-    );
-    let (rbytes, rcrc) = write_synced(
-        &tmp.join(REGION_FILE),
-        &[&rh, bytemuck::cast_slice(&regions)],
-    )?;
-    let vh = header(
-        VOXEL_MAGIC,
-        records.len() as u32,
-        (voxel_size as f32).to_bits(),
-        32,
-    );
-    let (vbytes, vcrc) = write_synced(
-        &tmp.join("voxels.bin"),
-        &[&vh, bytemuck::cast_slice(&records)],
-    )?;
+    let (rbytes, rcrc) = write_table(&tmp.join(REGION_FILE), REGION_MAGIC, &regions, REGION_M)?;
+    let (vbytes, vcrc) = write_table(&tmp.join("voxels.bin"), VOXEL_MAGIC, &records, voxel_size)?;
     let gh = header(GAUSS_MAGIC, sorted.len() as u32, GAUSSIAN_BYTES as u32, 0);
     let (gbytes, gcrc) = write_synced(
         &tmp.join("gaussians.bin"),
@@ -402,6 +384,19 @@ pub fn stage_tileset(
     let text = toml::to_string_pretty(&manifest).map_err(|e| format_err(&tmp, e.to_string()))?;
     write_synced(&tmp.join("manifest.toml"), &[text.as_bytes()])?;
     Ok(staged)
+}
+
+/// A table of 32-byte records under its header (count, the cell's size, the record's size),
+/// synced: its bytes and CRC.
+fn write_table<T: bytemuck::Pod>(
+    path: &Path,
+    magic: &[u8; 8],
+    records: &[T],
+    cell: f64,
+) -> Result<(u64, u32), TileSetError> {
+    let size = std::mem::size_of::<T>() as u32;
+    let h = header(magic, records.len() as u32, (cell as f32).to_bits(), size);
+    write_synced(path, &[&h, bytemuck::cast_slice(records)])
 }
 
 /// The Gaussians grouped by region, then by voxel (keys in order, Gaussians in their
@@ -454,7 +449,9 @@ fn group(
         let voxels = &mut records[r.first_voxel as usize..(r.first_voxel + r.voxels) as usize];
         for v in voxels.iter_mut() {
             let first = (r.first_gaussian + v.first as u64) as usize;
-            v.crc32 = crc32fast::hash(bytemuck::cast_slice(&sorted[first..first + v.count as usize]));
+            v.crc32 = crc32fast::hash(bytemuck::cast_slice(
+                &sorted[first..first + v.count as usize],
+            ));
         }
     }
     for r in &mut regions {
@@ -683,7 +680,8 @@ fn read_regions(dir: &Path, manifest: &Manifest) -> Result<Vec<RegionRecord>, Ti
         .region_file
         .as_ref()
         .ok_or_else(|| format_err(&mpath, "no [region_file]: not a set of this version"))?;
-    if !(manifest.region_size.is_finite() && manifest.region_size >= manifest.voxel_size) {
+    let (region, voxel) = (manifest.region_size, manifest.voxel_size);
+    if !(region.is_finite() && voxel > 0.0 && region >= voxel) {
         return Err(format_err(
             &mpath,
             format!(
@@ -758,7 +756,10 @@ fn check_region(r: &RegionRecord, voxels: &[VoxelRecord], m: &Manifest) -> Resul
         end += v.count as u64;
     }
     if end != r.gaussians as u64 {
-        return Err(format!("its voxels cover {end} Gaussians, the region says {}", r.gaussians));
+        return Err(format!(
+            "its voxels cover {end} Gaussians, the region says {}",
+            r.gaussians
+        ));
     }
     Ok(())
 }
@@ -872,7 +873,11 @@ impl TileSet {
             GAUSSIAN_BYTES as usize,
             manifest.gaussians,
         )?;
-        let region_of_key = regions.iter().enumerate().map(|(i, r)| (r.key, i)).collect();
+        let region_of_key = regions
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (r.key, i))
+            .collect();
         let region_checked = (0..regions.len()).map(|_| OnceLock::new()).collect();
         Ok(TileSet {
             dir: dir.to_path_buf(),
@@ -897,9 +902,14 @@ impl TileSet {
     fn region_voxels(&self, i: usize) -> Result<&[VoxelRecord], TileSetError> {
         let r = &self.regions[i];
         let voxels = &self.voxels()[r.first_voxel as usize..(r.first_voxel + r.voxels) as usize];
-        let checked = self.region_checked[i].get_or_init(|| check_region(r, voxels, &self.manifest));
+        let checked =
+            self.region_checked[i].get_or_init(|| check_region(r, voxels, &self.manifest));
         checked.clone().map_err(|message| TileSetError::Format {
-            path: self.dir.join(&self.manifest.voxel_file.name).display().to_string(),
+            path: self
+                .dir
+                .join(&self.manifest.voxel_file.name)
+                .display()
+                .to_string(),
             message: format!("region {i}: {message}"),
         })?;
         Ok(voxels)
@@ -1035,6 +1045,15 @@ impl TileSet {
             VoxelKey::of(x - r, y - r, size),
             VoxelKey::of(x + r, y + r, size),
         );
+        let cells = (hi.ix as i64 - lo.ix as i64 + 1) * (hi.iy as i64 - lo.iy as i64 + 1);
+        if cells > self.regions.len() as i64 {
+            // A square larger than the set: every region, in order, that lies in it.
+            let inside =
+                |k: VoxelKey| (lo.ix..=hi.ix).contains(&k.ix) && (lo.iy..=hi.iy).contains(&k.iy);
+            return (0..self.regions.len())
+                .filter(|&i| inside(VoxelKey::from_hash(self.regions[i].key)))
+                .collect();
+        }
         let mut out = Vec::new();
         for ix in lo.ix..=hi.ix {
             for iy in lo.iy..=hi.iy {
@@ -1097,8 +1116,14 @@ impl Stream {
 
     /// Synced; its file entry.
     fn finish(self) -> Result<FileEntry, TileSetError> {
-        let name = self.path.file_name().map(|n| n.to_string_lossy().into_owned());
-        let f = self.out.into_inner().map_err(|e| io_err(&self.path, e.error()))?;
+        let name = self
+            .path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned());
+        let f = self
+            .out
+            .into_inner()
+            .map_err(|e| io_err(&self.path, e.error()))?;
         f.sync_all().map_err(|e| io_err(&self.path, e))?;
         Ok(FileEntry {
             name: name.unwrap_or_default(),
@@ -1126,16 +1151,25 @@ pub fn write_replicated(
         let n = metres / unit;
         (n.round() - n).abs() < 1e-9
     };
-    if !(step.iter().all(|&s| s > 0.0 && whole(s, m.region_size) && whole(s, m.voxel_size))) {
+    if !(step
+        .iter()
+        .all(|&s| s > 0.0 && whole(s, m.region_size) && whole(s, m.voxel_size)))
+    {
         return Err(format_err(
             dir,
-            format!("a step of {step:?} m: expected whole regions of {} m", m.region_size),
+            format!(
+                "a step of {step:?} m: expected whole regions of {} m",
+                m.region_size
+            ),
         ));
     }
     let rows = copies.div_ceil(columns.max(1));
     let total = copies as u64 * m.gaussians;
     if total > u32::MAX as u64 || copies as u64 * m.voxels > u32::MAX as u64 {
-        return Err(format_err(dir, format!("{copies} copies hold more than 2^32 records")));
+        return Err(format_err(
+            dir,
+            format!("{copies} copies hold more than 2^32 records"),
+        ));
     }
     let base_gaussians = base.all_gaussians();
     let base_voxels = base.voxels();
@@ -1143,7 +1177,10 @@ pub fn write_replicated(
     // key order is: column, then the base's region columns (its regions' ix), then the
     // copy's row, then the base's regions of that ix in their order.
     let mut by_ix: Vec<&[RegionRecord]> = Vec::new();
-    for run in base.regions.chunk_by(|a, b| VoxelKey::from_hash(a.key).ix == VoxelKey::from_hash(b.key).ix) {
+    for run in base
+        .regions
+        .chunk_by(|a, b| VoxelKey::from_hash(a.key).ix == VoxelKey::from_hash(b.key).ix)
+    {
         by_ix.push(run);
     }
     let staged = Staged::empty_beside(dir)?;
@@ -1152,9 +1189,19 @@ pub fn write_replicated(
     let mut voxels = Stream::create(tmp.join("voxels.bin"))?;
     let mut gaussians = Stream::create(tmp.join("gaussians.bin"))?;
     let n_regions = copies as u64 * base.regions.len() as u64;
-    regions.write(&header(REGION_MAGIC, n_regions as u32, (m.region_size as f32).to_bits(), 32))?;
+    regions.write(&header(
+        REGION_MAGIC,
+        n_regions as u32,
+        (m.region_size as f32).to_bits(),
+        32,
+    ))?;
     let n_voxels = copies as u64 * m.voxels;
-    voxels.write(&header(VOXEL_MAGIC, n_voxels as u32, (m.voxel_size as f32).to_bits(), 32))?;
+    voxels.write(&header(
+        VOXEL_MAGIC,
+        n_voxels as u32,
+        (m.voxel_size as f32).to_bits(),
+        32,
+    ))?;
     gaussians.write(&header(GAUSS_MAGIC, total as u32, GAUSSIAN_BYTES as u32, 0))?;
     let (mut next_voxel, mut next_gaussian) = (0u64, 0u64);
     let (mut shifted_voxels, mut shifted) = (Vec::new(), Vec::new());
@@ -1170,9 +1217,11 @@ pub fn write_replicated(
         for run in &by_ix {
             for row in (0..rows).filter(|r| r * columns + col < copies) {
                 let d = [col as f64 * step[0], row as f64 * step[1]];
-                let units = |size: f64| [(d[0] / size).round() as i64, (d[1] / size).round() as i64];
+                let units =
+                    |size: f64| [(d[0] / size).round() as i64, (d[1] / size).round() as i64];
                 for r in run.iter() {
-                    let vs = &base_voxels[r.first_voxel as usize..(r.first_voxel + r.voxels) as usize];
+                    let vs =
+                        &base_voxels[r.first_voxel as usize..(r.first_voxel + r.voxels) as usize];
                     let gs = &base_gaussians[r.first_gaussian as usize..][..r.gaussians as usize];
                     shifted.clear();
                     shifted.extend(gs.iter().map(|g| Gaussian {
@@ -1214,7 +1263,10 @@ pub fn write_replicated(
         }
         progress(((col + 1) * rows).min(copies));
     }
-    let span = [(columns.min(copies) - 1) as f64 * step[0], (rows - 1) as f64 * step[1]];
+    let span = [
+        (columns.min(copies) - 1) as f64 * step[0],
+        (rows - 1) as f64 * step[1],
+    ];
     let manifest = Manifest {
         format: FORMAT.into(),
         version: VERSION,
@@ -1222,7 +1274,11 @@ pub fn write_replicated(
         region_size: m.region_size,
         region_file: Some(regions.finish()?),
         bounds_min: m.bounds_min,
-        bounds_max: [m.bounds_max[0] + span[0], m.bounds_max[1] + span[1], m.bounds_max[2]],
+        bounds_max: [
+            m.bounds_max[0] + span[0],
+            m.bounds_max[1] + span[1],
+            m.bounds_max[2],
+        ],
         regions: n_regions,
         voxels: n_voxels,
         gaussians: total,

@@ -431,6 +431,7 @@ fn median(v: &mut [f64]) -> f64 {
 }
 
 fn main() -> anyhow::Result<()> {
+    gsreloc::progress::end_quietly_on_closed_pipe();
     let mut argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
     let command = argv.get(1).and_then(|a| a.to_str()).map(str::to_owned);
     match command.as_deref() {

@@ -501,7 +501,10 @@ fn a_version_1_set_is_refused_and_converts_with_its_gaussians() {
     std::fs::create_dir_all(&root).unwrap();
     let (new, old, back) = (root.join("new"), root.join("old"), root.join("back"));
     succeeded(&run_pack(&new, &["--iterations", "0"]));
-    let before = gsreloc::map::TileSet::open(&new).unwrap().read_all().unwrap();
+    let before = gsreloc::map::TileSet::open(&new)
+        .unwrap()
+        .read_all()
+        .unwrap();
     // Version 1 as it was: the same Gaussian file but for its header's version word, the
     // manifest without the region index.
     std::fs::create_dir_all(&old).unwrap();
@@ -524,7 +527,10 @@ fn a_version_1_set_is_refused_and_converts_with_its_gaussians() {
     m["road"]["file"]["crc32"] = crc(&road);
     std::fs::write(old.join("manifest.toml"), m.to_string()).unwrap();
     let e = gsreloc::map::TileSet::open(&old).err().unwrap().to_string();
-    assert!(e.contains("version 1") && e.contains("gsreloc-pack convert"), "{e}");
+    assert!(
+        e.contains("version 1") && e.contains("gsreloc-pack convert"),
+        "{e}"
+    );
     let text = succeeded(&pack(&[
         "convert",
         "--map",
@@ -532,7 +538,10 @@ fn a_version_1_set_is_refused_and_converts_with_its_gaussians() {
         "--out",
         back.to_str().unwrap(),
     ]));
-    assert!(text.contains("regions of 100 m") && text.contains("its road"), "{text}");
+    assert!(
+        text.contains("regions of 100 m") && text.contains("its road"),
+        "{text}"
+    );
     let set = gsreloc::map::TileSet::open(&back).unwrap();
     assert_eq!(set.read_all().unwrap(), before);
     assert!(set.road().is_some());
