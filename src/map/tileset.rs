@@ -29,7 +29,6 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use std::collections::HashMap;
 use std::sync::OnceLock;
 
 use super::grid::VoxelKey;
@@ -769,9 +768,8 @@ fn check_region(r: &RegionRecord, voxels: &[VoxelRecord], m: &Manifest) -> Resul
 pub struct TileSet {
     pub dir: PathBuf,
     pub manifest: Manifest,
+    /// In key order: a region is found by binary search, so nothing is built at open.
     regions: Vec<RegionRecord>,
-    /// A region's index by its key.
-    region_of_key: HashMap<u64, usize>,
     /// Whether each region's voxel records passed their checks, once it was first touched.
     region_checked: Vec<OnceLock<Result<(), String>>>,
     voxels: memmap2::Mmap,
@@ -873,17 +871,11 @@ impl TileSet {
             GAUSSIAN_BYTES as usize,
             manifest.gaussians,
         )?;
-        let region_of_key = regions
-            .iter()
-            .enumerate()
-            .map(|(i, r)| (r.key, i))
-            .collect();
         let region_checked = (0..regions.len()).map(|_| OnceLock::new()).collect();
         Ok(TileSet {
             dir: dir.to_path_buf(),
             manifest,
             regions,
-            region_of_key,
             region_checked,
             voxels,
             gaussians,
@@ -1018,7 +1010,8 @@ impl TileSet {
     }
 
     /// Voxels within `radius` of `(x, y)` (their centres), nearest first, with their
-    /// distances: only the regions the circle's square overlaps are read.
+    /// distances: only the regions the circle's square overlaps are read (found by binary
+    /// search in the region index).
     pub fn within(&self, x: f64, y: f64, radius: f64) -> Result<Vec<(usize, f64)>, TileSetError> {
         let mut hits = Vec::new();
         if !(radius >= 0.0 && x.is_finite() && y.is_finite()) {
@@ -1057,7 +1050,8 @@ impl TileSet {
         let mut out = Vec::new();
         for ix in lo.ix..=hi.ix {
             for iy in lo.iy..=hi.iy {
-                if let Some(&ri) = self.region_of_key.get(&VoxelKey { ix, iy }.hash()) {
+                let key = VoxelKey { ix, iy }.hash();
+                if let Ok(ri) = self.regions.binary_search_by_key(&key, |r| r.key) {
                     out.push(ri);
                 }
             }
