@@ -471,7 +471,7 @@ fn drive_bytes(s: &Street, n: usize) -> Vec<u8> {
         .collect()
 }
 
-/// (a) Frames pushed at twice the rate the tracker manages, 2000 of them: the newest wins,
+/// (a) Frames pushed at three times the rate the tracker manages: the newest wins,
 /// drops are counted, memory stays flat, misses are reported, nothing crashes.
 #[test]
 fn overload_keeps_the_newest_frame_and_memory_flat() {
@@ -501,11 +501,14 @@ fn overload_keeps_the_newest_frame_and_memory_flat() {
     println!("probe: {probe_summary}; {:.1} ms a frame", service_s * 1e3);
     cfg.file.deadline_ms = service_s * 1e3 * 0.9;
     let frame = wire(*ts0, img);
-    // The stream runs at twice the service rate, so its length is FRAMES / 2 service
-    // times: 800 frames keep it to minutes on a slow lavapipe and still measure memory over
-    // 600 frames after the first 200.
+    // The stream runs at three times the probe's service rate: the probe's frames include
+    // its first ones' warm-up, so at twice it the stream came at 1.4-1.6 times the tracker's
+    // real rate in one CI run (live path p50 17.6 ms against a probe of 26 ms a frame) and
+    // too few frames were dropped (235 of 800). Its length is FRAMES / 3 service times: 800
+    // frames keep it short on a slow lavapipe and still measure memory over 600 frames
+    // after the first 200.
     const FRAMES: u32 = 800;
-    let interval = Duration::from_secs_f64(service_s / 2.0);
+    let interval = Duration::from_secs_f64(service_s / 3.0);
     let path = std::env::temp_dir().join(format!("gsreloc-overload-{}.sock", std::process::id()));
     let rss = Arc::new(std::sync::Mutex::new(Vec::new()));
     let done = Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -552,10 +555,10 @@ fn overload_keeps_the_newest_frame_and_memory_flat() {
         summary.frames_processed + summary.counts.dropped,
         FRAMES as u64
     );
-    // At twice the rate about half are dropped; 30% is the floor.
+    // At three times the rate about two thirds are dropped; 30% is the floor.
     assert!(
         summary.counts.dropped > (FRAMES as u64 * 3) / 10,
-        "{} dropped of {FRAMES} at twice the rate",
+        "{} dropped of {FRAMES} at three times the rate",
         summary.counts.dropped
     );
     assert!(
