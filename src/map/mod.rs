@@ -1,6 +1,6 @@
 //! The map: the colourised point cloud and the Gaussians initialised from it; on disk and in
-//! memory, a 2D voxel grid on x, y, a KD-tree over voxel centres, and the memory-mapped
-//! tile-set format `tools/pack` writes.
+//! memory, a 2D voxel grid on x, y grouped into regions, and the memory-mapped tile-set
+//! format `tools/pack` writes.
 
 pub mod cloud;
 pub mod grid;
