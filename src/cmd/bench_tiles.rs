@@ -34,12 +34,37 @@ pub struct MapBenchArgs {
     /// Where the synthetic city goes (a new folder, or one this bench wrote).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Where the submap is gathered, `x,y` metres (default: the centre of the set's bounds;
+    /// a synthetic city and its map are both gathered at the map's).
+    #[arg(long, value_parser = parse_xy)]
+    pub at: Option<[f64; 2]>,
+}
+
+fn parse_xy(s: &str) -> Result<[f64; 2], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| format!("{s:?}: {e}"))?;
+    match v[..] {
+        [x, y] if x.is_finite() && y.is_finite() => Ok([x, y]),
+        _ => Err(format!("{s:?}: expected x,y in metres")),
+    }
+}
+
+/// The centre of a set's bounds, x and y.
+fn centre_of(set: &TileSet) -> [f64; 2] {
+    let m = &set.manifest;
+    [
+        (m.bounds_min[0] + m.bounds_max[0]) / 2.0,
+        (m.bounds_min[1] + m.bounds_max[1]) / 2.0,
+    ]
 }
 
 pub fn run(a: &MapBenchArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.repeats > 0, "--repeats must be positive");
     let (Some(km), Some(per_copy), Some(out)) = (a.synthetic_km, a.km_per_copy, &a.out) else {
-        return measure(&a.map, a.radius, a.repeats);
+        return measure(&a.map, a.at, a.radius, a.repeats);
     };
     anyhow::ensure!(
         km > 0.0 && per_copy > 0.0,
@@ -56,6 +81,8 @@ pub fn run(a: &MapBenchArgs) -> anyhow::Result<()> {
         );
     }
     let base = TileSet::open(&a.map)?;
+    // The map's centre lies in the city's first copy: the same gather in both.
+    let at = a.at.unwrap_or_else(|| centre_of(&base));
     let copies = (km / per_copy).ceil() as usize;
     let step = region_aligned_extent(&base);
     // Copies on a square grid, as a city's streets lie, not on one 1,000 km line (whose
@@ -90,6 +117,7 @@ pub fn run(a: &MapBenchArgs) -> anyhow::Result<()> {
                 &a.repeats.to_string(),
                 "--radius",
                 &a.radius.to_string(),
+                &format!("--at={},{}", at[0], at[1]),
                 "--map",
             ])
             .arg(dir)
@@ -133,15 +161,16 @@ fn resident_kib() -> u64 {
         .unwrap_or(0)
 }
 
-/// One set: its open, the memory after it, and a submap's gather at the middle of its
-/// first copy's drive (the centre of the base's bounds), each the mean of `repeats`.
-fn measure(map: &Path, radius: f64, repeats: u32) -> anyhow::Result<()> {
+/// One set: its open, the memory after it, and a submap's gather at `at` (default: the
+/// centre of its bounds), each the mean of `repeats`.
+fn measure(map: &Path, at: Option<[f64; 2]>, radius: f64, repeats: u32) -> anyhow::Result<()> {
     let before = resident_kib();
     let t = Instant::now();
     let set = TileSet::open(map)?;
     let first_open = t.elapsed().as_secs_f64();
     let after = resident_kib();
     let m = set.manifest.clone();
+    let centre = at.unwrap_or_else(|| centre_of(&set));
     println!(
         "map {}: {} Gaussians in {} voxels and {} regions ({:.0} MB)",
         map.display(),
@@ -166,12 +195,7 @@ fn measure(map: &Path, radius: f64, repeats: u32) -> anyhow::Result<()> {
         "  open (manifest, region index, file headers): {:.2} ms",
         1e3 * open_s
     );
-    // The base's centre lies in the first copy; a fresh open each time, so every gather
-    // checks its regions' voxel records for the first time.
-    let centre = [
-        (m.bounds_min[0] + m.bounds_max[0].min(m.bounds_min[0] + 300.0)) / 2.0,
-        (m.bounds_min[1] + m.bounds_max[1].min(m.bounds_min[1] + 200.0)) / 2.0,
-    ];
+    // A fresh open each time, so every gather checks its regions' voxel records first.
     let (mut gather_s, mut touched) = (0.0, Touched::default());
     for _ in 0..repeats {
         let set = TileSet::open(map)?;

@@ -29,15 +29,14 @@ fi
 
 if [[ "${GSRELOC_PACK_STEP:-}" == merge ]]; then
   cd "$here"
-  jobs=$(grep -c '"stretch":' "$plan")
-  dirs=()
-  for ((i = 0; i < jobs; i++)); do dirs+=("$shards/$i"); done
-  exec "$pack" merge --plan "$plan" --out "$out" "${dirs[@]}"
+  # Every shard folder there; merge names a job that has none.
+  exec "$pack" merge --plan "$plan" --out "$out" "$shards"/*/
 fi
 
 # Run by hand: submit the array, then the merge after it.
 [[ -x "$pack" ]] || { echo "pack.sbatch: $pack is not an executable (build it, or set GSRELOC_PACK)" >&2; exit 2; }
 [[ -f "$plan" ]] || { echo "pack.sbatch: no plan at $plan (gsreloc-pack plan ... --out $plan)" >&2; exit 2; }
+# The array's size: one task per job (each job's record names its stretch once).
 jobs=$(grep -c '"stretch":' "$plan")
 (( jobs > 0 )) || { echo "pack.sbatch: $plan has no jobs" >&2; exit 2; }
 mkdir -p "$shards"

@@ -827,9 +827,10 @@ fn train_stretches(
     let (cfg, fine_cfg) = train_configs(a);
     let (coarse_f, fine_f) = factors(a);
     let cam_full = drive.camera();
+    let arcs = index.arcs_of(initial);
     let mut windows: Vec<_> = stretches
         .iter()
-        .map(|st| index.window(initial, st, a.overlap))
+        .map(|st| st.window(initial, &arcs, a.overlap))
         .collect();
     let mut reports: Vec<[Option<train::SubmapReport>; 2]> = vec![[None, None]; stretches.len()];
     // One exposure per training frame, learned in the first pass and refined in the second;

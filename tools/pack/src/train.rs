@@ -108,10 +108,16 @@ impl DriveIndex {
         DriveIndex { arc, tree }
     }
 
-    /// The arc length of the frame nearest `g`.
-    fn arc_of(&self, g: &Gaussian) -> f64 {
-        let m = g.mean.map(|v| v as f64);
-        self.arc[self.tree.nearest_one::<SquaredEuclidean>(&m).item as usize]
+    /// The arc length of the frame nearest each Gaussian: what decides its owner, found
+    /// once for every stretch's window.
+    pub fn arcs_of(&self, gaussians: &[Gaussian]) -> Vec<f64> {
+        gaussians
+            .iter()
+            .map(|g| {
+                let m = g.mean.map(|v| v as f64);
+                self.arc[self.tree.nearest_one::<SquaredEuclidean>(&m).item as usize]
+            })
+            .collect()
     }
 
     /// The stretches of `submap_length` metres that hold a frame, in order along the drive.
@@ -139,22 +145,24 @@ impl DriveIndex {
             .filter(|st| !st.frames.is_empty())
             .collect()
     }
+}
 
-    /// The Gaussians a stretch trains: those it owns (arc in `[lo, hi)`, owner 1) and those of
-    /// `overlap` metres either side (owner 0), in the order of `gaussians`.
+impl Stretch {
+    /// The Gaussians the stretch trains: those it owns (arc in `[lo, hi)`, owner 1) and those
+    /// of `overlap` metres either side (owner 0), in the order of `gaussians`; `arcs` are
+    /// theirs ([`DriveIndex::arcs_of`]).
     pub fn window(
         &self,
         gaussians: &[Gaussian],
-        st: &Stretch,
+        arcs: &[f64],
         overlap: f64,
     ) -> (Vec<Gaussian>, Vec<u32>) {
         let (mut inside, mut owner) = (Vec::new(), Vec::new());
-        for g in gaussians {
-            let a = self.arc_of(g);
-            if a >= st.lo && a < st.hi {
+        for (g, &a) in gaussians.iter().zip(arcs) {
+            if a >= self.lo && a < self.hi {
                 inside.push(*g);
                 owner.push(1);
-            } else if a >= st.lo - overlap && a < st.hi + overlap {
+            } else if a >= self.lo - overlap && a < self.hi + overlap {
                 inside.push(*g);
                 owner.push(0);
             }
@@ -191,7 +199,7 @@ pub fn owned(gaussians: &[Gaussian], owner: &[u32]) -> Vec<Gaussian> {
 }
 
 /// One pass of training over a stretch's window (`window`, `owner` from
-/// [`DriveIndex::window`]); `exposures` holds one per training frame, carried from pass to
+/// [`Stretch::window`]); `exposures` holds one per training frame, carried from pass to
 /// pass. Returns the trained window with its owners.
 #[allow(clippy::too_many_arguments)]
 pub fn train_stretch(
