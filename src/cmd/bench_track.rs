@@ -114,7 +114,7 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
             },
             submap_radius: method.submap_radius,
             max_gaussians: gaussians.len(),
-            refine_downsample: method.budget.levels[0].downsample,
+            refine_downsample: method.refine_downsample(),
             background: street::SKY,
             double_buffered: true,
             ..RelocConfig::default()

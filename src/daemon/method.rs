@@ -77,6 +77,15 @@ impl Method {
         }
     }
 
+    /// A relocalization refines at the budget's smallest level. Its seconds are the walk
+    /// behind it (the frames held one a second, [`super`]): at full size on lavapipe the
+    /// revisit drive's first relocalization took 7-8 s, and the walk through its held
+    /// frames reached the turn before it caught up, where a second's prediction is 30
+    /// degrees off. The track refines at the budget's sizes after it.
+    pub fn refine_downsample(&self) -> u32 {
+        self.budget.levels.last().map_or(1, |l| l.downsample.max(1))
+    }
+
     /// The first frame's search: the recovery's steps, over the prior's error rounded to
     /// whole steps (a grid point within half a step of every pose the prior allows).
     pub fn init_search(&self, prior: &PriorConfig) -> SearchBox {

@@ -262,11 +262,7 @@ impl Method {
             },
             submap_radius: self.submap_radius,
             max_gaussians: (set.manifest.gaussians as usize).clamp(1, d.max_gaussians),
-            refine_downsample: self
-                .budget
-                .levels
-                .first()
-                .map_or(1, |l| l.downsample.max(1)),
+            refine_downsample: self.refine_downsample(),
             background: set.manifest.source.background.unwrap_or([0.0; 3]),
             double_buffered: true,
         }
