@@ -10,6 +10,7 @@ pub mod gpu;
 pub mod loc;
 pub mod map;
 pub mod progress;
+pub mod scratch;
 pub mod splat;
 pub mod train;
 

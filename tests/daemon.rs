@@ -29,6 +29,7 @@ use gsreloc::geom::PinholeCamera;
 use gsreloc::loc::refine::RefineConfig;
 use gsreloc::loc::relocalize::{RelocConfig, Relocalizer, SearchConfig};
 use gsreloc::map::TileSet;
+use gsreloc::scratch::ScratchDir;
 
 /// The tests measure time (overload, the CPU hog): they run one at a time.
 static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -672,8 +673,7 @@ fn the_track_command_exits_cleanly_on_sigterm() {
     let _serial = serial();
     let t = common::test_gpu(common::small_arena());
     let s = street_map_of(&t, "cli", 8, 200, camera_of(160, 96));
-    let dir = std::env::temp_dir().join(format!("gsreloc-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = ScratchDir::new("cli").unwrap();
     let cfg_path = dir.join("track.toml");
     // The binary runs a car's method on the street; the file gives the deadline and prior.
     let cfg = track_config(60_000.0);
@@ -742,8 +742,7 @@ fn sighup_reloads_a_map_rebaked_under_the_tracker_and_keeps_the_track() {
     let t = common::test_gpu(common::small_arena());
     let cam = camera_of(160, 96);
     let s = street_map_of(&t, "reload", 12, 200, cam);
-    let dir = std::env::temp_dir().join(format!("gsreloc-reload-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = ScratchDir::new("reload").unwrap();
     let cfg_path = dir.join("track.toml");
     let cfg = track_config(60_000.0);
     std::fs::write(&cfg_path, cfg.file.to_toml()).unwrap();
@@ -842,8 +841,7 @@ fn sighup_reloads_a_map_rebaked_under_the_tracker_and_keeps_the_track() {
 /// and the file is left as it was.
 #[test]
 fn a_sink_path_naming_a_file_leaves_the_file_as_it_was() {
-    let dir = std::env::temp_dir().join(format!("gsreloc-victim-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = ScratchDir::new("victim").unwrap();
     let victim = dir.join("victim.txt");
     std::fs::write(&victim, "precious data\n").unwrap();
     let map = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("maptiles/town");

@@ -7,6 +7,7 @@ use gsreloc::data::kitti360::{read_velodyne, write_velodyne, Kitti360};
 use gsreloc::data::rgbd::RgbdDataset;
 use gsreloc::data::{image, tum};
 use gsreloc::geom::kitti360::cam0_to_world;
+use gsreloc::scratch::ScratchDir;
 
 const SEQ: &str = "2013_05_28_drive_0000_sync";
 
@@ -42,10 +43,9 @@ const TIMESTAMPS: &str = "\
 2013-05-28 08:46:03.509481034
 ";
 
-fn root(name: &str) -> PathBuf {
-    let r = std::env::temp_dir().join(format!("gsreloc-readers-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&r);
-    r
+/// A dataset root in a scratch folder, removed when the test ends.
+fn root(name: &str) -> ScratchDir {
+    ScratchDir::new(&format!("readers-{name}")).unwrap()
 }
 
 fn put(root: &Path, rel: &str, text: &str) {
@@ -54,7 +54,7 @@ fn put(root: &Path, rel: &str, text: &str) {
     std::fs::write(p, text).unwrap();
 }
 
-fn official(name: &str) -> PathBuf {
+fn official(name: &str) -> ScratchDir {
     let r = root(name);
     put(&r, "calibration/perspective.txt", PERSPECTIVE);
     put(&r, "calibration/calib_cam_to_pose.txt", CAM_TO_POSE);

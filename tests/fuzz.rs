@@ -18,6 +18,7 @@ use gsreloc::data::kitti360::Kitti360;
 use gsreloc::map::road::RoadGrid;
 use gsreloc::map::tileset::{write_road, write_tileset, Source};
 use gsreloc::map::TileSet;
+use gsreloc::scratch::ScratchDir;
 use gsreloc::splat::ply::{read_ply, write_ply};
 use gsreloc::splat::random_scene;
 use rand::{Rng, SeedableRng};
@@ -203,10 +204,8 @@ fn assert_clean(r: Round) {
     assert!(r.tried > 0);
 }
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("gsreloc-fuzz-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn scratch(name: &str) -> ScratchDir {
+    ScratchDir::new(&format!("fuzz-{name}")).unwrap()
 }
 
 /// The error, if any, must name `file`.

@@ -7,6 +7,7 @@ use std::path::PathBuf;
 use gsreloc::map::road::RoadGrid;
 use gsreloc::map::tileset::{write_road, write_tileset, Source};
 use gsreloc::map::{TileSet, VoxelKey};
+use gsreloc::scratch::ScratchDir;
 use gsreloc::splat::Gaussian;
 use rand::{Rng, SeedableRng};
 
@@ -27,11 +28,11 @@ fn street(n: usize, seed: u64) -> Vec<Gaussian> {
         .collect()
 }
 
-fn folder(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("gsreloc-tiles-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d.join("town")
+/// A scratch folder (removed when the test ends) and the tile set's path in it.
+fn folder(name: &str) -> (ScratchDir, PathBuf) {
+    let d = ScratchDir::new(&format!("tiles-{name}")).unwrap();
+    let town = d.join("town");
+    (d, town)
 }
 
 fn source() -> Source {
@@ -46,7 +47,7 @@ fn source() -> Source {
 
 #[test]
 fn a_tile_set_round_trips_through_the_mapped_reader() {
-    let dir = folder("rt");
+    let (_scratch, dir) = folder("rt");
     let gaussians = street(20_000, 1);
     let m = write_tileset(&dir, &gaussians, 1.0, source()).unwrap();
     assert_eq!(m.gaussians, 20_000);
@@ -126,7 +127,7 @@ fn a_tile_set_round_trips_through_the_mapped_reader() {
 /// so the old files live on under the mapping.
 #[test]
 fn a_rebake_renamed_over_an_open_set_leaves_it_serving_the_old_map() {
-    let dir = folder("rebake");
+    let (_scratch, dir) = folder("rebake");
     let old = street(3000, 6);
     write_tileset(&dir, &old, 1.0, source()).unwrap();
     let open = TileSet::open(&dir).unwrap();
@@ -151,7 +152,7 @@ fn a_rebake_renamed_over_an_open_set_leaves_it_serving_the_old_map() {
 /// error naming it at the next gather, not a SIGBUS.
 #[test]
 fn a_file_truncated_under_an_open_set_is_reported_not_a_crash() {
-    let dir = folder("truncated");
+    let (_scratch, dir) = folder("truncated");
     write_tileset(&dir, &street(3000, 9), 1.0, source()).unwrap();
     let open = TileSet::open(&dir).unwrap();
     assert!(open.gaussians_of(0).is_ok());
@@ -180,7 +181,7 @@ fn flip_byte(path: &std::path::Path, offset: usize) {
 
 #[test]
 fn corrupted_files_are_refused_by_name() {
-    let dir = folder("bad");
+    let (_scratch, dir) = folder("bad");
     write_tileset(&dir, &street(5000, 2), 1.0, source()).unwrap();
 
     // A damaged voxel record is found when a query first touches its region, not at open:
@@ -274,7 +275,7 @@ fn road_points() -> Vec<[f32; 3]> {
 
 #[test]
 fn a_road_grid_round_trips_and_a_damaged_one_is_refused_by_name() {
-    let dir = folder("road");
+    let (_scratch, dir) = folder("road");
     write_tileset(&dir, &street(3000, 4), 1.0, source()).unwrap();
     assert!(TileSet::open(&dir).unwrap().road().is_none());
 
@@ -313,7 +314,7 @@ fn a_road_grid_round_trips_and_a_damaged_one_is_refused_by_name() {
 
 #[test]
 fn info_checks_and_summarises_a_map() {
-    let dir = folder("info");
+    let (_scratch, dir) = folder("info");
     write_tileset(&dir, &street(3000, 3), 1.0, source()).unwrap();
     let run = || {
         std::process::Command::new(env!("CARGO_BIN_EXE_gsreloc"))
@@ -345,7 +346,7 @@ fn info_checks_and_summarises_a_map() {
 #[test]
 fn a_signed_set_verifies_and_any_flipped_byte_or_missing_signature_is_refused_by_name() {
     use gsreloc::map::signature::{generate, read_signing_key, sign, verify, SIGNATURE_FILE};
-    let dir = folder("signed");
+    let (_scratch, dir) = folder("signed");
     write_tileset(&dir, &street(2000, 8), 1.0, source()).unwrap();
     write_road(&dir, &RoadGrid::from_points(&road_points(), 2.0)).unwrap();
     let keys = dir.parent().unwrap();

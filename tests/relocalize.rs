@@ -18,17 +18,19 @@ use gsreloc::map::cloud::{rgbd_cloud, CloudConfig};
 use gsreloc::map::init::{gaussians_from_points, InitConfig};
 use gsreloc::map::tileset::{write_tileset, Source, HANDHELD_SEQUENCE};
 use gsreloc::map::TileSet;
+use gsreloc::scratch::ScratchDir;
 
-fn chess_map(name: &str) -> (RgbdDataset, TileSet) {
+fn chess_map(name: &str) -> (RgbdDataset, TileSet, ScratchDir) {
     chess_map_of(name, Source::default().sequence)
 }
 
 /// The map as `gsreloc-pack --rgbd` records it: a hand-held camera's.
-fn handheld_chess_map(name: &str) -> (RgbdDataset, TileSet) {
+fn handheld_chess_map(name: &str) -> (RgbdDataset, TileSet, ScratchDir) {
     chess_map_of(name, HANDHELD_SEQUENCE.to_string())
 }
 
-fn chess_map_of(name: &str, sequence: String) -> (RgbdDataset, TileSet) {
+/// The map, with the scratch folder it lies in (removed when the test drops it).
+fn chess_map_of(name: &str, sequence: String) -> (RgbdDataset, TileSet, ScratchDir) {
     let root = gsreloc::assets::chess_subset();
     let d = RgbdDataset::open(&root, Some(0..=80)).unwrap();
     let frames: Vec<u32> = d
@@ -51,7 +53,7 @@ fn chess_map_of(name: &str, sequence: String) -> (RgbdDataset, TileSet) {
         ..InitConfig::default()
     };
     let gaussians = gaussians_from_points(&cloud, &init);
-    let dir = std::env::temp_dir().join(format!("gsreloc-reloc-map-{name}-{}", std::process::id()));
+    let dir = ScratchDir::new(&format!("reloc-map-{name}")).unwrap();
     write_tileset(
         &dir,
         &gaussians,
@@ -63,7 +65,8 @@ fn chess_map_of(name: &str, sequence: String) -> (RgbdDataset, TileSet) {
         },
     )
     .unwrap();
-    (d, TileSet::open(&dir).unwrap())
+    let set = TileSet::open(&dir).unwrap();
+    (d, set, dir)
 }
 
 /// Frame 50 (held out of the map): its true pose, a prior 7.8 cm and 3 degrees off, and
@@ -100,7 +103,7 @@ fn refine_only(set: &TileSet, refine_downsample: u32) -> RelocConfig {
 #[ignore = "open (issue 6): on this untrained map PnP refinement holds 7.8 cm / 3.0 deg at \
             7.3 cm / 2.7 deg (20% RANSAC inliers against a blurred render) instead of converging"]
 fn refinement_brings_a_perturbed_prior_to_the_truth() {
-    let (d, set) = chess_map("refine");
+    let (d, set, _scratch) = chess_map("refine");
     let t = test_gpu(ArenaCapacities {
         device_local: 1 << 20,
         host_visible: 1 << 20,
@@ -134,7 +137,7 @@ fn refinement_brings_a_perturbed_prior_to_the_truth() {
 
 #[test]
 fn failures_are_reported_as_failures_with_their_reason() {
-    let (d, set) = chess_map("failures");
+    let (d, set, _scratch) = chess_map("failures");
     let t = test_gpu(ArenaCapacities {
         device_local: 1 << 20,
         host_visible: 1 << 20,
@@ -170,7 +173,7 @@ fn failures_are_reported_as_failures_with_their_reason() {
 
 #[test]
 fn a_handheld_map_recovers_in_six_degrees_of_freedom_only_where_the_refinement_failed() {
-    let (d, set) = handheld_chess_map("handheld");
+    let (d, set, _scratch) = handheld_chess_map("handheld");
     assert!(set.manifest.source.is_handheld());
     let t = test_gpu(ArenaCapacities {
         device_local: 1 << 20,
@@ -203,9 +206,8 @@ fn a_handheld_map_recovers_in_six_degrees_of_freedom_only_where_the_refinement_f
 /// `gsreloc localize` on bad input: each a clear error naming what is wrong.
 #[test]
 fn localize_rejects_bad_input_with_clear_errors() {
-    let (d, set) = chess_map("cli");
-    let dir = std::env::temp_dir().join(format!("gsreloc-reloc-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let (d, set, _scratch) = chess_map("cli");
+    let dir = ScratchDir::new("reloc-cli").unwrap();
     let small = dir.join("small.png");
     gsreloc::data::image::write_rgb_png(&small, &RgbImage::new(320, 240)).unwrap();
     let garbage = dir.join("garbage.png");
@@ -254,7 +256,7 @@ fn localize_rejects_bad_input_with_clear_errors() {
 fn the_search_turns_its_candidates_and_finds_the_pose_from_metres_away() {
     use gsreloc::daemon::street;
     let cam = street::camera(320, 192);
-    let dir = std::env::temp_dir().join(format!("gsreloc-reloc-street-{}", std::process::id()));
+    let dir = ScratchDir::new("reloc-street").unwrap();
     let (set, gaussians) = street::write_map(&dir, 400, cam).unwrap();
     let t = test_gpu(ArenaCapacities {
         device_local: 1 << 20,

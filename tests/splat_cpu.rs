@@ -2,6 +2,7 @@
 //! parameter kind and for the pose, and invariants of its forward pass.
 
 use gsreloc::geom::{PinholeCamera, Se3, WorldToCamera};
+use gsreloc::scratch::ScratchDir;
 use gsreloc::splat::cpu::{backward_params, render, render_params};
 use gsreloc::splat::{random_scene, Gaussian};
 use nalgebra::Vector6;
@@ -201,8 +202,7 @@ fn an_opaque_gaussian_in_front_hides_what_is_behind() {
 #[test]
 fn ply_round_trips_and_bad_files_are_errors() {
     use gsreloc::splat::ply::{read_ply, write_ply};
-    let dir = std::env::temp_dir().join(format!("gsreloc-ply-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = ScratchDir::new("ply").unwrap();
     let scene = random_scene(100, (2.0, 6.0), 0.45, 4);
     let path = dir.join("scene.ply");
     write_ply(&path, &scene).unwrap();
@@ -245,8 +245,7 @@ fn ply_round_trips_and_bad_files_are_errors() {
 #[test]
 fn ply_colours_clamp_at_zero_as_in_3dgs_and_a_huge_count_is_refused() {
     use gsreloc::splat::ply::{read_ply, write_ply};
-    let dir = std::env::temp_dir().join(format!("gsreloc-ply-neg-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = ScratchDir::new("ply-neg").unwrap();
     let mut scene = random_scene(50, (2.0, 6.0), 0.45, 8);
     for (i, g) in scene.iter_mut().enumerate() {
         g.colour = [-0.4, 0.3, if i % 2 == 0 { -0.05 } else { 1.2 }];
@@ -276,8 +275,7 @@ fn ply_colours_clamp_at_zero_as_in_3dgs_and_a_huge_count_is_refused() {
 
 #[test]
 fn the_render_command_writes_colour_depth_and_alpha() {
-    let dir = std::env::temp_dir().join(format!("gsreloc-render-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = ScratchDir::new("render-cli").unwrap();
     let ply = dir.join("scene.ply");
     gsreloc::splat::ply::write_ply(&ply, &random_scene(200, (2.0, 6.0), 0.45, 5)).unwrap();
     let out = dir.join("view.png");

@@ -8,6 +8,7 @@ use std::process::Command;
 use gsreloc::data::tum::{self, Stamped};
 use gsreloc::eval::trajectory::{live_table, ErrorStats};
 use gsreloc::geom::{CameraToWorld, Se3};
+use gsreloc::scratch::ScratchDir;
 use nalgebra::Vector6;
 use rand::{Rng, SeedableRng};
 
@@ -94,8 +95,7 @@ fn assert_same(name: &str, ours: &ErrorStats, evo: &serde_json::Value) {
 
 #[test]
 fn ape_and_rpe_equal_evo() {
-    let dir = std::env::temp_dir().join(format!("gsreloc-evo-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = ScratchDir::new("evo").unwrap();
     let (gt, est) = trajectories();
     let (gt_path, est_path) = (dir.join("gt.tum"), dir.join("est.tum"));
     tum::write(&gt_path, &gt).unwrap();

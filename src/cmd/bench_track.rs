@@ -54,7 +54,8 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
     let gpu = super::open_device()?;
     println!("device: {} ({})", gpu.info().name, gpu.info().kind);
     let cam = street::camera(a.width, a.height);
-    let dir = std::env::temp_dir().join(format!("gsreloc-bench-street-{}", std::process::id()));
+    // The street's map lives as long as the bench, and goes with it.
+    let dir = gsreloc::scratch::ScratchDir::new("bench-street")?;
     let (set, gaussians) = street::write_map(&dir, a.columns, cam)?;
     let set = Arc::new(set);
     let drive = street::render_drive(&gpu, &gaussians, cam, a.frames, a.rate_hz)?;
@@ -114,7 +115,7 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
             },
             submap_radius: method.submap_radius,
             max_gaussians: gaussians.len(),
-            refine_downsample: method.refine_downsample(),
+            refine_downsample: method.refine_downsample(cam.width),
             background: street::SKY,
             double_buffered: true,
             ..RelocConfig::default()

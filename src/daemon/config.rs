@@ -199,6 +199,7 @@ impl TrackConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::scratch::ScratchDir;
 
     #[test]
     fn the_printed_defaults_read_back_and_mistakes_are_named() {
@@ -208,8 +209,7 @@ mod tests {
         // The deadline, the rig, the prior and the I/O: no tuning.
         let fields = text.lines().filter(|l| l.contains(" = ")).count();
         assert!((10..=15).contains(&fields), "{fields} fields:\n{text}");
-        let dir = std::env::temp_dir().join(format!("gsreloc-cfg-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = ScratchDir::new("cfg").unwrap();
         let p = dir.join("track.toml");
         std::fs::write(&p, "deadline_ms = 50\n[prior]\nerror_m = -1\n").unwrap();
         let e = TrackConfig::read(&p).unwrap_err().to_string();

@@ -77,13 +77,20 @@ impl Method {
         }
     }
 
-    /// A relocalization refines at the budget's smallest level. Its seconds are the walk
-    /// behind it (the frames held one a second, [`super`]): at full size on lavapipe the
-    /// revisit drive's first relocalization took 7-8 s, and the walk through its held
-    /// frames reached the turn before it caught up, where a second's prediction is 30
-    /// degrees off. The track refines at the budget's sizes after it.
-    pub fn refine_downsample(&self) -> u32 {
-        self.budget.levels.last().map_or(1, |l| l.downsample.max(1))
+    /// A relocalization of a `width`-pixel camera refines at the budget's smallest level
+    /// that keeps [`MIN_REFINE_WIDTH`]. Its seconds are the walk behind it (the frames held
+    /// one a second, [`super`]): at full size on lavapipe the revisit drive's first
+    /// relocalization took 7-8 s, and the walk through its held frames reached the turn
+    /// before it caught up, where a second's prediction is 30 degrees off. The track
+    /// refines at the budget's sizes after it.
+    pub fn refine_downsample(&self, width: u32) -> u32 {
+        self.budget
+            .levels
+            .iter()
+            .map(|l| l.downsample.max(1))
+            .filter(|&d| width / d >= MIN_REFINE_WIDTH)
+            .max()
+            .unwrap_or(1)
     }
 
     /// The first frame's search: the recovery's steps, over the prior's error rounded to
@@ -103,12 +110,26 @@ impl Method {
     }
 }
 
+/// The narrowest image a relocalization refines at, pixels: 7-Scenes' 640x480 refines at
+/// 320x240 (frames 500-560: 31 of 31 posed), while the daemon tests' 160x96 street at 80x48
+/// found too few inliers to relocalize.
+const MIN_REFINE_WIDTH: u32 = 320;
+
 /// The searches' yaw step, degrees: PnP converges from 5 degrees off on the revisit drive.
 const SEARCH_STEP_YAW_DEG: f64 = 5.0;
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_relocalization_refines_at_half_size_unless_that_is_too_small() {
+        let car = Method::of(Platform::Car);
+        assert_eq!(car.refine_downsample(1408), 2);
+        assert_eq!(car.refine_downsample(640), 2);
+        assert_eq!(car.refine_downsample(639), 1);
+        assert_eq!(car.refine_downsample(160), 1);
+    }
 
     #[test]
     fn the_first_search_covers_the_prior_in_whole_steps() {

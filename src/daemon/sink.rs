@@ -202,6 +202,7 @@ pub fn json_line(o: &TrackOutput) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::scratch::ScratchDir;
     use std::io::BufRead;
 
     fn output(seq: u64, status: TrackStatus) -> TrackOutput {
@@ -213,8 +214,7 @@ mod tests {
 
     #[test]
     fn tum_keeps_good_poses_and_the_socket_streams_every_line() {
-        let dir = std::env::temp_dir().join(format!("gsreloc-sinks-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = ScratchDir::new("sinks").unwrap();
         let (tum_path, sock) = (dir.join("est.tum"), dir.join("poses.sock"));
         let access = SocketAccess::default();
         let mut tum = Sink::open(&SinkSpec::Tum(tum_path.clone()), &access).unwrap();

@@ -245,6 +245,8 @@ impl Method {
     pub fn reloc_config(&self, cfg: &TrackConfig, set: &TileSet) -> RelocConfig {
         let d = RelocConfig::default();
         let area = self.init_search(&cfg.prior).area();
+        // A map without a camera is refused when the relocalizer is made.
+        let width = set.camera().map_or(0, |c| c.width);
         RelocConfig {
             search: SearchConfig {
                 downsample: self.search_downsample.max(1),
@@ -262,7 +264,7 @@ impl Method {
             },
             submap_radius: self.submap_radius,
             max_gaussians: (set.manifest.gaussians as usize).clamp(1, d.max_gaussians),
-            refine_downsample: self.refine_downsample(),
+            refine_downsample: self.refine_downsample(width),
             background: set.manifest.source.background.unwrap_or([0.0; 3]),
             double_buffered: true,
         }

@@ -177,11 +177,10 @@ pub fn peer_uid(stream: &UnixStream) -> std::io::Result<u32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::scratch::ScratchDir;
 
-    fn dir(name: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("gsreloc-unix-{name}-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        d
+    fn dir(name: &str) -> ScratchDir {
+        ScratchDir::new(&format!("unix-{name}")).unwrap()
     }
 
     #[test]

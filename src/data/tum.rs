@@ -103,11 +103,11 @@ pub fn read(path: &Path) -> DataResult<Vec<Stamped>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::scratch::ScratchDir;
 
     #[test]
     fn only_nothing_an_empty_file_or_our_own_tum_file_is_replaced() {
-        let dir = std::env::temp_dir().join(format!("gsreloc-tum-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = ScratchDir::new("tum").unwrap();
         let ours = dir.join("est.tum");
         let pose = Stamped {
             timestamp: 1.5,

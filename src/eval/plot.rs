@@ -270,6 +270,7 @@ fn ensure_font() {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::scratch::ScratchDir;
 
     #[test]
     fn values_fall_in_their_bins_and_overflow_in_the_last() {
@@ -302,8 +303,7 @@ mod tests {
 
     #[test]
     fn a_plot_is_written_with_text_and_both_lines() {
-        let dir = std::env::temp_dir().join(format!("gsreloc-plot-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = ScratchDir::new("plot").unwrap();
         let path = dir.join("p.png");
         let gt = [(0.0, 0.0), (1.0, 1.0), (2.0, 4.0)];
         let est = [(0.0, 0.1), (1.0, f64::NAN), (2.0, 3.9)];

@@ -298,6 +298,7 @@ impl OnnxModel {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::scratch::ScratchDir;
 
     #[test]
     fn the_wheel_setup_installs_is_found_without_ort_dylib_path() {
@@ -314,8 +315,7 @@ mod tests {
 
     #[test]
     fn libraries_in_a_capi_folder_are_listed_newest_first() {
-        let dir = std::env::temp_dir().join(format!("gsreloc-capi-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = ScratchDir::new("capi").unwrap();
         for name in [
             "libonnxruntime.so.1.20.0",
             "libonnxruntime.so.1.31.1",

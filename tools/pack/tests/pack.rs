@@ -20,7 +20,8 @@ fn dataset() -> &'static PathBuf {
 
 #[test]
 fn pack_writes_a_map_that_opens_and_reports_held_out_quality() {
-    let out = std::env::temp_dir().join(format!("gsreloc-pack-test-map-{}", std::process::id()));
+    let scratch = gsreloc::scratch::ScratchDir::new("pack-test-map").unwrap();
+    let out = scratch.join("map");
     let run = Command::new(env!("CARGO_BIN_EXE_gsreloc-pack"))
         .arg("--dataset")
         .arg(dataset())
