@@ -195,9 +195,10 @@ impl Image {
         (gx, gy)
     }
 
-    /// Bilinear sample of `data` (one of this image's planes) at `(x, y)` in pixel-edge
-    /// coordinates (pixel centres at +0.5); `None` off the image.
-    fn sample(&self, data: &[f32], x: f64, y: f64) -> Option<f64> {
+    /// Bilinear samples of three planes of this image's size (its luma and gradients) at
+    /// `(x, y)` in pixel-edge coordinates (pixel centres at +0.5), the weights found once;
+    /// `None` off the image.
+    fn sample3(&self, planes: [&[f32]; 3], x: f64, y: f64) -> Option<[f64; 3]> {
         let (sx, sy) = (x - 0.5, y - 0.5);
         if sx < 0.0 || sy < 0.0 {
             return None;
@@ -209,11 +210,11 @@ impl Image {
         let (fx, fy) = (sx - x0 as f64, sy - y0 as f64);
         let k = (y0 * self.width + x0) as usize;
         let w = self.width as usize;
-        let v = |i: usize| data[i] as f64;
-        Some(
+        Some(planes.map(|data| {
+            let v = |i: usize| data[i] as f64;
             (1.0 - fy) * ((1.0 - fx) * v(k) + fx * v(k + 1))
-                + fy * ((1.0 - fx) * v(k + w) + fx * v(k + w + 1)),
-        )
+                + fy * ((1.0 - fx) * v(k + w) + fx * v(k + w + 1))
+        }))
     }
 }
 
@@ -265,11 +266,7 @@ fn residual(
     }
     let u = level_cam.fx * p.x / p.z + level_cam.cx;
     let v = level_cam.fy * p.y / p.z + level_cam.cy;
-    let q = query.sample(&query.data, u, v)?;
-    let (qx, qy) = (
-        query.sample(&level.gx, u, v)?,
-        query.sample(&level.gy, u, v)?,
-    );
+    let [q, qx, qy] = query.sample3([&query.data, &level.gx, &level.gy], u, v)?;
     // d(pixel)/d(point) times the image gradient, then the point's motion under the step.
     let gu = qx * level_cam.fx / p.z;
     let gv = qy * level_cam.fy / p.z;
@@ -303,10 +300,22 @@ fn normal_equations(
         } else {
             (huber / e, huber * (e - 0.5 * huber))
         };
-        h += w * j * j.transpose();
+        // J^T J's lower triangle only (it is symmetric, and the Cholesky factorisation
+        // reads no other): 36 products a pixel, not 64, each as `w * j * j^T` forms it.
+        for r in 0..8 {
+            let wr = w * j[r];
+            for c in 0..=r {
+                h[(r, c)] += wr * j[c];
+            }
+        }
         g += w * res * j;
         cost += c;
         n += 1;
+    }
+    for r in 0..8 {
+        for c in 0..r {
+            h[(c, r)] = h[(r, c)];
+        }
     }
     let prior = cfg.gain_prior * n as f64;
     h[(6, 6)] += prior;
