@@ -7,6 +7,8 @@
 # (PROFILE=debug uses the debug build, as tools/test.sh does after its tests).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+# A folder of its own is removed after a pass (48 MB of maps) and kept after a failure.
+own_work=$([[ -z ${1:-} ]] && echo 1 || true)
 work=${1:-$(mktemp -d /tmp/gsreloc-slurm.XXXXXX)}
 mkdir -p "$work"
 work=$(realpath "$work")
@@ -54,12 +56,18 @@ PartitionName=test Nodes=ALL Default=YES MaxTime=INFINITE State=UP
 CONF
 
 stop() {
+  local rc=$?
   scontrol shutdown >/dev/null 2>&1 || true
   sleep 1
   for p in "$state/slurmctld.pid" "$state/slurmd.pid"; do
     [[ -f $p ]] && kill "$(cat "$p")" 2>/dev/null || true
   done
   [[ -n "${munge_pid:-}" ]] && kill "$munge_pid" 2>/dev/null || true
+  if [[ $rc -eq 0 && -n $own_work ]]; then
+    rm -rf "$work"
+  elif [[ $rc -ne 0 ]]; then
+    echo "slurm test: its files are kept in $work"
+  fi
 }
 trap stop EXIT
 
@@ -103,4 +111,4 @@ echo "the array's tasks:"
 for log in "$work"/shards/[0-9]*.log; do grep -h "^job " "$log" | sed 's/^/  /'; done
 grep -h "held-out frames: PSNR" "$work/shards/merge.log" "$work/whole.log" | sed 's/^/  /'
 "$bin/gsreloc-pack" compare "$work/whole" "$work/merged"
-echo "slurm test: passed ($work)"
+echo "slurm test: passed"
