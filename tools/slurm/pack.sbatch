@@ -36,8 +36,8 @@ fi
 # Run by hand: submit the array, then the merge after it.
 [[ -x "$pack" ]] || { echo "pack.sbatch: $pack is not an executable (build it, or set GSRELOC_PACK)" >&2; exit 2; }
 [[ -f "$plan" ]] || { echo "pack.sbatch: no plan at $plan (gsreloc-pack plan ... --out $plan)" >&2; exit 2; }
-# The array's size: one task per job (each job's record names its stretch once).
-jobs=$(grep -c '"stretch":' "$plan")
+# The array's size: one task per job of the plan.
+jobs=$("$pack" jobs "$plan")
 (( jobs > 0 )) || { echo "pack.sbatch: $plan has no jobs" >&2; exit 2; }
 mkdir -p "$shards"
 self=$(realpath "${BASH_SOURCE[0]}")

@@ -435,11 +435,12 @@ fn main() -> anyhow::Result<()> {
     let mut argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
     let command = argv.get(1).and_then(|a| a.to_str()).map(str::to_owned);
     match command.as_deref() {
-        Some(c @ ("plan" | "train" | "merge" | "compare" | "convert")) => {
+        Some(c @ ("plan" | "jobs" | "train" | "merge" | "compare" | "convert")) => {
             argv.remove(1);
             argv[0] = format!("gsreloc-pack {c}").into();
             match c {
                 "plan" => shard::plan(Args::parse_from(argv)),
+                "jobs" => shard::jobs(shard::JobsArgs::parse_from(argv)),
                 "train" => shard::train(shard::TrainArgs::parse_from(argv)),
                 "merge" => shard::merge(shard::MergeArgs::parse_from(argv)),
                 "convert" => convert(ConvertArgs::parse_from(argv)),

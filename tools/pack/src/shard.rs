@@ -370,6 +370,20 @@ fn write_shard(dir: &Path, info: &ShardInfo, gaussians: &[u8]) -> anyhow::Result
 }
 
 #[derive(Parser)]
+pub struct JobsArgs {
+    /// The plan.
+    plan: PathBuf,
+}
+
+/// `gsreloc-pack jobs PLAN.json`: how many jobs the plan holds (the size of its job array),
+/// read from the plan as `train` and `merge` read it.
+pub fn jobs(j: JobsArgs) -> anyhow::Result<()> {
+    let plan = Plan::read(&j.plan)?;
+    println!("{}", plan.jobs.len());
+    Ok(())
+}
+
+#[derive(Parser)]
 pub struct MergeArgs {
     /// The plan the shards were trained for.
     #[arg(long)]

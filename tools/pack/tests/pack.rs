@@ -429,6 +429,9 @@ fn a_sharded_bake_merges_to_the_unsharded_map_and_refuses_bad_shards() {
         .filter(|l| l.trim_start().starts_with("job "))
         .count();
     assert!(jobs >= 3, "{text}");
+    // The job array's size, as pack.sbatch asks for it.
+    let counted = succeeded(&run(vec!["jobs".into(), plan.clone()]));
+    assert_eq!(counted.trim(), jobs.to_string());
     let shard = |i: usize| p(&format!("shards/{i}"));
     std::fs::create_dir_all(root.join("shards")).unwrap();
     for i in 0..jobs {
