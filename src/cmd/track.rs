@@ -40,6 +40,11 @@ pub struct TrackArgs {
     /// Replay: frames a-b (default: the manifest's query drive).
     #[arg(long)]
     pub frames: Option<String>,
+    /// Replay: the first two frames, then every Nth. With `--every-frame` this is what a
+    /// tracker that keeps up with one frame in N sees, without the wall clock's say in which
+    /// frames those are: the second frame is the one the loop holds behind a relocalization.
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
     /// Replay: a 7-Scenes RGB-D dataset.
     #[arg(long)]
     pub rgbd: bool,
@@ -112,7 +117,8 @@ mod imp {
             SourceSpec::Replay(root) => {
                 let drive = Drive::open(&root, a.rgbd, a.frames.as_deref())?;
                 camera_to_vehicle = camera_to_vehicle.or(drive.camera_to_vehicle());
-                let frames = drive.frames();
+                anyhow::ensure!(a.stride >= 1, "--stride {}: expected 1 or more", a.stride);
+                let frames = strided(drive.frames(), a.stride);
                 let first = frames.first().context("the replay has no frames")?;
                 if prior.is_none() {
                     let mut rng = rand_pcg::Pcg64::seed_from_u64(cfg.replay.seed);
@@ -184,5 +190,25 @@ mod imp {
         eprintln!("{}", serde_json::to_string(&summary)?);
         crate::cmd::save_pipeline_cache(&gpu);
         Ok(())
+    }
+
+    /// The first two of `frames`, then every `stride`th after the second (`--stride`).
+    fn strided<T>(frames: Vec<T>, stride: usize) -> Vec<T> {
+        frames
+            .into_iter()
+            .enumerate()
+            .filter(|(k, _)| *k == 0 || (*k - 1) % stride == 0)
+            .map(|(_, f)| f)
+            .collect()
+    }
+
+    #[cfg(test)]
+    mod tests {
+        #[test]
+        fn a_stride_keeps_the_first_two_frames_then_every_nth() {
+            let kept = super::strided((0..12).collect(), 3);
+            assert_eq!(kept, vec![0, 1, 4, 7, 10]);
+            assert_eq!(super::strided((0..4).collect(), 1), vec![0, 1, 2, 3]);
+        }
     }
 }
