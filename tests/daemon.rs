@@ -160,14 +160,6 @@ fn run_stream(tr: &mut Tracker, bytes: Vec<u8>, lc: &LoopConfig) -> (Summary, Ve
     (summary, rx.try_iter().collect())
 }
 
-fn rss_kib() -> u64 {
-    let s = std::fs::read_to_string("/proc/self/status").unwrap();
-    s.lines()
-        .find_map(|l| l.strip_prefix("VmRSS:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
-        .unwrap()
-}
-
 /// The output's JSON line carries its pose's covariance: 36 numbers, row-major, symmetric and
 /// positive definite, the position's block (world axes, m^2) first and the rotation's
 /// (rad^2) second, each as the filter's spread says.
@@ -535,7 +527,9 @@ fn overload_keeps_the_newest_frame_and_memory_flat() {
                 f[8..16].copy_from_slice(&(100.0 + i as f64 * 0.05).to_le_bytes());
                 c.write_all(&f).unwrap();
                 if i == 200 || i == FRAMES - 1 {
-                    rss.lock().unwrap().push(rss_kib());
+                    rss.lock()
+                        .unwrap()
+                        .push(gsreloc::daemon::metrics::resident_kib());
                 }
                 if let Some(w) = (interval * (i + 1)).checked_sub(start.elapsed()) {
                     std::thread::sleep(w);
@@ -885,13 +879,19 @@ fn an_oversized_frame_is_rejected_without_buffering_and_the_loop_goes_on() {
             }
             if self.huge_left > 0 {
                 if self.rss.lock().unwrap().is_empty() {
-                    self.rss.lock().unwrap().push(rss_kib());
+                    self.rss
+                        .lock()
+                        .unwrap()
+                        .push(gsreloc::daemon::metrics::resident_kib());
                 }
                 let n = (buf.len() as u64).min(self.huge_left) as usize;
                 buf[..n].fill(0x55);
                 self.huge_left -= n as u64;
                 if self.huge_left == 0 {
-                    self.rss.lock().unwrap().push(rss_kib());
+                    self.rss
+                        .lock()
+                        .unwrap()
+                        .push(gsreloc::daemon::metrics::resident_kib());
                 }
                 return Ok(n);
             }

@@ -149,26 +149,14 @@ fn region_aligned_extent(set: &TileSet) -> [f64; 2] {
     ]
 }
 
-/// Kilobytes resident (VmRSS), or 0 where /proc says nothing.
-fn resident_kib() -> u64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find_map(|l| l.strip_prefix("VmRSS:"))
-                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
-        })
-        .unwrap_or(0)
-}
-
 /// One set: its open, the memory after it, and a submap's gather at `at` (default: the
 /// centre of its bounds), each the mean of `repeats`.
 fn measure(map: &Path, at: Option<[f64; 2]>, radius: f64, repeats: u32) -> anyhow::Result<()> {
-    let before = resident_kib();
+    let before = gsreloc::daemon::metrics::resident_kib();
     let t = Instant::now();
     let set = TileSet::open(map)?;
     let first_open = t.elapsed().as_secs_f64();
-    let after = resident_kib();
+    let after = gsreloc::daemon::metrics::resident_kib();
     let m = set.manifest.clone();
     let centre = at.unwrap_or_else(|| centre_of(&set));
     println!(

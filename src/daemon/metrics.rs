@@ -1,5 +1,6 @@
 //! What the frame loop counts: latency percentiles from a fixed log-spaced histogram (no
-//! allocation per frame, about 1% resolution), drops, misses and statuses.
+//! allocation per frame, about 1% resolution), drops, misses and statuses; and the
+//! process's resident memory.
 
 use serde::Serialize;
 
@@ -192,6 +193,18 @@ impl std::fmt::Display for Summary {
             self.counts.map_reloads_refused
         )
     }
+}
+
+/// The process's resident memory (VmRSS), KiB; 0 where `/proc/self/status` does not say.
+pub fn resident_kib() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("VmRSS:"))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        })
+        .unwrap_or(0)
 }
 
 #[cfg(test)]

@@ -546,9 +546,14 @@ pub fn write_road(dir: &Path, road: &RoadGrid) -> Result<Manifest, TileSetError>
     Ok(manifest)
 }
 
-fn read_manifest(mpath: &Path) -> Result<Manifest, TileSetError> {
+/// The manifest at `mpath` as it is, of any version.
+fn parse_manifest(mpath: &Path) -> Result<Manifest, TileSetError> {
     let text = std::fs::read_to_string(mpath).map_err(|e| io_err(mpath, e))?;
-    let manifest: Manifest = toml::from_str(&text).map_err(|e| format_err(mpath, e.to_string()))?;
+    toml::from_str(&text).map_err(|e| format_err(mpath, e.to_string()))
+}
+
+fn read_manifest(mpath: &Path) -> Result<Manifest, TileSetError> {
+    let manifest = parse_manifest(mpath)?;
     if manifest.format != FORMAT || manifest.version != VERSION {
         let how = if manifest.format == FORMAT && manifest.version < VERSION {
             format!(
@@ -635,9 +640,7 @@ fn read_road_of(dir: &Path, entry: &RoadEntry, version: u32) -> Result<RoadGrid,
 /// Gaussians (the file's header, size and CRC checked) and its road.
 pub fn read_version_1(dir: &Path) -> Result<Version1, TileSetError> {
     let mpath = dir.join("manifest.toml");
-    let text = std::fs::read_to_string(&mpath).map_err(|e| io_err(&mpath, e))?;
-    let manifest: Manifest =
-        toml::from_str(&text).map_err(|e| format_err(&mpath, e.to_string()))?;
+    let manifest = parse_manifest(&mpath)?;
     if manifest.format != FORMAT || manifest.version != 1 {
         return Err(format_err(
             &mpath,
