@@ -149,7 +149,7 @@ impl TrackOutput {
 pub trait FrameTracker {
     /// The frame size it accepts.
     fn frame_size(&self) -> (u32, u32);
-    fn track(&mut self, frame: &Frame, level: budget::Level) -> TrackOutput;
+    fn track(&mut self, frame: &Frame, level: budget::Level, pace: Pace) -> TrackOutput;
     /// Whether the next frame tracked is a relocalization, slow enough that the frames
     /// after it are dropped: then some of them are held back for the tracker.
     fn wants_successor(&self) -> bool {
@@ -165,6 +165,20 @@ pub trait FrameTracker {
     fn reload(&mut self) -> Result<String, String> {
         Err("this tracker cannot reload its map".into())
     }
+}
+
+/// Which frame the tracker is given after this one: where the next keyframe must be
+/// rendered to serve it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pace {
+    /// The next one the camera took (an every-frame replay).
+    EveryFrame,
+    /// The walk through the frames held behind a relocalization: the next one held,
+    /// [`HOLD_SPAN_S`] on, unless the walk has caught up by then.
+    Walk,
+    /// The newest one when the tracker is free again: a live camera, whose frames are
+    /// dropped while the tracker works on this one and makes its keyframe.
+    Newest,
 }
 
 /// What the tracker did between two frames.
@@ -512,7 +526,12 @@ fn track_frames(
         }
         let hold = (searching || catching_up) && !ingest.every_frame;
         ingest.holding.store(hold, Ordering::SeqCst);
-        let mut out = tracker.track(&frame, budget.level());
+        let pace = match (ingest.every_frame, hold) {
+            (true, _) => Pace::EveryFrame,
+            (false, true) => Pace::Walk,
+            (false, false) => Pace::Newest,
+        };
+        let mut out = tracker.track(&frame, budget.level(), pace);
         let latency = frame.arrived.elapsed().as_secs_f64();
         out.level = level;
         out.latency_s = latency;
@@ -632,6 +651,7 @@ mod tests {
     struct Searcher {
         search: Duration,
         seen: Vec<u64>,
+        paces: Vec<Pace>,
     }
 
     impl FrameTracker for Searcher {
@@ -639,9 +659,10 @@ mod tests {
             (2, 2)
         }
 
-        fn track(&mut self, frame: &Frame, _: budget::Level) -> TrackOutput {
+        fn track(&mut self, frame: &Frame, _: budget::Level, pace: Pace) -> TrackOutput {
             let first = self.seen.is_empty();
             self.seen.push(frame.seq);
+            self.paces.push(pace);
             std::thread::sleep(if first {
                 self.search
             } else {
@@ -694,6 +715,7 @@ mod tests {
         let mut tr = Searcher {
             search: Duration::from_millis(400),
             seen: Vec::new(),
+            paces: Vec::new(),
         };
         run_loop(
             &mut tr,
@@ -707,10 +729,20 @@ mod tests {
         assert_eq!(tr.seen[..4], [0, 1, 11, 21], "{:?}", tr.seen);
         assert!(tr.seen.windows(2).all(|w| w[0] < w[1]), "{:?}", tr.seen);
         assert_eq!(*tr.seen.last().unwrap(), 59, "{:?}", tr.seen);
+        // The tracker is told which frame comes next: the next held one while it walks
+        // (the search's frame included), then the newest.
+        let walked = tr.paces.iter().take_while(|p| **p == Pace::Walk).count();
+        assert!(walked >= 4, "{:?}", tr.paces);
+        assert!(
+            tr.paces[walked..].iter().all(|p| *p == Pace::Newest),
+            "{:?}",
+            tr.paces
+        );
         // An every-frame replay holds nothing: it drops nothing to begin with.
         let mut tr = Searcher {
             search: Duration::from_millis(50),
             seen: Vec::new(),
+            paces: Vec::new(),
         };
         run_loop(
             &mut tr,
@@ -720,5 +752,6 @@ mod tests {
         )
         .unwrap();
         assert_eq!(tr.seen, (0..20).collect::<Vec<u64>>());
+        assert!(tr.paces.iter().all(|p| *p == Pace::EveryFrame));
     }
 }

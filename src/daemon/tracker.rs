@@ -17,7 +17,7 @@ use super::config::{SearchBox, TrackConfig};
 use super::method::Method;
 use super::motion::{in_world_axes, Measurement, ModelError, MotionModel, PoseCovariance, Rig};
 use super::motion::{Platform, State as Filter};
-use super::{BetweenFrames, Frame, FrameTracker, TrackOutput, TrackStatus};
+use super::{BetweenFrames, Frame, FrameTracker, Pace, TrackOutput, TrackStatus, HOLD_SPAN_S};
 use crate::features::{extractor, FeatureKind};
 use crate::geom::{CameraToWorld, Se3};
 use crate::gpu::Gpu;
@@ -70,6 +70,29 @@ impl Prior {
     /// Whether the filter has measured the motion (the prediction is more than the last pose).
     fn moving(&self) -> bool {
         self.filter.updates > 0
+    }
+}
+
+/// Seconds from a frame to the next one the tracker will be given, where the keyframe made
+/// after this frame must be to serve it: `dt` is the gap from the frame before, `busy` the
+/// time since this frame arrived plus a keyframe's, `period` the camera's (the shortest gap
+/// seen; infinite before two frames in a row).
+/// - Every frame: the camera's gap again.
+/// - Live: the newest frame once this one and its keyframe are done, and at least the
+///   camera's next. At 10 Hz on lavapipe that is 3-4 frames on; a keyframe put at the
+///   camera's next frame was metres behind the car when the next frame tracked came, so that
+///   frame rendered one on its own path (10-17 a drive), took longer still, and the gap after
+///   it grew.
+/// - The walk behind a relocalization: the next frame held, unless the walk has caught up
+///   sooner.
+fn lead_to_next_frame(pace: Pace, dt: f64, busy: f64, period: f64) -> f64 {
+    match pace {
+        Pace::EveryFrame => dt,
+        Pace::Walk => busy.min(HOLD_SPAN_S),
+        Pace::Newest => match period.is_finite() {
+            true => busy.max(period),
+            false => busy.max(dt),
+        },
     }
 }
 
@@ -144,6 +167,11 @@ pub struct Tracker {
     keyframe: Option<Keyframe>,
     keyframe_due: Option<(CameraToWorld, u32)>,
     keyframes_made: u64,
+    /// How long the last keyframe took to make, and the shortest gap between two frames
+    /// tracked (the camera's period, once two frames in a row have been): how far ahead
+    /// the next keyframe is put when the camera's frames are dropped while it is made.
+    keyframe_s: f64,
+    frame_period_s: f64,
     reopen: Option<MapOpener>,
     model: MotionModel,
     /// The map's error beside the fits' covariances, learned by the filter and kept across
@@ -320,6 +348,8 @@ impl Tracker {
             road_from_map: roads.from_map,
             keyframe: None,
             keyframe_due: None,
+            keyframe_s: 0.0,
+            frame_period_s: f64::INFINITY,
             keyframes_made: 0,
             reopen: None,
             model: MotionModel::new(rig),
@@ -450,7 +480,12 @@ impl Tracker {
     /// One tracked frame, as the algorithm reads: predict, pick the keyframe, match and
     /// solve against it, check the measurement, update the filter with it, and schedule the
     /// next keyframe. Nothing here renders unless no keyframe is ready at all.
-    fn register_frame(&mut self, frame: &Frame, level: Level) -> Result<TrackOutput, RelocError> {
+    fn register_frame(
+        &mut self,
+        frame: &Frame,
+        level: Level,
+        pace: Pace,
+    ) -> Result<TrackOutput, RelocError> {
         let prior = self.predict(frame.timestamp, frame.arrived);
         let downsample = level.downsample.max(1);
         let renders = self.ensure_keyframe(&prior.pose, downsample)?;
@@ -465,7 +500,8 @@ impl Tracker {
         let fused = self
             .measurement(&s, &prior)
             .and_then(|m| self.update(&prior, &m));
-        self.schedule_keyframe(&fused, &prior, s.inliers, resized, downsample);
+        let lead = self.next_frame_in(frame, &prior, pace);
+        self.schedule_keyframe(&fused, &prior, lead, s.inliers, resized, downsample);
         let mut out = self.advance(frame, &prior, fused);
         out.renders = renders;
         out.keyframe = used;
@@ -598,13 +634,26 @@ impl Tracker {
         Ok(1)
     }
 
-    /// The next keyframe, at the pose predicted for the next frame (rendered between
-    /// frames, ready when that frame comes), when the current one would be too far from
-    /// that frame, has lost its inliers, has another size than the budget's, or failed.
+    /// Seconds from this frame to the next one the tracker will be given
+    /// ([`lead_to_next_frame`]), the camera's period learnt on the way.
+    fn next_frame_in(&mut self, frame: &Frame, prior: &Prior, pace: Pace) -> f64 {
+        let dt = prior.dt.max(0.0);
+        if dt > 0.0 {
+            self.frame_period_s = self.frame_period_s.min(dt);
+        }
+        let busy = frame.arrived.elapsed().as_secs_f64() + self.keyframe_s;
+        lead_to_next_frame(pace, dt, busy, self.frame_period_s)
+    }
+
+    /// The next keyframe, at the pose predicted `lead` seconds on, for the next frame the
+    /// tracker is given (rendered between frames, ready when that frame comes), when the
+    /// current one would be too far from that frame, has lost its inliers, has another size
+    /// than the budget's, or failed.
     fn schedule_keyframe(
         &mut self,
         fused: &Result<Filter, String>,
         prior: &Prior,
+        lead: f64,
         inliers: usize,
         resized: bool,
         downsample: u32,
@@ -614,9 +663,7 @@ impl Tracker {
                 if let Some(k) = self.keyframe.as_mut() {
                     k.first_inliers.get_or_insert(inliers);
                 }
-                let next = self
-                    .model
-                    .camera(&self.model.predict(filter, prior.dt.max(0.0)));
+                let next = self.model.camera(&self.model.predict(filter, lead));
                 let kf = self.keyframe.as_ref();
                 let why = kf.and_then(|k| self.method.keyframe.due(k, &next, inliers));
                 let why = why.or_else(|| resized.then(|| "the budget's size changed".into()));
@@ -699,7 +746,7 @@ impl FrameTracker for Tracker {
         matches!(self.state, State::Searching { .. })
     }
 
-    fn track(&mut self, frame: &Frame, level: Level) -> TrackOutput {
+    fn track(&mut self, frame: &Frame, level: Level, pace: Pace) -> TrackOutput {
         let result = match self.state {
             State::Searching {
                 around,
@@ -717,7 +764,7 @@ impl FrameTracker for Tracker {
                 };
                 self.search(frame, centre, first)
             }
-            State::Tracking { .. } => self.register_frame(frame, level),
+            State::Tracking { .. } => self.register_frame(frame, level, pace),
         };
         match result {
             Ok(out) => {
@@ -744,7 +791,10 @@ impl FrameTracker for Tracker {
         let keyframe_s = self.keyframe_due.take().and_then(|(pose, downsample)| {
             let t = Instant::now();
             match self.make_keyframe(&pose, downsample) {
-                Ok(()) => Some(t.elapsed().as_secs_f64()),
+                Ok(()) => {
+                    self.keyframe_s = t.elapsed().as_secs_f64();
+                    Some(self.keyframe_s)
+                }
                 Err(e) => {
                     tracing::warn!("keyframe failed: {e}");
                     None
@@ -878,5 +928,27 @@ impl Tracker {
                 Err(())
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_next_keyframe_leads_by_the_gap_to_the_frame_the_tracker_is_given_next() {
+        // Every frame: the camera's gap, however long this frame took.
+        assert_eq!(lead_to_next_frame(Pace::EveryFrame, 0.1, 0.35, 0.1), 0.1);
+        // Live: the frame and its keyframe took 0.35 s, so the next frame is 0.35 s on...
+        assert_eq!(lead_to_next_frame(Pace::Newest, 0.1, 0.35, 0.1), 0.35);
+        // ...and never sooner than the camera's next one.
+        assert_eq!(lead_to_next_frame(Pace::Newest, 0.3, 0.02, 0.1), 0.1);
+        assert_eq!(
+            lead_to_next_frame(Pace::Newest, 0.3, 0.02, f64::INFINITY),
+            0.3
+        );
+        // The walk: the next frame held, a span on, while the walk is behind by more.
+        assert_eq!(lead_to_next_frame(Pace::Walk, 0.1, 4.2, 0.1), HOLD_SPAN_S);
+        assert_eq!(lead_to_next_frame(Pace::Walk, 1.0, 0.3, 0.1), 0.3);
     }
 }
