@@ -8,8 +8,10 @@ use std::sync::OnceLock;
 fn dataset() -> &'static PathBuf {
     static ONCE: OnceLock<PathBuf> = OnceLock::new();
     ONCE.get_or_init(|| {
-        let root =
-            std::env::temp_dir().join(format!("gsreloc-pack-test-data-{}", std::process::id()));
+        // Under cargo's scratch folder for integration tests, by a fixed name: a static is
+        // never dropped, so a folder named by the process would be left behind by every run;
+        // this one is made again by the next.
+        let root = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("pack-test-data");
         let _ = std::fs::remove_dir_all(&root);
         let town =
             gsreloc_synth::dataset::Town::new(gsreloc_synth::dataset::SynthConfig::small_preset());

@@ -33,7 +33,9 @@ fn generated() -> &'static Generated {
                 config: SynthConfig::default_preset(),
             };
         }
-        let root = std::env::temp_dir().join(format!("gsreloc-synth-test-{}", std::process::id()));
+        // Cargo's scratch folder for integration tests, by a fixed name: the static is never
+        // dropped, so a folder named by the process would be left behind by every run.
+        let root = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("synth-test");
         let _ = std::fs::remove_dir_all(&root);
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_gsreloc-synth"))
             .args(["--preset", "small", "--out"])
