@@ -90,7 +90,8 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
         submap_radius: 60.0,
         reselect_distance: 8.0,
         ..Method::of(Platform::Car)
-    };
+    }
+    .for_camera(cam.width);
     println!(
         "street of {} Gaussians, {} frames of {}x{} at {} Hz, deadline {} ms, {} features",
         gaussians.len(),

@@ -30,11 +30,12 @@ impl Default for BudgetConfig {
     fn default() -> Self {
         let l = |downsample| Level { downsample };
         BudgetConfig {
-            // Full size first: the map's last training pass ran at the camera's size, and a
-            // vehicle's GPU renders it within the deadline; the controller steps down to
-            // half size where a machine cannot. Not further: at quarter size the revisit
-            // drive's frames matched their keyframes 37-58 times, 14-23 PnP inliers, and
-            // the track was lost.
+            // Full size, then half. A camera wide enough to refine its relocalizations at
+            // half size tracks at half size only (`Method::for_camera`: full size matched
+            // worse); a smaller one steps down to half where the machine cannot keep full
+            // size within the deadline. Not further: at quarter size the revisit drive's
+            // frames matched their keyframes 37-58 times, 14-23 PnP inliers, and the track
+            // was lost.
             levels: vec![l(1), l(2)],
             degrade_at: 0.8,
             restore_below: 0.45,

@@ -93,6 +93,20 @@ impl Method {
             .unwrap_or(1)
     }
 
+    /// This method for a `width`-pixel camera: frames and keyframes are tracked at the size
+    /// the relocalization refines at, or smaller, never larger. The larger size matched
+    /// worse on both kinds of data: on 7-Scenes frames 600-720 (the hand-held map, 640x480
+    /// against 320x240) 28 frames tracked, 23 coasting and 5 lost against 56 tracked and 4
+    /// coasting, at half the PnP inliers (RANSAC's 3 pixels are twice as tight, and the
+    /// map's full-size detail is blur); on the whole revisit drive at 1408x376 the APE was
+    /// 0.0515, 0.0737, 0.0527 m against 0.0468, 0.0467, 0.0490 m at 704x188 (seeds 1-3;
+    /// docs/results.md).
+    pub fn for_camera(mut self, width: u32) -> Method {
+        let finest = self.refine_downsample(width);
+        self.budget.levels.retain(|l| l.downsample.max(1) >= finest);
+        self
+    }
+
     /// The first frame's search: the recovery's steps, over the prior's error rounded to
     /// whole steps (a grid point within half a step of every pose the prior allows).
     pub fn init_search(&self, prior: &PriorConfig) -> SearchBox {
@@ -129,6 +143,23 @@ mod tests {
         assert_eq!(car.refine_downsample(640), 2);
         assert_eq!(car.refine_downsample(639), 1);
         assert_eq!(car.refine_downsample(160), 1);
+    }
+
+    #[test]
+    fn frames_are_tracked_no_larger_than_the_relocalization_refines() {
+        let sizes = |m: Method| {
+            m.budget
+                .levels
+                .iter()
+                .map(|l| l.downsample)
+                .collect::<Vec<_>>()
+        };
+        let car = || Method::of(Platform::Car);
+        assert_eq!(sizes(car().for_camera(1408)), [2]);
+        assert_eq!(sizes(car().for_camera(640)), [2]);
+        // A camera too small to refine at half size keeps both.
+        assert_eq!(sizes(car().for_camera(320)), [1, 2]);
+        assert_eq!(car().for_camera(1408).refine_downsample(1408), 2);
     }
 
     #[test]

@@ -373,7 +373,8 @@ impl Tracker {
         camera_to_vehicle: Option<Se3>,
         prior: CameraToWorld,
     ) -> Result<Tracker, RelocError> {
-        let method = Method::of(rig_of(&set, &cfg, camera_to_vehicle).platform);
+        let method = Method::of(rig_of(&set, &cfg, camera_to_vehicle).platform)
+            .for_camera(set.camera()?.width);
         let kind: FeatureKind = cfg.features.parse()?;
         let features = extractor(kind, method.max_keypoints, Some(&cfg.model))?;
         let reloc_cfg = method.reloc_config(&cfg, &set);
