@@ -480,7 +480,8 @@ impl Tracker {
 
     /// One tracked frame, as the algorithm reads: predict, pick the keyframe, match and
     /// solve against it, check the measurement, update the filter with it, and schedule the
-    /// next keyframe. Nothing here renders unless no keyframe is ready at all.
+    /// next keyframe. Nothing here renders unless no keyframe serves this frame (none was
+    /// made, or the one there is lies past the trigger from the prediction).
     fn register_frame(
         &mut self,
         frame: &Frame,
