@@ -79,7 +79,7 @@ impl Prior {
 /// seen; infinite before two frames in a row).
 /// - Every frame: the camera's gap again.
 /// - Live: the newest frame once this one and its keyframe are done, and at least the
-///   camera's next. At 10 Hz on lavapipe that is 3-4 frames on; a keyframe put at the
+///   camera's next (its period, or this frame's gap before any period is known). At 10 Hz on lavapipe that is 3-4 frames on; a keyframe put at the
 ///   camera's next frame was metres behind the car when the next frame tracked came, so that
 ///   frame rendered one on its own path (10-17 a drive), took longer still, and the gap after
 ///   it grew.
@@ -89,10 +89,7 @@ fn lead_to_next_frame(pace: Pace, dt: f64, busy: f64, period: f64) -> f64 {
     match pace {
         Pace::EveryFrame => dt,
         Pace::Walk => busy.min(HOLD_SPAN_S),
-        Pace::Newest => match period.is_finite() {
-            true => busy.max(period),
-            false => busy.max(dt),
-        },
+        Pace::Newest => busy.max(period.min(dt)),
     }
 }
 
@@ -268,13 +265,12 @@ impl SearchBox {
 }
 
 impl Method {
-    /// The relocalizer a tracker of `cfg` needs on `set`: the first search's area, the
-    /// searches' and the levels' sizes, the inlier threshold and the alignment.
-    pub fn reloc_config(&self, cfg: &TrackConfig, set: &TileSet) -> RelocConfig {
+    /// The relocalizer a tracker of `cfg` needs on `set`, whose camera is `width` pixels
+    /// wide: the first search's area, the searches' and the levels' sizes, the inlier
+    /// threshold and the alignment.
+    pub fn reloc_config(&self, cfg: &TrackConfig, set: &TileSet, width: u32) -> RelocConfig {
         let d = RelocConfig::default();
         let area = self.init_search(&cfg.prior).area();
-        // A map without a camera is refused when the relocalizer is made.
-        let width = set.camera().map_or(0, |c| c.width);
         RelocConfig {
             search: SearchConfig {
                 downsample: self.search_downsample.max(1),
@@ -373,12 +369,13 @@ impl Tracker {
         camera_to_vehicle: Option<Se3>,
         prior: CameraToWorld,
     ) -> Result<Tracker, RelocError> {
-        let method = Method::of(rig_of(&set, &cfg, camera_to_vehicle).platform)
-            .for_camera(set.camera()?.width);
+        let cam = set.camera()?;
+        let method =
+            Method::of(rig_of(&set, &cfg, camera_to_vehicle).platform).for_camera(cam.width);
         let kind: FeatureKind = cfg.features.parse()?;
         let features = extractor(kind, method.max_keypoints, Some(&cfg.model))?;
-        let reloc_cfg = method.reloc_config(&cfg, &set);
-        let reloc = Relocalizer::new(gpu, set.camera()?, reloc_cfg, features)?;
+        let reloc_cfg = method.reloc_config(&cfg, &set, cam.width);
+        let reloc = Relocalizer::new(gpu, cam, reloc_cfg, features)?;
         Ok(Tracker::new(
             reloc,
             set,
