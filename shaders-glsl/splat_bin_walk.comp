@@ -6,7 +6,9 @@
 //      is then bumped. Nothing is written past the intersections kept (the capacity).
 // One kernel, so that both passes find the same tiles to the last rounding: a Gaussian's
 // tiles in each of its rows are those its ellipse reaches (`bin_row_span`), not the whole
-// box that the projection counted. The reads are texel fetches (splat_raster.comp says why).
+// box that the projection counted. The reads are texel fetches (splat_raster.comp says why),
+// and the counters and the sorted slots are storage texels: on llvmpipe their loads and
+// stores at the lanes' different addresses took 20% less than a storage buffer's.
 #extension GL_GOOGLE_include_directive : require
 #include "splat_types.glsl"
 
@@ -17,8 +19,8 @@ layout(push_constant) uniform Push { RenderParams P; };
 layout(binding = 0) uniform usamplerBuffer projected_texels;
 layout(binding = 1) uniform usamplerBuffer order_texels;
 layout(std430, binding = 2) readonly buffer Offsets { uint offsets[]; };
-layout(std430, binding = 3) buffer Bins { uint bins[]; };
-layout(std430, binding = 4) writeonly buffer SortedSlot { uint sorted_slot[]; };
+layout(binding = 3, r32ui) uniform uimageBuffer bins;
+layout(binding = 4, r32ui) uniform writeonly uimageBuffer sorted_slot;
 #include "splat_bin.glsl"
 
 void main() {
@@ -39,14 +41,10 @@ void main() {
             uvec2 span = bin_row_span(e, box, ty);
             for (uint tx = span.x; tx < span.y; tx++) {
                 uint counter = bin_tile(P, v, tx, ty) * P.bin_chunks + chunk;
-                if (P.bin_pass == 0u) {
-                    bins[counter] += 1u;
-                } else {
-                    uint pos = bins[counter];
-                    bins[counter] = pos + 1u;
-                    if (pos < P.bin_kept) {
-                        sorted_slot[pos] = slot;
-                    }
+                uint pos = imageLoad(bins, int(counter)).x;
+                imageStore(bins, int(counter), uvec4(pos + 1u));
+                if (P.bin_pass == 1u && pos < P.bin_kept) {
+                    imageStore(sorted_slot, int(pos), uvec4(slot));
                 }
             }
         }

@@ -80,6 +80,7 @@ pub struct Arena {
 const ALL_USAGE: vk::BufferUsageFlags = vk::BufferUsageFlags::from_raw(
     vk::BufferUsageFlags::STORAGE_BUFFER.as_raw()
         | vk::BufferUsageFlags::UNIFORM_TEXEL_BUFFER.as_raw()
+        | vk::BufferUsageFlags::STORAGE_TEXEL_BUFFER.as_raw()
         | vk::BufferUsageFlags::TRANSFER_SRC.as_raw()
         | vk::BufferUsageFlags::TRANSFER_DST.as_raw(),
 );
@@ -306,9 +307,10 @@ impl Drop for BufferInner {
 }
 
 /// A buffer seen as texels of one format, bound where a kernel reads it with `texelFetch`
-/// (a uniform texel buffer). On llvmpipe a storage-buffer load whose address differs
-/// between lanes is a loop over the lanes, one per 32-bit word; a texel fetch is a vector
-/// gather of all lanes' texels. Holds its buffer; destroyed with its last holder.
+/// (a uniform texel buffer) or reads and writes it with `imageLoad`/`imageStore` (a storage
+/// texel buffer). On llvmpipe a storage-buffer load whose address differs between lanes is
+/// a loop over the lanes, one per 32-bit word; a texel fetch is a vector gather of all
+/// lanes' texels. Holds its buffer; destroyed with its last holder.
 pub struct TexelView {
     buffer: Buffer,
     view: vk::BufferView,
@@ -377,7 +379,7 @@ impl Buffer {
             .offset(0)
             .range(range);
         let device = &self.inner.block.shared.device;
-        // SAFETY: the buffer is live and was made with UNIFORM_TEXEL_BUFFER usage; the range
+        // SAFETY: the buffer is live and was made with both texel-buffer usages; the range
         // lies within it; the view is destroyed in TexelView's Drop, before the buffer (it
         // holds a clone).
         let view = unsafe { device.create_buffer_view(&info, None) }

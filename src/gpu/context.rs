@@ -409,6 +409,10 @@ impl Gpu {
                 ty: vk::DescriptorType::UNIFORM_TEXEL_BUFFER,
                 descriptor_count: p.max_sets * 2,
             },
+            vk::DescriptorPoolSize {
+                ty: vk::DescriptorType::STORAGE_TEXEL_BUFFER,
+                descriptor_count: p.max_sets * 2,
+            },
         ];
         let pool_info = vk::DescriptorPoolCreateInfo::default()
             .flags(vk::DescriptorPoolCreateFlags::FREE_DESCRIPTOR_SET)

@@ -1,8 +1,8 @@
 //! Compute pipelines from the embedded SPIR-V, and their descriptor sets bound to buffers.
 //!
-//! Every kernel takes buffers (set 0, bindings 0..n: storage buffers, or uniform texel buffers
-//! where llvmpipe gathers faster) and one push-constant block, which keeps binding a kernel a
-//! one-line affair.
+//! Every kernel takes buffers (set 0, bindings 0..n: storage buffers, or uniform or storage
+//! texel buffers where llvmpipe reads or updates scattered words faster) and one
+//! push-constant block, which keeps binding a kernel a one-line affair.
 
 use std::sync::Arc;
 
@@ -20,6 +20,9 @@ pub enum Binding {
     Storage,
     /// `samplerBuffer` / `usamplerBuffer` in GLSL: read with `texelFetch`.
     Texels,
+    /// `imageBuffer` / `uimageBuffer` in GLSL: read and written with `imageLoad` and
+    /// `imageStore`.
+    StorageTexels,
 }
 
 impl Binding {
@@ -27,6 +30,7 @@ impl Binding {
         match self {
             Binding::Storage => vk::DescriptorType::STORAGE_BUFFER,
             Binding::Texels => vk::DescriptorType::UNIFORM_TEXEL_BUFFER,
+            Binding::StorageTexels => vk::DescriptorType::STORAGE_TEXEL_BUFFER,
         }
     }
 }
@@ -35,6 +39,7 @@ impl Binding {
 pub enum Resource<'a> {
     Storage(&'a Buffer),
     Texels(&'a Arc<TexelView>),
+    StorageTexels(&'a Arc<TexelView>),
 }
 
 impl Resource<'_> {
@@ -42,6 +47,7 @@ impl Resource<'_> {
         match self {
             Resource::Storage(_) => Binding::Storage,
             Resource::Texels(_) => Binding::Texels,
+            Resource::StorageTexels(_) => Binding::StorageTexels,
         }
     }
 }
@@ -215,14 +221,16 @@ impl Kernel {
                     .buffer(b.handle())
                     .offset(0)
                     .range(b.size()),
-                Resource::Texels(_) => vk::DescriptorBufferInfo::default(),
+                Resource::Texels(_) | Resource::StorageTexels(_) => {
+                    vk::DescriptorBufferInfo::default()
+                }
             })
             .collect();
         let views: Vec<vk::BufferView> = resources
             .iter()
             .map(|r| match r {
                 Resource::Storage(_) => vk::BufferView::null(),
-                Resource::Texels(v) => v.handle(),
+                Resource::Texels(v) | Resource::StorageTexels(v) => v.handle(),
             })
             .collect();
         let writes: Vec<vk::WriteDescriptorSet> = resources
@@ -237,7 +245,9 @@ impl Kernel {
                     Resource::Storage(_) => {
                         write.buffer_info(std::slice::from_ref(&buffer_infos[i]))
                     }
-                    Resource::Texels(_) => write.texel_buffer_view(std::slice::from_ref(&views[i])),
+                    Resource::Texels(_) | Resource::StorageTexels(_) => {
+                        write.texel_buffer_view(std::slice::from_ref(&views[i]))
+                    }
                 }
             })
             .collect();
@@ -248,7 +258,7 @@ impl Kernel {
         for r in resources {
             match r {
                 Resource::Storage(b) => held.buffers.push((*b).clone()),
-                Resource::Texels(v) => held.views.push(Arc::clone(v)),
+                Resource::Texels(v) | Resource::StorageTexels(v) => held.views.push(Arc::clone(v)),
             }
         }
         Ok(BoundKernel {

@@ -510,8 +510,8 @@ fn raster_bwd_kernel(gpu: &Gpu) -> GpuResult<Arc<Kernel>> {
 
 /// The binning's walk: the projections and the depth order as texels, the rest storage.
 fn bin_walk_kernel(gpu: &Gpu) -> GpuResult<Arc<Kernel>> {
-    use Binding::{Storage, Texels};
-    let bindings = [Texels, Texels, Storage, Storage, Storage];
+    use Binding::{Storage, StorageTexels, Texels};
+    let bindings = [Texels, Texels, Storage, StorageTexels, StorageTexels];
     Kernel::embedded_with(gpu, "splat_bin_walk", &bindings, PUSH)
 }
 
@@ -628,8 +628,8 @@ impl GpuSplatter {
                 Resource::Texels(&projected_texels),
                 Resource::Texels(&b.order.texel_view(vk::Format::R32_UINT, 4)?),
                 Resource::Storage(&b.offsets),
-                Resource::Storage(&b.bins),
-                Resource::Storage(&sorted_slot),
+                Resource::StorageTexels(&b.bins.texel_view(vk::Format::R32_UINT, 4)?),
+                Resource::StorageTexels(&sorted_slot.texel_view(vk::Format::R32_UINT, 4)?),
             ])?,
             bin_ranges: kernel(gpu, "splat_bin_ranges", 3)?.bind(&[
                 &b.bins,
