@@ -12,6 +12,8 @@
 #   town2     $TOWN2_MAP         $TOWN2 (gsreloc-synth --seed 2 --out $TOWN2, baked with
 #                                         gsreloc-pack; docs/commands.md)
 # Writes OUT/<name>_s<seed>/ (est.tum, gt.tum, poses.jsonl, eval/) and OUT/table.txt.
+# SEEDS (default "1 2 3") names the start priors: the tracker is chaotic (a change in the
+# last bits moves a drive's APE by 0.005-0.01 m), so a change close to the spread wants more.
 set -euo pipefail
 OUT=${1:?usage: tools/eval_live_suite.sh OUT [NAME MAP DATASET FRAMES [CONFIG [--rgbd]]]...}
 shift
@@ -73,7 +75,7 @@ EOF
 
 for d in "${drives[@]}"; do
   IFS='|' read -r name map data frames cfg rgbd <<< "$d"
-  for seed in 1 2 3; do
+  for seed in ${SEEDS:-1 2 3}; do
     echo "$name seed $seed: $(run "$name" "$map" "$data" "$frames" "$cfg" "$rgbd" "$seed")" \
       | tee -a "$OUT/runs.txt"
   done
