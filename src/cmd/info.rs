@@ -114,6 +114,10 @@ pub fn run(args: &InfoArgs) -> anyhow::Result<()> {
         info.max_storage_buffer_range
     );
     println!(
+        "max texel-buffer view:    {} texels",
+        info.max_texel_buffer_elements
+    );
+    println!(
         "max allocation:           {}",
         mib(info.max_memory_allocation_size)
     );

@@ -373,6 +373,17 @@ impl Buffer {
                 ),
             });
         }
+        let device_info = &self.inner.block.shared.info;
+        let texels = range / texel_bytes;
+        if texels > device_info.max_texel_buffer_elements as u64 {
+            return Err(GpuError::InvalidUse {
+                what: "Buffer::texel_view",
+                detail: format!(
+                    "{texels} texels, more than the {} one view may span on {}",
+                    device_info.max_texel_buffer_elements, device_info.name
+                ),
+            });
+        }
         let info = vk::BufferViewCreateInfo::default()
             .buffer(self.handle())
             .format(format)

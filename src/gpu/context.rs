@@ -57,6 +57,8 @@ pub struct DeviceInfo {
     pub driver_version: u32,
     pub max_shared_memory_bytes: u32,
     pub max_storage_buffer_range: u32,
+    /// The most texels one texel-buffer view may span (`Buffer::texel_view`).
+    pub max_texel_buffer_elements: u32,
     pub max_memory_allocation_size: u64,
     pub max_workgroup_invocations: u32,
     pub max_workgroup_count: [u32; 3],
@@ -361,6 +363,7 @@ impl Gpu {
             driver_version: props.driver_version,
             max_shared_memory_bytes: limits.max_compute_shared_memory_size,
             max_storage_buffer_range: limits.max_storage_buffer_range,
+            max_texel_buffer_elements: limits.max_texel_buffer_elements,
             max_memory_allocation_size: maintenance3.max_memory_allocation_size,
             max_workgroup_invocations: limits.max_compute_work_group_invocations,
             max_workgroup_count: limits.max_compute_work_group_count,
