@@ -79,10 +79,10 @@ impl Prior {
 /// seen; infinite before two frames in a row).
 /// - Every frame: the camera's gap again.
 /// - Live: the newest frame once this one and its keyframe are done, and at least the
-///   camera's next (its period, or this frame's gap before any period is known). At 10 Hz on lavapipe that is 3-4 frames on; a keyframe put at the
-///   camera's next frame was metres behind the car when the next frame tracked came, so that
-///   frame rendered one on its own path (10-17 a drive), took longer still, and the gap after
-///   it grew.
+///   camera's next (its period, or this frame's gap before any period is known). At 10 Hz
+///   on lavapipe that is 3-4 frames on; a keyframe put at the camera's next frame was
+///   metres behind the car when the next frame tracked came, so that frame rendered one on
+///   its own path (10-17 a drive), took longer still, and the gap after it grew.
 /// - The walk behind a relocalization: the next frame held, unless the walk has caught up
 ///   sooner.
 fn lead_to_next_frame(pace: Pace, dt: f64, busy: f64, period: f64) -> f64 {

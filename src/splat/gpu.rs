@@ -608,6 +608,9 @@ impl GpuSplatter {
         // The projections and the depth order as texels, for the walks of the raster and the
         // binning (splat_raster.comp says why).
         let projected_texels = b.projected.texel_view(vk::Format::R32G32B32A32_UINT, 16)?;
+        // One view of the sorted slots: the binning writes them through it, the rasteriser
+        // and its backward pass read them.
+        let sorted_slot_texels = sorted_slot.texel_view(vk::Format::R32_UINT, 4)?;
         let out_t = dl(px * 4)?;
         let out_last = dl(px * 4)?;
         let (blocks, add) = (kernel(gpu, "scan_blocks", 2)?, kernel(gpu, "scan_add", 2)?);
@@ -629,7 +632,7 @@ impl GpuSplatter {
                 Resource::Texels(&b.order.texel_view(vk::Format::R32_UINT, 4)?),
                 Resource::Storage(&b.offsets),
                 Resource::StorageTexels(&b.bins.texel_view(vk::Format::R32_UINT, 4)?),
-                Resource::StorageTexels(&sorted_slot.texel_view(vk::Format::R32_UINT, 4)?),
+                Resource::StorageTexels(&sorted_slot_texels),
             ])?,
             bin_ranges: kernel(gpu, "splat_bin_ranges", 3)?.bind(&[
                 &b.bins,
@@ -640,7 +643,7 @@ impl GpuSplatter {
                 Resource::Texels(&projected_texels),
                 Resource::Storage(&b.tile_start),
                 Resource::Storage(&b.tile_counts),
-                Resource::Texels(&sorted_slot.texel_view(vk::Format::R32_UINT, 4)?),
+                Resource::Texels(&sorted_slot_texels),
                 Resource::Storage(&b.out_colour),
                 Resource::Storage(&b.out_depth),
                 Resource::Storage(&b.out_alpha),
@@ -651,7 +654,7 @@ impl GpuSplatter {
                 Resource::Texels(&projected_texels),
                 Resource::Storage(&b.tile_start),
                 Resource::Storage(&b.tile_counts),
-                Resource::Texels(&sorted_slot.texel_view(vk::Format::R32_UINT, 4)?),
+                Resource::Texels(&sorted_slot_texels),
                 Resource::Storage(&out_t),
                 Resource::Storage(&out_last),
                 Resource::Storage(&b.grad_colour),
