@@ -420,6 +420,23 @@ impl MotionModel {
         s
     }
 
+    /// The rotation rate unmeasured again, the rest kept: the state a manoeuvre the white
+    /// angular acceleration does not cover would leave (the synthetic revisit's yaw rate
+    /// steps from 0 to 38 degrees a second within a frame at its turn). Its rates take their
+    /// starting spread, uncorrelated with the rest.
+    pub fn forget_turn(&self, state: &State) -> State {
+        let p = self.physics();
+        let mut s = *state;
+        for i in 9..12 {
+            for j in 0..STATE {
+                s.cov[(i, j)] = 0.0;
+                s.cov[(j, i)] = 0.0;
+            }
+            s.cov[(i, i)] = p.start_twist[i - 6].powi(2);
+        }
+        s
+    }
+
     /// The state `dt` seconds on: the twist held (and the acceleration carried into it), the
     /// covariance grown by the platform's spreads.
     pub fn predict(&self, s: &State, dt: f64) -> State {
@@ -897,6 +914,68 @@ mod tests {
         };
         let (_, verdict) = model.update(&predicted, &good, &mut model_error);
         assert!(verdict.accepted && verdict.nis < 10.0, "{verdict:?}");
+    }
+
+    #[test]
+    fn a_turns_first_frame_refused_by_the_straight_prediction_passes_with_the_rate_unknown() {
+        // 10 m/s straight for 2 s, then the yaw rate steps to 38 degrees a second within a
+        // frame (the synthetic revisit's turn; yaw is about the vehicle's y, down).
+        let rig = synthetic_rig();
+        let at = |t: f64| {
+            let straight = Se3::exp(&Vector6::new(0.0, 0.0, 10.0 * t.min(2.0), 0.0, 0.0, 0.0));
+            let turn = (t - 2.0).max(0.0);
+            let arc = Se3::exp(&Vector6::new(0.0, 0.0, 10.0 * turn, 0.0, -0.66 * turn, 0.0));
+            CameraToWorld(straight.compose(&arc).compose(&rig.camera_to_vehicle))
+        };
+        let model = MotionModel::new(rig);
+        let fit = diag(0.02, 0.002);
+        let mut model_error = ModelError::default();
+        let measured = |t: f64| Measurement {
+            pose: at(t),
+            covariance: fit,
+            road_z: None,
+        };
+        let mut state = model.start(&measured(0.0), &model_error);
+        for i in 1..=20 {
+            let predicted = model.predict(&state, 0.1);
+            (state, _) = model.update(&predicted, &measured(i as f64 * 0.1), &mut model_error);
+        }
+        // Two frames dropped, as at 10 Hz on this machine: the turn is 0.3 s old.
+        let dt = 0.3;
+        let straight = model.predict(&state, dt);
+        let turning = model.predict(&model.forget_turn(&state), dt);
+        let first = measured(2.0 + dt);
+        let mut probe = model_error;
+        let (_, v) = model.update(&straight, &first, &mut probe);
+        assert!(!v.accepted, "the straight prediction takes the turn: {v:?}");
+        let mut probe = model_error;
+        let (after, v) = model.update(&turning, &first, &mut probe);
+        assert!(
+            v.accepted,
+            "the turn is refused with its rate unknown: {v:?}"
+        );
+        let off = (model.camera(&after).centre() - first.pose.centre()).norm();
+        assert!(
+            off < 0.05,
+            "the turn's first pose lands {off:.3} m from the truth"
+        );
+        assert!(
+            after.twist[4] < -0.3,
+            "the yaw rate is learned: {}",
+            after.twist
+        );
+        // The rate unknown widens rotation only: a pose slid 1 m along the road is refused.
+        let slid = Measurement {
+            pose: CameraToWorld(
+                first
+                    .pose
+                    .0
+                    .compose(&Se3::exp(&Vector6::new(0.0, 0.0, 1.0, 0.0, 0.0, 0.0))),
+            ),
+            ..first
+        };
+        let (_, v) = model.update(&turning, &slid, &mut probe);
+        assert!(!v.accepted, "a pose 1 m along the road passes: {v:?}");
     }
 
     #[test]

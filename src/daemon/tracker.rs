@@ -60,6 +60,9 @@ enum State {
 /// The prediction for a frame: the filter `dt` seconds on, and the camera's pose in it.
 struct Prior {
     filter: Filter,
+    /// The same prediction with the rotation rate unmeasured ([`MotionModel::forget_turn`]):
+    /// what the filter tests a pose it refused against, in case a turn began.
+    turning: Filter,
     pose: CameraToWorld,
     dt: f64,
     measured_t: f64,
@@ -535,16 +538,20 @@ impl Tracker {
             .as_secs_f64();
         let dropped = failures == 0 && (dt - waited).abs() <= CLOCK_SLACK * dt;
         let clock_ok = dt > 0.0 && (dt <= self.method.max_coast_s || dropped);
-        let filter = if clock_ok {
-            self.model.predict(&filter, dt)
+        let (filter, turning) = if clock_ok {
+            let turning = self.model.predict(&self.model.forget_turn(&filter), dt);
+            (self.model.predict(&filter, dt), turning)
         } else {
             let unknown = self.model.forget_motion(&filter);
-            self.model
-                .predict(&unknown, dt.clamp(0.0, self.method.max_coast_s))
+            let filter = self
+                .model
+                .predict(&unknown, dt.clamp(0.0, self.method.max_coast_s));
+            (filter, filter)
         };
         Prior {
             pose: self.model.camera(&filter),
             filter,
+            turning,
             dt,
             measured_t,
             failures,
@@ -593,11 +600,22 @@ impl Tracker {
         })
     }
 
-    /// The filter updated by the measurement, or why its chi-square test refused it.
+    /// The filter updated by the measurement, or why its chi-square test refused it. A pose
+    /// the prediction refuses is tested once more against the prediction with the rotation
+    /// rate unknown: a turn's first frame is far from a prediction that held the car
+    /// straight (10 Hz revisit, seed 2: refused at NIS 318 with 122 inliers, and the
+    /// coasting that followed ended 0.77 m and 18.9 degrees off). The model error learns
+    /// from the first test only.
     fn update(&mut self, prior: &Prior, m: &Measurement) -> Result<Filter, String> {
         let (filter, v) = self.model.update(&prior.filter, m, &mut self.model_error);
         if v.accepted {
-            Ok(filter)
+            return Ok(filter);
+        }
+        let mut once = self.model_error;
+        let (turned, tv) = self.model.update(&prior.turning, m, &mut once);
+        if tv.accepted {
+            tracing::debug!("a turn began: the pose passed with the rotation rate unknown");
+            Ok(turned)
         } else {
             Err(format!(
                 "the filter refused the pose: NIS {:.1} over the {}-degree-of-freedom gate \
