@@ -20,7 +20,7 @@ use gsreloc::daemon::motion::Platform;
 use gsreloc::daemon::protocol::{encode_frame, encode_header, FrameReader, Header, PixelFormat};
 use gsreloc::daemon::sink::Sink;
 use gsreloc::daemon::source::{read_stream, serve_socket, SENDER_STALL};
-use gsreloc::daemon::tracker::Tracker;
+use gsreloc::daemon::tracker::{rig_of, Tracker};
 use gsreloc::daemon::unix::SocketAccess;
 use gsreloc::daemon::{run_loop, LoopConfig, Source, TrackOutput, TrackStatus};
 use gsreloc::data::image::RgbImage;
@@ -135,7 +135,8 @@ fn tracker(t: &common::TestGpu, s: &Street, cfg: &Setup) -> Tracker {
     let f = extractor(FeatureKind::Sift, 1000, None).unwrap();
     let reloc = Relocalizer::new(&t.gpu, s.cam, reloc_cfg, f).unwrap();
     let (file, method) = (cfg.file.clone(), cfg.method.clone());
-    Tracker::new(reloc, Arc::clone(&s.set), file, method, None, s.frames[0].1)
+    let rig = rig_of(&s.set, &file, None);
+    Tracker::new(reloc, Arc::clone(&s.set), file, method, rig, s.frames[0].1)
 }
 
 fn loop_config(cfg: &Setup, every_frame: bool) -> LoopConfig {

@@ -43,7 +43,7 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
     use gsreloc::daemon::sink::Sink;
     use gsreloc::daemon::source::read_stream;
     use gsreloc::daemon::street;
-    use gsreloc::daemon::tracker::Tracker;
+    use gsreloc::daemon::tracker::{rig_of, Tracker};
     use gsreloc::daemon::{run_loop, LoopConfig, Source, TrackStatus};
     use gsreloc::data::tum::Stamped;
     use gsreloc::eval::trajectory::live_table;
@@ -123,12 +123,13 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
         };
         let kind: FeatureKind = a.features.parse()?;
         let reloc = Relocalizer::new(&gpu, cam, reloc_cfg, extractor(kind, 1000, None)?)?;
+        let rig = rig_of(&set, &cfg, None);
         let mut tracker = Tracker::new(
             reloc,
             Arc::clone(&set),
             cfg.clone(),
             method.clone(),
-            None,
+            rig,
             street::pose_at(0.0),
         );
         let bytes = frames.clone();

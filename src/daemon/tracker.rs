@@ -302,18 +302,17 @@ impl Tracker {
     /// The streamer thread starts here; it selects submaps until the tracker is dropped.
     /// `reloc` should be double-buffered (`RelocConfig::double_buffered`): without a second
     /// GPU half the tracker keeps its first submap.
-    /// `camera_to_vehicle` is the rig's calibration (None: the camera is the vehicle);
-    /// `method` is normally [`Method::of`] the rig's platform ([`Tracker::open`]).
+    /// `rig` is normally [`rig_of`] the set, the config and the calibration; `method`
+    /// normally [`Method::of`] the rig's platform ([`Tracker::open`]).
     pub fn new(
         reloc: Relocalizer,
         set: Arc<TileSet>,
         cfg: TrackConfig,
         method: Method,
-        camera_to_vehicle: Option<Se3>,
+        rig: Rig,
         prior: CameraToWorld,
     ) -> Tracker {
         let capacity = reloc.config().max_gaussians;
-        let rig = rig_of(&set, &cfg, camera_to_vehicle);
         let held = rig.camera_height_m > 0.0;
         let c = prior.centre();
         // The first submap is the one the first search loads, around the prior.
@@ -373,20 +372,13 @@ impl Tracker {
         prior: CameraToWorld,
     ) -> Result<Tracker, RelocError> {
         let cam = set.camera()?;
-        let method =
-            Method::of(rig_of(&set, &cfg, camera_to_vehicle).platform).for_camera(cam.width);
+        let rig = rig_of(&set, &cfg, camera_to_vehicle);
+        let method = Method::of(rig.platform).for_camera(cam.width);
         let kind: FeatureKind = cfg.features.parse()?;
         let features = extractor(kind, method.max_keypoints, Some(&cfg.model))?;
         let reloc_cfg = method.reloc_config(&cfg, &set, cam.width);
         let reloc = Relocalizer::new(gpu, cam, reloc_cfg, features)?;
-        Ok(Tracker::new(
-            reloc,
-            set,
-            cfg,
-            method,
-            camera_to_vehicle,
-            prior,
-        ))
+        Ok(Tracker::new(reloc, set, cfg, method, rig, prior))
     }
 
     /// How this tracker works (its platform's, [`Method::of`]).
