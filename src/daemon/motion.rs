@@ -427,12 +427,14 @@ impl MotionModel {
     pub fn forget_turn(&self, state: &State) -> State {
         let p = self.physics();
         let mut s = *state;
-        for i in 9..12 {
+        // The twist is the state's 6..12, translation first: its rates are 3..6 of it.
+        for k in 3..6 {
+            let i = 6 + k;
             for j in 0..STATE {
                 s.cov[(i, j)] = 0.0;
                 s.cov[(j, i)] = 0.0;
             }
-            s.cov[(i, i)] = p.start_twist[i - 6].powi(2);
+            s.cov[(i, i)] = p.start_twist[k].powi(2);
         }
         s
     }
