@@ -534,6 +534,32 @@ impl MotionModel {
         (y, h, r, dof)
     }
 
+    /// [`MotionModel::update`] of `predicted`; where its test refuses `m` and `from` is the
+    /// state `predicted` was predicted from `dt` earlier, the same test once more against
+    /// that prediction made with the rotation rate unknown ([`MotionModel::forget_turn`]): a
+    /// turn's first frame tracked at 10 Hz, 0.3 s into a yaw rate that stepped within a
+    /// frame, is far from a prediction that held the car straight. Returns the state, the
+    /// first test's verdict, and whether the turn's test took the pose; the model error
+    /// learns from the first test only.
+    pub fn update_or_turn(
+        &self,
+        from: Option<(&State, f64)>,
+        predicted: &State,
+        m: &Measurement,
+        model_error: &mut ModelError,
+    ) -> (State, Verdict, bool) {
+        let (state, verdict) = self.update(predicted, m, model_error);
+        let Some((before, dt)) = from.filter(|_| !verdict.accepted) else {
+            return (state, verdict, false);
+        };
+        let turning = self.predict(&self.forget_turn(before), dt);
+        let (turned, v) = self.update(&turning, m, &mut model_error.clone());
+        match v.accepted {
+            true => (turned, verdict, true),
+            false => (state, verdict, false),
+        }
+    }
+
     /// The predicted state `s` updated by measurement `m`, or left as it is when the
     /// innovation fails the chi-square test; `model_error` learns from the innovation either
     /// way.
@@ -945,15 +971,15 @@ mod tests {
         // Two frames dropped, as at 10 Hz on this machine: the turn is 0.3 s old.
         let dt = 0.3;
         let straight = model.predict(&state, dt);
-        let turning = model.predict(&model.forget_turn(&state), dt);
         let first = measured(2.0 + dt);
         let mut probe = model_error;
         let (_, v) = model.update(&straight, &first, &mut probe);
         assert!(!v.accepted, "the straight prediction takes the turn: {v:?}");
         let mut probe = model_error;
-        let (after, v) = model.update(&turning, &first, &mut probe);
+        let (after, v, turned) =
+            model.update_or_turn(Some((&state, dt)), &straight, &first, &mut probe);
         assert!(
-            v.accepted,
+            turned && !v.accepted,
             "the turn is refused with its rate unknown: {v:?}"
         );
         let off = (model.camera(&after).centre() - first.pose.centre()).norm();
@@ -976,8 +1002,12 @@ mod tests {
             ),
             ..first
         };
-        let (_, v) = model.update(&turning, &slid, &mut probe);
-        assert!(!v.accepted, "a pose 1 m along the road passes: {v:?}");
+        let (after, _, turned) =
+            model.update_or_turn(Some((&state, dt)), &straight, &slid, &mut probe);
+        assert!(
+            !turned && after == straight,
+            "a pose 1 m along the road passes"
+        );
     }
 
     #[test]

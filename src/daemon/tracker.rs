@@ -60,9 +60,10 @@ enum State {
 /// The prediction for a frame: the filter `dt` seconds on, and the camera's pose in it.
 struct Prior {
     filter: Filter,
-    /// The same prediction with the rotation rate unmeasured ([`MotionModel::forget_turn`]):
-    /// what the filter tests a pose it refused against, in case a turn began.
-    turning: Filter,
+    /// The state the prediction was made from, `dt` earlier, for the filter's second test
+    /// of a pose it refused ([`MotionModel::update_or_turn`]); None where the clock said
+    /// nothing about the motion.
+    from: Option<Filter>,
     pose: CameraToWorld,
     dt: f64,
     measured_t: f64,
@@ -530,20 +531,19 @@ impl Tracker {
             .as_secs_f64();
         let dropped = failures == 0 && (dt - waited).abs() <= CLOCK_SLACK * dt;
         let clock_ok = dt > 0.0 && (dt <= self.method.max_coast_s || dropped);
-        let (filter, turning) = if clock_ok {
-            let turning = self.model.predict(&self.model.forget_turn(&filter), dt);
-            (self.model.predict(&filter, dt), turning)
+        let (predicted, from) = if clock_ok {
+            (self.model.predict(&filter, dt), Some(filter))
         } else {
             let unknown = self.model.forget_motion(&filter);
-            let filter = self
+            let predicted = self
                 .model
                 .predict(&unknown, dt.clamp(0.0, self.method.max_coast_s));
-            (filter, filter)
+            (predicted, None)
         };
         Prior {
-            pose: self.model.camera(&filter),
-            filter,
-            turning,
+            pose: self.model.camera(&predicted),
+            filter: predicted,
+            from,
             dt,
             measured_t,
             failures,
@@ -592,22 +592,19 @@ impl Tracker {
         })
     }
 
-    /// The filter updated by the measurement, or why its chi-square test refused it. A pose
-    /// the prediction refuses is tested once more against the prediction with the rotation
-    /// rate unknown: a turn's first frame is far from a prediction that held the car
-    /// straight (10 Hz revisit, seed 2: refused at NIS 318 with 122 inliers, and the
-    /// coasting that followed ended 0.77 m and 18.9 degrees off). The model error learns
-    /// from the first test only.
+    /// The filter updated by the measurement, or why its chi-square test refused it (a
+    /// refused pose is tested once more with the rotation rate unknown, in case a turn
+    /// began: [`MotionModel::update_or_turn`]).
     fn update(&mut self, prior: &Prior, m: &Measurement) -> Result<Filter, String> {
-        let (filter, v) = self.model.update(&prior.filter, m, &mut self.model_error);
-        if v.accepted {
-            return Ok(filter);
-        }
-        let mut once = self.model_error;
-        let (turned, tv) = self.model.update(&prior.turning, m, &mut once);
-        if tv.accepted {
+        let from = prior.from.as_ref().map(|f| (f, prior.dt));
+        let (filter, v, turned) =
+            self.model
+                .update_or_turn(from, &prior.filter, m, &mut self.model_error);
+        if turned {
             tracing::debug!("a turn began: the pose passed with the rotation rate unknown");
-            Ok(turned)
+        }
+        if v.accepted || turned {
+            Ok(filter)
         } else {
             Err(format!(
                 "the filter refused the pose: NIS {:.1} over the {}-degree-of-freedom gate \
