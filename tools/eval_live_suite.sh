@@ -10,7 +10,7 @@
 #   revisit   maptiles/town      $TOWN  (gsreloc-synth --out $TOWN --frames 1000-1237)
 #   opposite  maptiles/town      $OPPOSITE (gsreloc-synth --out $OPPOSITE --frames 2000-2029)
 #   town2     $TOWN2_MAP         $TOWN2 (gsreloc-synth --seed 2 --out $TOWN2, baked with
-#                                         gsreloc-pack; docs/commands.md)
+#                                         gsreloc-pack with the demo map's recipe, maptiles/README.md)
 # Writes OUT/<name>_s<seed>/ (est.tum, gt.tum, poses.jsonl, eval/) and OUT/table.txt.
 # SEEDS (default "1 2 3") names the start priors: the tracker is chaotic (a change in the
 # last bits moves a drive's APE by 0.005-0.01 m), so a change close to the spread wants more.
