@@ -60,8 +60,12 @@ pub enum Platform {
 struct Physics {
     /// m/s^2 (for a car, the along-road one is the acceleration state's starting spread).
     accel: [f64; 3],
-    /// rad/s^2: a car's yaw rate steps from 0 to 38 degrees a second within a frame at a
-    /// corner (the synthetic revisit's turn); it hardly pitches or rolls.
+    /// rad/s^2: a car hardly pitches or rolls, and its yaw rate changes as it steers. The
+    /// step at a corner (0 to 38 degrees a second within a frame on the synthetic revisit)
+    /// is not this noise's to cover: a pose the prediction refuses is tested again with the
+    /// rate unknown ([`MotionModel::update_or_turn`]). At 4 rad/s^2 for yaw the rate's gain
+    /// came near 2/dt with frames 0.5 s apart, and the rate rang after each turn
+    /// (docs/results.md, "the yaw rate's noise").
     angular: [f64; 3],
     /// m/s^3 along the road: a car takes about half a second to brake from 0 to 3 m/s^2.
     /// 0: no acceleration state.
@@ -81,7 +85,7 @@ impl Platform {
         match self {
             Platform::Car => Physics {
                 accel: [1.0, 0.5, 3.0],
-                angular: [0.5, 4.0, 0.5],
+                angular: [0.5, 1.0, 0.5],
                 jerk_along: 5.0,
                 start_twist: [0.5, 0.5, 20.0, 0.2, 0.7, 0.2],
                 sideslip: Some([0.1, 0.05]),
@@ -785,7 +789,9 @@ mod tests {
                 covariance: fit,
                 road_z: None,
             };
-            (state, _) = model.update(&predicted, &m, &mut model_error);
+            // The tracker's path: a refused pose tested again with the rate unknown.
+            (state, _, _) =
+                model.update_or_turn(Some((&state, 0.1)), &predicted, &m, &mut model_error);
             if i >= 10 {
                 let est = model.camera(&state);
                 est_sq += (est.centre() - truth.centre()).norm_squared();
@@ -1007,6 +1013,53 @@ mod tests {
         assert!(
             !turned && after == straight,
             "a pose 1 m along the road passes"
+        );
+    }
+
+    #[test]
+    fn after_a_turn_seen_half_a_second_apart_the_yaw_rate_settles_instead_of_swinging() {
+        // 10 m/s straight for 2 s, a 90-degree turn at 38 degrees a second, straight again:
+        // the tracker at one frame in five (a slow stretch of lavapipe) sees it 0.5 s apart.
+        let rig = synthetic_rig();
+        let (turn_start, turn_s, rate) = (2.0, 2.4, -0.66);
+        let at = |t: f64| {
+            let seg = |a: f64, b: f64| (t - a).clamp(0.0, b - a);
+            let leg = |d: f64, w: f64| Se3::exp(&Vector6::new(0.0, 0.0, 10.0 * d, 0.0, w * d, 0.0));
+            let pose = leg(seg(0.0, turn_start), 0.0)
+                .compose(&leg(seg(turn_start, turn_start + turn_s), rate))
+                .compose(&leg(seg(turn_start + turn_s, 1e9), 0.0));
+            CameraToWorld(pose.compose(&rig.camera_to_vehicle))
+        };
+        let model = MotionModel::new(rig);
+        let mut model_error = ModelError::default();
+        let measured = |t: f64| Measurement {
+            pose: at(t),
+            covariance: diag(0.02, 0.002),
+            road_z: None,
+        };
+        let mut state = model.start(&measured(0.0), &model_error);
+        let mut t = 0.0;
+        let mut rates_after = Vec::new();
+        while t < 9.0 {
+            let dt = if t < 1.0 { 0.1 } else { 0.5 };
+            let predicted = model.predict(&state, dt);
+            let m = measured(t + dt);
+            (state, _, _) =
+                model.update_or_turn(Some((&state, dt)), &predicted, &m, &mut model_error);
+            t += dt;
+            // From a second after the turn's end the car has driven straight for two frames.
+            if t > turn_start + turn_s + 1.0 {
+                rates_after.push(state.twist[4].to_degrees());
+            }
+        }
+        // A rate gain near 2/dt (a white angular acceleration far above a car's) rings, its
+        // sign flipping each frame: with 4 rad/s^2 here -6.9, +5.3, -4.8 degrees a second
+        // from a second after the turn, and on the revisit drive at one frame in five +-50,
+        // each keyframe, put at the prediction, 25 degrees off its frame.
+        let worst = rates_after.iter().fold(0.0f64, |w, r| w.max(r.abs()));
+        assert!(
+            worst < 2.0,
+            "the yaw rate after the turn: {rates_after:.1?} degrees a second"
         );
     }
 
