@@ -558,9 +558,10 @@ impl MotionModel {
         };
         let turning = self.predict(&self.forget_turn(before), dt);
         let (turned, v) = self.update(&turning, m, &mut model_error.clone());
-        match v.accepted {
-            true => (turned, verdict, true),
-            false => (state, verdict, false),
+        if v.accepted {
+            (turned, verdict, true)
+        } else {
+            (state, verdict, false)
         }
     }
 
@@ -725,6 +726,17 @@ mod tests {
             platform: Platform::Car,
             camera_height_m: 0.0,
         }
+    }
+
+    /// The camera of the synthetic rig on a car at 10 m/s: straight until `start`, then
+    /// turning at `rate` rad/s (yaw, about the vehicle's y) for `turn_s`, then straight.
+    fn corner_at(rig: &Rig, start: f64, turn_s: f64, rate: f64, t: f64) -> CameraToWorld {
+        let seg = |a: f64, b: f64| (t - a).clamp(0.0, b - a);
+        let leg = |d: f64, w: f64| Se3::exp(&Vector6::new(0.0, 0.0, 10.0 * d, 0.0, w * d, 0.0));
+        let pose = leg(seg(0.0, start), 0.0)
+            .compose(&leg(seg(start, start + turn_s), rate))
+            .compose(&leg((t - start - turn_s).max(0.0), 0.0));
+        CameraToWorld(pose.compose(&rig.camera_to_vehicle))
     }
 
     /// A car's vehicle pose over time: 12 m/s, braking at 3 m/s^2 from 2 s to 4 s, turning at
@@ -955,12 +967,7 @@ mod tests {
         // 10 m/s straight for 2 s, then the yaw rate steps to 38 degrees a second within a
         // frame (the synthetic revisit's turn; yaw is about the vehicle's y, down).
         let rig = synthetic_rig();
-        let at = |t: f64| {
-            let straight = Se3::exp(&Vector6::new(0.0, 0.0, 10.0 * t.min(2.0), 0.0, 0.0, 0.0));
-            let turn = (t - 2.0).max(0.0);
-            let arc = Se3::exp(&Vector6::new(0.0, 0.0, 10.0 * turn, 0.0, -0.66 * turn, 0.0));
-            CameraToWorld(straight.compose(&arc).compose(&rig.camera_to_vehicle))
-        };
+        let at = |t: f64| corner_at(&rig, 2.0, f64::INFINITY, -0.66, t);
         let model = MotionModel::new(rig);
         let fit = diag(0.02, 0.002);
         let mut model_error = ModelError::default();
@@ -1022,14 +1029,7 @@ mod tests {
         // the tracker at one frame in five (a slow stretch of lavapipe) sees it 0.5 s apart.
         let rig = synthetic_rig();
         let (turn_start, turn_s, rate) = (2.0, 2.4, -0.66);
-        let at = |t: f64| {
-            let seg = |a: f64, b: f64| (t - a).clamp(0.0, b - a);
-            let leg = |d: f64, w: f64| Se3::exp(&Vector6::new(0.0, 0.0, 10.0 * d, 0.0, w * d, 0.0));
-            let pose = leg(seg(0.0, turn_start), 0.0)
-                .compose(&leg(seg(turn_start, turn_start + turn_s), rate))
-                .compose(&leg(seg(turn_start + turn_s, 1e9), 0.0));
-            CameraToWorld(pose.compose(&rig.camera_to_vehicle))
-        };
+        let at = |t: f64| corner_at(&rig, turn_start, turn_s, rate, t);
         let model = MotionModel::new(rig);
         let mut model_error = ModelError::default();
         let measured = |t: f64| Measurement {
