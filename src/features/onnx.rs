@@ -200,6 +200,9 @@ impl OnnxModel {
         let session = ort::session::Session::builder()
             .map_err(model_err)?
             .with_intra_threads(2)
+            // Its threads do not spin for work once a run is done: on a 2-core machine the
+            // spinning took the core the renderer and the alignment run on next.
+            .and_then(|b| b.with_intra_op_spinning(false))
             .map_err(|e| OnnxError::Model {
                 path: name.clone(),
                 message: e.to_string(),

@@ -277,7 +277,10 @@ fn residual(
 }
 
 /// The normal equations of one level at `(t, a, b)`: Huber-weighted `J^T J`, `J^T r`, the
-/// mean cost and the pixels that landed on the query.
+/// mean cost and the pixels that landed on the query. The pixels are summed in
+/// [`SUM_CHUNKS`] runs, spread over the cores (a tracked frame's alignment is the larger
+/// part of its live path, and nothing else runs on the other core then); the runs' sums are
+/// added in their order, so the result does not depend on how many cores there are.
 fn normal_equations(
     level: &Level,
     t: &Se3,
@@ -285,9 +288,83 @@ fn normal_equations(
     b: f64,
     cfg: &AlignConfig,
 ) -> (Mat8, Vec8, f64, usize) {
+    let threads = if level.points.len() < PARALLEL_FROM {
+        1
+    } else {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    };
+    normal_equations_on(level, t, a, b, cfg, threads)
+}
+
+fn normal_equations_on(
+    level: &Level,
+    t: &Se3,
+    a: f64,
+    b: f64,
+    cfg: &AlignConfig,
+    threads: usize,
+) -> (Mat8, Vec8, f64, usize) {
+    let runs = level.points.len().div_ceil(SUM_CHUNKS).max(1);
+    let chunks: Vec<_> = level.points.chunks(runs).collect();
+    let sum = |chunk: &[(Vector3<f64>, f64)]| partial_normal_equations(level, chunk, t, a, b, cfg);
+    let partials: Vec<Partial> = if threads <= 1 {
+        chunks.iter().map(|c| sum(c)).collect()
+    } else {
+        let per_thread = chunks.len().div_ceil(threads);
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = chunks
+                .chunks(per_thread)
+                .map(|group| scope.spawn(move || group.iter().map(|c| sum(c)).collect::<Vec<_>>()))
+                .collect();
+            handles
+                .into_iter()
+                .flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+                .collect()
+        })
+    };
+    let (mut h, mut g, mut cost, mut n) = (Mat8::zeros(), Vec8::zeros(), 0.0, 0usize);
+    for p in &partials {
+        h += p.h;
+        g += p.g;
+        cost += p.cost;
+        n += p.n;
+    }
+    for r in 0..8 {
+        for c in 0..r {
+            h[(c, r)] = h[(r, c)];
+        }
+    }
+    let prior = cfg.gain_prior * n as f64;
+    h[(6, 6)] += prior;
+    g[6] += prior * (a - 1.0);
+    cost += 0.5 * prior * (a - 1.0).powi(2);
+    (h, g, cost / n.max(1) as f64, n)
+}
+
+/// The pixels of a level are summed in this many runs, whatever the cores.
+const SUM_CHUNKS: usize = 8;
+/// Levels of fewer pixels are summed on the calling thread: a thread's start costs more.
+const PARALLEL_FROM: usize = 4096;
+
+/// One run's sums: `J^T J`'s lower triangle, `J^T r`, the cost and the pixels.
+struct Partial {
+    h: Mat8,
+    g: Vec8,
+    cost: f64,
+    n: usize,
+}
+
+fn partial_normal_equations(
+    level: &Level,
+    points: &[(Vector3<f64>, f64)],
+    t: &Se3,
+    a: f64,
+    b: f64,
+    cfg: &AlignConfig,
+) -> Partial {
     let huber = cfg.huber as f64;
     let (mut h, mut g, mut cost, mut n) = (Mat8::zeros(), Vec8::zeros(), 0.0, 0usize);
-    for (x, r) in &level.points {
+    for (x, r) in points {
         let Some((res, j)) = residual(level, t, x, *r, a, b) else {
             continue;
         };
@@ -312,16 +389,7 @@ fn normal_equations(
         cost += c;
         n += 1;
     }
-    for r in 0..8 {
-        for c in 0..r {
-            h[(c, r)] = h[(r, c)];
-        }
-    }
-    let prior = cfg.gain_prior * n as f64;
-    h[(6, 6)] += prior;
-    g[6] += prior * (a - 1.0);
-    cost += 0.5 * prior * (a - 1.0).powi(2);
-    (h, g, cost / n.max(1) as f64, n)
+    Partial { h, g, cost, n }
 }
 
 fn build_level(
@@ -655,6 +723,47 @@ mod tests {
             "normalised: off by {dt:.4} m, {dr:.4} degrees"
         );
         assert!(found.cost_after < 0.1 * found.cost_before);
+    }
+
+    #[test]
+    fn the_normal_equations_are_the_same_on_any_number_of_threads() {
+        let cam = camera();
+        let (luma, depth) = render(&Se3::identity(), &cam);
+        let motion = Se3::exp(&Vector6::new(0.02, -0.01, 0.05, 0.001, -0.002, 0.003));
+        let (q, _) = render(&motion.inverse(), &cam);
+        let image = |d: &[f32]| Image {
+            width: cam.width,
+            height: cam.height,
+            data: d.to_vec(),
+        };
+        let cfg = AlignConfig::default();
+        let level = build_level(cam, &image(&luma), &image(&depth), image(&q), &cfg);
+        assert!(level.points.len() > 1000, "{} pixels", level.points.len());
+        let on = |threads| normal_equations_on(&level, &motion, 0.95, 0.01, &cfg, threads);
+        let one = on(1);
+        for threads in [2, 3, 8, 16] {
+            let (h, g, cost, n) = on(threads);
+            assert_eq!(
+                (h, g, cost.to_bits(), n),
+                (one.0, one.1, one.2.to_bits(), one.3)
+            );
+        }
+        // And the same sums as one run over every pixel, to rounding (the gain's prior
+        // added after them).
+        let whole = partial_normal_equations(&level, &level.points, &motion, 0.95, 0.01, &cfg);
+        assert_eq!(whole.n, one.3);
+        assert!(whole.n > 1000);
+        let prior = cfg.gain_prior * whole.n as f64;
+        for r in 0..8 {
+            for c in 0..=r {
+                let b = one.0[(r, c)] - if (r, c) == (6, 6) { prior } else { 0.0 };
+                let a = whole.h[(r, c)];
+                assert!(
+                    (a - b).abs() <= 1e-9 * a.abs().max(1.0),
+                    "H[{r},{c}] {a} {b}"
+                );
+            }
+        }
     }
 
     #[test]
