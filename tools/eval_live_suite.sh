@@ -14,6 +14,9 @@
 # Writes OUT/<name>_s<seed>/ (est.tum, gt.tum, poses.jsonl, eval/) and OUT/table.txt.
 # SEEDS (default "1 2 3") names the start priors: the tracker is chaotic (a change in the
 # last bits moves a drive's APE by 0.005-0.01 m), so a change close to the spread wants more.
+# STRIDE=N tracks one frame in N (`--every-frame --stride N`): how the 10 Hz replay fares on a
+# machine that keeps up with one frame in N, the same on every run (the paced replay moves
+# with the machine's hour; on this 2-core one it keeps up with one in two to five).
 set -euo pipefail
 OUT=${1:?usage: tools/eval_live_suite.sh OUT [NAME MAP DATASET FRAMES [CONFIG [--rgbd]]]...}
 shift
@@ -49,6 +52,7 @@ run() {
   printf '\n[replay]\nseed = %s\n' "$seed" >> "$dir/cfg.toml"
   local range=()
   [ "$frames" = query ] || range=(--frames "$frames")
+  [ -z "${STRIDE:-}" ] || range+=(--stride "$STRIDE")
   local t0=$SECONDS
   "$BIN" track --map "$map" --source "replay:$data" $rgbd "${range[@]}" --every-frame \
     --config "$dir/cfg.toml" --sink "tum:$dir/est.tum" --sink jsonl:- --gt-out "$dir/gt.tum" \
