@@ -278,9 +278,9 @@ fn residual(
 
 /// The normal equations of one level at `(t, a, b)`: Huber-weighted `J^T J`, `J^T r`, the
 /// mean cost and the pixels that landed on the query. The pixels are summed in
-/// [`SUM_CHUNKS`] runs, spread over the cores (a tracked frame's alignment is the larger
-/// part of its live path, and nothing else runs on the other core then); the runs' sums are
-/// added in their order, so the result does not depend on how many cores there are.
+/// [`SUM_CHUNKS`] runs, spread over the cores (the alignment is a large part of a tracked
+/// frame's live path, which runs nothing else meanwhile); the runs' sums are added in their
+/// order, so the result does not depend on how many cores there are.
 fn normal_equations(
     level: &Level,
     t: &Se3,
@@ -288,14 +288,17 @@ fn normal_equations(
     b: f64,
     cfg: &AlignConfig,
 ) -> (Mat8, Vec8, f64, usize) {
+    static CORES: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
     let threads = if level.points.len() < PARALLEL_FROM {
         1
     } else {
-        std::thread::available_parallelism().map_or(1, |n| n.get())
+        // Asked once: the answer reads the affinity mask and the cgroup's quota.
+        *CORES.get_or_init(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
     };
     normal_equations_on(level, t, a, b, cfg, threads)
 }
 
+/// [`normal_equations`] on `threads` threads, the calling one among them.
 fn normal_equations_on(
     level: &Level,
     t: &Se3,
@@ -312,14 +315,16 @@ fn normal_equations_on(
     } else {
         let per_thread = chunks.len().div_ceil(threads);
         std::thread::scope(|scope| {
-            let handles: Vec<_> = chunks
-                .chunks(per_thread)
+            let mut groups = chunks.chunks(per_thread);
+            let first = groups.next().unwrap_or_default();
+            let others: Vec<_> = groups
                 .map(|group| scope.spawn(move || group.iter().map(|c| sum(c)).collect::<Vec<_>>()))
                 .collect();
-            handles
-                .into_iter()
-                .flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
-                .collect()
+            let mut partials: Vec<Partial> = first.iter().map(|c| sum(c)).collect();
+            for h in others {
+                partials.extend(h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)));
+            }
+            partials
         })
     };
     let (mut h, mut g, mut cost, mut n) = (Mat8::zeros(), Vec8::zeros(), 0.0, 0usize);
