@@ -348,7 +348,10 @@ fn normal_equations_on(
 
 /// The pixels of a level are summed in this many runs, whatever the cores.
 const SUM_CHUNKS: usize = 8;
-/// Levels of fewer pixels are summed on the calling thread: a thread's start costs more.
+/// Levels of fewer pixels are summed on the calling thread. A scoped thread's start and join
+/// took 52-57 us on the 2-core machine, what summing about 1,000 pixels takes; this keeps a
+/// margin of four for a slower start, and leaves the coarsest level (2,000-2,600 pixels on
+/// the revisit drive) to one thread.
 const PARALLEL_FROM: usize = 4096;
 
 /// One run's sums: `J^T J`'s lower triangle, `J^T r`, the cost and the pixels.
