@@ -77,23 +77,45 @@ impl Prior {
     }
 }
 
-/// Seconds from a frame to the next one the tracker will be given, where the keyframe made
-/// after this frame must be to serve it: `dt` is the gap from the frame before, `busy` the
-/// time since this frame arrived plus a keyframe's, `period` the camera's (the shortest gap
-/// seen; infinite before two frames in a row).
-/// - Every frame: the camera's gap again.
-/// - Live: the newest frame once this one and its keyframe are done, and at least the
-///   camera's next (its period, or this frame's gap before any period is known). At 10 Hz
-///   on lavapipe that is 3-4 frames on; a keyframe put at the camera's next frame was
-///   metres behind the car when the next frame tracked came, so that frame rendered one on
-///   its own path (10-17 a drive), took longer still, and the gap after it grew.
+/// Seconds from a frame to the next one the tracker will be given: `without` a keyframe made
+/// after this frame (where the trigger looks), and `with` one (where that keyframe goes).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Lead {
+    without: f64,
+    with: f64,
+}
+
+/// The [`Lead`] after a frame: `dt` is the gap from the frame before, `busy` the time since
+/// this frame arrived, `keyframe_s` the last keyframe's time, `period` the camera's (the
+/// shortest gap seen; infinite before two frames in a row).
+/// - Every frame: the camera's gap again, either way.
+/// - Live: the newest frame once this one (and the keyframe, if one is made) is done, and at
+///   least the camera's next; frames come a period apart, so the newest is a whole number
+///   of periods on. The trigger asks about the frame that comes if no keyframe is made:
+///   asked with the keyframe's time counted in, it made every frame tracked at 10 Hz on
+///   lavapipe its own keyframe (the frame asked about lay 3 frames, 5 m, on, past the
+///   trigger, because of the keyframe itself), and a third of the frames were tracked.
 /// - The walk behind a relocalization: the next frame held, unless the walk has caught up
 ///   sooner.
-fn lead_to_next_frame(pace: Pace, dt: f64, busy: f64, period: f64) -> f64 {
+fn lead_to_next_frame(pace: Pace, dt: f64, busy: f64, keyframe_s: f64, period: f64) -> Lead {
+    let same = |l: f64| Lead {
+        without: l,
+        with: l,
+    };
     match pace {
-        Pace::EveryFrame => dt,
-        Pace::Walk => busy.min(HOLD_SPAN_S),
-        Pace::Newest => busy.max(period.min(dt)),
+        Pace::EveryFrame => same(dt),
+        Pace::Walk => same((busy + keyframe_s).min(HOLD_SPAN_S)),
+        Pace::Newest => {
+            let gap = period.min(dt);
+            let newest = |b: f64| match gap > 0.0 && gap.is_finite() {
+                true => (b / gap).floor().max(1.0) * gap,
+                false => b.max(gap),
+            };
+            Lead {
+                without: newest(busy),
+                with: newest(busy + keyframe_s),
+            }
+        }
     }
 }
 
@@ -496,7 +518,7 @@ impl Tracker {
             .measurement(&s, &prior)
             .and_then(|m| self.update(&prior, &m));
         let lead = self.next_frame_in(frame, &prior, pace);
-        self.schedule_keyframe(&fused, &prior, lead, s.inliers, resized, downsample);
+        self.schedule_keyframe(&fused, &prior, lead, &s, resized, downsample);
         let mut out = self.advance(frame, &prior, fused);
         out.renders = renders;
         out.keyframe = used;
@@ -642,40 +664,40 @@ impl Tracker {
 
     /// Seconds from this frame to the next one the tracker will be given
     /// ([`lead_to_next_frame`]), the camera's period learnt on the way.
-    fn next_frame_in(&mut self, frame: &Frame, prior: &Prior, pace: Pace) -> f64 {
+    fn next_frame_in(&mut self, frame: &Frame, prior: &Prior, pace: Pace) -> Lead {
         let dt = prior.dt.max(0.0);
         if dt > 0.0 {
             self.frame_period_s = self.frame_period_s.min(dt);
         }
-        let busy = frame.arrived.elapsed().as_secs_f64() + self.keyframe_s;
-        lead_to_next_frame(pace, dt, busy, self.frame_period_s)
+        let busy = frame.arrived.elapsed().as_secs_f64();
+        lead_to_next_frame(pace, dt, busy, self.keyframe_s, self.frame_period_s)
     }
 
-    /// The next keyframe, at the pose predicted `lead` seconds on, for the next frame the
-    /// tracker is given (rendered between frames, ready when that frame comes), when the
-    /// current one would be too far from that frame, has lost its inliers, has another size
-    /// than the budget's, or failed.
+    /// The next keyframe, when the current one would be too far from the next frame the
+    /// tracker is given if none were made (`lead.without` on), has lost its inliers, has
+    /// another size than the budget's, or failed; rendered between frames at the pose
+    /// predicted `lead.with` on, ready when the frames it serves come.
     fn schedule_keyframe(
         &mut self,
         fused: &Result<Filter, String>,
         prior: &Prior,
-        lead: f64,
-        inliers: usize,
+        lead: Lead,
+        s: &TrackStep,
         resized: bool,
         downsample: u32,
     ) {
         let due = match fused {
             Ok(filter) => {
                 if let Some(k) = self.keyframe.as_mut() {
-                    k.first_inliers.get_or_insert(inliers);
+                    k.first_inliers.get_or_insert(s.inliers);
                 }
-                let next = self.model.camera(&self.model.predict(filter, lead));
+                let next = self.model.camera(&self.model.predict(filter, lead.without));
                 let kf = self.keyframe.as_ref();
-                let why = kf.and_then(|k| self.method.keyframe.due(k, &next, inliers));
+                let why = kf.and_then(|k| self.method.keyframe.due(k, &next, s.inliers));
                 let why = why.or_else(|| resized.then(|| "the budget's size changed".into()));
                 why.map(|why| {
                     tracing::debug!("keyframe due: {why}");
-                    next
+                    self.model.camera(&self.model.predict(filter, lead.with))
                 })
             }
             Err(_) => Some(prior.pose),
@@ -943,18 +965,30 @@ mod tests {
 
     #[test]
     fn the_next_keyframe_leads_by_the_gap_to_the_frame_the_tracker_is_given_next() {
-        // Every frame: the camera's gap, however long this frame took.
-        assert_eq!(lead_to_next_frame(Pace::EveryFrame, 0.1, 0.35, 0.1), 0.1);
-        // Live: the frame and its keyframe took 0.35 s, so the next frame is 0.35 s on...
-        assert_eq!(lead_to_next_frame(Pace::Newest, 0.1, 0.35, 0.1), 0.35);
-        // ...and never sooner than the camera's next one.
-        assert_eq!(lead_to_next_frame(Pace::Newest, 0.3, 0.02, 0.1), 0.1);
+        let lead = |pace, dt, busy, keyframe_s, period| {
+            let l = lead_to_next_frame(pace, dt, busy, keyframe_s, period);
+            (
+                (l.without * 1e6).round() / 1e6,
+                (l.with * 1e6).round() / 1e6,
+            )
+        };
+        // Every frame: the camera's gap, however long this frame and its keyframe took.
+        assert_eq!(lead(Pace::EveryFrame, 0.1, 0.09, 0.2, 0.1), (0.1, 0.1));
+        // Live at 10 Hz: this frame took 0.09 s, so without a keyframe the next is the
+        // camera's next; with a 0.2 s keyframe the newest then is two frames on.
+        assert_eq!(lead(Pace::Newest, 0.1, 0.09, 0.2, 0.1), (0.1, 0.2));
+        // A frame that took 0.25 s: the newest is two frames on, never a fraction of one.
+        assert_eq!(lead(Pace::Newest, 0.1, 0.25, 0.0, 0.1), (0.2, 0.2));
+        // Before the period is known, this frame's gap stands in for it.
         assert_eq!(
-            lead_to_next_frame(Pace::Newest, 0.3, 0.02, f64::INFINITY),
-            0.3
+            lead(Pace::Newest, 0.3, 0.02, 0.1, f64::INFINITY),
+            (0.3, 0.3)
         );
         // The walk: the next frame held, a span on, while the walk is behind by more.
-        assert_eq!(lead_to_next_frame(Pace::Walk, 0.1, 4.2, 0.1), HOLD_SPAN_S);
-        assert_eq!(lead_to_next_frame(Pace::Walk, 1.0, 0.3, 0.1), 0.3);
+        assert_eq!(
+            lead(Pace::Walk, 0.1, 4.0, 0.2, 0.1),
+            (HOLD_SPAN_S, HOLD_SPAN_S)
+        );
+        assert_eq!(lead(Pace::Walk, 1.0, 0.1, 0.2, 0.1), (0.3, 0.3));
     }
 }
