@@ -426,13 +426,17 @@ impl MotionModel {
 
     /// The rotation rate unmeasured again, the rest kept: the state a manoeuvre the white
     /// angular acceleration does not cover would leave (the synthetic revisit's yaw rate
-    /// steps from 0 to 38 degrees a second within a frame at its turn). Its rates take their
-    /// starting spread, uncorrelated with the rest.
+    /// steps from 0 to 38 degrees a second within a frame at its turn, and back to 0 within
+    /// one at its end, as the second town's does). Its rates take their starting value and
+    /// spread (zero, the platform's), uncorrelated with the rest, as at the start: unknown
+    /// is not the rate the turn had. At a turn's end the test again then predicts the
+    /// straight road; kept at the turn's rate, it predicted the turn going on.
     pub fn forget_turn(&self, state: &State) -> State {
         let p = self.physics();
         let mut s = *state;
         // The twist is the state's 6..12, translation first: its rates are 3..6 of it.
         for k in 3..6 {
+            s.twist[k] = 0.0;
             let i = 6 + k;
             for j in 0..STATE {
                 s.cov[(i, j)] = 0.0;
@@ -1020,6 +1024,54 @@ mod tests {
         assert!(
             !turned && after == straight,
             "a pose 1 m along the road passes"
+        );
+    }
+
+    #[test]
+    fn a_turns_end_refused_by_the_turning_prediction_passes_with_the_rate_unknown() {
+        // Two seconds of turning at 38 degrees a second, then straight within a frame (the
+        // second town's turn ends so); the tracker is given the frame 0.3 s on.
+        let rig = synthetic_rig();
+        let at = |t: f64| corner_at(&rig, 0.0, 2.0, -0.66, t);
+        let model = MotionModel::new(rig);
+        let fit = diag(0.02, 0.002);
+        let mut model_error = ModelError::default();
+        let measured = |t: f64| Measurement {
+            pose: at(t),
+            covariance: fit,
+            road_z: None,
+        };
+        let mut state = model.start(&measured(0.0), &model_error);
+        for i in 1..=20 {
+            let predicted = model.predict(&state, 0.1);
+            (state, _) = model.update(&predicted, &measured(i as f64 * 0.1), &mut model_error);
+        }
+        assert!(state.twist[4] < -0.5, "the turn's rate: {}", state.twist);
+        let dt = 0.3;
+        let turning = model.predict(&state, dt);
+        let first = measured(2.0 + dt);
+        let mut probe = model_error;
+        let (_, v) = model.update(&turning, &first, &mut probe);
+        assert!(
+            !v.accepted,
+            "the turning prediction takes the straight road: {v:?}"
+        );
+        let mut probe = model_error;
+        let (after, _, turned) =
+            model.update_or_turn(Some((&state, dt)), &turning, &first, &mut probe);
+        assert!(turned, "the straight road is refused with the rate unknown");
+        // Unknown is the platform's zero: the road's pose lands where it was measured and
+        // the rate at zero. Re-tested at the rate the turn had, it landed 1 cm off, still
+        // turning at 0.013 rad/s.
+        let off = (model.camera(&after).centre() - first.pose.centre()).norm();
+        assert!(
+            off < 0.005,
+            "the turn's end lands {off:.4} m from the truth"
+        );
+        assert!(
+            after.twist[4].abs() < 0.005,
+            "the yaw rate falls back to zero: {}",
+            after.twist
         );
     }
 
