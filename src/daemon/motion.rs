@@ -966,25 +966,39 @@ mod tests {
         assert!(verdict.accepted && verdict.nis < 10.0, "{verdict:?}");
     }
 
-    #[test]
-    fn a_turns_first_frame_refused_by_the_straight_prediction_passes_with_the_rate_unknown() {
-        // 10 m/s straight for 2 s, then the yaw rate steps to 38 degrees a second within a
-        // frame (the synthetic revisit's turn; yaw is about the vehicle's y, down).
+    /// The synthetic rig's model, and noiseless measurements (2 cm, 0.1 degree fits) of
+    /// [`corner_at`]'s camera at 38 degrees a second.
+    fn corner_measured(start: f64, turn_s: f64) -> (MotionModel, impl Fn(f64) -> Measurement) {
         let rig = synthetic_rig();
-        let at = |t: f64| corner_at(&rig, 2.0, f64::INFINITY, -0.66, t);
         let model = MotionModel::new(rig);
-        let fit = diag(0.02, 0.002);
-        let mut model_error = ModelError::default();
-        let measured = |t: f64| Measurement {
-            pose: at(t),
-            covariance: fit,
+        let measured = move |t: f64| Measurement {
+            pose: corner_at(&rig, start, turn_s, -0.66, t),
+            covariance: diag(0.02, 0.002),
             road_z: None,
         };
+        (model, measured)
+    }
+
+    /// The filter after 2 s of `measured` at 10 Hz, and the model error it learnt.
+    fn filtered_for_2_s(
+        model: &MotionModel,
+        measured: &impl Fn(f64) -> Measurement,
+    ) -> (State, ModelError) {
+        let mut model_error = ModelError::default();
         let mut state = model.start(&measured(0.0), &model_error);
         for i in 1..=20 {
             let predicted = model.predict(&state, 0.1);
             (state, _) = model.update(&predicted, &measured(i as f64 * 0.1), &mut model_error);
         }
+        (state, model_error)
+    }
+
+    #[test]
+    fn a_turns_first_frame_refused_by_the_straight_prediction_passes_with_the_rate_unknown() {
+        // 10 m/s straight for 2 s, then the yaw rate steps to 38 degrees a second within a
+        // frame (the synthetic revisit's turn; yaw is about the vehicle's y, down).
+        let (model, measured) = corner_measured(2.0, f64::INFINITY);
+        let (state, model_error) = filtered_for_2_s(&model, &measured);
         // Two frames dropped, as at 10 Hz on this machine: the turn is 0.3 s old.
         let dt = 0.3;
         let straight = model.predict(&state, dt);
@@ -1031,21 +1045,8 @@ mod tests {
     fn a_turns_end_refused_by_the_turning_prediction_passes_with_the_rate_unknown() {
         // Two seconds of turning at 38 degrees a second, then straight within a frame (the
         // second town's turn ends so); the tracker is given the frame 0.3 s on.
-        let rig = synthetic_rig();
-        let at = |t: f64| corner_at(&rig, 0.0, 2.0, -0.66, t);
-        let model = MotionModel::new(rig);
-        let fit = diag(0.02, 0.002);
-        let mut model_error = ModelError::default();
-        let measured = |t: f64| Measurement {
-            pose: at(t),
-            covariance: fit,
-            road_z: None,
-        };
-        let mut state = model.start(&measured(0.0), &model_error);
-        for i in 1..=20 {
-            let predicted = model.predict(&state, 0.1);
-            (state, _) = model.update(&predicted, &measured(i as f64 * 0.1), &mut model_error);
-        }
+        let (model, measured) = corner_measured(0.0, 2.0);
+        let (state, model_error) = filtered_for_2_s(&model, &measured);
         assert!(state.twist[4] < -0.5, "the turn's rate: {}", state.twist);
         let dt = 0.3;
         let turning = model.predict(&state, dt);
