@@ -79,7 +79,7 @@ impl Prior {
 
 /// Seconds from a frame to the next one the tracker will be given: `without` a keyframe made
 /// after this frame (where the trigger looks), and `with` one (where that keyframe goes).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug)]
 struct Lead {
     without: f64,
     with: f64,
@@ -518,7 +518,7 @@ impl Tracker {
             .measurement(&s, &prior)
             .and_then(|m| self.update(&prior, &m));
         let lead = self.next_frame_in(frame, &prior, pace);
-        self.schedule_keyframe(&fused, &prior, lead, &s, resized, downsample);
+        self.schedule_keyframe(&fused, &prior, lead, s.inliers, resized, downsample);
         let mut out = self.advance(frame, &prior, fused);
         out.renders = renders;
         out.keyframe = used;
@@ -682,18 +682,18 @@ impl Tracker {
         fused: &Result<Filter, String>,
         prior: &Prior,
         lead: Lead,
-        s: &TrackStep,
+        inliers: usize,
         resized: bool,
         downsample: u32,
     ) {
         let due = match fused {
             Ok(filter) => {
                 if let Some(k) = self.keyframe.as_mut() {
-                    k.first_inliers.get_or_insert(s.inliers);
+                    k.first_inliers.get_or_insert(inliers);
                 }
                 let next = self.model.camera(&self.model.predict(filter, lead.without));
                 let kf = self.keyframe.as_ref();
-                let why = kf.and_then(|k| self.method.keyframe.due(k, &next, s.inliers));
+                let why = kf.and_then(|k| self.method.keyframe.due(k, &next, inliers));
                 let why = why.or_else(|| resized.then(|| "the budget's size changed".into()));
                 why.map(|why| {
                     tracing::debug!("keyframe due: {why}");
