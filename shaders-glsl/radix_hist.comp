@@ -8,7 +8,9 @@
 
 layout(local_size_x = LANES) in;
 layout(push_constant) uniform Push { RadixParams R; };
-layout(std430, binding = 0) readonly buffer Keys { uint keys[]; };
+// The keys as texels (a texel fetch is one vector gather on llvmpipe, a storage-buffer
+// load a loop over the lanes: splat_raster.comp).
+layout(binding = 0) uniform usamplerBuffer keys;
 layout(std430, binding = 1) writeonly buffer Hist { uint hist[]; };
 
 shared uint s_count[RADIX][LANES];
@@ -22,7 +24,7 @@ void main() {
     uint first = block * BLOCK + t * RUN;
     uint end = min(first + RUN, R.count);
     for (uint i = first; i < end; i++) {
-        s_count[(keys[i] >> R.shift) & (RADIX - 1u)][t] += 1u;
+        s_count[(texelFetch(keys, int(i)).x >> R.shift) & (RADIX - 1u)][t] += 1u;
     }
     barrier();
     for (uint d = t; d < RADIX; d += LANES) {

@@ -10,16 +10,21 @@
 
 layout(local_size_x = LANES) in;
 layout(push_constant) uniform Push { RadixParams R; };
-layout(std430, binding = 0) readonly buffer InKey { uint in_key[]; };
-layout(std430, binding = 1) readonly buffer InVal { uint in_val[]; };
+// The keys and values read as texels (radix_hist.comp says why).
+layout(binding = 0) uniform usamplerBuffer in_key;
+layout(binding = 1) uniform usamplerBuffer in_val;
 layout(std430, binding = 2) readonly buffer Hist { uint hist[]; };
 layout(std430, binding = 3) writeonly buffer OutKey { uint out_key[]; };
 layout(std430, binding = 4) writeonly buffer OutVal { uint out_val[]; };
 
 shared uint s_next[RADIX][LANES];
 
-uint digit_of(uint i) {
-    return (in_key[i] >> R.shift) & (RADIX - 1u);
+uint key_at(uint i) {
+    return texelFetch(in_key, int(i)).x;
+}
+
+uint digit_of(uint key) {
+    return (key >> R.shift) & (RADIX - 1u);
 }
 
 void main() {
@@ -31,7 +36,7 @@ void main() {
     uint first = block * BLOCK + t * RUN;
     uint end = min(first + RUN, R.count);
     for (uint i = first; i < end; i++) {
-        s_next[digit_of(i)][t] += 1u;
+        s_next[digit_of(key_at(i))][t] += 1u;
     }
     barrier();
     for (uint d = t; d < RADIX; d += LANES) {
@@ -44,10 +49,11 @@ void main() {
     }
     barrier();
     for (uint i = first; i < end; i++) {
-        uint d = digit_of(i);
+        uint key = key_at(i);
+        uint d = digit_of(key);
         uint pos = s_next[d][t];
         s_next[d][t] = pos + 1u;
-        out_key[pos] = in_key[i];
-        out_val[pos] = in_val[i];
+        out_key[pos] = key;
+        out_val[pos] = texelFetch(in_val, int(i)).x;
     }
 }

@@ -1,19 +1,41 @@
 #version 450
 // Projects every Gaussian into every view: EWA covariance, conic, opacity-aware radius, the
-// tiles it touches and how many (0 when culled); and the depth sort's key and value of each
-// (view, Gaussian) slot: its depth code and the slot. x: Gaussian, y: view.
+// tiles it touches and how many (0 when culled); each (view, Gaussian) slot's depth code
+// and whether it emits a tile (1 or 0, for splat_compact.comp). x: Gaussian, y: view.
+// The Gaussians are read as texels of 8 bytes, 7 a Gaussian: on llvmpipe a storage-buffer
+// load is a loop over the lanes for each 32-bit word (splat_raster.comp), a texel fetch one
+// vector gather.
 #extension GL_GOOGLE_include_directive : require
 #include "splat_types.glsl"
+#extension GL_EXT_control_flow_attributes : require
 #include "splat_math.glsl"
 
 layout(local_size_x = 256) in;
 layout(push_constant) uniform Push { RenderParams P; };
-layout(std430, binding = 0) readonly buffer Gaussians { Gaussian gaussians[]; };
+layout(binding = 0) uniform usamplerBuffer gaussian_texels;
 layout(std430, binding = 1) readonly buffer Views { View views[]; };
 layout(std430, binding = 2) writeonly buffer Proj { Projected projected[]; };
 layout(std430, binding = 3) writeonly buffer Counts { uint counts[]; };
-layout(std430, binding = 4) writeonly buffer DepthKey { uint depth_key[]; };
-layout(std430, binding = 5) writeonly buffer SlotOf { uint slot_of[]; };
+layout(std430, binding = 4) writeonly buffer DepthCode { uint depth_codes[]; };
+layout(std430, binding = 5) writeonly buffer Visible { uint visible[]; };
+
+// Gaussian `i` of the buffer, from its 7 texels (the 14 floats in `Gaussian`'s order).
+Gaussian fetch_gaussian(uint i) {
+    float w[14];
+    int at = 7 * int(i);
+    [[unroll]] for (int k = 0; k < 7; k++) {
+        vec2 t = uintBitsToFloat(texelFetch(gaussian_texels, at + k).xy);
+        w[2 * k] = t.x;
+        w[2 * k + 1] = t.y;
+    }
+    Gaussian g;
+    g.mean = float[3](w[0], w[1], w[2]);
+    g.log_scale = float[3](w[3], w[4], w[5]);
+    g.rotation = float[4](w[6], w[7], w[8], w[9]);
+    g.colour = float[3](w[10], w[11], w[12]);
+    g.opacity_logit = w[13];
+    return g;
+}
 
 void main() {
     uint g = gl_GlobalInvocationID.x;
@@ -24,12 +46,11 @@ void main() {
     uint slot = v * P.gaussian_count + g;
     Projected p;
     uint count = 0u;
-    if (project_gaussian(gaussians[P.gaussian_base + g], views[v], P, p)) {
+    if (project_gaussian(fetch_gaussian(P.gaussian_base + g), views[v], P, p)) {
         count = (p.tiles.y - p.tiles.x) * (p.tiles.w - p.tiles.z);
     }
     projected[slot] = p;
     counts[slot] = count;
-    // A culled slot emits nothing: its key does not matter.
-    depth_key[slot] = count > 0u ? depth_code(p.depth) : 65535u;
-    slot_of[slot] = slot;
+    depth_codes[slot] = depth_code(p.depth);
+    visible[slot] = count > 0u ? 1u : 0u;
 }

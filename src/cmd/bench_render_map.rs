@@ -32,6 +32,8 @@ const BLEND_FLOPS: f64 = 20.0;
 /// What one render had to work with.
 struct Counts {
     gaussians: f64,
+    /// The (view, Gaussian) slots that emit a tile: those the depth sort orders.
+    sorted: f64,
     in_view: f64,
     intersections: f64,
     pixels: f64,
@@ -50,23 +52,23 @@ fn kernel_cost(label: &str, dispatches: f64, c: &Counts) -> (f64, f64) {
             c.gaussians * PROJECT_FLOPS,
         ),
         "depth histogram" => (c.gaussians * PROJECTED_BYTES, c.gaussians * 4.0),
-        // The prefix sums over the Gaussians' counts and then the binning's (tile, chunk)
-        // counters, whatever their dispatches: each read and written twice (block sums,
-        // then the add).
+        // Every slot's count, place and depth code read; the sorted ones' key and value
+        // written.
+        "compact" => (c.gaussians * 12.0 + c.sorted * 8.0, 0.0),
+        // The prefix sums over the slots' visibility, the sorted slots' counts and then the
+        // binning's (tile, chunk) counters, whatever their dispatches: each read and
+        // written twice (block sums, then the add).
         "scan" => {
             let chunks = bin_chunks(c.intersections as u32, c.tiles as u32);
-            let counters = c.tiles * chunks as f64;
-            (
-                (c.gaussians + counters) * 16.0,
-                2.0 * (c.gaussians + counters),
-            )
+            let values = c.gaussians + c.sorted + c.tiles * chunks as f64;
+            (values * 16.0, 2.0 * values)
         }
-        // Each slot's depth-order index and count read, its count written in that order.
-        "gather" => (c.gaussians * 12.0, 0.0),
-        // One radix pass over the slots: keys read (histogram); keys and values read and
-        // written (scatter).
-        l if l == DEPTH_SORT[0] => per_pass((c.gaussians * 4.0, c.gaussians * 2.0)),
-        l if l == DEPTH_SORT[1] => per_pass((c.gaussians * 16.0, c.gaussians * 4.0)),
+        // Each sorted slot's depth-order index and count read, its count written in order.
+        "gather" => (c.sorted * 12.0, 0.0),
+        // One radix pass over the sorted slots: keys read (histogram); keys and values
+        // read and written (scatter).
+        l if l == DEPTH_SORT[0] => per_pass((c.sorted * 4.0, c.sorted * 2.0)),
+        l if l == DEPTH_SORT[1] => per_pass((c.sorted * 16.0, c.sorted * 4.0)),
         // Each slot's place in depth order, projection and tile box read, and its rows'
         // spans found; each intersection's counter read and written; placing also writes
         // each intersection's slot.
@@ -146,11 +148,12 @@ pub fn run(a: &RenderBenchArgs, map: &Path) -> anyhow::Result<()> {
         let pose = truth.inverse();
         splat.render(&cam, &[pose])?; // warm-up
         let mut per_label: BTreeMap<&'static str, (f64, u32)> = BTreeMap::new();
-        let mut intersections = 0u32;
+        let (mut intersections, mut sorted) = (0u32, 0u32);
         let start = std::time::Instant::now();
         for _ in 0..a.repeats.max(1) {
             let stats = splat.render(&cam, &[pose])?;
             intersections = stats.intersections;
+            sorted = stats.visible_slots;
             for t in &stats.timings {
                 let e = per_label.entry(t.label).or_insert((0.0, 0));
                 e.0 += t.nanoseconds * 1e-9;
@@ -161,6 +164,7 @@ pub fn run(a: &RenderBenchArgs, map: &Path) -> anyhow::Result<()> {
         let wall = start.elapsed().as_secs_f64() / repeats;
         let counts = Counts {
             gaussians: sub.gaussians.len() as f64,
+            sorted: sorted as f64,
             in_view: centres_in_view(&sub.gaussians, &cam, &truth) as f64,
             intersections: intersections as f64,
             pixels: (w * h) as f64,
@@ -182,10 +186,11 @@ fn print_table(
     rates: &DeviceRates,
 ) {
     println!(
-        "{w}x{h}: {:.0} Gaussians in the submap, {:.0} with their centre in the view ({:.0}%), {:.0} tile intersections",
+        "{w}x{h}: {:.0} Gaussians in the submap, {:.0} with their centre in the view ({:.0}%), {:.0} emitting a tile (sorted), {:.0} tile intersections",
         c.gaussians,
         c.in_view,
         100.0 * c.in_view / c.gaussians.max(1.0),
+        c.sorted,
         c.intersections
     );
     println!("| kernel | dispatches | device ms | MB moved | MFLOP | bound ms | time / bound |");
@@ -282,6 +287,7 @@ mod tests {
     fn sort_passes_add_up_and_the_scan_is_counted_once() {
         let c = Counts {
             gaussians: 1000.0,
+            sorted: 600.0,
             in_view: 500.0,
             intersections: 5000.0,
             pixels: 64.0 * 64.0,
@@ -296,5 +302,11 @@ mod tests {
         assert_eq!(place.0 - count.0, 4.0 * c.intersections);
         assert_eq!(kernel_cost("scan", 2.0, &c), kernel_cost("scan", 30.0, &c));
         assert_eq!(kernel_cost("unknown", 1.0, &c), (0.0, 0.0));
+        // The sort orders only the slots that emit a tile; the compaction reads them all.
+        assert_eq!(kernel_cost(DEPTH_SORT[0], 1.0, &c).0, 4.0 * c.sorted);
+        assert_eq!(
+            kernel_cost("compact", 1.0, &c).0,
+            12.0 * c.gaussians + 8.0 * c.sorted
+        );
     }
 }

@@ -14,7 +14,7 @@ use ash::vk;
 use crate::geom::{PinholeCamera, WorldToCamera};
 use crate::gpu::{
     Arena, Binding, BoundKernel, Buffer, DispatchTiming, Gpu, GpuError, GpuResult, Kernel,
-    MemoryKind, Resource, Stream,
+    MemoryKind, Resource, Stream, TexelView,
 };
 
 use super::cpu::{NEAR, TILE};
@@ -199,6 +199,8 @@ pub struct RenderStats {
     pub dropped: u32,
     /// Gaussians at or beyond this depth were dropped (infinite when none).
     pub max_depth: f32,
+    /// The (view, Gaussian) slots that emit a tile: those the depth sort orders.
+    pub visible_slots: u32,
     pub timings: Vec<DispatchTiming>,
 }
 
@@ -301,6 +303,23 @@ impl Scan {
         self.record_level(stream, 0, len)
     }
 
+    /// Records the scan of the first `len` values of `data` (the buffer it is bound to)
+    /// with the copies that give their total: the last value before the scan and its prefix
+    /// after it, at `readback` bytes `at + 4` and `at` (summed by `GpuSplatter::read_sum`).
+    fn record_with_total(
+        &self,
+        stream: &mut Stream,
+        data: &Buffer,
+        len: u32,
+        readback: &Buffer,
+        at: u64,
+    ) -> GpuResult<()> {
+        let last = (len as u64 - 1) * 4;
+        stream.copy_region(data, last, readback, at + 4, 4)?;
+        self.record(stream, len)?;
+        stream.copy_region(data, last, readback, at, 4)
+    }
+
     fn record_level(&self, stream: &mut Stream, level: usize, len: u32) -> GpuResult<()> {
         let Some((blocks, add)) = self.levels.get(level) else {
             return Err(GpuError::InvalidUse {
@@ -363,17 +382,35 @@ impl RadixSort {
         let max_blocks = max_keys.div_ceil(1024).max(1);
         let hist_buf = arena.buffer(MemoryKind::DeviceLocal, RADIX * max_blocks as u64 * 4)?;
         let push = std::mem::size_of::<RadixParams>() as u32;
-        let hist = Kernel::embedded(gpu, "radix_hist", 2, push)?;
-        let scatter = Kernel::embedded(gpu, "radix_scatter", 5, push)?;
+        use Binding::{Storage, Texels};
+        // The keys and values are read as texels (radix_hist.comp says why).
+        let hist = Kernel::embedded_with(gpu, "radix_hist", &[Texels, Storage], push)?;
+        let scatter = Kernel::embedded_with(
+            gpu,
+            "radix_scatter",
+            &[Texels, Texels, Storage, Storage, Storage],
+            push,
+        )?;
+        let texels = |b: &Buffer| b.texel_view(vk::Format::R32_UINT, 4);
+        let (ta, tb) = (
+            [texels(&a[0])?, texels(&a[1])?],
+            [texels(&b[0])?, texels(&b[1])?],
+        );
+        let scatter_from = |from: &[Arc<TexelView>; 2], to: &[Buffer; 2]| {
+            scatter.bind_resources(&[
+                Resource::Texels(&from[0]),
+                Resource::Texels(&from[1]),
+                Resource::Storage(&hist_buf),
+                Resource::Storage(&to[0]),
+                Resource::Storage(&to[1]),
+            ])
+        };
+        let hist_of = |keys: &Arc<TexelView>| {
+            hist.bind_resources(&[Resource::Texels(keys), Resource::Storage(&hist_buf)])
+        };
         Ok(RadixSort {
-            hist: [
-                hist.bind(&[&a[0], &hist_buf])?,
-                hist.bind(&[&b[0], &hist_buf])?,
-            ],
-            scatter: [
-                scatter.bind(&[&a[0], &a[1], &hist_buf, &b[0], &b[1]])?,
-                scatter.bind(&[&b[0], &b[1], &hist_buf, &a[0], &a[1]])?,
-            ],
+            hist: [hist_of(&ta[0])?, hist_of(&tb[0])?],
+            scatter: [scatter_from(&ta, b)?, scatter_from(&tb, a)?],
             scan: Scan::new(arena, blocks, add, &hist_buf, RADIX as u32 * max_blocks)?,
             values: [a[1].clone(), b[1].clone()],
         })
@@ -429,6 +466,7 @@ impl RadixSort {
 
 struct Kernels {
     project: BoundKernel,
+    compact: BoundKernel,
     gather: BoundKernel,
     hist: BoundKernel,
     sort: RadixSort,
@@ -437,6 +475,7 @@ struct Kernels {
     raster: BoundKernel,
     raster_bwd: BoundKernel,
     project_bwd: BoundKernel,
+    scan_visible: Scan,
     scan_offsets: Scan,
     scan_bins: Scan,
 }
@@ -446,8 +485,10 @@ struct Buffers {
     views: Buffer,
     projected: Buffer,
     counts: Buffer,
+    /// Whether each slot emits a tile, then (scanned) its place among those that do.
+    visible_at: Buffer,
     offsets: Buffer,
-    /// The (view, Gaussian) slots in depth order, nearest first.
+    /// The (view, Gaussian) slots that emit a tile, in depth order, nearest first.
     order: Buffer,
     hist: Buffer,
     /// The binning's (tile, chunk) counters, and one past them (`splat_bin.glsl`).
@@ -480,12 +521,22 @@ pub struct GpuSplatter {
     halves: u32,
     active: u32,
     half_counts: [u32; 2],
+    /// The slots the last projection found emitting a tile (sorted, then binned).
+    visible_slots: u32,
     /// The batch last rendered: camera and view count.
     last: Option<(PinholeCamera, u32)>,
 }
 
 fn kernel(gpu: &Gpu, name: &'static str, buffers: u32) -> GpuResult<Arc<Kernel>> {
     Kernel::embedded(gpu, name, buffers, PUSH)
+}
+
+/// The projection: the Gaussians as texels (`splat_project.comp` says why), the rest
+/// storage buffers.
+fn project_kernel(gpu: &Gpu) -> GpuResult<Arc<Kernel>> {
+    use Binding::{Storage, Texels};
+    let bindings = [Texels, Storage, Storage, Storage, Storage, Storage];
+    Kernel::embedded_with(gpu, "splat_project", &bindings, PUSH)
 }
 
 /// The rasteriser: the projections and the sorted slots as texels (`splat_raster.comp` says
@@ -574,6 +625,7 @@ impl GpuSplatter {
             views: dl(caps.max_views as u64 * 48)?,
             projected: dl(nv * 64)?,
             counts: dl(nv * 4)?,
+            visible_at: dl(nv * 4)?,
             offsets: dl(nv * 4)?,
             order: dl(nv * 4)?,
             hist: dl(HIST_BUCKETS as u64 * 4)?,
@@ -603,7 +655,9 @@ impl GpuSplatter {
         // result in the first).
         let keys_a = [dl(nv * 4)?, dl(nv * 4)?];
         let keys_b = [dl(nv * 4)?, dl(nv * 4)?];
-        let [depth_key, slot_of] = keys_a.clone();
+        // The projection writes every slot's depth code into set B, which the sort only
+        // writes; the compaction packs the slots that emit into set A.
+        let depth_codes = keys_b[0].clone();
         let sorted_slot = b.sorted_slot.clone();
         // The projections and the depth order as texels, for the walks of the raster and the
         // binning (splat_raster.comp says why).
@@ -615,13 +669,20 @@ impl GpuSplatter {
         let out_last = dl(px * 4)?;
         let (blocks, add) = (kernel(gpu, "scan_blocks", 2)?, kernel(gpu, "scan_add", 2)?);
         let k = Kernels {
-            project: kernel(gpu, "splat_project", 6)?.bind(&[
-                &b.gaussians,
-                &b.views,
-                &b.projected,
+            project: project_kernel(gpu)?.bind_resources(&[
+                Resource::Texels(&b.gaussians.texel_view(vk::Format::R32G32_UINT, 8)?),
+                Resource::Storage(&b.views),
+                Resource::Storage(&b.projected),
+                Resource::Storage(&b.counts),
+                Resource::Storage(&depth_codes),
+                Resource::Storage(&b.visible_at),
+            ])?,
+            compact: kernel(gpu, "splat_compact", 5)?.bind(&[
                 &b.counts,
-                &depth_key,
-                &slot_of,
+                &b.visible_at,
+                &depth_codes,
+                &keys_a[0],
+                &keys_a[1],
             ])?,
             gather: kernel(gpu, "splat_gather_counts", 3)?
                 .bind(&[&b.order, &b.counts, &b.offsets])?,
@@ -670,6 +731,7 @@ impl GpuSplatter {
                 &b.gauss_grad,
                 &b.pose_grad,
             ])?,
+            scan_visible: Scan::new(arena, &blocks, &add, &b.visible_at, nv as u32)?,
             scan_offsets: Scan::new(arena, &blocks, &add, &b.offsets, nv as u32)?,
             scan_bins: Scan::new(arena, &blocks, &add, &b.bins, caps.bin_counters() as u32)?,
         };
@@ -683,6 +745,7 @@ impl GpuSplatter {
             halves,
             active: 0,
             half_counts: [0; 2],
+            visible_slots: 0,
             last: None,
         })
     }
@@ -777,9 +840,19 @@ impl GpuSplatter {
         [self.gaussian_count.div_ceil(256).max(1), views, 1]
     }
 
-    /// Projects and counts; returns the total number of intersections.
-    fn project_and_count(&mut self, p: &RenderParams) -> GpuResult<u64> {
+    /// Projects, packs the slots that emit a tile, sorts them by depth and counts; returns
+    /// the total number of intersections, with the slots sorted in `self.visible_slots`
+    /// and the dispatches' timings added to `timings`.
+    fn project_and_count(
+        &mut self,
+        p: &RenderParams,
+        timings: &mut Vec<DispatchTiming>,
+    ) -> GpuResult<u64> {
         let n = p.gaussian_count * p.view_count;
+        let all = RenderParams {
+            pass_count: n,
+            ..*p
+        };
         self.stream.begin()?;
         self.stream.dispatch(
             &self.k.project,
@@ -787,32 +860,56 @@ impl GpuSplatter {
             self.groups(p.view_count),
             "project",
         )?;
+        let visible = 8;
+        let (vis, readback) = (&self.b.visible_at, &self.b.readback);
+        self.k
+            .scan_visible
+            .record_with_total(&mut self.stream, vis, n, readback, visible)?;
+        self.stream.dispatch(
+            &self.k.compact,
+            bytemuck::bytes_of(&all),
+            [n.div_ceil(256), 1, 1],
+            "compact",
+        )?;
+        self.stream.submit_and_wait()?;
+        timings.extend_from_slice(self.stream_timings());
+        let m = self.read_sum(visible)?;
+        self.visible_slots = m;
+        if m == 0 {
+            return Ok(0);
+        }
+        self.stream.begin()?;
         self.k
             .sort
-            .record(&mut self.stream, n, DEPTH_CODE_BITS, DEPTH_SORT)?;
+            .record(&mut self.stream, m, DEPTH_CODE_BITS, DEPTH_SORT)?;
         self.stream
-            .copy(self.k.sort.sorted_values(), &self.b.order, n as u64 * 4)?;
+            .copy(self.k.sort.sorted_values(), &self.b.order, m as u64 * 4)?;
         let gp = RenderParams {
-            pass_count: n,
+            pass_count: m,
             ..*p
         };
         self.stream.dispatch(
             &self.k.gather,
             bytemuck::bytes_of(&gp),
-            [n.div_ceil(256), 1, 1],
+            [m.div_ceil(256), 1, 1],
             "gather",
         )?;
-        // The last slot's count, before the scan turns it into its offset.
-        let last = (n as u64 - 1) * 4;
-        self.stream
-            .copy_region(&self.b.offsets, last, &self.b.readback, 4, 4)?;
-        self.k.scan_offsets.record(&mut self.stream, n)?;
-        self.stream
-            .copy_region(&self.b.offsets, last, &self.b.readback, 0, 4)?;
+        let total = 0;
+        let (offsets, readback) = (&self.b.offsets, &self.b.readback);
+        self.k
+            .scan_offsets
+            .record_with_total(&mut self.stream, offsets, m, readback, total)?;
         self.stream.submit_and_wait()?;
-        let mut two = [0u32; 2];
-        self.b.readback.read(&mut two)?;
-        Ok(two[0] as u64 + two[1] as u64)
+        timings.extend_from_slice(self.stream_timings());
+        Ok(self.read_sum(total)? as u64)
+    }
+
+    /// The total that [`Scan::record_with_total`] left at `readback` byte `at`.
+    fn read_sum(&self, at: u64) -> GpuResult<u32> {
+        let mut words = [0u32; 4];
+        self.b.readback.read(&mut words)?;
+        let i = at as usize / 4;
+        Ok(words[i] + words[i + 1])
     }
 
     /// The depth beyond which dropping keeps the intersections within capacity.
@@ -884,8 +981,7 @@ impl GpuSplatter {
 
         let mut p = self.params(cam, views, f32::INFINITY);
         let mut timings = Vec::new();
-        let total = self.project_and_count(&p)?;
-        timings.extend_from_slice(self.stream_timings());
+        let total = self.project_and_count(&p, &mut timings)?;
         let mut stats = RenderStats {
             max_depth: f32::INFINITY,
             ..Default::default()
@@ -894,11 +990,12 @@ impl GpuSplatter {
         if total > self.caps.max_intersections as u64 {
             p.max_depth = self.overflow_cutoff(&p)?;
             kept = self
-                .project_and_count(&p)?
+                .project_and_count(&p, &mut Vec::new())?
                 .min(self.caps.max_intersections as u64);
             stats.max_depth = p.max_depth;
         }
         stats.dropped = (total - kept) as u32;
+        stats.visible_slots = self.visible_slots;
 
         self.stream.begin()?;
         self.record_binning(&p, views, kept as u32)?;
@@ -935,7 +1032,7 @@ impl GpuSplatter {
         }
         let counters = tiles * chunks + 1;
         let slots = RenderParams {
-            pass_count: p.gaussian_count * views,
+            pass_count: self.visible_slots,
             bin_chunks: chunks,
             bin_kept: kept,
             ..*p
