@@ -10,7 +10,9 @@
 #extension GL_EXT_control_flow_attributes : require
 #include "splat_math.glsl"
 
-layout(local_size_x = 256) in;
+// BLOCK mirrors BLOCK in src/splat/blocks.rs.
+#define BLOCK 256u
+layout(local_size_x = BLOCK) in;
 layout(push_constant) uniform Push { RenderParams P; };
 layout(binding = 0) uniform usamplerBuffer gaussian_texels;
 layout(std430, binding = 1) readonly buffer Views { View views[]; };
@@ -18,6 +20,7 @@ layout(std430, binding = 2) writeonly buffer Proj { Projected projected[]; };
 layout(std430, binding = 3) writeonly buffer Counts { uint counts[]; };
 layout(std430, binding = 4) writeonly buffer DepthCode { uint depth_codes[]; };
 layout(std430, binding = 5) writeonly buffer Visible { uint visible[]; };
+layout(std430, binding = 6) readonly buffer BlockList { uint block_list[]; };
 
 // Gaussian `i` of the buffer, from its 7 texels (the 14 floats in `Gaussian`'s order).
 Gaussian fetch_gaussian(uint i) {
@@ -38,8 +41,14 @@ Gaussian fetch_gaussian(uint i) {
 }
 
 void main() {
-    uint g = gl_GlobalInvocationID.x;
+    // A workgroup is one block of the view's list (src/splat/blocks.rs): the blocks the
+    // host found may reach the image. The other blocks' counts are zeroed before.
     uint v = gl_WorkGroupID.y;
+    uint list = v * P.block_stride;
+    if (gl_WorkGroupID.x >= block_list[list]) {
+        return;
+    }
+    uint g = block_list[list + 1u + gl_WorkGroupID.x] * BLOCK + gl_LocalInvocationID.x;
     if (g >= P.gaussian_count) {
         return;
     }

@@ -16,6 +16,7 @@ layout(std430, binding = 2) readonly buffer Proj { Projected projected[]; };
 layout(std430, binding = 3) readonly buffer ProjGrad { float proj_grad[]; };
 layout(std430, binding = 4) buffer GaussGrad { float gauss_grad[]; };
 layout(std430, binding = 5) buffer PoseGrad { float pose_grad[]; };
+layout(std430, binding = 6) readonly buffer Counts { uint counts[]; };
 
 shared float s_pose[6][256];
 
@@ -33,7 +34,9 @@ void main() {
     uint t = gl_LocalInvocationID.x;
     float pose[6] = float[6](0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     uint slot = v * P.gaussian_count + g;
-    if (g < P.gaussian_count && projected[slot].conic_radius.w > 0.0) {
+    // A slot with no tile (culled, or in a block the projection skipped, whose projection
+    // was not written) has no gradient.
+    if (g < P.gaussian_count && counts[slot] > 0u) {
         Gaussian gs = gaussians[P.gaussian_base + g];
         Projected pr = projected[slot];
         uint gb = slot * PROJ_GRAD;

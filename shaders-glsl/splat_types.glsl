@@ -46,7 +46,7 @@ struct RenderParams {
     uint bin_chunks;       // the binning's chunks of the depth order (splat_bin.glsl)
     uint bin_kept;         // the intersections binned (at most intersection_capacity)
     uint bin_pass;         // splat_bin_walk.comp: 0 counts, 1 places
-    uint pad0;
+    uint block_stride;     // splat_project.comp: words per view in its list of blocks
     uint pad1;
     uint pad2;
 };

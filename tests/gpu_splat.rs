@@ -88,6 +88,56 @@ fn assert_forward_matches(scene: &[Gaussian], cam: &PinholeCamera, views: usize)
     t.finish();
 }
 
+/// Blocks of Gaussians ahead of the camera, behind it, and beside it out of view with a
+/// few large ones reaching in: the projection skips the blocks that cannot reach the
+/// image (`splat::blocks`), and the image is the CPU reference's, which projects them all.
+#[test]
+fn blocks_out_of_view_are_skipped_and_the_image_is_unchanged() {
+    let cam = camera(64, 48);
+    let ahead = random_scene(512, (2.0, 6.0), 0.45, 5);
+    let behind = ahead.iter().map(|g| Gaussian {
+        mean: [g.mean[0], g.mean[1], -g.mean[2]],
+        ..*g
+    });
+    // Two blocks in a tight cluster beside the view (x / z = -0.75, the view's edge -0.53):
+    // small Gaussians, but the second block holds one 0.5 m across, which reaches in.
+    let beside = ahead.iter().enumerate().map(|(i, g)| Gaussian {
+        mean: [
+            -3.0 + 0.01 * g.mean[0],
+            0.01 * g.mean[1],
+            4.0 + 0.01 * g.mean[2],
+        ],
+        log_scale: if i == 256 { [-0.7; 3] } else { [-4.0; 3] },
+        opacity_logit: if i == 256 { 3.0 } else { g.opacity_logit },
+        ..*g
+    });
+    let scene: Vec<Gaussian> = ahead.iter().copied().chain(behind).chain(beside).collect();
+    let t = test_gpu(arena());
+    let caps = SplatCapacities {
+        max_gaussians: scene.len() as u32,
+        max_views: 1,
+        width: cam.width,
+        height: cam.height,
+        max_intersections: 200_000,
+    };
+    let mut splat = GpuSplatter::new(&t.gpu, &t.arena, caps).unwrap();
+    splat.upload_gaussians(&scene).unwrap();
+    let pose = WorldToCamera(Se3::identity());
+    let stats = splat.render(&cam, &[pose]).unwrap();
+    assert_eq!(stats.blocks, 6);
+    // Ahead (2) and the beside block that reaches in; not behind (2) or the other.
+    assert_eq!(stats.projected_blocks, 3);
+    let gpu = splat.read_view(0).unwrap();
+    let cpu = cpu::render(&scene, &cam, &pose);
+    let worst = (0..cpu.colour.len())
+        .flat_map(|k| (0..3).map(move |c| (k, c)))
+        .map(|(k, c)| (gpu.colour[k][c] as f64 - cpu.colour[k][c]).abs())
+        .fold(0.0, f64::max);
+    assert!(worst <= 2e-3, "colour differs by {worst:.2e}");
+    drop(splat);
+    t.finish();
+}
+
 #[test]
 fn gpu_forward_equals_cpu_forward() {
     let cam = camera(64, 48);

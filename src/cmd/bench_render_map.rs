@@ -10,6 +10,7 @@ use anyhow::Context;
 use gsreloc::geom::PinholeCamera;
 use gsreloc::gpu::rates::{self, DeviceRates};
 use gsreloc::map::{submap, TileSet};
+use gsreloc::splat::blocks::BLOCK;
 use gsreloc::splat::cpu::{NEAR, TILE};
 use gsreloc::splat::gaussian::GAUSSIAN_BYTES;
 use gsreloc::splat::gpu::{bin_chunks, GpuSplatter, SplatCapacities, BINNING, DEPTH_SORT};
@@ -148,12 +149,13 @@ pub fn run(a: &RenderBenchArgs, map: &Path) -> anyhow::Result<()> {
         let pose = truth.inverse();
         splat.render(&cam, &[pose])?; // warm-up
         let mut per_label: BTreeMap<&'static str, (f64, u32)> = BTreeMap::new();
-        let (mut intersections, mut sorted) = (0u32, 0u32);
+        let (mut intersections, mut sorted, mut blocks) = (0u32, 0u32, (0u32, 0u32));
         let start = std::time::Instant::now();
         for _ in 0..a.repeats.max(1) {
             let stats = splat.render(&cam, &[pose])?;
             intersections = stats.intersections;
             sorted = stats.visible_slots;
+            blocks = (stats.projected_blocks, stats.blocks);
             for t in &stats.timings {
                 let e = per_label.entry(t.label).or_insert((0.0, 0));
                 e.0 += t.nanoseconds * 1e-9;
@@ -171,6 +173,10 @@ pub fn run(a: &RenderBenchArgs, map: &Path) -> anyhow::Result<()> {
             tiles: (w.div_ceil(TILE) * h.div_ceil(TILE)) as f64,
         };
         print_table(w, h, &counts, &per_label, repeats, wall, &rates);
+        println!(
+            "{w}x{h}: {} of {} blocks of {BLOCK} Gaussians projected (the others cannot reach the image)",
+            blocks.0, blocks.1
+        );
     }
     super::save_pipeline_cache(&gpu);
     Ok(())

@@ -207,6 +207,26 @@ impl Stream {
         Ok(())
     }
 
+    /// Fills the first `bytes` of `dst` (a multiple of 4) with `value`.
+    pub fn fill_range(&mut self, dst: &Buffer, bytes: u64, value: u32) -> GpuResult<()> {
+        self.ensure_recording("Stream::fill_range")?;
+        if bytes == 0 || bytes % 4 != 0 || bytes > dst.size() {
+            return Err(GpuError::InvalidUse {
+                what: "Stream::fill_range",
+                detail: format!(
+                    "{bytes} bytes of a {}-byte buffer (a positive multiple of 4 within it)",
+                    dst.size()
+                ),
+            });
+        }
+        let d = &self.shared.device;
+        // SAFETY: recording (checked above); `dst` is a live buffer of this device and the
+        // range lies within it, its size a multiple of 4.
+        unsafe { d.cmd_fill_buffer(self.cmd, dst.handle(), 0, bytes, value) };
+        full_barrier(d, self.cmd);
+        Ok(())
+    }
+
     /// Records a dispatch of `groups` workgroups with `push` as its push constants.
     pub fn dispatch(
         &mut self,

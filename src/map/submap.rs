@@ -1,5 +1,5 @@
 //! Submap selection: the voxels within a radius of a position, nearest first, filled into a
-//! fixed capacity of Gaussians (the GPU submap). What does not fit is the farthest and is
+//! fixed capacity of Gaussians (the GPU submap), and laid out in stored order. What does not fit is the farthest and is
 //! counted, never silently lost.
 
 use super::tileset::{TileSet, TileSetError};
@@ -16,8 +16,8 @@ pub struct Submap {
     pub reach: f64,
 }
 
-/// The Gaussians of the voxels within `radius` of `(x, y)`, nearest voxel first, up to
-/// `capacity`; a voxel is taken whole or not at all.
+/// The Gaussians of the voxels within `radius` of `(x, y)`, the nearest voxels first up to
+/// `capacity` (a voxel is taken whole or not at all), laid out in the voxels' stored order.
 pub fn select(
     set: &TileSet,
     x: f64,
@@ -39,6 +39,11 @@ pub fn select(
         out.voxels += 1;
         out.reach = distance;
     }
+    // Nearest first decides which voxels fit; stored order (each region's voxels in key
+    // order) is how they are laid out, so that runs of Gaussians are neighbours: the
+    // renderer culls runs of 256 whose bounds miss the view (`splat::blocks`), and runs
+    // gathered nearest first spanned a median 49 m.
+    taken.sort_unstable();
     out.gaussians.reserve(total);
     for g in set.gaussians_of_each(&taken)? {
         out.gaussians.extend_from_slice(g);

@@ -17,6 +17,7 @@ use crate::gpu::{
     MemoryKind, Resource, Stream, TexelView,
 };
 
+use super::blocks::{block_bounds, visible_blocks, BlockBound, BLOCK};
 use super::cpu::{NEAR, TILE};
 use super::gaussian::{Gaussian, GAUSSIAN_BYTES, PARAMS};
 
@@ -63,7 +64,9 @@ pub struct RenderParams {
     pub bin_kept: u32,
     /// The binning walk's pass: 0 counts, 1 places.
     pub bin_pass: u32,
-    pub pad: [u32; 3],
+    /// Words per view in the projection's list of blocks (its count, then the blocks).
+    pub block_stride: u32,
+    pub pad: [u32; 2],
 }
 
 /// Mirrors `RadixParams` in `shaders-glsl/radix_types.glsl`.
@@ -148,11 +151,27 @@ impl SplatCapacities {
         self.width as u64 * self.height as u64 * self.max_views as u64
     }
 
-    /// The staging buffer for uploads: Gaussians, pixel gradients or view matrices.
+    /// Words per view in the projection's list of blocks: a count, then a block each.
+    fn block_stride(&self) -> u32 {
+        self.max_gaussians.div_ceil(BLOCK) + 1
+    }
+
+    /// Bytes of the projection's lists of blocks, one a view.
+    fn block_list_bytes(&self) -> u64 {
+        self.max_views as u64 * self.block_stride() as u64 * 4
+    }
+
+    /// Where the block lists go in the staging buffer, after the view matrices.
+    fn block_list_staged_at(&self) -> u64 {
+        (self.max_views as u64 * 48).next_multiple_of(16)
+    }
+
+    /// The staging buffer for uploads: Gaussians, pixel gradients, or view matrices and
+    /// the projection's block lists.
     fn upload_bytes(&self) -> u64 {
         (self.max_gaussians as u64 * GAUSSIAN_BYTES)
             .max(self.pixels() * 20)
-            .max(self.max_views as u64 * 48)
+            .max(self.block_list_staged_at() + self.block_list_bytes())
     }
 
     /// The staging buffer for read-backs: images, gradients or the depth histogram.
@@ -169,7 +188,8 @@ impl SplatCapacities {
         let t = self.tiles_per_view() as u64 * self.max_views as u64;
         let px = self.width as u64 * self.height as u64 * self.max_views as u64;
         self.max_gaussians as u64 * (2 * GAUSSIAN_BYTES)
-            + nv * (64 + 4 + 4 + 4 + 40)
+            + nv * (64 + 4 + 4 + 4 + 4 + 40)
+            + self.block_list_bytes()
             + nv * 16
             + nv.div_ceil(1024) * RADIX * 4 * 2
             + i * 4
@@ -201,6 +221,10 @@ pub struct RenderStats {
     pub max_depth: f32,
     /// The (view, Gaussian) slots that emit a tile: those the depth sort orders.
     pub visible_slots: u32,
+    /// Blocks of Gaussians projected, over all views (`splat::blocks`: the others cannot
+    /// reach the image), and blocks in all.
+    pub projected_blocks: u32,
+    pub blocks: u32,
     pub timings: Vec<DispatchTiming>,
 }
 
@@ -487,6 +511,8 @@ struct Buffers {
     counts: Buffer,
     /// Whether each slot emits a tile, then (scanned) its place among those that do.
     visible_at: Buffer,
+    /// Per view, the blocks the projection projects: their count, then their indices.
+    block_list: Buffer,
     offsets: Buffer,
     /// The (view, Gaussian) slots that emit a tile, in depth order, nearest first.
     order: Buffer,
@@ -523,6 +549,10 @@ pub struct GpuSplatter {
     half_counts: [u32; 2],
     /// The slots the last projection found emitting a tile (sorted, then binned).
     visible_slots: u32,
+    /// Each half's blocks of Gaussians (`splat::blocks`), and the projection's workgroups
+    /// for the views being rendered (the most blocks a view projects).
+    bounds: [Vec<BlockBound>; 2],
+    project_groups: u32,
     /// The batch last rendered: camera and view count.
     last: Option<(PinholeCamera, u32)>,
 }
@@ -535,7 +565,7 @@ fn kernel(gpu: &Gpu, name: &'static str, buffers: u32) -> GpuResult<Arc<Kernel>>
 /// storage buffers.
 fn project_kernel(gpu: &Gpu) -> GpuResult<Arc<Kernel>> {
     use Binding::{Storage, Texels};
-    let bindings = [Texels, Storage, Storage, Storage, Storage, Storage];
+    let bindings = [Texels, Storage, Storage, Storage, Storage, Storage, Storage];
     Kernel::embedded_with(gpu, "splat_project", &bindings, PUSH)
 }
 
@@ -626,6 +656,7 @@ impl GpuSplatter {
             projected: dl(nv * 64)?,
             counts: dl(nv * 4)?,
             visible_at: dl(nv * 4)?,
+            block_list: dl(caps.block_list_bytes())?,
             offsets: dl(nv * 4)?,
             order: dl(nv * 4)?,
             hist: dl(HIST_BUCKETS as u64 * 4)?,
@@ -676,6 +707,7 @@ impl GpuSplatter {
                 Resource::Storage(&b.counts),
                 Resource::Storage(&depth_codes),
                 Resource::Storage(&b.visible_at),
+                Resource::Storage(&b.block_list),
             ])?,
             compact: kernel(gpu, "splat_compact", 5)?.bind(&[
                 &b.counts,
@@ -723,13 +755,14 @@ impl GpuSplatter {
                 Resource::Storage(&b.grad_alpha),
                 Resource::Storage(&b.proj_grad),
             ])?,
-            project_bwd: kernel(gpu, "splat_project_bwd", 6)?.bind(&[
+            project_bwd: kernel(gpu, "splat_project_bwd", 7)?.bind(&[
                 &b.gaussians,
                 &b.views,
                 &b.projected,
                 &b.proj_grad,
                 &b.gauss_grad,
                 &b.pose_grad,
+                &b.counts,
             ])?,
             scan_visible: Scan::new(arena, &blocks, &add, &b.visible_at, nv as u32)?,
             scan_offsets: Scan::new(arena, &blocks, &add, &b.offsets, nv as u32)?,
@@ -746,6 +779,8 @@ impl GpuSplatter {
             active: 0,
             half_counts: [0; 2],
             visible_slots: 0,
+            bounds: [Vec::new(), Vec::new()],
+            project_groups: 0,
             last: None,
         })
     }
@@ -797,6 +832,7 @@ impl GpuSplatter {
             });
         }
         self.half_counts[half as usize] = gaussians.len() as u32;
+        self.bounds[half as usize] = block_bounds(gaussians);
         if gaussians.is_empty() {
             return Ok(());
         }
@@ -832,12 +868,36 @@ impl GpuSplatter {
             bin_chunks: 0,
             bin_kept: 0,
             bin_pass: 0,
-            pad: [0; 3],
+            block_stride: self.caps.block_stride(),
+            pad: [0; 2],
         }
     }
 
     fn groups(&self, views: u32) -> [u32; 3] {
         [self.gaussian_count.div_ceil(256).max(1), views, 1]
+    }
+
+    /// Each view's list of the blocks it projects (its count, then the blocks), `stride`
+    /// words a view; sets the projection's workgroups to the longest.
+    fn block_lists(
+        &mut self,
+        cam: &PinholeCamera,
+        poses: &[WorldToCamera],
+        p: &RenderParams,
+    ) -> Vec<u32> {
+        let stride = p.block_stride as usize;
+        let bounds = &self.bounds[self.active as usize];
+        let mut lists = vec![0u32; poses.len() * stride];
+        let mut longest = 0;
+        for (v, pose) in poses.iter().enumerate() {
+            let blocks = visible_blocks(bounds, cam, pose, (p.tiles_x, p.tiles_y));
+            let list = &mut lists[v * stride..(v + 1) * stride];
+            list[0] = blocks.len() as u32;
+            list[1..=blocks.len()].copy_from_slice(&blocks);
+            longest = longest.max(blocks.len() as u32);
+        }
+        self.project_groups = longest;
+        lists
     }
 
     /// Projects, packs the slots that emit a tile, sorts them by depth and counts; returns
@@ -854,10 +914,17 @@ impl GpuSplatter {
             ..*p
         };
         self.stream.begin()?;
+        if self.project_groups < self.gaussian_count.div_ceil(BLOCK) {
+            // The slots of the blocks not projected emit nothing and are not projected:
+            // the compaction, the depth histogram and the backward pass read their counts.
+            let bytes = n as u64 * 4;
+            self.stream.fill_range(&self.b.counts, bytes, 0)?;
+            self.stream.fill_range(&self.b.visible_at, bytes, 0)?;
+        }
         self.stream.dispatch(
             &self.k.project,
             bytemuck::bytes_of(p),
-            self.groups(p.view_count),
+            [self.project_groups.max(1), p.view_count, 1],
             "project",
         )?;
         let visible = 8;
@@ -974,12 +1041,18 @@ impl GpuSplatter {
         }
         let gpu_views: Vec<GpuView> = poses.iter().map(to_gpu_view).collect();
         self.b.upload.write(&gpu_views)?;
+        let mut p = self.params(cam, views, f32::INFINITY);
+        let lists = self.block_lists(cam, poses, &p);
+        let at = self.caps.block_list_staged_at();
+        self.b.upload.write_at(at as usize, &lists)?;
         self.stream.begin()?;
         self.stream
             .copy(&self.b.upload, &self.b.views, (gpu_views.len() * 48) as u64)?;
+        let list_bytes = lists.len() as u64 * 4;
+        self.stream
+            .copy_region(&self.b.upload, at, &self.b.block_list, 0, list_bytes)?;
         self.stream.submit_and_wait()?;
 
-        let mut p = self.params(cam, views, f32::INFINITY);
         let mut timings = Vec::new();
         let total = self.project_and_count(&p, &mut timings)?;
         let mut stats = RenderStats {
@@ -996,6 +1069,10 @@ impl GpuSplatter {
         }
         stats.dropped = (total - kept) as u32;
         stats.visible_slots = self.visible_slots;
+        stats.blocks = self.bounds[self.active as usize].len() as u32 * views;
+        stats.projected_blocks = (0..views as usize)
+            .map(|v| lists[v * p.block_stride as usize])
+            .sum();
 
         self.stream.begin()?;
         self.record_binning(&p, views, kept as u32)?;

@@ -1,6 +1,7 @@
 //! Gaussian splatting: the record, the CPU reference renderer (forward and backward), PLY
 //! exchange, and the GPU renderer.
 
+pub mod blocks;
 pub mod cpu;
 pub mod gaussian;
 pub mod gpu;
