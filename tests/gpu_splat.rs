@@ -88,19 +88,15 @@ fn assert_forward_matches(scene: &[Gaussian], cam: &PinholeCamera, views: usize)
     t.finish();
 }
 
-/// Blocks of Gaussians ahead of the camera, behind it, and beside it out of view with a
-/// few large ones reaching in: the projection skips the blocks that cannot reach the
-/// image (`splat::blocks`), and the image is the CPU reference's, which projects them all.
-#[test]
-fn blocks_out_of_view_are_skipped_and_the_image_is_unchanged() {
-    let cam = camera(64, 48);
+/// Six blocks of 256 Gaussians: two ahead of a camera at the origin, two behind it, and two
+/// in a tight cluster beside its view (x / z = -0.75, the view's edge -0.53) of small
+/// Gaussians, but the second holds one 0.5 m across, which reaches in.
+fn blocks_around_the_camera() -> Vec<Gaussian> {
     let ahead = random_scene(512, (2.0, 6.0), 0.45, 5);
     let behind = ahead.iter().map(|g| Gaussian {
         mean: [g.mean[0], g.mean[1], -g.mean[2]],
         ..*g
     });
-    // Two blocks in a tight cluster beside the view (x / z = -0.75, the view's edge -0.53):
-    // small Gaussians, but the second block holds one 0.5 m across, which reaches in.
     let beside = ahead.iter().enumerate().map(|(i, g)| Gaussian {
         mean: [
             -3.0 + 0.01 * g.mean[0],
@@ -111,29 +107,63 @@ fn blocks_out_of_view_are_skipped_and_the_image_is_unchanged() {
         opacity_logit: if i == 256 { 3.0 } else { g.opacity_logit },
         ..*g
     });
-    let scene: Vec<Gaussian> = ahead.iter().copied().chain(behind).chain(beside).collect();
+    ahead.iter().copied().chain(behind).chain(beside).collect()
+}
+
+/// The largest colour difference between view `v` of the last render and the CPU reference.
+fn worst_colour(
+    splat: &mut GpuSplatter,
+    v: u32,
+    scene: &[Gaussian],
+    cam: &PinholeCamera,
+    pose: &WorldToCamera,
+) -> f64 {
+    let gpu = splat.read_view(v).unwrap();
+    let cpu = cpu::render(scene, cam, pose);
+    (0..cpu.colour.len())
+        .flat_map(|k| (0..3).map(move |c| (k, c)))
+        .map(|(k, c)| (gpu.colour[k][c] as f64 - cpu.colour[k][c]).abs())
+        .fold(0.0, f64::max)
+}
+
+/// The projection skips the blocks that cannot reach the image (`splat::blocks`), and the
+/// image is the CPU reference's, which projects them all.
+#[test]
+fn blocks_out_of_view_are_skipped_and_the_image_is_unchanged() {
+    let cam = camera(64, 48);
+    let scene = blocks_around_the_camera();
     let t = test_gpu(arena());
     let caps = SplatCapacities {
         max_gaussians: scene.len() as u32,
-        max_views: 1,
+        max_views: 2,
         width: cam.width,
         height: cam.height,
         max_intersections: 200_000,
     };
     let mut splat = GpuSplatter::new(&t.gpu, &t.arena, caps).unwrap();
     splat.upload_gaussians(&scene).unwrap();
-    let pose = WorldToCamera(Se3::identity());
-    let stats = splat.render(&cam, &[pose]).unwrap();
+    let near = WorldToCamera(Se3::identity());
+    let stats = splat.render(&cam, &[near]).unwrap();
     assert_eq!(stats.blocks, 6);
     // Ahead (2) and the beside block that reaches in; not behind (2) or the other.
     assert_eq!(stats.projected_blocks, 3);
-    let gpu = splat.read_view(0).unwrap();
-    let cpu = cpu::render(&scene, &cam, &pose);
-    let worst = (0..cpu.colour.len())
-        .flat_map(|k| (0..3).map(move |c| (k, c)))
-        .map(|(k, c)| (gpu.colour[k][c] as f64 - cpu.colour[k][c]).abs())
-        .fold(0.0, f64::max);
+    let worst = worst_colour(&mut splat, 0, &scene, &cam, &near);
     assert!(worst <= 2e-3, "colour differs by {worst:.2e}");
+    // 20 m back the camera sees every block. Rendered in the second view first, then beside
+    // the near view in one batch: the near view's skipped slots must not keep the counts
+    // the far view's render left there.
+    let far = WorldToCamera(Se3::from_rt(
+        nalgebra::Matrix3::identity(),
+        nalgebra::Vector3::new(0.0, 0.0, 20.0),
+    ));
+    let stats = splat.render(&cam, &[far, far]).unwrap();
+    assert_eq!(stats.projected_blocks, 12);
+    let stats = splat.render(&cam, &[far, near]).unwrap();
+    assert_eq!(stats.projected_blocks, 6 + 3);
+    for (v, pose) in [(0, &far), (1, &near)] {
+        let worst = worst_colour(&mut splat, v, &scene, &cam, pose);
+        assert!(worst <= 2e-3, "view {v}: colour differs by {worst:.2e}");
+    }
     drop(splat);
     t.finish();
 }

@@ -75,10 +75,7 @@ pub fn visible_blocks(
     pose: &WorldToCamera,
     tiles: (u32, u32),
 ) -> Vec<u32> {
-    let (wt, ht) = (
-        f64::from(tiles.0 * TILE),
-        f64::from(tiles.1 * TILE),
-    );
+    let (wt, ht) = (f64::from(tiles.0 * TILE), f64::from(tiles.1 * TILE));
     let lim_x = JACOBIAN_FOV_LIMIT * 0.5 * f64::from(cam.width) / cam.fx;
     let lim_y = JACOBIAN_FOV_LIMIT * 0.5 * f64::from(cam.height) / cam.fy;
     // A mean can have a tile only on the inner side of four planes through the camera,

@@ -90,6 +90,11 @@ const HIST_BUCKETS: usize = 1024;
 /// The depth range of the overflow histogram, metres.
 const HIST_FAR: f32 = 1000.0;
 
+/// Where the projection's sums come back in the read-back buffer (bytes; each a pair of
+/// words, `Scan::record_with_total`): the intersections, and the slots that emit a tile.
+const READBACK_TOTAL: u64 = 0;
+const READBACK_VISIBLE: u64 = 8;
+
 /// llvmpipe stops an invocation after this many loop iterations, all its loops together
 /// (and says nothing).
 const LOOP_LIMIT: u32 = 65535;
@@ -553,6 +558,8 @@ pub struct GpuSplatter {
     /// for the views being rendered (the most blocks a view projects).
     bounds: [Vec<BlockBound>; 2],
     project_groups: u32,
+    /// Whether some view of the render skips a block (whose slots are then zeroed).
+    skips_blocks: bool,
     /// The batch last rendered: camera and view count.
     last: Option<(PinholeCamera, u32)>,
 }
@@ -781,6 +788,7 @@ impl GpuSplatter {
             visible_slots: 0,
             bounds: [Vec::new(), Vec::new()],
             project_groups: 0,
+            skips_blocks: false,
             last: None,
         })
     }
@@ -888,15 +896,17 @@ impl GpuSplatter {
         let stride = p.block_stride as usize;
         let bounds = &self.bounds[self.active as usize];
         let mut lists = vec![0u32; poses.len() * stride];
-        let mut longest = 0;
+        let (mut longest, mut skips) = (0, false);
         for (v, pose) in poses.iter().enumerate() {
             let blocks = visible_blocks(bounds, cam, pose, (p.tiles_x, p.tiles_y));
             let list = &mut lists[v * stride..(v + 1) * stride];
             list[0] = blocks.len() as u32;
             list[1..=blocks.len()].copy_from_slice(&blocks);
             longest = longest.max(blocks.len() as u32);
+            skips |= blocks.len() < bounds.len();
         }
         self.project_groups = longest;
+        self.skips_blocks = skips;
         lists
     }
 
@@ -914,7 +924,7 @@ impl GpuSplatter {
             ..*p
         };
         self.stream.begin()?;
-        if self.project_groups < self.gaussian_count.div_ceil(BLOCK) {
+        if self.skips_blocks {
             // The slots of the blocks not projected emit nothing and are not projected:
             // the compaction, the depth histogram and the backward pass read their counts.
             let bytes = n as u64 * 4;
@@ -927,7 +937,7 @@ impl GpuSplatter {
             [self.project_groups.max(1), p.view_count, 1],
             "project",
         )?;
-        let visible = 8;
+        let visible = READBACK_VISIBLE;
         let (vis, readback) = (&self.b.visible_at, &self.b.readback);
         self.k
             .scan_visible
@@ -961,7 +971,7 @@ impl GpuSplatter {
             [m.div_ceil(256), 1, 1],
             "gather",
         )?;
-        let total = 0;
+        let total = READBACK_TOTAL;
         let (offsets, readback) = (&self.b.offsets, &self.b.readback);
         self.k
             .scan_offsets
