@@ -1,7 +1,7 @@
 #version 450
 // Projects every Gaussian into every view: EWA covariance, conic, opacity-aware radius, the
 // tiles it touches and how many (0 when culled); each (view, Gaussian) slot's depth code
-// and whether it emits a tile (1 or 0, for splat_compact.comp). x: Gaussian, y: view.
+// and whether it emits a tile (1 or 0, for splat_compact.comp). x: block, y: view.
 // The Gaussians are read as texels of 8 bytes, 7 a Gaussian: on llvmpipe a storage-buffer
 // load is a loop over the lanes for each 32-bit word (splat_raster.comp), a texel fetch one
 // vector gather.
@@ -43,13 +43,19 @@ Gaussian fetch_gaussian(uint i) {
 void main() {
     // A workgroup is one block of the view's list (src/splat/blocks.rs): the blocks the
     // host found may reach the image. The other blocks' counts are zeroed before.
+    // Its emit flag goes to `visible` in dispatch order (view, list position, lane), which
+    // is slot order: a workgroup past its view's list, or a lane past the last Gaussian,
+    // flags 0.
     uint v = gl_WorkGroupID.y;
     uint list = v * P.block_stride;
+    uint flag_at = (v * gl_NumWorkGroups.x + gl_WorkGroupID.x) * BLOCK + gl_LocalInvocationID.x;
     if (gl_WorkGroupID.x >= block_list[list]) {
+        visible[flag_at] = 0u;
         return;
     }
     uint g = block_list[list + 1u + gl_WorkGroupID.x] * BLOCK + gl_LocalInvocationID.x;
     if (g >= P.gaussian_count) {
+        visible[flag_at] = 0u;
         return;
     }
     uint slot = v * P.gaussian_count + g;
@@ -61,5 +67,5 @@ void main() {
     projected[slot] = p;
     counts[slot] = count;
     depth_codes[slot] = depth_code(p.depth);
-    visible[slot] = count > 0u ? 1u : 0u;
+    visible[flag_at] = count > 0u ? 1u : 0u;
 }

@@ -47,7 +47,7 @@ struct RenderParams {
     uint bin_kept;         // the intersections binned (at most intersection_capacity)
     uint bin_pass;         // splat_bin_walk.comp: 0 counts, 1 places
     uint block_stride;     // splat_project.comp: words per view in its list of blocks
-    uint pad1;
+    uint project_groups;   // splat_compact.comp: the projection's workgroups per view
     uint pad2;
 };
 

@@ -33,7 +33,9 @@ const BLEND_FLOPS: f64 = 20.0;
 /// What one render had to work with.
 struct Counts {
     gaussians: f64,
-    /// The (view, Gaussian) slots that emit a tile: those the depth sort orders.
+    /// The slots projected (the blocks kept, `splat::blocks`), and those that emit a tile:
+    /// those the depth sort orders.
+    projected: f64,
     sorted: f64,
     in_view: f64,
     intersections: f64,
@@ -47,21 +49,21 @@ struct Counts {
 fn kernel_cost(label: &str, dispatches: f64, c: &Counts) -> (f64, f64) {
     let per_pass = |(b, f): (f64, f64)| (b * dispatches, f * dispatches);
     match label {
-        // Every Gaussian read and its projection and tile count written.
+        // Every Gaussian of the blocks kept read, its projection and tile count written.
         "project" => (
-            c.gaussians * (GAUSSIAN_BYTES as f64 + PROJECTED_BYTES + 4.0),
-            c.gaussians * PROJECT_FLOPS,
+            c.projected * (GAUSSIAN_BYTES as f64 + PROJECTED_BYTES + 4.0),
+            c.projected * PROJECT_FLOPS,
         ),
         "depth histogram" => (c.gaussians * PROJECTED_BYTES, c.gaussians * 4.0),
-        // Every slot's count, place and depth code read; the sorted ones' key and value
-        // written.
-        "compact" => (c.gaussians * 12.0 + c.sorted * 8.0, 0.0),
-        // The prefix sums over the slots' visibility, the sorted slots' counts and then the
+        // Every projected slot's place and count read; the sorted ones' depth code read and
+        // their key and value written.
+        "compact" => (c.projected * 8.0 + c.sorted * 12.0, 0.0),
+        // The prefix sums over the projected slots' flags, the sorted slots' counts and the
         // binning's (tile, chunk) counters, whatever their dispatches: each read and
         // written twice (block sums, then the add).
         "scan" => {
             let chunks = bin_chunks(c.intersections as u32, c.tiles as u32);
-            let values = c.gaussians + c.sorted + c.tiles * chunks as f64;
+            let values = c.projected + c.sorted + c.tiles * chunks as f64;
             (values * 16.0, 2.0 * values)
         }
         // Each sorted slot's depth-order index and count read, its count written in order.
@@ -70,16 +72,16 @@ fn kernel_cost(label: &str, dispatches: f64, c: &Counts) -> (f64, f64) {
         // read and written (scatter).
         l if l == DEPTH_SORT[0] => per_pass((c.sorted * 4.0, c.sorted * 2.0)),
         l if l == DEPTH_SORT[1] => per_pass((c.sorted * 16.0, c.sorted * 4.0)),
-        // Each slot's place in depth order, projection and tile box read, and its rows'
-        // spans found; each intersection's counter read and written; placing also writes
-        // each intersection's slot.
+        // Each sorted slot's place in depth order, projection and tile box read, and its
+        // rows' spans found; each intersection's counter read and written; placing also
+        // writes each intersection's slot.
         l if l == BINNING[0] => (
-            c.gaussians * (4.0 + PROJECTED_BYTES) + c.intersections * 8.0,
-            c.gaussians * SPAN_FLOPS + c.intersections,
+            c.sorted * (4.0 + PROJECTED_BYTES) + c.intersections * 8.0,
+            c.sorted * SPAN_FLOPS + c.intersections,
         ),
         l if l == BINNING[2] => (
-            c.gaussians * (4.0 + PROJECTED_BYTES) + c.intersections * 12.0,
-            c.gaussians * SPAN_FLOPS + c.intersections,
+            c.sorted * (4.0 + PROJECTED_BYTES) + c.intersections * 12.0,
+            c.sorted * SPAN_FLOPS + c.intersections,
         ),
         // Two counters read and a range written per tile.
         l if l == BINNING[1] => (c.tiles * 16.0, c.tiles),
@@ -166,6 +168,7 @@ pub fn run(a: &RenderBenchArgs, map: &Path) -> anyhow::Result<()> {
         let wall = start.elapsed().as_secs_f64() / repeats;
         let counts = Counts {
             gaussians: sub.gaussians.len() as f64,
+            projected: (blocks.0 * BLOCK).min(sub.gaussians.len() as u32) as f64,
             sorted: sorted as f64,
             in_view: centres_in_view(&sub.gaussians, &cam, &truth) as f64,
             intersections: intersections as f64,
@@ -293,6 +296,7 @@ mod tests {
     fn sort_passes_add_up_and_the_scan_is_counted_once() {
         let c = Counts {
             gaussians: 1000.0,
+            projected: 800.0,
             sorted: 600.0,
             in_view: 500.0,
             intersections: 5000.0,
@@ -308,11 +312,16 @@ mod tests {
         assert_eq!(place.0 - count.0, 4.0 * c.intersections);
         assert_eq!(kernel_cost("scan", 2.0, &c), kernel_cost("scan", 30.0, &c));
         assert_eq!(kernel_cost("unknown", 1.0, &c), (0.0, 0.0));
-        // The sort orders only the slots that emit a tile; the compaction reads them all.
+        // The sort orders only the slots that emit a tile; the compaction reads every
+        // projected one; the projection reads only the blocks kept.
         assert_eq!(kernel_cost(DEPTH_SORT[0], 1.0, &c).0, 4.0 * c.sorted);
         assert_eq!(
             kernel_cost("compact", 1.0, &c).0,
-            12.0 * c.gaussians + 8.0 * c.sorted
+            8.0 * c.projected + 12.0 * c.sorted
+        );
+        assert_eq!(
+            kernel_cost("project", 1.0, &c).1,
+            PROJECT_FLOPS * c.projected
         );
     }
 }

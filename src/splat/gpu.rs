@@ -66,7 +66,9 @@ pub struct RenderParams {
     pub bin_pass: u32,
     /// Words per view in the projection's list of blocks (its count, then the blocks).
     pub block_stride: u32,
-    pub pad: [u32; 2],
+    /// The projection's workgroups per view (the compaction finds its flags' slots).
+    pub project_groups: u32,
+    pub pad: u32,
 }
 
 /// Mirrors `RadixParams` in `shaders-glsl/radix_types.glsl`.
@@ -161,6 +163,11 @@ impl SplatCapacities {
         self.max_gaussians.div_ceil(BLOCK) + 1
     }
 
+    /// The projection's emit flags at most: a whole block for every block of every view.
+    fn flag_capacity(&self) -> u64 {
+        self.max_views as u64 * self.max_gaussians.div_ceil(BLOCK) as u64 * BLOCK as u64
+    }
+
     /// Bytes of the projection's lists of blocks, one a view.
     fn block_list_bytes(&self) -> u64 {
         self.max_views as u64 * self.block_stride() as u64 * 4
@@ -193,7 +200,8 @@ impl SplatCapacities {
         let t = self.tiles_per_view() as u64 * self.max_views as u64;
         let px = self.width as u64 * self.height as u64 * self.max_views as u64;
         self.max_gaussians as u64 * (2 * GAUSSIAN_BYTES)
-            + nv * (64 + 4 + 4 + 4 + 4 + 40)
+            + nv * (64 + 4 + 4 + 4 + 40)
+            + self.flag_capacity() * 4
             + self.block_list_bytes()
             + nv * 16
             + nv.div_ceil(1024) * RADIX * 4 * 2
@@ -514,7 +522,8 @@ struct Buffers {
     views: Buffer,
     projected: Buffer,
     counts: Buffer,
-    /// Whether each slot emits a tile, then (scanned) its place among those that do.
+    /// Whether each slot the projection projected emits a tile (in its dispatch order:
+    /// view, list position, lane), then (scanned) its place among those that do.
     visible_at: Buffer,
     /// Per view, the blocks the projection projects: their count, then their indices.
     block_list: Buffer,
@@ -662,7 +671,7 @@ impl GpuSplatter {
             views: dl(caps.max_views as u64 * 48)?,
             projected: dl(nv * 64)?,
             counts: dl(nv * 4)?,
-            visible_at: dl(nv * 4)?,
+            visible_at: dl(caps.flag_capacity() * 4)?,
             block_list: dl(caps.block_list_bytes())?,
             offsets: dl(nv * 4)?,
             order: dl(nv * 4)?,
@@ -716,12 +725,13 @@ impl GpuSplatter {
                 Resource::Storage(&b.visible_at),
                 Resource::Storage(&b.block_list),
             ])?,
-            compact: kernel(gpu, "splat_compact", 5)?.bind(&[
+            compact: kernel(gpu, "splat_compact", 6)?.bind(&[
                 &b.counts,
                 &b.visible_at,
                 &depth_codes,
                 &keys_a[0],
                 &keys_a[1],
+                &b.block_list,
             ])?,
             gather: kernel(gpu, "splat_gather_counts", 3)?
                 .bind(&[&b.order, &b.counts, &b.offsets])?,
@@ -771,7 +781,13 @@ impl GpuSplatter {
                 &b.pose_grad,
                 &b.counts,
             ])?,
-            scan_visible: Scan::new(arena, &blocks, &add, &b.visible_at, nv as u32)?,
+            scan_visible: Scan::new(
+                arena,
+                &blocks,
+                &add,
+                &b.visible_at,
+                caps.flag_capacity() as u32,
+            )?,
             scan_offsets: Scan::new(arena, &blocks, &add, &b.offsets, nv as u32)?,
             scan_bins: Scan::new(arena, &blocks, &add, &b.bins, caps.bin_counters() as u32)?,
         };
@@ -877,7 +893,8 @@ impl GpuSplatter {
             bin_kept: 0,
             bin_pass: 0,
             block_stride: self.caps.block_stride(),
-            pad: [0; 2],
+            project_groups: self.project_groups.max(1),
+            pad: 0,
         }
     }
 
@@ -919,33 +936,34 @@ impl GpuSplatter {
         timings: &mut Vec<DispatchTiming>,
     ) -> GpuResult<u64> {
         let n = p.gaussian_count * p.view_count;
-        let all = RenderParams {
-            pass_count: n,
-            ..*p
-        };
         self.stream.begin()?;
         if self.skips_blocks {
-            // The slots of the blocks not projected emit nothing and are not projected:
-            // the compaction, the depth histogram and the backward pass read their counts.
-            let bytes = n as u64 * 4;
-            self.stream.fill_range(&self.b.counts, bytes, 0)?;
-            self.stream.fill_range(&self.b.visible_at, bytes, 0)?;
+            // The slots of the blocks not projected emit nothing: the depth histogram, the
+            // backward pass and the densification's statistics read their counts.
+            self.stream.fill_range(&self.b.counts, n as u64 * 4, 0)?;
         }
+        let groups = p.project_groups;
         self.stream.dispatch(
             &self.k.project,
             bytemuck::bytes_of(p),
-            [self.project_groups.max(1), p.view_count, 1],
+            [groups, p.view_count, 1],
             "project",
         )?;
+        // One flag for each slot projected, in the projection's dispatch order.
+        let flags = groups * BLOCK * p.view_count;
         let visible = READBACK_VISIBLE;
         let (vis, readback) = (&self.b.visible_at, &self.b.readback);
         self.k
             .scan_visible
-            .record_with_total(&mut self.stream, vis, n, readback, visible)?;
+            .record_with_total(&mut self.stream, vis, flags, readback, visible)?;
+        let all = RenderParams {
+            pass_count: flags,
+            ..*p
+        };
         self.stream.dispatch(
             &self.k.compact,
             bytemuck::bytes_of(&all),
-            [n.div_ceil(256), 1, 1],
+            [flags.div_ceil(BLOCK), 1, 1],
             "compact",
         )?;
         self.stream.submit_and_wait()?;
@@ -1053,6 +1071,7 @@ impl GpuSplatter {
         self.b.upload.write(&gpu_views)?;
         let mut p = self.params(cam, views, f32::INFINITY);
         let lists = self.block_lists(cam, poses, &p);
+        p.project_groups = self.project_groups.max(1);
         let at = self.caps.block_list_staged_at();
         self.b.upload.write_at(at as usize, &lists)?;
         self.stream.begin()?;
