@@ -1,7 +1,8 @@
 #version 450
-// Projects every Gaussian into every view: EWA covariance, conic, opacity-aware radius, the
-// tiles it touches and how many (0 when culled); each (view, Gaussian) slot's depth code
-// and whether it emits a tile (1 or 0, for splat_compact.comp). x: block, y: view.
+// Projects the Gaussians of the blocks the host kept (src/splat/blocks.rs) into each view:
+// EWA covariance, conic, opacity-aware radius, the tiles it touches and how many (0 when
+// culled); each (view, Gaussian) slot's depth code and whether it emits a tile (1 or 0,
+// for splat_compact.comp). x: position in the view's list of blocks, y: view.
 // The Gaussians are read as texels of 8 bytes, 7 a Gaussian: on llvmpipe a storage-buffer
 // load is a loop over the lanes for each 32-bit word (splat_raster.comp), a texel fetch one
 // vector gather.

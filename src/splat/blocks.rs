@@ -1,5 +1,5 @@
 //! Culling whole blocks of Gaussians on the host before the projection: the GPU projects
-//! only the blocks of [`BLOCK`] consecutive Gaussians that some of could reach the image.
+//! only the blocks of [`BLOCK`] consecutive Gaussians some of which could reach the image.
 //! A submap is gathered voxel by voxel, so a block is a few neighbouring voxels; on a street
 //! most of a 150 m submap lies behind or beside the camera (87% of revisit frame 1120's
 //! Gaussians), and projecting them was the largest part of a render after the raster.
