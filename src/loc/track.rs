@@ -11,6 +11,7 @@ use super::relocalize::{box_gray, to_f32, RelocError, Relocalizer, Report};
 use crate::data::image::RgbImage;
 use crate::features::matching::Match;
 use crate::features::Features;
+use crate::geom::pose::pose_delta;
 use crate::geom::{CameraToWorld, PinholeCamera};
 
 /// Tracking starts close to the truth, so a true match lands near where the prediction puts
@@ -144,6 +145,15 @@ impl Relocalizer {
                     };
                     if let Some(a) = self.align_to(&reference, &kf.pose, &pose, &luma, &mut report)
                     {
+                        // Which of the two moved the pose, and how far (GSRELOC_LOG=...=debug).
+                        let from = |p: &CameraToWorld| pose_delta(predicted, p);
+                        tracing::debug!(
+                            "PnP {:.3} m {:.2} deg from the prediction, the alignment {:.3} m {:.2} deg",
+                            from(&pose).0,
+                            from(&pose).1,
+                            from(&a).0,
+                            from(&a).1
+                        );
                         pose = a;
                     }
                 }
