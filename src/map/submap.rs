@@ -1,6 +1,6 @@
 //! Submap selection: the voxels within a radius of a position, nearest first, filled into a
-//! fixed capacity of Gaussians (the GPU submap), and laid out in stored order. What does not fit is the farthest and is
-//! counted, never silently lost.
+//! fixed capacity of Gaussians (the GPU submap), and laid out in stored order. What does not
+//! fit is the farthest and is counted, never silently lost.
 
 use super::tileset::{TileSet, TileSetError};
 use crate::splat::Gaussian;
