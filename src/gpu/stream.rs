@@ -200,10 +200,7 @@ impl Stream {
     /// Records filling the whole of `dst` with the 32-bit `value`.
     pub fn fill(&mut self, dst: &Buffer, value: u32) -> GpuResult<()> {
         self.ensure_recording("Stream::fill")?;
-        let d = &self.shared.device;
-        // SAFETY: recording (checked above); `dst` is a live buffer of this device.
-        unsafe { d.cmd_fill_buffer(self.cmd, dst.handle(), 0, vk::WHOLE_SIZE, value) };
-        full_barrier(d, self.cmd);
+        self.record_fill(dst, vk::WHOLE_SIZE, value);
         Ok(())
     }
 
@@ -219,12 +216,18 @@ impl Stream {
                 ),
             });
         }
-        let d = &self.shared.device;
-        // SAFETY: recording (checked above); `dst` is a live buffer of this device and the
-        // range lies within it, its size a multiple of 4.
-        unsafe { d.cmd_fill_buffer(self.cmd, dst.handle(), 0, bytes, value) };
-        full_barrier(d, self.cmd);
+        self.record_fill(dst, bytes, value);
         Ok(())
+    }
+
+    /// Records the fill of `dst`'s first `size` bytes (or `vk::WHOLE_SIZE`); the callers
+    /// have checked that the stream records and that the size fits.
+    fn record_fill(&mut self, dst: &Buffer, size: vk::DeviceSize, value: u32) {
+        let d = &self.shared.device;
+        // SAFETY: the stream is recording (checked by the callers); `dst` is a live buffer
+        // of this device and `size` is WHOLE_SIZE or a multiple of 4 within it.
+        unsafe { d.cmd_fill_buffer(self.cmd, dst.handle(), 0, size, value) };
+        full_barrier(d, self.cmd);
     }
 
     /// Records a dispatch of `groups` workgroups with `push` as its push constants.

@@ -146,13 +146,14 @@ impl Relocalizer {
                     if let Some(a) = self.align_to(&reference, &kf.pose, &pose, &luma, &mut report)
                     {
                         // Which of the two moved the pose, and how far (GSRELOC_LOG=...=debug).
-                        let from = |p: &CameraToWorld| pose_delta(predicted, p);
+                        let (pnp, aligned) =
+                            (pose_delta(predicted, &pose), pose_delta(predicted, &a));
                         tracing::debug!(
                             "PnP {:.3} m {:.2} deg from the prediction, the alignment {:.3} m {:.2} deg",
-                            from(&pose).0,
-                            from(&pose).1,
-                            from(&a).0,
-                            from(&a).1
+                            pnp.0,
+                            pnp.1,
+                            aligned.0,
+                            aligned.1
                         );
                         pose = a;
                     }

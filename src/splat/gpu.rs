@@ -563,10 +563,8 @@ pub struct GpuSplatter {
     half_counts: [u32; 2],
     /// The slots the last projection found emitting a tile (sorted, then binned).
     visible_slots: u32,
-    /// Each half's blocks of Gaussians (`splat::blocks`), and the projection's workgroups
-    /// for the views being rendered (the most blocks a view projects).
+    /// Each half's blocks of Gaussians (`splat::blocks`).
     bounds: [Vec<BlockBound>; 2],
-    project_groups: u32,
     /// Whether some view of the render skips a block (whose slots are then zeroed).
     skips_blocks: bool,
     /// The batch last rendered: camera and view count.
@@ -803,7 +801,6 @@ impl GpuSplatter {
             half_counts: [0; 2],
             visible_slots: 0,
             bounds: [Vec::new(), Vec::new()],
-            project_groups: 0,
             skips_blocks: false,
             last: None,
         })
@@ -893,7 +890,7 @@ impl GpuSplatter {
             bin_kept: 0,
             bin_pass: 0,
             block_stride: self.caps.block_stride(),
-            project_groups: self.project_groups.max(1),
+            project_groups: 1,
             pad: 0,
         }
     }
@@ -903,12 +900,12 @@ impl GpuSplatter {
     }
 
     /// Each view's list of the blocks it projects (its count, then the blocks), `stride`
-    /// words a view; sets the projection's workgroups to the longest.
+    /// words a view; sets the projection's workgroups in `p` to the longest.
     fn block_lists(
         &mut self,
         cam: &PinholeCamera,
         poses: &[WorldToCamera],
-        p: &RenderParams,
+        p: &mut RenderParams,
     ) -> Vec<u32> {
         let stride = p.block_stride as usize;
         let bounds = &self.bounds[self.active as usize];
@@ -922,7 +919,7 @@ impl GpuSplatter {
             longest = longest.max(blocks.len() as u32);
             skips |= blocks.len() < bounds.len();
         }
-        self.project_groups = longest;
+        p.project_groups = longest.max(1);
         self.skips_blocks = skips;
         lists
     }
@@ -1070,8 +1067,7 @@ impl GpuSplatter {
         let gpu_views: Vec<GpuView> = poses.iter().map(to_gpu_view).collect();
         self.b.upload.write(&gpu_views)?;
         let mut p = self.params(cam, views, f32::INFINITY);
-        let lists = self.block_lists(cam, poses, &p);
-        p.project_groups = self.project_groups.max(1);
+        let lists = self.block_lists(cam, poses, &mut p);
         let at = self.caps.block_list_staged_at();
         self.b.upload.write_at(at as usize, &lists)?;
         self.stream.begin()?;
