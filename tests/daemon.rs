@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 
 use gsreloc::daemon::budget::Level;
 use gsreloc::daemon::config::{PriorConfig, SearchBox, TrackConfig};
+use gsreloc::daemon::keyframes::KeyframeWorker;
 use gsreloc::daemon::method::Method;
 use gsreloc::daemon::metrics::Summary;
 use gsreloc::daemon::motion::Platform;
@@ -113,6 +114,12 @@ fn track_config(deadline_ms: f64) -> Setup {
 }
 
 fn tracker(t: &common::TestGpu, s: &Street, cfg: &Setup) -> Tracker {
+    tracker_with(t, s, cfg, None)
+}
+
+/// The tracker, with its keyframes made alongside the live path or not (None: as the
+/// device decides, [`KeyframeWorker::alongside`]).
+fn tracker_with(t: &common::TestGpu, s: &Street, cfg: &Setup, alongside: Option<bool>) -> Tracker {
     let reloc_cfg = RelocConfig {
         search: SearchConfig {
             batch: 1,
@@ -134,9 +141,15 @@ fn tracker(t: &common::TestGpu, s: &Street, cfg: &Setup) -> Tracker {
     };
     let f = extractor(FeatureKind::Sift, 1000, None).unwrap();
     let reloc = Relocalizer::new(&t.gpu, s.cam, reloc_cfg, f).unwrap();
+    let sift = Box::new(|| extractor(FeatureKind::Sift, 1000, None));
+    let mut worker = KeyframeWorker::beside(&t.gpu, &reloc, sift).unwrap();
+    if let Some(a) = alongside {
+        worker = worker.with_alongside(a);
+    }
     let (file, method) = (cfg.file.clone(), cfg.method.clone());
     let rig = rig_of(&s.set, &file, None);
-    Tracker::new(reloc, Arc::clone(&s.set), file, method, rig, s.frames[0].1)
+    let prior = s.frames[0].1;
+    Tracker::new(reloc, Arc::clone(&s.set), file, method, rig, prior, worker)
 }
 
 fn loop_config(cfg: &Setup, every_frame: bool) -> LoopConfig {
@@ -248,6 +261,44 @@ fn a_rendered_drive_tracks_to_millimetres_without_device_allocations() {
     );
     assert_eq!(summary.counts.tracking + summary.counts.relocalizing, 40);
     drop(tr);
+    t.finish();
+}
+
+#[test]
+fn keyframes_made_alongside_the_live_path_give_the_track_of_those_waited_for() {
+    // Every frame of a replay waits for the keyframe asked for after the frame before, so
+    // the keyframe worker's two ways (the live path going on while it renders, on a GPU;
+    // waiting between frames, on lavapipe) must give the same poses, to the bit.
+    let _serial = serial();
+    let t = common::test_gpu(common::small_arena());
+    let s = street_map(&t, "alongside", 24);
+    let cfg = track_config(60_000.0);
+    let bytes = drive_bytes(&s, 24);
+    let mut runs = Vec::new();
+    for alongside in [true, false] {
+        let mut tr = tracker_with(&t, &s, &cfg, Some(alongside));
+        let (summary, outs) = run_stream(&mut tr, bytes.clone(), &loop_config(&cfg, true));
+        assert_eq!(outs.len(), 24);
+        // The first frame's keyframe is made on the live path (the relocalization's could
+        // not be made before it), every other by the worker.
+        let live: u32 = outs.iter().map(|o| o.renders).sum();
+        assert!(
+            live <= 1,
+            "alongside {alongside}: {live} renders on the live path"
+        );
+        assert!(
+            summary.counts.keyframes >= 3,
+            "alongside {alongside}: {} keyframes from the worker",
+            summary.counts.keyframes
+        );
+        runs.push(outs);
+        drop(tr);
+    }
+    for (a, b) in runs[0].iter().zip(&runs[1]) {
+        assert_eq!(a.status, b.status, "frame {}", a.seq);
+        assert_eq!(a.pose, b.pose, "frame {}", a.seq);
+        assert_eq!(a.keyframe, b.keyframe, "frame {}", a.seq);
+    }
     t.finish();
 }
 

@@ -37,6 +37,7 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
     use std::time::Duration;
 
     use gsreloc::daemon::config::{PriorConfig, SearchBox, TrackConfig};
+    use gsreloc::daemon::keyframes::KeyframeWorker;
     use gsreloc::daemon::method::Method;
     use gsreloc::daemon::motion::Platform;
     use gsreloc::daemon::protocol::{encode_frame, FrameReader, PixelFormat};
@@ -123,6 +124,8 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
         };
         let kind: FeatureKind = a.features.parse()?;
         let reloc = Relocalizer::new(&gpu, cam, reloc_cfg, extractor(kind, 1000, None)?)?;
+        let worker =
+            KeyframeWorker::beside(&gpu, &reloc, Box::new(move || extractor(kind, 1000, None)))?;
         let rig = rig_of(&set, &cfg, None);
         let mut tracker = Tracker::new(
             reloc,
@@ -131,6 +134,7 @@ pub fn bench_track(a: &TrackBenchArgs) -> anyhow::Result<()> {
             method.clone(),
             rig,
             street::pose_at(0.0),
+            worker,
         );
         let bytes = frames.clone();
         let (tx, rx) = crossbeam::channel::unbounded();

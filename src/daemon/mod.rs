@@ -11,6 +11,8 @@
 
 pub mod budget;
 pub mod config;
+#[cfg(feature = "opencv")]
+pub mod keyframes;
 pub mod method;
 pub mod metrics;
 pub mod motion;
@@ -187,8 +189,10 @@ pub struct BetweenFrames {
     pub swapped: bool,
     /// A submap was made ready but not swapped in (a voxel's CRC, a truncated file).
     pub submap_failed: bool,
-    /// Seconds spent making a keyframe (None: none was made).
-    pub keyframe_s: Option<f64>,
+    /// Keyframes the keyframe worker made since the last frame (collected by now), and the
+    /// seconds it spent on them.
+    pub keyframes: u32,
+    pub keyframe_s: f64,
 }
 
 /// Set by SIGINT and SIGTERM; every thread of the loop watches it.
@@ -560,11 +564,13 @@ fn track_frames(
         if between.submap_failed {
             ingest.submap_failures.fetch_add(1, Ordering::SeqCst);
         }
-        if let Some(s) = between.keyframe_s {
-            ingest.keyframes.fetch_add(1, Ordering::SeqCst);
+        if between.keyframes > 0 {
+            ingest
+                .keyframes
+                .fetch_add(between.keyframes as u64, Ordering::SeqCst);
             ingest
                 .keyframe_us
-                .fetch_add((s * 1e6) as u64, Ordering::SeqCst);
+                .fetch_add((between.keyframe_s * 1e6) as u64, Ordering::SeqCst);
         }
     }
 }

@@ -14,6 +14,7 @@ use crossbeam::channel::{Receiver, Sender};
 
 use super::budget::Level;
 use super::config::{SearchBox, TrackConfig};
+use super::keyframes::KeyframeWorker;
 use super::method::Method;
 use super::motion::{in_world_axes, Measurement, ModelError, MotionModel, PoseCovariance, Rig};
 use super::motion::{Platform, State as Filter};
@@ -91,8 +92,9 @@ struct Lead {
 /// - Every frame: the camera's gap again, either way.
 /// - Live: the newest frame once this one (and the keyframe, if one is made) is done, and at
 ///   least the camera's next; frames come a period apart, so the newest is a whole number
-///   of periods on. The trigger asks about the frame that comes if no keyframe is made:
-///   asked with the keyframe's time counted in, it made every frame tracked at 10 Hz on
+///   of periods on. Where the tracker waits for each keyframe between frames, the trigger
+///   asks about the frame that comes if no keyframe is made: asked with the keyframe's
+///   time counted in, it made every frame tracked at 10 Hz on
 ///   lavapipe its own keyframe (the frame asked about lay 3 frames, 5 m, on, past the
 ///   trigger, because of the keyframe itself), and a third of the frames were tracked.
 /// - The walk behind a relocalization: the next frame held, unless the walk has caught up
@@ -186,10 +188,19 @@ pub struct Tracker {
     road: RoadGrid,
     road_from_map: bool,
     /// The keyframe tracked frames are matched against, and the next one when it is due:
-    /// the pose to render it at (predicted for the next frame) and its size.
+    /// the pose to render it at (predicted for the frames it will serve) and its size.
     keyframe: Option<Keyframe>,
     keyframe_due: Option<(CameraToWorld, u32)>,
     keyframes_made: u64,
+    /// The worker that renders the due keyframes off the live path, the version of the
+    /// relocalizer's submap it was last sent, and the keyframes it made that were collected
+    /// since the last frame (how many, its seconds).
+    worker: KeyframeWorker,
+    worker_submap: u64,
+    collected: (u32, f64),
+    /// The current keyframe will not serve the next frame: the tracker waits for the
+    /// worker's before it takes it.
+    wait_for_keyframe: bool,
     /// How long the last keyframe took to make, and the shortest gap between two frames
     /// tracked (the camera's period, once two frames in a row have been): how far ahead
     /// the next keyframe is put when the camera's frames are dropped while it is made.
@@ -334,6 +345,7 @@ impl Tracker {
         method: Method,
         rig: Rig,
         prior: CameraToWorld,
+        worker: KeyframeWorker,
     ) -> Tracker {
         let capacity = reloc.config().max_gaussians;
         let held = rig.camera_height_m > 0.0;
@@ -372,6 +384,10 @@ impl Tracker {
             keyframe_s: 0.0,
             frame_period_s: f64::INFINITY,
             keyframes_made: 0,
+            worker,
+            worker_submap: 0,
+            collected: (0, 0.0),
+            wait_for_keyframe: false,
             reopen: None,
             model: MotionModel::new(rig),
             model_error: ModelError::default(),
@@ -401,7 +417,13 @@ impl Tracker {
         let features = extractor(kind, method.max_keypoints, Some(&cfg.model))?;
         let reloc_cfg = method.reloc_config(&cfg, &set, cam.width);
         let reloc = Relocalizer::new(gpu, cam, reloc_cfg, features)?;
-        Ok(Tracker::new(reloc, set, cfg, method, rig, prior))
+        let (n, model) = (method.max_keypoints, cfg.model.clone());
+        let worker = KeyframeWorker::beside(
+            gpu,
+            &reloc,
+            Box::new(move || extractor(kind, n, Some(&model))),
+        )?;
+        Ok(Tracker::new(reloc, set, cfg, method, rig, prior, worker))
     }
 
     /// How this tracker works (its platform's, [`Method::of`]).
@@ -505,7 +527,7 @@ impl Tracker {
     ) -> Result<TrackOutput, RelocError> {
         let prior = self.predict(frame.timestamp, frame.arrived);
         let downsample = level.downsample.max(1);
-        let renders = self.ensure_keyframe(&prior.pose, downsample)?;
+        let renders = self.ensure_keyframe(&prior.pose, downsample, pace)?;
         let Some(kf) = self.keyframe.as_ref() else {
             unreachable!("ensure_keyframe leaves a keyframe")
         };
@@ -643,23 +665,74 @@ impl Tracker {
         in_world_axes(&camera.0, &self.model.camera_covariance(filter))
     }
 
-    /// Renders a keyframe on the live path only when there is none (a relocalization's
-    /// could not be made between frames) or the one there is lies too far from this
-    /// frame's prediction (the first frame after the frame held behind a relocalization,
+    /// The keyframe this frame is tracked against: the current one, or the worker's new one
+    /// once it is made. The live path waits for the worker's only when the current one lies
+    /// past the trigger from this frame's prediction, and on an every-frame replay (where
+    /// the keyframe asked for after a frame is the next frame's, made as if between them).
+    /// It renders a keyframe itself only when none serves even then (a relocalization's
+    /// could not be made, or the frame after the frames held behind a relocalization lies
     /// seconds on); returns the renders it took. A keyframe of another size than the
     /// budget's serves until one of that size is made.
-    fn ensure_keyframe(&mut self, at: &CameraToWorld, downsample: u32) -> Result<u32, RelocError> {
-        let far = self
-            .keyframe
-            .as_ref()
-            .map(|k| self.method.keyframe.too_far(k, at));
-        match far {
+    fn ensure_keyframe(
+        &mut self,
+        at: &CameraToWorld,
+        downsample: u32,
+        pace: Pace,
+    ) -> Result<u32, RelocError> {
+        self.collect_keyframe(pace == Pace::EveryFrame);
+        let far = |t: &Tracker| {
+            t.keyframe
+                .as_ref()
+                .map(|k| t.method.keyframe.too_far(k, at))
+        };
+        if far(self) != Some(None) && self.worker.pending() {
+            let t = Instant::now();
+            self.collect_keyframe(true);
+            tracing::debug!(
+                "the live path waited {:.0} ms for the keyframe being made",
+                t.elapsed().as_secs_f64() * 1e3
+            );
+        }
+        match far(self) {
             Some(None) => return Ok(0),
             Some(Some(why)) => tracing::debug!("keyframe rendered on the live path: {why}"),
             None => {}
         }
         self.make_keyframe(at, downsample)?;
         Ok(1)
+    }
+
+    /// The worker's keyframe becomes the current one if it is made (`wait`: once it is).
+    fn collect_keyframe(&mut self, wait: bool) {
+        let Some(made) = self.worker.collect(wait) else {
+            return;
+        };
+        match made.keyframe {
+            Ok(kf) => {
+                tracing::debug!(
+                    id = kf.id,
+                    keypoints = kf.features.len(),
+                    "keyframe made at ({:.2}, {:.2}) in {:.0} ms",
+                    kf.pose.centre().x,
+                    kf.pose.centre().y,
+                    made.seconds * 1e3
+                );
+                self.keyframe_s = made.seconds;
+                self.collected.0 += 1;
+                self.collected.1 += made.seconds;
+                self.keyframe = Some(kf);
+            }
+            Err(e) => tracing::warn!("keyframe failed: {e}"),
+        }
+    }
+
+    /// Sends the worker the relocalizer's submap if it has changed since it was last sent.
+    fn sync_worker_submap(&mut self) {
+        let (gaussians, version) = self.reloc.submap();
+        if version != self.worker_submap {
+            self.worker.load(Arc::clone(gaussians));
+            self.worker_submap = version;
+        }
     }
 
     /// Seconds from this frame to the next one the tracker will be given
@@ -673,10 +746,16 @@ impl Tracker {
         lead_to_next_frame(pace, dt, busy, self.keyframe_s, self.frame_period_s)
     }
 
-    /// The next keyframe, when the current one would be too far from the next frame the
-    /// tracker is given if none were made (`lead.without` on), has lost its inliers, has
-    /// another size than the budget's, or failed; rendered between frames at the pose
-    /// predicted `lead.with` on, ready when the frames it serves come.
+    /// The next keyframe, rendered by the worker at the pose predicted `lead.with` on
+    /// (where the frames it serves are once it is made): when the current one has lost its
+    /// inliers, has another size than the budget's, the frame failed, or the current one
+    /// would be too far from the frames to come. Which frames those are depends on whether
+    /// the tracker goes on while the keyframe is made ([`KeyframeWorker::alongside`]): then
+    /// the first it will serve (`lead.with` on), and the tracker waits for it only if the
+    /// next frame (`lead.without` on) lies past the trigger from the current one. Else it
+    /// waits between frames for every keyframe, and the trigger asks about the frame that
+    /// comes if none is made ([`lead_to_next_frame`] says why). While one is being made,
+    /// nothing more is asked.
     fn schedule_keyframe(
         &mut self,
         fused: &Result<Filter, String>,
@@ -686,24 +765,31 @@ impl Tracker {
         resized: bool,
         downsample: u32,
     ) {
-        let due = match fused {
-            Ok(filter) => {
-                if let Some(k) = self.keyframe.as_mut() {
-                    k.first_inliers.get_or_insert(inliers);
-                }
-                let next = self.model.camera(&self.model.predict(filter, lead.without));
-                let kf = self.keyframe.as_ref();
-                let why = kf.and_then(|k| self.method.keyframe.due(k, &next, inliers));
-                let why = why.or_else(|| resized.then(|| "the budget's size changed".into()));
-                why.map(|why| {
-                    tracing::debug!("keyframe due: {why}");
-                    self.model.camera(&self.model.predict(filter, lead.with))
-                })
+        let alongside = self.worker.alongside();
+        let Ok(filter) = fused else {
+            self.wait_for_keyframe = !alongside;
+            if !self.worker.pending() {
+                self.keyframe_due = Some((prior.pose, downsample));
             }
-            Err(_) => Some(prior.pose),
+            return;
         };
-        if let Some(at) = due {
-            self.keyframe_due = Some((at, downsample));
+        if let Some(k) = self.keyframe.as_mut() {
+            k.first_inliers.get_or_insert(inliers);
+        }
+        let at = |lead: f64| self.model.camera(&self.model.predict(filter, lead));
+        let (next, ahead) = (at(lead.without), at(lead.with));
+        let trigger = &self.method.keyframe;
+        let kf = self.keyframe.as_ref();
+        self.wait_for_keyframe =
+            !alongside || kf.is_none_or(|k| trigger.too_far(k, &next).is_some());
+        if self.worker.pending() {
+            return;
+        }
+        let asked = if alongside { &ahead } else { &next };
+        let why = kf.and_then(|k| trigger.due(k, asked, inliers));
+        if let Some(why) = why.or_else(|| resized.then(|| "the budget's size changed".into())) {
+            tracing::debug!("keyframe due: {why}");
+            self.keyframe_due = Some((ahead, downsample));
         }
     }
 
@@ -816,22 +902,26 @@ impl FrameTracker for Tracker {
             Some(Err(())) => (false, true),
             None => (false, false),
         };
-        let keyframe_s = self.keyframe_due.take().and_then(|(pose, downsample)| {
-            let t = Instant::now();
-            match self.make_keyframe(&pose, downsample) {
-                Ok(()) => {
-                    self.keyframe_s = t.elapsed().as_secs_f64();
-                    Some(self.keyframe_s)
-                }
-                Err(e) => {
-                    tracing::warn!("keyframe failed: {e}");
-                    None
-                }
+        self.collect_keyframe(false);
+        self.sync_worker_submap();
+        if let Some((pose, downsample)) = self.keyframe_due {
+            if self
+                .worker
+                .request(self.keyframes_made + 1, pose, downsample)
+            {
+                self.keyframes_made += 1;
+                self.keyframe_due = None;
             }
-        });
+        }
+        // The next frame then is the newest once the keyframe is made, as fresh as it can be.
+        if std::mem::take(&mut self.wait_for_keyframe) {
+            self.collect_keyframe(true);
+        }
+        let (keyframes, keyframe_s) = std::mem::take(&mut self.collected);
         BetweenFrames {
             swapped,
             submap_failed,
+            keyframes,
             keyframe_s,
         }
     }
@@ -878,12 +968,13 @@ impl Tracker {
                 here.y
             ));
         }
+        let gaussians = Arc::new(s.gaussians);
         self.reloc
-            .swap_in_submap(&s.gaussians)
+            .swap_in_submap(Arc::clone(&gaussians))
             .map_err(|e| e.to_string())?;
         let set = Arc::new(set);
         let held = self.model.rig.camera_height_m > 0.0;
-        let roads = Roads::of(&set, held, || road_of(&s.gaussians, true));
+        let roads = Roads::of(&set, held, || road_of(&gaussians, true));
         // Dropping the old request channel ends the old streamer.
         (self.requests, self.ready) =
             spawn_streamer(Arc::clone(&set), radius, capacity, roads.per_submap);
@@ -892,6 +983,11 @@ impl Tracker {
         self.road_from_map = roads.from_map;
         self.submap_centre = Some((here.x, here.y));
         self.set = set;
+        // The keyframe being made is a render of the old map; the worker renders the new.
+        if self.worker.collect(true).is_some() {
+            tracing::debug!("the keyframe made from the old map is dropped");
+        }
+        self.sync_worker_submap();
         // Without a keyframe the next frame renders one on its own path.
         if let Some(kf) = self.keyframe.take() {
             if let Err(e) = self.make_keyframe(&kf.pose, kf.downsample) {
@@ -902,7 +998,7 @@ impl Tracker {
             "map {} reloaded: {} voxels, {} Gaussians around ({:.1}, {:.1})",
             self.set.dir.display(),
             self.set.voxels().len(),
-            s.gaussians.len(),
+            gaussians.len(),
             here.x,
             here.y
         ))
@@ -936,7 +1032,8 @@ impl Tracker {
             return Err(());
         }
         let t = Instant::now();
-        match self.reloc.swap_in_submap(&s.gaussians) {
+        let n = s.gaussians.len();
+        match self.reloc.swap_in_submap(Arc::new(s.gaussians)) {
             Ok(()) => {
                 self.submap_centre = Some((s.x, s.y));
                 if !self.road_from_map {
@@ -946,7 +1043,7 @@ impl Tracker {
                     "submap around ({:.1}, {:.1}) swapped in: {} Gaussians, {:.1} ms",
                     s.x,
                     s.y,
-                    s.gaussians.len(),
+                    n,
                     t.elapsed().as_secs_f64() * 1e3
                 );
                 Ok(())

@@ -53,6 +53,9 @@ impl Default for GpuConfig {
 pub struct DeviceInfo {
     pub name: String,
     pub kind: String,
+    /// The device is the host's own CPU (lavapipe): its work runs on the cores the host's
+    /// threads run on.
+    pub host_cpu: bool,
     pub api_version: String,
     pub driver_version: u32,
     pub max_shared_memory_bytes: u32,
@@ -354,6 +357,7 @@ impl Gpu {
         let info = DeviceInfo {
             name: chosen.name.clone(),
             kind: chosen.kind_name().to_string(),
+            host_cpu: chosen.kind == vk::PhysicalDeviceType::CPU,
             api_version: format!(
                 "{}.{}.{}",
                 vk::api_version_major(props.api_version),

@@ -1,7 +1,12 @@
 //! Keyframes: renders of the map that tracked frames are matched against, so that a tracked
-//! frame's own path renders nothing. A keyframe is made once, off the frame's path (between
-//! frames, at the pose predicted for the next one), and serves every frame until the
-//! trigger says the view has moved away from it.
+//! frame's own path renders nothing. A keyframe is made once, off the frame's path (by the
+//! tracker's keyframe worker, at the pose predicted for the frames it will serve), and
+//! serves every frame until the trigger says the view has moved away from it.
+
+#[cfg(feature = "opencv")]
+pub(crate) use maker::render;
+#[cfg(feature = "opencv")]
+pub use maker::KeyframeMaker;
 
 use crate::features::Features;
 use crate::geom::pose::pose_delta;
@@ -133,6 +138,104 @@ impl KeyframeTrigger {
             ));
         }
         None
+    }
+}
+
+/// Making keyframes (the renderer and the relocalizer's settings: built with OpenCV).
+#[cfg(feature = "opencv")]
+mod maker {
+    use super::Keyframe;
+    use crate::features::FeatureExtractor;
+    use crate::geom::{CameraToWorld, PinholeCamera};
+    use crate::gpu::{Arena, Gpu};
+    use crate::loc::relocalize::{align_depth, RelocConfig, RelocError};
+    use crate::splat::gpu::{GpuSplatter, SplatCapacities};
+    use crate::splat::Gaussian;
+
+    /// A keyframe at `pose` at 1/`downsample` of the map camera `map_cam`: one render on
+    /// `splat`, its features, and the depth the alignment trusts in it.
+    pub(crate) fn render(
+        splat: &mut GpuSplatter,
+        features: &mut dyn FeatureExtractor,
+        cfg: &RelocConfig,
+        map_cam: &PinholeCamera,
+        id: u64,
+        pose: &CameraToWorld,
+        downsample: u32,
+    ) -> Result<Keyframe, RelocError> {
+        let cam = map_cam.box_filtered(downsample.max(1));
+        splat.render(&cam, &[pose.inverse()])?;
+        let img = splat.read_view(0)?;
+        let features = features.extract(&img.gray_over(cfg.background))?;
+        let align_depth = align_depth(cfg, &cam, pose, &img.depth, &img.alpha);
+        Ok(Keyframe {
+            id,
+            pose: *pose,
+            downsample: downsample.max(1),
+            cam,
+            luma: img.luma_over(cfg.background),
+            depth: img.depth,
+            alpha: img.alpha,
+            align_depth,
+            features,
+            first_inliers: None,
+        })
+    }
+
+    /// Keyframes made apart from the relocalizer: a renderer of their own (its arena, its
+    /// stream, one view at the map camera's size), a feature extractor of their own, and a copy
+    /// of the submap the relocalizer renders. So a keyframe can be made on another thread while
+    /// the relocalizer's renderer, matcher and extractor serve the live path.
+    pub struct KeyframeMaker {
+        cam: PinholeCamera,
+        cfg: RelocConfig,
+        splat: GpuSplatter,
+        features: Box<dyn FeatureExtractor>,
+        _arena: Arena,
+    }
+
+    impl KeyframeMaker {
+        /// Room for `cfg.max_gaussians` and one view of `cam` (the map camera).
+        pub fn new(
+            gpu: &Gpu,
+            cam: PinholeCamera,
+            cfg: RelocConfig,
+            features: Box<dyn FeatureExtractor>,
+        ) -> Result<KeyframeMaker, RelocError> {
+            let caps = SplatCapacities::single_view(cfg.max_gaussians, cam.width, cam.height);
+            let arena = Arena::new(gpu, caps.arena(0))?;
+            let splat = GpuSplatter::new(gpu, &arena, caps)?;
+            Ok(KeyframeMaker {
+                cam,
+                cfg,
+                splat,
+                features,
+                _arena: arena,
+            })
+        }
+
+        /// The submap keyframes are rendered from from now on.
+        pub fn load(&mut self, gaussians: &[Gaussian]) -> Result<(), RelocError> {
+            Ok(self.splat.upload_gaussians(gaussians)?)
+        }
+
+        /// A keyframe at `pose` at 1/`downsample` of the map camera.
+        pub fn make(
+            &mut self,
+            id: u64,
+            pose: &CameraToWorld,
+            downsample: u32,
+        ) -> Result<Keyframe, RelocError> {
+            render(
+                &mut self.splat,
+                self.features.as_mut(),
+                &self.cfg,
+                &self.cam,
+                id,
+                pose,
+                downsample,
+            )
+        }
     }
 }
 

@@ -6,6 +6,7 @@
 //! are refined by features and PnP against the render. Every outcome is a report: a
 //! failure says why and never carries a success status.
 
+use std::sync::Arc;
 use std::time::Instant;
 
 use rand::seq::SliceRandom;
@@ -27,6 +28,7 @@ use crate::gpu::{Arena, ArenaCapacities, Gpu};
 use crate::map::submap;
 use crate::map::TileSet;
 use crate::splat::gpu::{GpuSplatter, SplatCapacities};
+use crate::splat::Gaussian;
 use nalgebra::{Matrix6, Vector3};
 
 #[derive(Debug, Clone)]
@@ -169,6 +171,8 @@ pub enum RelocError {
     Map(#[from] crate::map::TileSetError),
     #[error(transparent)]
     Features(#[from] crate::features::FeatureError),
+    #[error("the keyframe worker: {0}")]
+    KeyframeWorker(String),
 }
 
 /// The query at the refinement's size: its features and its luma.
@@ -209,6 +213,26 @@ fn debug_dump(name: &str, img: &GrayImage) {
 
 pub(super) fn to_f32(g: &GrayImage) -> Vec<f32> {
     g.data.iter().map(|&v| v as f32 / 255.0).collect()
+}
+
+/// The per-pixel depth the alignment trusts in a render at `pose` through `cam`: 0 at low
+/// alpha, at depth edges and (with `max_drop_m`) on the road.
+pub(super) fn align_depth(
+    cfg: &RelocConfig,
+    cam: &PinholeCamera,
+    pose: &CameraToWorld,
+    depth: &[f32],
+    alpha: &[f32],
+) -> Vec<f32> {
+    let (w, h) = (cam.width, cam.height);
+    let mut out: Vec<f32> = (0..w * h)
+        .map(|k| {
+            let (x, y) = ((k % w) as f32 + 0.5, (k / w) as f32 + 0.5);
+            depth_at(depth, alpha, w, h, x, y, &cfg.refine).unwrap_or(0.0)
+        })
+        .collect();
+    leave_out_low(&mut out, cam, &pose.0.rotation(), cfg.align.max_drop_m);
+    out
 }
 
 /// Candidate poses on the grid around `prior`: offsets in x, y and yaw (the full turn).
@@ -343,7 +367,10 @@ pub struct Relocalizer {
     pub(super) features: Box<dyn FeatureExtractor>,
     /// The inliers of every step of the refinement under way.
     pub(super) evidence: Evidence,
-    gaussians: usize,
+    /// The submap rendered, kept for a keyframe worker to render from too, and how many
+    /// times it has changed.
+    submap: Arc<Vec<Gaussian>>,
+    submap_version: u64,
     /// Views rendered since this relocalizer was made: a report's cost in renders.
     pub(super) renders: usize,
     _arena: Arena,
@@ -413,7 +440,8 @@ impl Relocalizer {
             min_similarity: None,
             features,
             evidence: Evidence::default(),
-            gaussians: 0,
+            submap: Arc::new(Vec::new()),
+            submap_version: 0,
             renders: 0,
             _arena: arena,
         })
@@ -463,8 +491,18 @@ impl Relocalizer {
             });
         }
         self.splat.upload_gaussians(&s.gaussians)?;
-        self.gaussians = s.gaussians.len();
-        Ok(self.gaussians)
+        self.set_submap(Arc::new(s.gaussians));
+        Ok(self.submap.len())
+    }
+
+    fn set_submap(&mut self, gaussians: Arc<Vec<Gaussian>>) {
+        self.submap = gaussians;
+        self.submap_version += 1;
+    }
+
+    /// The submap rendered, and its version (one more at every change).
+    pub fn submap(&self) -> (&Arc<Vec<Gaussian>>, u64) {
+        (&self.submap, self.submap_version)
     }
 
     /// NCC of each of `poses` against `query` (the submap around the first pose): the
@@ -688,7 +726,7 @@ impl Relocalizer {
         self.splat.render(cam, &[pose.inverse()])?;
         self.renders += 1;
         let img = self.splat.read_view(0)?;
-        let depth = self.align_depth(cam, pose, &img.depth, &img.alpha);
+        let depth = align_depth(&self.cfg, cam, pose, &img.depth, &img.alpha);
         let reference = Reference {
             cam: *cam,
             luma: &img.luma_over(self.cfg.background),
@@ -697,27 +735,6 @@ impl Relocalizer {
         let aligned = self.align_to(&reference, pose, pose, luma, report);
         report.seconds.align += t.elapsed().as_secs_f64();
         Ok(aligned)
-    }
-
-    /// The per-pixel depth the alignment trusts in a render at `pose`: 0 at low alpha, at
-    /// depth edges and (with `max_drop_m`) on the road.
-    pub(super) fn align_depth(
-        &self,
-        cam: &PinholeCamera,
-        pose: &CameraToWorld,
-        depth: &[f32],
-        alpha: &[f32],
-    ) -> Vec<f32> {
-        let refine = &self.cfg.refine;
-        let (w, h) = (cam.width, cam.height);
-        let mut out: Vec<f32> = (0..w * h)
-            .map(|k| {
-                let (x, y) = ((k % w) as f32 + 0.5, (k / w) as f32 + 0.5);
-                depth_at(depth, alpha, w, h, x, y, refine).unwrap_or(0.0)
-            })
-            .collect();
-        leave_out_low(&mut out, cam, &pose.0.rotation(), self.cfg.align.max_drop_m);
-        out
     }
 
     /// Aligns the query's `luma` to `reference` (a render at `reference_pose`), starting
@@ -769,13 +786,10 @@ impl Relocalizer {
     /// Stages a submap selected elsewhere (off the tracking thread) in the GPU half not
     /// rendered, then renders from it; a failed upload leaves the current submap in place.
     /// Needs `double_buffered`.
-    pub fn swap_in_submap(
-        &mut self,
-        gaussians: &[crate::splat::Gaussian],
-    ) -> Result<(), RelocError> {
-        self.splat.stage_gaussians(gaussians)?;
+    pub fn swap_in_submap(&mut self, gaussians: Arc<Vec<Gaussian>>) -> Result<(), RelocError> {
+        self.splat.stage_gaussians(&gaussians)?;
         self.splat.swap_halves()?;
-        self.gaussians = gaussians.len();
+        self.set_submap(gaussians);
         Ok(())
     }
 

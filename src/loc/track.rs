@@ -1,6 +1,7 @@
 //! Tracking against a keyframe: a frame's features matched to a render made earlier, PnP
-//! once from the prediction and the photometric alignment to the keyframe's image. The
-//! keyframe is made here too (one render), on the relocalizer's renderer and submap.
+//! once from the prediction and the photometric alignment to the keyframe's image. A
+//! keyframe is made here (one render, on the relocalizer's renderer and submap) only when
+//! the live path has none to track against; the keyframe worker makes the others.
 
 use std::time::Instant;
 
@@ -38,32 +39,24 @@ pub struct TrackStep {
 }
 
 impl Relocalizer {
-    /// A keyframe at `pose` at 1/`downsample` of the map camera: one render, its features,
-    /// and the depth the alignment trusts in it.
+    /// A keyframe at `pose` at 1/`downsample` of the map camera, rendered by this
+    /// relocalizer (on the live path: none was there to track against).
     pub fn make_keyframe(
         &mut self,
         id: u64,
         pose: &CameraToWorld,
         downsample: u32,
     ) -> Result<Keyframe, RelocError> {
-        let cam = self.cam.box_filtered(downsample.max(1));
-        self.splat.render(&cam, &[pose.inverse()])?;
         self.renders += 1;
-        let img = self.splat.read_view(0)?;
-        let features = self.features.extract(&img.gray_over(self.cfg.background))?;
-        let align_depth = self.align_depth(&cam, pose, &img.depth, &img.alpha);
-        Ok(Keyframe {
+        super::keyframe::render(
+            &mut self.splat,
+            self.features.as_mut(),
+            &self.cfg,
+            &self.cam,
             id,
-            pose: *pose,
-            downsample: downsample.max(1),
-            cam,
-            luma: img.luma_over(self.cfg.background),
-            depth: img.depth,
-            alpha: img.alpha,
-            align_depth,
-            features,
-            first_inliers: None,
-        })
+            pose,
+            downsample,
+        )
     }
 
     /// Tracking against a keyframe, rendering nothing: the query's features matched to the

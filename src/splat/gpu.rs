@@ -1099,8 +1099,14 @@ impl GpuSplatter {
             .map(|v| lists[v * p.block_stride as usize])
             .sum();
 
+        // The binning and the raster are submitted apart: the device has one queue, and a
+        // keyframe rendered on the worker's thread holds it for a submission at a time, so
+        // the live path's own work waits behind the longer of the two, not both.
         self.stream.begin()?;
         self.record_binning(&p, views, kept as u32)?;
+        self.stream.submit_and_wait()?;
+        timings.extend_from_slice(self.stream_timings());
+        self.stream.begin()?;
         self.stream.dispatch(
             &self.k.raster,
             bytemuck::bytes_of(&p),
