@@ -471,6 +471,23 @@ impl Tracker {
         let r = self
             .reloc
             .localize_in(&self.set, &frame.image, &around, b.area())?;
+        // Where a relocalization's seconds go: the frames behind it wait them out.
+        let t = &r.seconds;
+        tracing::info!(
+            "relocalization {:?} in {:.2} s: submap {:.2} s, search {:.2} s ({} candidates \
+             scored), refinement {:.2} s ({} candidates, {} iterations, alignment {:.2} s), \
+             {} renders",
+            r.status,
+            t.total,
+            t.submap,
+            t.search,
+            r.candidates_scored,
+            t.refine,
+            r.candidates_refined,
+            r.iterations,
+            t.align,
+            r.renders
+        );
         let c = around.centre();
         self.submap_centre = Some((c.x, c.y));
         let mut out = match (r.status, r.camera_to_world()) {
