@@ -107,7 +107,7 @@ impl KeyframeWorker {
     /// than waiting for it between frames: not where the device is the host's CPU, since
     /// there the render and the live path split the same cores. At 10 Hz on lavapipe (2
     /// cores) the live path kept running alongside took as many frames (118 against 114 of
-    /// 238, 15 and 18 runs) at twice the latency (p95 170-290 ms against 96-123 ms).
+    /// 238, 15 and 18 runs) at twice the latency (p95 168-289 ms against 96-131 ms).
     pub fn alongside(&self) -> bool {
         self.alongside
     }
