@@ -15,10 +15,10 @@ use std::time::Instant;
 use crossbeam::channel::{Receiver, Sender};
 
 use crate::features::{FeatureError, FeatureExtractor};
-use crate::geom::{CameraToWorld, PinholeCamera};
+use crate::geom::CameraToWorld;
 use crate::gpu::Gpu;
 use crate::loc::keyframe::{Keyframe, KeyframeMaker};
-use crate::loc::relocalize::{RelocConfig, RelocError, Relocalizer};
+use crate::loc::relocalize::{RelocError, Relocalizer};
 use crate::splat::Gaussian;
 
 enum Job {
@@ -45,18 +45,21 @@ pub struct KeyframeWorker {
     /// A keyframe asked for and not yet collected.
     pending: bool,
     alongside: bool,
+    /// The version of the relocalizer's submap last sent ([`Relocalizer::submap`]).
+    submap_version: u64,
     thread: Option<JoinHandle<()>>,
 }
 
 impl KeyframeWorker {
-    /// Starts the worker: a [`KeyframeMaker`] for `cam` (the map camera) and `cfg` (the
-    /// relocalizer's), made on the worker's thread; an error if it cannot be made.
-    pub fn spawn(
+    /// Starts a worker that renders keyframes as `reloc` would: a [`KeyframeMaker`] of its
+    /// camera and configuration, made on the worker's thread with the extractor `features`
+    /// makes there; an error if it cannot be made.
+    pub fn beside(
         gpu: &Gpu,
-        cam: PinholeCamera,
-        cfg: RelocConfig,
+        reloc: &Relocalizer,
         features: MakeFeatures,
     ) -> Result<KeyframeWorker, RelocError> {
+        let (cam, cfg) = (reloc.camera(), reloc.config().clone());
         let (jobs_tx, jobs_rx) = crossbeam::channel::unbounded::<Job>();
         let (made_tx, made_rx) = crossbeam::channel::bounded::<Made>(1);
         let (up_tx, up_rx) = crossbeam::channel::bounded::<Result<(), RelocError>>(1);
@@ -85,6 +88,7 @@ impl KeyframeWorker {
                 made: made_rx,
                 pending: false,
                 alongside,
+                submap_version: 0,
                 thread: Some(thread),
             }),
             Ok(Err(e)) => Err(e),
@@ -92,15 +96,6 @@ impl KeyframeWorker {
                 "its thread ended while starting".into(),
             )),
         }
-    }
-
-    /// A worker that renders keyframes as `reloc` would (its camera and configuration).
-    pub fn beside(
-        gpu: &Gpu,
-        reloc: &Relocalizer,
-        features: MakeFeatures,
-    ) -> Result<KeyframeWorker, RelocError> {
-        Self::spawn(gpu, reloc.camera(), reloc.config().clone(), features)
     }
 
     /// Whether the tracker goes on with frames while a keyframe is made (on a GPU), rather
@@ -124,9 +119,14 @@ impl KeyframeWorker {
         self.pending
     }
 
-    /// Keyframes asked for from now on are renders of `gaussians`.
-    pub fn load(&self, gaussians: Arc<Vec<Gaussian>>) {
-        self.send(Job::Submap(gaussians));
+    /// Keyframes asked for from now on are renders of `reloc`'s submap: sent when it has
+    /// changed since it was last sent.
+    pub fn follow_submap(&mut self, reloc: &Relocalizer) {
+        let (gaussians, version) = reloc.submap();
+        if version != self.submap_version {
+            self.send(Job::Submap(Arc::clone(gaussians)));
+            self.submap_version = version;
+        }
     }
 
     /// Asks for a keyframe at `pose`; false (nothing asked) while one is pending.

@@ -192,11 +192,9 @@ pub struct Tracker {
     keyframe: Option<Keyframe>,
     keyframe_due: Option<(CameraToWorld, u32)>,
     keyframes_made: u64,
-    /// The worker that renders the due keyframes off the live path, the version of the
-    /// relocalizer's submap it was last sent, and the keyframes it made that were collected
-    /// since the last frame (how many, its seconds).
+    /// The worker that renders the due keyframes off the live path, and the keyframes it
+    /// made that were collected since the last frame (how many, its seconds).
     worker: KeyframeWorker,
-    worker_submap: u64,
     collected: (u32, f64),
     /// The current keyframe will not serve the next frame: the tracker waits for the
     /// worker's before it takes it.
@@ -385,7 +383,6 @@ impl Tracker {
             frame_period_s: f64::INFINITY,
             keyframes_made: 0,
             worker,
-            worker_submap: 0,
             collected: (0, 0.0),
             wait_for_keyframe: false,
             reopen: None,
@@ -743,15 +740,6 @@ impl Tracker {
         }
     }
 
-    /// Sends the worker the relocalizer's submap if it has changed since it was last sent.
-    fn sync_worker_submap(&mut self) {
-        let (gaussians, version) = self.reloc.submap();
-        if version != self.worker_submap {
-            self.worker.load(Arc::clone(gaussians));
-            self.worker_submap = version;
-        }
-    }
-
     /// Seconds from this frame to the next one the tracker will be given
     /// ([`lead_to_next_frame`]), the camera's period learnt on the way.
     fn next_frame_in(&mut self, frame: &Frame, prior: &Prior, pace: Pace) -> Lead {
@@ -920,7 +908,7 @@ impl FrameTracker for Tracker {
             None => (false, false),
         };
         self.collect_keyframe(false);
-        self.sync_worker_submap();
+        self.worker.follow_submap(&self.reloc);
         if let Some((pose, downsample)) = self.keyframe_due {
             if self
                 .worker
@@ -1004,7 +992,7 @@ impl Tracker {
         if self.worker.collect(true).is_some() {
             tracing::debug!("the keyframe made from the old map is dropped");
         }
-        self.sync_worker_submap();
+        self.worker.follow_submap(&self.reloc);
         // Without a keyframe the next frame renders one on its own path.
         if let Some(kf) = self.keyframe.take() {
             if let Err(e) = self.make_keyframe(&kf.pose, kf.downsample) {

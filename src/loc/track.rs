@@ -138,16 +138,19 @@ impl Relocalizer {
                     };
                     if let Some(a) = self.align_to(&reference, &kf.pose, &pose, &luma, &mut report)
                     {
-                        // Which of the two moved the pose, and how far (GSRELOC_LOG=...=debug).
-                        let (pnp, aligned) =
-                            (pose_delta(predicted, &pose), pose_delta(predicted, &a));
-                        tracing::debug!(
-                            "PnP {:.3} m {:.2} deg from the prediction, the alignment {:.3} m {:.2} deg",
-                            pnp.0,
-                            pnp.1,
-                            aligned.0,
-                            aligned.1
-                        );
+                        // Which of the two moved the pose, and how far (GSRELOC_LOG=...=debug;
+                        // not worked out on the live path otherwise).
+                        if tracing::enabled!(tracing::Level::DEBUG) {
+                            let (pnp, aligned) =
+                                (pose_delta(predicted, &pose), pose_delta(predicted, &a));
+                            tracing::debug!(
+                                "PnP {:.3} m {:.2} deg from the prediction, the alignment {:.3} m {:.2} deg",
+                                pnp.0,
+                                pnp.1,
+                                aligned.0,
+                                aligned.1
+                            );
+                        }
                         pose = a;
                     }
                 }
