@@ -7,37 +7,39 @@
 // invocation `chunk` touches column `chunk`, so there are no atomics, and the result equals
 // a stable sort by tile of the intersections emitted in depth order.
 //
-// Chunks hold equal numbers of intersections, not of slots: the nearest Gaussians, first in
+// Chunks hold equal shares of the intersections (of the boxes' tiles, in depth order,
+// each slot's row-major from its top left), not of slots: the nearest Gaussians, first in
 // depth order, are the largest on screen, and a chunk of them would hold many times the
-// others' work (and could pass llvmpipe's 65535 loop iterations an invocation).
+// others' work. A slot can straddle two chunks; each walks its part, and as the chunks are
+// in depth order a tile still gets its intersections in depth order. Equal shares also
+// bound a chunk's loop iterations, which llvmpipe caps (gpu.rs, `bin_chunks`).
 // A shader including this declares `offsets` (the exclusive prefix sum of the slots' tile
 // counts in depth order) and sets P.pass_count = slots,
 // P.bin_chunks and P.bin_kept (the intersections kept: the total, or the capacity).
 
-// The first position i in depth order whose first intersection is at or after `isect`.
-uint bin_first_slot(uint isect, uint slots) {
+// The position in depth order of the slot that holds intersection `isect`: the last one
+// whose first intersection is at or before it (every slot here has at least one).
+uint bin_slot_at(uint isect, uint slots) {
     uint lo = 0u;
     uint hi = slots;
     while (lo < hi) {
         uint mid = (lo + hi) / 2u;
-        if (offsets[mid] < isect) {
+        if (offsets[mid] <= isect) {
             lo = mid + 1u;
         } else {
             hi = mid;
         }
     }
-    return lo;
+    return max(lo, 1u) - 1u;
 }
 
-// Chunk `chunk`'s positions in depth order, [first, end): those whose first intersection
-// falls in its share of the kept intersections (the rest are past the capacity). The
-// culled slots, last in depth order with nothing to emit, fall past every chunk.
+// Chunk `chunk`'s intersections, [first, end), of the kept ones (the rest are past the
+// capacity).
 uvec2 bin_chunk_range(RenderParams P, uint chunk) {
     uint kept = P.bin_kept;
     uint share = (kept + P.bin_chunks - 1u) / P.bin_chunks;
-    uint first = bin_first_slot(min(chunk * share, kept), P.pass_count);
-    uint end = bin_first_slot(min((chunk + 1u) * share, kept), P.pass_count);
-    return uvec2(first, end);
+    uint first = min(chunk * share, kept);
+    return uvec2(first, min(first + share, kept));
 }
 
 // Where a Gaussian reaches alpha >= ALPHA_MIN: d^T Q d <= s^2, s^2 = 2 ln(255 opacity), with

@@ -29,7 +29,11 @@ void main() {
         return;
     }
     uvec2 range = bin_chunk_range(P, chunk);
-    for (uint i = range.x; i < range.y; i++) {
+    if (range.x >= range.y) {
+        return;
+    }
+    for (uint i = bin_slot_at(range.x, P.pass_count); i < P.pass_count && offsets[i] < range.y;
+         i++) {
         uint slot = texelFetch(order_texels, int(i)).x;
         int at = 4 * int(slot);
         vec4 mean_depth_opacity = uintBitsToFloat(texelFetch(projected_texels, at));
@@ -37,9 +41,16 @@ void main() {
         uvec4 box = texelFetch(projected_texels, at + 3);
         BinEllipse e = bin_ellipse(mean_depth_opacity.xy, conic, mean_depth_opacity.w);
         uint v = slot / P.gaussian_count;
-        for (uint ty = box.z; ty < box.w; ty++) {
+        // This chunk's part of the slot's box, [lo, hi) of its tiles row-major.
+        uint width = box.y - box.x;
+        uint lo = max(range.x, offsets[i]) - offsets[i];
+        uint hi = min(range.y - offsets[i], width * (box.w - box.z));
+        for (uint r = lo / width; r * width < hi; r++) {
+            uint ty = box.z + r;
             uvec2 span = bin_row_span(e, box, ty);
-            for (uint tx = span.x; tx < span.y; tx++) {
+            uint x0 = max(span.x, box.x + (lo > r * width ? lo - r * width : 0u));
+            uint x1 = min(span.y, box.x + min(width, hi - r * width));
+            for (uint tx = x0; tx < x1; tx++) {
                 uint counter = bin_tile(P, v, tx, ty) * P.bin_chunks + chunk;
                 uint pos = imageLoad(bins, int(counter)).x;
                 imageStore(bins, int(counter), uvec4(pos + 1u));

@@ -559,3 +559,50 @@ fn a_staged_scene_renders_only_after_the_swap() {
     drop(single);
     t.finish();
 }
+
+/// Many Gaussians on few tiles: each binning chunk walks a long share, where llvmpipe's
+/// cap on a workgroup's loop iterations once cut chunks short without a word (7% of this
+/// scene's intersections alone, more in a batch). The GPU must bin every intersection:
+/// its render equals the CPU reference's, and a batch of the same view twice renders it
+/// twice over, to the bit.
+#[test]
+fn a_dense_scene_bins_every_intersection_alone_and_in_a_batch() {
+    let scene = random_scene(300_000, (2.0, 30.0), 0.5, 3);
+    let cam = camera(176, 48);
+    let caps = SplatCapacities {
+        max_views: 2,
+        ..SplatCapacities::single_view(scene.len(), cam.width, cam.height)
+    };
+    let t = test_gpu(caps.arena(0));
+    let mut splat = GpuSplatter::new(&t.gpu, &t.arena, caps).unwrap();
+    splat.upload_gaussians(&scene).unwrap();
+    let pose = poses(1)[0];
+    let alone = splat.render(&cam, &[pose]).unwrap();
+    let single = splat.read_view(0).unwrap();
+    let cpu = cpu::render(&scene, &cam, &pose);
+    let err = single
+        .colour
+        .iter()
+        .zip(&cpu.colour)
+        .flat_map(|(g, c)| (0..3).map(move |k| (g[k] as f64 - c[k]).abs()))
+        .fold(0.0f64, f64::max);
+    assert!(
+        err <= 2e-3,
+        "colour differs from the CPU reference by {err:.2e}"
+    );
+    let both = splat.render(&cam, &[pose, pose]).unwrap();
+    println!(
+        "intersections: {} alone, {} for two copies",
+        alone.intersections, both.intersections
+    );
+    assert_eq!(both.intersections, 2 * alone.intersections);
+    for v in 0..2 {
+        assert_eq!(
+            splat.read_view(v).unwrap().colour,
+            single.colour,
+            "view {v}"
+        );
+    }
+    drop(splat);
+    t.finish();
+}

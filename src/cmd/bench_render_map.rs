@@ -62,7 +62,7 @@ fn kernel_cost(label: &str, dispatches: f64, c: &Counts) -> (f64, f64) {
         // binning's (tile, chunk) counters, whatever their dispatches: each read and
         // written twice (block sums, then the add).
         "scan" => {
-            let chunks = bin_chunks(c.intersections as u32, c.tiles as u32);
+            let chunks = bin_chunks(c.intersections as u32);
             let values = c.projected + c.sorted + c.tiles * chunks as f64;
             (values * 16.0, 2.0 * values)
         }

@@ -106,15 +106,23 @@ const BIN_MIN_CHUNKS: u32 = 64;
 /// buffer may span on lavapipe).
 const BIN_MAX_COUNTERS: u64 = 16 << 20;
 
-/// The binning's chunks of the depth order for `intersections` over views of
-/// `tiles_per_view` (`splat_bin.glsl`): enough for every core, and none past `LOOP_LIMIT`.
-/// A chunk walks its share of the intersections and at most one Gaussian past it (a view's
-/// tiles), each intersection at most 3 iterations (its slot's, its row's, its own), after a
-/// binary search of at most 2 x 32.
-pub fn bin_chunks(intersections: u32, tiles_per_view: u32) -> u32 {
-    let share = LOOP_LIMIT.saturating_sub(64 + 3 * tiles_per_view) / 3;
-    intersections.div_ceil(share.max(1)).max(BIN_MIN_CHUNKS)
+/// The binning's chunks of the depth order for `intersections` (`splat_bin.glsl`): enough
+/// for every core, and none past `LOOP_LIMIT`. A chunk walks its share of the
+/// intersections, each at most 3 iterations (its slot's, its row's, its own), after two
+/// binary searches of at most 32 each. llvmpipe runs a workgroup's 8 chunks as one vector
+/// and counts the vector's iterations: lanes in a loop together count once, but a lane in
+/// a loop the others have left counts alone, so up to 8 lanes' iterations add up. Sized
+/// for one lane's (21,691 intersections a chunk), a chunk of near, large Gaussians passed
+/// the cap and lost the rest of its share without a word: a batch of two copies of one
+/// view binned 865,203 of the 1,115,406 intersections at 1/8 size (docs/results.md).
+pub fn bin_chunks(intersections: u32) -> u32 {
+    let share = (LOOP_LIMIT - 64) / (3 * BIN_LANES);
+    intersections.div_ceil(share).max(BIN_MIN_CHUNKS)
 }
+
+/// Chunks to a workgroup of the binning's walk (`splat_bin_walk.comp`).
+const BIN_LANES: u32 = 8;
+
 /// The fixed capacities of a renderer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SplatCapacities {
@@ -217,7 +225,7 @@ impl SplatCapacities {
     /// every view at full size with every intersection, within `BIN_MAX_COUNTERS`.
     fn bin_counters(&self) -> u64 {
         let t = self.tiles_per_view() as u64 * self.max_views as u64;
-        let chunks = bin_chunks(self.max_intersections, self.tiles_per_view());
+        let chunks = bin_chunks(self.max_intersections);
         (t * chunks as u64 + 1).min(BIN_MAX_COUNTERS)
     }
 }
@@ -1127,7 +1135,7 @@ impl GpuSplatter {
     /// (`splat_bin.glsl`): each tile's range and the slots of its intersections.
     fn record_binning(&mut self, p: &RenderParams, views: u32, kept: u32) -> GpuResult<()> {
         let tiles = p.tiles_x * p.tiles_y * views;
-        let chunks = bin_chunks(kept, p.tiles_x * p.tiles_y);
+        let chunks = bin_chunks(kept);
         if tiles as u64 * chunks as u64 + 1 > self.caps.bin_counters() {
             return Err(GpuError::InvalidUse {
                 what: "GpuSplatter::render",
@@ -1145,7 +1153,7 @@ impl GpuSplatter {
             bin_kept: kept,
             ..*p
         };
-        let walk = [chunks.div_ceil(8), 1, 1];
+        let walk = [chunks.div_ceil(BIN_LANES), 1, 1];
         self.stream.fill(&self.b.bins, 0)?;
         self.stream.dispatch(
             &self.k.bin_walk,
@@ -1426,29 +1434,21 @@ fn to_gpu_view(pose: &WorldToCamera) -> GpuView {
 mod tests {
     use super::*;
 
-    /// A chunk's worst walk: its share, one Gaussian of a whole view past it, 3 iterations
-    /// an intersection, and the binary searches.
-    fn worst_walk(intersections: u32, tiles_per_view: u32) -> u64 {
-        let share = intersections.div_ceil(bin_chunks(intersections, tiles_per_view)) as u64;
-        3 * (share + tiles_per_view as u64) + 64
+    /// A workgroup's worst walk, in the vector's iterations: each of its lanes' share at 3
+    /// iterations an intersection, none of them together, and the binary searches.
+    fn worst_walk(intersections: u32) -> u64 {
+        let share = intersections.div_ceil(bin_chunks(intersections)) as u64;
+        3 * share * BIN_LANES as u64 + 64
     }
 
     #[test]
     fn no_binning_chunk_walks_past_llvmpipes_loop_limit() {
         // The demo map at both sizes, a 7-Scenes frame, and the capacity's worst.
-        for (intersections, tpv) in [
-            (1_108_200, 88 * 24),
-            (2_148_567, 176 * 47),
-            (4_000_000, 80 * 60),
-            (30 << 20, 176 * 47),
-        ] {
-            let walk = worst_walk(intersections, tpv);
-            assert!(
-                walk <= LOOP_LIMIT as u64,
-                "{intersections} over {tpv}: {walk}"
-            );
+        for intersections in [1_108_200, 2_148_567, 4_000_000, 30 << 20] {
+            let walk = worst_walk(intersections);
+            assert!(walk <= LOOP_LIMIT as u64, "{intersections}: {walk}");
         }
         // Few intersections still make enough chunks for every core.
-        assert_eq!(bin_chunks(10, 4), BIN_MIN_CHUNKS);
+        assert_eq!(bin_chunks(10), BIN_MIN_CHUNKS);
     }
 }
