@@ -560,6 +560,67 @@ fn a_staged_scene_renders_only_after_the_swap() {
     t.finish();
 }
 
+/// The search's stand-in for the demo map's submap (`loc::search::stand_in`) renders, at the
+/// search's 1/8 size, what the whole submap does, from a fraction of its Gaussians.
+#[test]
+fn the_search_stand_in_renders_the_submap_at_the_search_size_from_a_fraction() {
+    use gsreloc::geom::kitti360::{level_camera, perturb};
+    use gsreloc::loc::ncc::{ncc_one, search_image};
+    use gsreloc::loc::search::{stand_in, SearchConfig};
+    use gsreloc::map::{submap, TileSet};
+    let map = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("maptiles/town");
+    let set = TileSet::open(&map).unwrap();
+    let search = SearchConfig::default();
+    let small = set.camera().unwrap().box_filtered(search.downsample);
+    let m = &set.manifest;
+    let (x, y) = (
+        (m.bounds_min[0] + m.bounds_max[0]) / 2.0,
+        (m.bounds_min[1] + m.bounds_max[1]) / 2.0,
+    );
+    let sub = submap::select(&set, x, y, 150.0, m.gaussians as usize).unwrap();
+    let mut z: Vec<f32> = sub.gaussians.iter().map(|g| g.mean[2]).collect();
+    z.sort_by(f32::total_cmp);
+    let ground = z[z.len() / 20] as f64;
+    let base = level_camera(nalgebra::Vector3::new(x, y, ground + 1.6), 0.0);
+    let coarse = stand_in(&sub.gaussians, &search, &small, [x, y]);
+    println!(
+        "stand-in: {} of {} Gaussians",
+        coarse.len(),
+        sub.gaussians.len()
+    );
+    assert!(coarse.len() * 4 < sub.gaussians.len());
+    let caps = SplatCapacities::single_view(sub.gaussians.len(), small.width, small.height);
+    let t = test_gpu(caps.arena(0));
+    let mut splat = GpuSplatter::new(&t.gpu, &t.arena, caps).unwrap();
+    let (w, h) = (small.width as usize, small.height as usize);
+    let render = |splat: &mut GpuSplatter, pose: &gsreloc::geom::CameraToWorld| {
+        splat.render(&small, &[pose.inverse()]).unwrap();
+        let luma = splat.read_view(0).unwrap().luma_over([0.0; 3]);
+        search_image(luma, w, h, search.local_radius as usize)
+    };
+    // Views around the turn, 10 m along the street, and 15 m off it: where the search looks.
+    let views = [
+        base,
+        perturb(&base, 0.0, 0.0, 90f64.to_radians()),
+        perturb(&base, 10.0, 0.0, 0.0),
+        perturb(&base, 0.0, 15.0, 180f64.to_radians()),
+    ];
+    splat.upload_gaussians(&sub.gaussians).unwrap();
+    let full: Vec<_> = views.iter().map(|v| render(&mut splat, v)).collect();
+    splat.upload_gaussians(&coarse).unwrap();
+    for (k, v) in views.iter().enumerate() {
+        let score = ncc_one(&full[k], &render(&mut splat, v));
+        // Another view of the street, 10 m on, scores 0.12 (checked below).
+        println!("view {k}: NCC of the stand-in's render against the submap's {score:.3}");
+        assert!(score > 0.8, "view {k}: {score}");
+    }
+    let other = ncc_one(&full[0], &full[2]);
+    println!("two views 10 m apart: {other:.3}");
+    assert!(other < 0.5, "two views 10 m apart score {other}");
+    drop(splat);
+    t.finish();
+}
+
 /// Many Gaussians on few tiles: each binning chunk walks a long share, where llvmpipe's
 /// cap on a workgroup's loop iterations once cut chunks short without a word (7% of this
 /// scene's intersections alone, more in a batch). The GPU must bin every intersection:

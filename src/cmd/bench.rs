@@ -133,20 +133,47 @@ fn bench_search(a: &SearchBenchArgs) -> anyhow::Result<()> {
     // The query: the first candidate's own render, so the scores are meaningful.
     splat.render(&small, &[candidates[0].inverse()])?;
     let query = normalised(splat.read_view(0)?.luma_over([0.0; 3]));
-    let start = Instant::now();
-    let mut gpu_scores = Vec::new();
-    let mut best = Vec::new();
-    for chunk in candidates.chunks(batch as usize) {
-        let views: Vec<_> = chunk.iter().map(|p| p.inverse()).collect();
-        splat.render(&small, &views)?;
-        let mut all = Vec::with_capacity(px * chunk.len());
-        for v in 0..chunk.len() as u32 {
-            all.extend(normalised(splat.read_view(v)?.luma_over([0.0; 3])));
+    let mut score_all = |splat: &mut GpuSplatter| -> anyhow::Result<(f64, Vec<f32>)> {
+        let start = Instant::now();
+        let mut scores = Vec::new();
+        let mut best = Vec::new();
+        for chunk in candidates.chunks(batch as usize) {
+            let views: Vec<_> = chunk.iter().map(|p| p.inverse()).collect();
+            splat.render(&small, &views)?;
+            let mut all = Vec::with_capacity(px * chunk.len());
+            for v in 0..chunk.len() as u32 {
+                all.extend(normalised(splat.read_view(v)?.luma_over([0.0; 3])));
+            }
+            ncc.score(&query, &all, &mut best)?;
+            scores.extend(best.iter().map(|b| b.0));
         }
-        ncc.score(&query, &all, &mut best)?;
-        gpu_scores.extend(best.iter().map(|b| b.0));
-    }
-    let gpu_rate = candidates.len() as f64 / start.elapsed().as_secs_f64();
+        Ok((
+            candidates.len() as f64 / start.elapsed().as_secs_f64(),
+            scores,
+        ))
+    };
+    let (gpu_rate, gpu_scores) = score_all(&mut splat)?;
+    // The same candidates on the search's stand-in for the submap (`splat::lod`).
+    let t = Instant::now();
+    let stand_in = gsreloc::loc::search::stand_in(&sub.gaussians, &search, &small, [c.x, c.y]);
+    let coarsen_s = t.elapsed().as_secs_f64();
+    splat.upload_gaussians(&stand_in)?;
+    let (lod_rate, lod_scores) = score_all(&mut splat)?;
+    println!(
+        "stand-in: {} Gaussians of {} ({:.0}%, made in {:.0} ms): {lod_rate:.2} candidates/s \
+         against {gpu_rate:.2}, ratio {:.2}; scores correlate at {:.3}, the query's own pose \
+         {:.3} against {:.3}, ranked {} of {}",
+        stand_in.len(),
+        sub.gaussians.len(),
+        100.0 * stand_in.len() as f64 / sub.gaussians.len() as f64,
+        coarsen_s * 1e3,
+        lod_rate / gpu_rate,
+        pearson(&gpu_scores, &lod_scores),
+        lod_scores[0],
+        gpu_scores[0],
+        1 + lod_scores.iter().filter(|&&s| s > lod_scores[0]).count(),
+        lod_scores.len()
+    );
     let n_cpu = (a.cpu_candidates.max(1) as usize).min(candidates.len());
     let start = Instant::now();
     let mut cpu_scores = Vec::with_capacity(n_cpu);
@@ -175,6 +202,21 @@ fn bench_search(a: &SearchBenchArgs) -> anyhow::Result<()> {
     );
     super::save_pipeline_cache(&gpu);
     Ok(())
+}
+
+/// Pearson's correlation of two equally long series.
+fn pearson(a: &[f32], b: &[f32]) -> f64 {
+    let n = a.len().min(b.len()) as f64;
+    let mean = |v: &[f32]| v.iter().map(|&x| x as f64).sum::<f64>() / n;
+    let (ma, mb) = (mean(a), mean(b));
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (&x, &y) in a.iter().zip(b) {
+        let (dx, dy) = (x as f64 - ma, y as f64 - mb);
+        sab += dx * dy;
+        saa += dx * dx;
+        sbb += dy * dy;
+    }
+    sab / (saa * sbb).sqrt().max(1e-30)
 }
 
 #[derive(clap::Args, Debug)]

@@ -16,7 +16,7 @@ use serde::Serialize;
 use super::align::{align, leave_out_low, AlignConfig, Reference};
 use super::ncc::ShiftedNcc;
 use super::refine::{depth_at, pnp_joint, pnp_step, position_spread, Evidence, RefineConfig};
-pub use super::search::{yaw_shift_px, SearchArea, SearchConfig};
+pub use super::search::{stand_in, yaw_shift_px, SearchArea, SearchConfig};
 pub use super::RefineLevel;
 use crate::data::image::{GrayImage, RgbImage};
 use crate::features::matching::GpuMatcher;
@@ -353,7 +353,14 @@ fn distinct_best(
 pub struct Relocalizer {
     pub(super) cam: PinholeCamera,
     pub(super) cfg: RelocConfig,
+    /// The refinement's, the alignment's and the keyframes' renders: one view at a time.
     pub(super) splat: GpuSplatter,
+    /// The search's batches of reduced-size renders, of the submap's stand-in
+    /// ([`stand_in`]), made for each search.
+    search_splat: GpuSplatter,
+    /// Where the next stand-in is to be made for, and the search's range: made at the
+    /// search's first score, so that a refinement that needs no search makes none.
+    stand_in_for: Option<(Vector3<f64>, f64)>,
     ncc: ShiftedNcc,
     /// The coarse grid's scoring, at the shifts of its wider yaw step (coarse-to-fine only).
     ncc_coarse: Option<ShiftedNcc>,
@@ -383,12 +390,14 @@ impl Relocalizer {
         cfg: RelocConfig,
         features: Box<dyn FeatureExtractor>,
     ) -> Result<Relocalizer, RelocError> {
-        let caps = SplatCapacities {
-            max_views: cfg.search.batch.max(1),
-            ..SplatCapacities::single_view(cfg.max_gaussians, cam.width, cam.height)
-        };
+        let caps = SplatCapacities::single_view(cfg.max_gaussians, cam.width, cam.height);
         let small = cam.box_filtered(cfg.search.downsample);
         let batch = cfg.search.batch.max(1);
+        // A stand-in is never larger than its submap.
+        let search_caps = SplatCapacities {
+            max_views: batch,
+            ..SplatCapacities::single_view(cfg.max_gaussians, small.width, small.height)
+        };
         let shifts = [false, true].map(|coarse| yaw_shift_px(&cfg.search, &small, coarse));
         let coarse_bytes = match cfg.search.coarse_to_fine {
             true => ShiftedNcc::bytes(small.width, small.height, shifts[1], batch),
@@ -403,11 +412,12 @@ impl Relocalizer {
             0
         };
         let base = caps.arena(ncc_bytes + md + spare_half);
+        let search_base = search_caps.arena(0);
         let arena = Arena::new(
             gpu,
             ArenaCapacities {
-                device_local: base.device_local,
-                host_visible: base.host_visible + 2 * ncc_bytes + mh,
+                device_local: base.device_local + search_base.device_local,
+                host_visible: base.host_visible + search_base.host_visible + 2 * ncc_bytes + mh,
             },
         )?;
         let splat = if cfg.double_buffered {
@@ -415,6 +425,7 @@ impl Relocalizer {
         } else {
             GpuSplatter::new(gpu, &arena, caps)?
         };
+        let search_splat = GpuSplatter::new(gpu, &arena, search_caps)?;
         let ncc = ShiftedNcc::new(gpu, &arena, small.width, small.height, shifts[0], batch)?;
         let ncc_coarse = match cfg.search.coarse_to_fine {
             true => Some(ShiftedNcc::new(
@@ -432,6 +443,8 @@ impl Relocalizer {
             cam,
             cfg,
             splat,
+            search_splat,
+            stand_in_for: None,
             ncc,
             ncc_coarse,
             matcher,
@@ -518,6 +531,7 @@ impl Relocalizer {
         };
         let c = first.centre();
         self.load_submap(set, c.x, c.y)?;
+        self.stand_in_for = Some((c, self.cfg.search.range_xy));
         let small = to_f32(&box_gray(query, self.cfg.search.downsample));
         Ok(self
             .score(&small, poses, false)?
@@ -526,16 +540,33 @@ impl Relocalizer {
             .collect())
     }
 
-    /// The render at `pose` as the search sees it (reduced size, on the map's sky), and the
-    /// query reduced the same way.
+    /// The search's stand-in for the submap loaded, made where `stand_in_for` asks (once
+    /// after each ask), into the search's renderer.
+    fn ready_stand_in(&mut self) -> Result<(), RelocError> {
+        let Some((centre, range_xy)) = self.stand_in_for.take() else {
+            return Ok(());
+        };
+        let small = self.cam.box_filtered(self.cfg.search.downsample);
+        let search = SearchConfig {
+            range_xy,
+            ..self.cfg.search.clone()
+        };
+        let gaussians = stand_in(&self.submap, &search, &small, [centre.x, centre.y]);
+        self.search_splat.upload_gaussians(&gaussians)?;
+        Ok(())
+    }
+
+    /// The render at `pose` as the search sees it (reduced size, on the map's sky, of the
+    /// stand-in made for the last search), and the query reduced the same way.
     pub fn search_view(
         &mut self,
         pose: &CameraToWorld,
         query: &RgbImage,
     ) -> Result<(GrayImage, GrayImage), RelocError> {
+        self.ready_stand_in()?;
         let small = self.cam.box_filtered(self.cfg.search.downsample);
-        self.splat.render(&small, &[pose.inverse()])?;
-        let img = self.splat.read_view(0)?;
+        self.search_splat.render(&small, &[pose.inverse()])?;
+        let img = self.search_splat.read_view(0)?;
         Ok((
             img.gray_over(self.cfg.background),
             box_gray(query, self.cfg.search.downsample),
@@ -559,17 +590,20 @@ impl Relocalizer {
         );
         let normalised = |image: Vec<f32>| super::ncc::search_image(image, w, h, radius);
         let query = normalised(query.to_vec());
+        self.ready_stand_in()?;
         let mut scored = Vec::with_capacity(candidates.len());
         let mut batch = Vec::new();
         let mut best = Vec::new();
         for chunk in candidates.chunks(self.cfg.search.batch.max(1) as usize) {
             let views: Vec<_> = chunk.iter().map(|p| p.inverse()).collect();
             self.renders += chunk.len();
-            self.splat.render(&small, &views)?;
+            self.search_splat.render(&small, &views)?;
             batch.clear();
             for v in 0..chunk.len() as u32 {
                 batch.extend(normalised(
-                    self.splat.read_view(v)?.luma_over(self.cfg.background),
+                    self.search_splat
+                        .read_view(v)?
+                        .luma_over(self.cfg.background),
                 ));
             }
             let ncc = match (coarse, self.ncc_coarse.as_mut()) {
@@ -829,6 +863,8 @@ impl Relocalizer {
         let c = prior.centre();
         let mut report = Report::failed();
         report.gaussians = self.load_submap(set, c.x, c.y)?;
+        let search = self.cfg.search.over(area);
+        self.stand_in_for = Some((c, search.range_xy));
         report.seconds.submap = t0.elapsed().as_secs_f64();
         let gray = query.to_gray_f32();
         let mean = gray.iter().sum::<f32>() / gray.len().max(1) as f32;
@@ -847,7 +883,6 @@ impl Relocalizer {
             features: self.features.extract(&query_refine)?,
         };
         let renders_before = self.renders;
-        let search = self.cfg.search.over(area);
         let ranked = if set.manifest.source.is_handheld() {
             self.search_handheld(&search, &small, prior, &query_at, &mut report)?
         } else {

@@ -2,6 +2,8 @@
 //! OpenCV-gated relocalizer so that the search benchmark builds without OpenCV.
 
 use crate::geom::PinholeCamera;
+use crate::splat::lod::{coarsen, Detail};
+use crate::splat::Gaussian;
 
 #[derive(Debug, Clone)]
 pub struct SearchConfig {
@@ -118,4 +120,32 @@ pub fn yaw_shift_px(search: &SearchConfig, small: &PinholeCamera, coarse: bool) 
     };
     let half = (step / 2.0).min(12.5).to_radians();
     ((small.fx * half.tan()).round() as u32).min(small.width / 4)
+}
+
+/// Metres beyond the search's range that its cameras may stand from the stand-in's centre
+/// before it is made again (see [`stand_in`]).
+pub const STAND_IN_MARGIN_M: f64 = 1.0;
+
+/// The nearest distance the stand-in's cells are sized for: what lies nearer than a metre
+/// to a search camera is kept at a metre's pixel (a room's walls, a car's road below it).
+const STAND_IN_NEAR_M: f64 = 1.0;
+
+/// The submap as the search renders it (`small`: the search's reduced camera), for cameras
+/// within the search's range and [`STAND_IN_MARGIN_M`] of `centre`: Gaussians smaller
+/// than what one of its pixels spans at their distance merged, cell by cell
+/// (`splat::lod`). A render's cost is set by its Gaussians, not its pixels, so the search's
+/// 1/8-size renders paid nearly what full-size ones do.
+pub fn stand_in(
+    gaussians: &[Gaussian],
+    search: &SearchConfig,
+    small: &PinholeCamera,
+    centre: [f64; 2],
+) -> Vec<Gaussian> {
+    let detail = Detail {
+        centre,
+        radians_per_px: 1.0 / small.fx.max(small.fy),
+        slack_m: search.range_xy + STAND_IN_MARGIN_M,
+        near_m: STAND_IN_NEAR_M,
+    };
+    coarsen(gaussians, &detail)
 }

@@ -5,6 +5,7 @@ pub mod blocks;
 pub mod cpu;
 pub mod gaussian;
 pub mod gpu;
+pub mod lod;
 pub mod ply;
 
 pub use gaussian::{random_scene, Gaussian};
