@@ -123,15 +123,16 @@ pub fn yaw_shift_px(search: &SearchConfig, small: &PinholeCamera, coarse: bool) 
 }
 
 /// Metres beyond the search's range that its cameras may stand from the stand-in's centre
-/// before it is made again (see [`stand_in`]).
-pub const STAND_IN_MARGIN_M: f64 = 1.0;
+/// (a candidate turned to its best shift stays where it was; this is room for the
+/// refinement's first step).
+const STAND_IN_MARGIN_M: f64 = 1.0;
 
 /// The nearest distance the stand-in's cells are sized for: what lies nearer than a metre
 /// to a search camera is kept at a metre's pixel (a room's walls, a car's road below it).
 const STAND_IN_NEAR_M: f64 = 1.0;
 
 /// The submap as the search renders it (`small`: the search's reduced camera), for cameras
-/// within the search's range and [`STAND_IN_MARGIN_M`] of `centre`: Gaussians smaller
+/// within the search's range and a metre (`STAND_IN_MARGIN_M`) of `centre`: Gaussians smaller
 /// than what one of its pixels spans at their distance merged, cell by cell
 /// (`splat::lod`). A render's cost is set by its Gaussians, not its pixels, so the search's
 /// 1/8-size renders paid nearly what full-size ones do.

@@ -79,7 +79,12 @@ fn moments(g: &Gaussian, dilation: f64) -> Moments {
 /// of (1 - opacity_i) to the power area_i / area, so one member is itself and two side by
 /// side, each half the area, keep their opacity.
 fn merge(members: &[Moments], dilation: f64) -> Gaussian {
-    let weight: f64 = members.iter().map(|m| m.opacity * m.area).sum();
+    // Positive: every opacity is, and the dilation keeps every area so.
+    let weight: f64 = members
+        .iter()
+        .map(|m| m.opacity * m.area)
+        .sum::<f64>()
+        .max(1e-30);
     let w = |m: &Moments| m.opacity * m.area / weight;
     let mean: Vector3<f64> = members.iter().map(|m| m.mean * w(m)).sum();
     let colour: Vector3<f64> = members.iter().map(|m| m.colour * w(m)).sum();
