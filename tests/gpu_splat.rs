@@ -582,7 +582,7 @@ fn the_search_stand_in_renders_the_submap_at_the_search_size_from_a_fraction() {
     z.sort_by(f32::total_cmp);
     let ground = z[z.len() / 20] as f64;
     let base = level_camera(nalgebra::Vector3::new(x, y, ground + 1.6), 0.0);
-    let coarse = stand_in(&sub.gaussians, &search, &small, [x, y]);
+    let coarse = stand_in(&sub.gaussians, search.range_xy, &small, [x, y]);
     println!(
         "stand-in: {} of {} Gaussians",
         coarse.len(),

@@ -155,7 +155,8 @@ fn bench_search(a: &SearchBenchArgs) -> anyhow::Result<()> {
     let (gpu_rate, gpu_scores) = score_all(&mut splat)?;
     // The same candidates on the search's stand-in for the submap (`splat::lod`).
     let t = Instant::now();
-    let stand_in = gsreloc::loc::search::stand_in(&sub.gaussians, &search, &small, [c.x, c.y]);
+    let stand_in =
+        gsreloc::loc::search::stand_in(&sub.gaussians, search.range_xy, &small, [c.x, c.y]);
     let coarsen_s = t.elapsed().as_secs_f64();
     splat.upload_gaussians(&stand_in)?;
     let (lod_rate, lod_scores) = score_all(&mut splat)?;

@@ -547,11 +547,7 @@ impl Relocalizer {
             return Ok(());
         };
         let small = self.cam.box_filtered(self.cfg.search.downsample);
-        let search = SearchConfig {
-            range_xy,
-            ..self.cfg.search.clone()
-        };
-        let gaussians = stand_in(&self.submap, &search, &small, [centre.x, centre.y]);
+        let gaussians = stand_in(&self.submap, range_xy, &small, [centre.x, centre.y]);
         self.search_splat.upload_gaussians(&gaussians)?;
         Ok(())
     }

@@ -132,20 +132,20 @@ const STAND_IN_MARGIN_M: f64 = 1.0;
 const STAND_IN_NEAR_M: f64 = 1.0;
 
 /// The submap as the search renders it (`small`: the search's reduced camera), for cameras
-/// within the search's range and a metre (`STAND_IN_MARGIN_M`) of `centre`: Gaussians smaller
+/// within the search's range (`range_xy`) and a metre (`STAND_IN_MARGIN_M`) of `centre`: Gaussians smaller
 /// than what one of its pixels spans at their distance merged, cell by cell
 /// (`splat::lod`). A render's cost is set by its Gaussians, not its pixels, so the search's
 /// 1/8-size renders paid nearly what full-size ones do.
 pub fn stand_in(
     gaussians: &[Gaussian],
-    search: &SearchConfig,
+    range_xy: f64,
     small: &PinholeCamera,
     centre: [f64; 2],
 ) -> Vec<Gaussian> {
     let detail = Detail {
         centre,
         radians_per_px: 1.0 / small.fx.max(small.fy),
-        slack_m: search.range_xy + STAND_IN_MARGIN_M,
+        slack_m: range_xy + STAND_IN_MARGIN_M,
         near_m: STAND_IN_NEAR_M,
     };
     coarsen(gaussians, &detail)

@@ -117,22 +117,28 @@ fn merge(members: &[Moments], dilation: f64) -> Gaussian {
     }
 }
 
+/// What goes out in a place of the stand-in: one Gaussian as it is, or a cell's merge.
+enum Out {
+    Kept(usize),
+    Cell(usize),
+}
+
 /// The stand-in for `gaussians` at `detail`. A Gaussian at least its cell's side in every
 /// axis, or alone in its cell, is kept bit for bit. The output keeps the input's order by
 /// each cell's first member, so runs of it stay neighbours (the renderer culls runs,
 /// `splat::blocks`).
 pub fn coarsen(gaussians: &[Gaussian], detail: &Detail) -> Vec<Gaussian> {
-    // Each Gaussian's cell, or None where it stays as it is.
+    // The cells by (side, position), each cell's side and members, and the output's order.
     let mut cells: HashMap<(u64, [i64; 3]), usize> = HashMap::new();
     let mut groups: Vec<(f64, Vec<usize>)> = Vec::new();
-    let mut order: Vec<Result<usize, usize>> = Vec::with_capacity(gaussians.len());
+    let mut order: Vec<Out> = Vec::with_capacity(gaussians.len());
     for (i, g) in gaussians.iter().enumerate() {
         let dx = g.mean[0] as f64 - detail.centre[0];
         let dy = g.mean[1] as f64 - detail.centre[1];
         let side = detail.side(dx.hypot(dy));
         let smallest = g.scale().into_iter().fold(f32::INFINITY, f32::min) as f64;
         if smallest >= side {
-            order.push(Err(i));
+            order.push(Out::Kept(i));
             continue;
         }
         let key = (
@@ -141,7 +147,7 @@ pub fn coarsen(gaussians: &[Gaussian], detail: &Detail) -> Vec<Gaussian> {
         );
         let group = *cells.entry(key).or_insert_with(|| {
             groups.push((side, Vec::new()));
-            order.push(Ok(groups.len() - 1));
+            order.push(Out::Cell(groups.len() - 1));
             groups.len() - 1
         });
         groups[group].1.push(i);
@@ -149,8 +155,8 @@ pub fn coarsen(gaussians: &[Gaussian], detail: &Detail) -> Vec<Gaussian> {
     order
         .into_iter()
         .map(|o| match o {
-            Err(i) => gaussians[i],
-            Ok(group) => {
+            Out::Kept(i) => gaussians[i],
+            Out::Cell(group) => {
                 let (side, members) = &groups[group];
                 if let [only] = members[..] {
                     return gaussians[only];
