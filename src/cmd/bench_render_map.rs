@@ -59,12 +59,12 @@ fn kernel_cost(label: &str, dispatches: f64, c: &Counts) -> (f64, f64) {
         // their key and value written.
         "compact" => (c.projected * 8.0 + c.sorted * 12.0, 0.0),
         // The prefix sums over the projected slots' flags, the sorted slots' counts and the
-        // binning's (tile, chunk) counters, whatever their dispatches: each read and
-        // written twice (block sums, then the add).
+        // binning's (tile, chunk) counters, whatever their dispatches: each read twice
+        // (the blocks' sums, then the scan from their offsets) and written once.
         "scan" => {
             let chunks = bin_chunks(c.intersections as u32);
             let values = c.projected + c.sorted + c.tiles * chunks as f64;
-            (values * 16.0, 2.0 * values)
+            (values * 12.0, 2.0 * values)
         }
         // Each sorted slot's depth-order index and count read, its count written in order.
         "gather" => (c.sorted * 12.0, 0.0),

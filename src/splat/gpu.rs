@@ -312,7 +312,9 @@ impl GpuImage {
     }
 }
 
-/// An exclusive prefix sum bound to one buffer, with its preallocated per-level sums.
+/// An exclusive prefix sum bound to one buffer, with its preallocated per-level sums: each
+/// level's blocks of 1024 summed (`scan_reduce`), the sums scanned by the level above, then
+/// each block scanned from its offset (`scan_down`).
 struct Scan {
     levels: Vec<(BoundKernel, BoundKernel)>,
 }
@@ -320,8 +322,8 @@ struct Scan {
 impl Scan {
     fn new(
         arena: &Arena,
-        blocks: &Arc<Kernel>,
-        add: &Arc<Kernel>,
+        reduce: &Arc<Kernel>,
+        down: &Arc<Kernel>,
         data: &Buffer,
         max_len: u32,
     ) -> GpuResult<Scan> {
@@ -332,8 +334,8 @@ impl Scan {
             let n_blocks = len.div_ceil(1024);
             let sums = arena.buffer(MemoryKind::DeviceLocal, n_blocks as u64 * 4)?;
             levels.push((
-                blocks.bind(&[&target, &sums])?,
-                add.bind(&[&target, &sums])?,
+                reduce.bind(&[&target, &sums])?,
+                down.bind(&[&target, &sums])?,
             ));
             if n_blocks <= 1 {
                 break;
@@ -366,7 +368,7 @@ impl Scan {
     }
 
     fn record_level(&self, stream: &mut Stream, level: usize, len: u32) -> GpuResult<()> {
-        let Some((blocks, add)) = self.levels.get(level) else {
+        let Some((reduce, down)) = self.levels.get(level) else {
             return Err(GpuError::InvalidUse {
                 what: "Scan",
                 detail: format!("{len} elements exceed the scan's capacity"),
@@ -377,12 +379,12 @@ impl Scan {
             pass_count: len,
             ..Default::default()
         };
-        stream.dispatch(blocks, bytemuck::bytes_of(&p), [n_blocks, 1, 1], "scan")?;
         if n_blocks > 1 {
+            stream.dispatch(reduce, bytemuck::bytes_of(&p), [n_blocks, 1, 1], "scan")?;
             self.record_level(stream, level + 1, n_blocks)?;
-            stream.dispatch(add, bytemuck::bytes_of(&p), [n_blocks, 1, 1], "scan")?;
         }
-        Ok(())
+        // One block takes no offset (scan_down.comp reads none when it is dispatched alone).
+        stream.dispatch(down, bytemuck::bytes_of(&p), [n_blocks, 1, 1], "scan")
     }
 }
 
@@ -418,8 +420,8 @@ impl RadixSort {
     fn new(
         gpu: &Gpu,
         arena: &Arena,
-        blocks: &Arc<Kernel>,
-        add: &Arc<Kernel>,
+        reduce: &Arc<Kernel>,
+        down: &Arc<Kernel>,
         a: &[Buffer; 2],
         b: &[Buffer; 2],
         max_keys: u32,
@@ -456,7 +458,7 @@ impl RadixSort {
         Ok(RadixSort {
             hist: [hist_of(&ta[0])?, hist_of(&tb[0])?],
             scatter: [scatter_from(&ta, b)?, scatter_from(&tb, a)?],
-            scan: Scan::new(arena, blocks, add, &hist_buf, RADIX as u32 * max_blocks)?,
+            scan: Scan::new(arena, reduce, down, &hist_buf, RADIX as u32 * max_blocks)?,
             values: [a[1].clone(), b[1].clone()],
         })
     }
@@ -720,7 +722,7 @@ impl GpuSplatter {
         let sorted_slot_texels = sorted_slot.texel_view(vk::Format::R32_UINT, 4)?;
         let out_t = dl(px * 4)?;
         let out_last = dl(px * 4)?;
-        let (blocks, add) = (kernel(gpu, "scan_blocks", 2)?, kernel(gpu, "scan_add", 2)?);
+        let (reduce, down) = (kernel(gpu, "scan_reduce", 2)?, kernel(gpu, "scan_down", 2)?);
         let k = Kernels {
             project: project_kernel(gpu)?.bind_resources(&[
                 Resource::Texels(&b.gaussians.texel_view(vk::Format::R32G32_UINT, 8)?),
@@ -742,7 +744,7 @@ impl GpuSplatter {
             gather: kernel(gpu, "splat_gather_counts", 3)?
                 .bind(&[&b.order, &b.counts, &b.offsets])?,
             hist: kernel(gpu, "splat_depth_hist", 3)?.bind(&[&b.projected, &b.counts, &b.hist])?,
-            sort: RadixSort::new(gpu, arena, &blocks, &add, &keys_a, &keys_b, nv as u32)?,
+            sort: RadixSort::new(gpu, arena, &reduce, &down, &keys_a, &keys_b, nv as u32)?,
             bin_walk: bin_walk_kernel(gpu)?.bind_resources(&[
                 Resource::Texels(&projected_texels),
                 Resource::Texels(&b.order.texel_view(vk::Format::R32_UINT, 4)?),
@@ -789,13 +791,13 @@ impl GpuSplatter {
             ])?,
             scan_visible: Scan::new(
                 arena,
-                &blocks,
-                &add,
+                &reduce,
+                &down,
                 &b.visible_at,
                 caps.flag_capacity() as u32,
             )?,
-            scan_offsets: Scan::new(arena, &blocks, &add, &b.offsets, nv as u32)?,
-            scan_bins: Scan::new(arena, &blocks, &add, &b.bins, caps.bin_counters() as u32)?,
+            scan_offsets: Scan::new(arena, &reduce, &down, &b.offsets, nv as u32)?,
+            scan_bins: Scan::new(arena, &reduce, &down, &b.bins, caps.bin_counters() as u32)?,
         };
         let stream = Stream::new(gpu, 64)?;
         Ok(GpuSplatter {
