@@ -212,7 +212,7 @@ impl SplatCapacities {
             + self.flag_capacity() * 4
             + self.block_list_bytes()
             + nv * 16
-            + nv.div_ceil(1024) * RADIX * 4 * 2
+            + nv.div_ceil(SORT_BLOCK as u64) * RADIX * 4 * 2
             + i * 4
             + self.bin_counters() * 4
             + self.bin_counters().div_ceil(1024) * 8
@@ -411,6 +411,8 @@ pub const BINNING: [&str; 3] = ["bin count", "bin ranges", "bin place"];
 /// the depth code, where 4-bit digits took 4 (20-24 ms of a render at 704x188 against 15-17).
 const RADIX_BITS: u32 = 8;
 const RADIX: u64 = 1 << RADIX_BITS;
+/// The keys a radix sort workgroup counts and moves (mirrors BLOCK in radix_types.glsl).
+const SORT_BLOCK: u32 = 4096;
 
 /// The depth code's bits (`depth_code` in splat_math.glsl).
 const DEPTH_CODE_BITS: u32 = 16;
@@ -426,7 +428,7 @@ impl RadixSort {
         b: &[Buffer; 2],
         max_keys: u32,
     ) -> GpuResult<RadixSort> {
-        let max_blocks = max_keys.div_ceil(1024).max(1);
+        let max_blocks = max_keys.div_ceil(SORT_BLOCK).max(1);
         let hist_buf = arena.buffer(MemoryKind::DeviceLocal, RADIX * max_blocks as u64 * 4)?;
         let push = std::mem::size_of::<RadixParams>() as u32;
         use Binding::{Storage, Texels};
@@ -479,7 +481,7 @@ impl RadixSort {
         if count < 2 {
             return Ok(());
         }
-        let blocks = count.div_ceil(1024);
+        let blocks = count.div_ceil(SORT_BLOCK);
         let passes = bits.div_ceil(RADIX_BITS);
         for i in 0..passes {
             let r = RadixParams {
@@ -703,7 +705,7 @@ impl GpuSplatter {
         if nv > 65535 * 1024 {
             return Err(GpuError::InvalidUse {
                 what: "GpuSplatter::new",
-                detail: format!("{nv} (view, Gaussian) slots exceed the sort's 67,107,840"),
+                detail: format!("{nv} (view, Gaussian) slots exceed the prefix sums' 67,107,840"),
             });
         }
         // The slots' depth codes and slots, sorted back and forth between two sets (the
