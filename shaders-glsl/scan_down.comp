@@ -1,7 +1,7 @@
 #version 450
-// The second pass of `Scan` (src/splat/gpu.rs): the exclusive prefix sum of a block of 1024
-// values, in place, from the block's offset (its entry of `sums`, scanned by the level
-// above; 0 where the level is one block). The block goes in parts of SCAN_LANES runs of
+// The second pass of `Scan` (src/splat/gpu.rs): the exclusive prefix sum of a block of
+// SCAN_BLOCK values, in place, from the block's offset (its entry of `sums`, scanned by the
+// level above; 0 where the level is one block). The block goes in parts of SCAN_LANES runs of
 // SCAN_HELD values, each run held in one invocation's registers between its total and its
 // prefixes, so a value is read once here and once by scan_reduce.comp, and written once.
 // (A run of 128 summed, then read again to be written, then offset by a third pass read
@@ -22,8 +22,8 @@ layout(std430, binding = 1) readonly buffer Sums { uint sums[]; };
 
 void main() {
     uint running = gl_NumWorkGroups.x > 1u ? sums[gl_WorkGroupID.x] : 0u;
-    uint base = gl_WorkGroupID.x * 1024u + gl_LocalInvocationID.x * SCAN_HELD;
-    for (uint part = 0u; part < 1024u / SCAN_PART; part++) {
+    uint base = gl_WorkGroupID.x * SCAN_BLOCK + gl_LocalInvocationID.x * SCAN_HELD;
+    for (uint part = 0u; part < SCAN_BLOCK / SCAN_PART; part++) {
         uint first = base + part * SCAN_PART;
         uint held[SCAN_HELD];
         uint total = 0u;

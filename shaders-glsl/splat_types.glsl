@@ -69,6 +69,9 @@ struct RenderParams {
 #define ALPHA_MAX 0.99
 #define T_MIN 1e-4
 #define DILATION 0.3
+// A prefix sum's block: the values one workgroup of scan_reduce/scan_down covers (mirrors
+// SCAN_BLOCK in src/splat/gpu.rs).
+#define SCAN_BLOCK 1024u
 // The Jacobian's off-axis clamp, in half fields of view (JACOBIAN_FOV_LIMIT in cpu.rs).
 #define JACOBIAN_FOV_LIMIT 1.3
 // Per-(view, Gaussian) gradients of the projected quantities, in floats.

@@ -215,7 +215,7 @@ impl SplatCapacities {
             + nv.div_ceil(SORT_BLOCK as u64) * RADIX * 4 * 2
             + i * 4
             + self.bin_counters() * 4
-            + self.bin_counters().div_ceil(1024) * 8
+            + self.bin_counters().div_ceil(SCAN_BLOCK as u64) * 8
             + t * 8
             + px * (7 + 5) * 4
             + 64 * 1024
@@ -312,9 +312,13 @@ impl GpuImage {
     }
 }
 
+/// A prefix sum's block: the values one workgroup of `scan_reduce` and `scan_down` covers
+/// (mirrors SCAN_BLOCK in splat_types.glsl).
+const SCAN_BLOCK: u32 = 1024;
+
 /// An exclusive prefix sum bound to one buffer, with its preallocated per-level sums: each
-/// level's blocks of 1024 summed (`scan_reduce`), the sums scanned by the level above, then
-/// each block scanned from its offset (`scan_down`).
+/// level's blocks of [`SCAN_BLOCK`] summed (`scan_reduce`), the sums scanned by the level
+/// above, then each block scanned from its offset (`scan_down`).
 struct Scan {
     levels: Vec<(BoundKernel, BoundKernel)>,
 }
@@ -331,7 +335,7 @@ impl Scan {
         let mut target = data.clone();
         let mut len = max_len.max(1);
         loop {
-            let n_blocks = len.div_ceil(1024);
+            let n_blocks = len.div_ceil(SCAN_BLOCK);
             let sums = arena.buffer(MemoryKind::DeviceLocal, n_blocks as u64 * 4)?;
             levels.push((
                 reduce.bind(&[&target, &sums])?,
@@ -374,7 +378,7 @@ impl Scan {
                 detail: format!("{len} elements exceed the scan's capacity"),
             });
         };
-        let n_blocks = len.div_ceil(1024).max(1);
+        let n_blocks = len.div_ceil(SCAN_BLOCK).max(1);
         let p = RenderParams {
             pass_count: len,
             ..Default::default()
