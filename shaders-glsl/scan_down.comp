@@ -11,7 +11,6 @@
 #extension GL_EXT_control_flow_attributes : require
 #include "splat_types.glsl"
 
-#define SCAN_LANES 8u
 #define SCAN_HELD 16u
 #define SCAN_PART (SCAN_LANES * SCAN_HELD)
 

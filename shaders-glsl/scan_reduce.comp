@@ -7,7 +7,6 @@
 #extension GL_KHR_shader_subgroup_arithmetic : require
 #include "splat_types.glsl"
 
-#define SCAN_LANES 8u
 #define SCAN_RUN (SCAN_BLOCK / SCAN_LANES)
 
 layout(local_size_x = SCAN_LANES) in;

@@ -70,8 +70,9 @@ struct RenderParams {
 #define T_MIN 1e-4
 #define DILATION 0.3
 // A prefix sum's block: the values one workgroup of scan_reduce/scan_down covers (mirrors
-// SCAN_BLOCK in src/splat/gpu.rs).
+// SCAN_BLOCK in src/splat/gpu.rs), and its invocations (on llvmpipe one 8-lane vector).
 #define SCAN_BLOCK 1024u
+#define SCAN_LANES 8u
 // The Jacobian's off-axis clamp, in half fields of view (JACOBIAN_FOV_LIMIT in cpu.rs).
 #define JACOBIAN_FOV_LIMIT 1.3
 // Per-(view, Gaussian) gradients of the projected quantities, in floats.

@@ -132,8 +132,8 @@ const STAND_IN_MARGIN_M: f64 = 1.0;
 const STAND_IN_NEAR_M: f64 = 1.0;
 
 /// The submap as the search renders it (`small`: the search's reduced camera), for cameras
-/// within the search's range (`range_xy`) and a metre (`STAND_IN_MARGIN_M`) of `centre`: Gaussians smaller
-/// than what one of its pixels spans at their distance merged, cell by cell
+/// within the search's range (`range_xy`) and a metre (`STAND_IN_MARGIN_M`) of `centre`:
+/// Gaussians smaller than what one of its pixels spans at their distance merged, cell by cell
 /// (`splat::lod`). A render's cost is set by its Gaussians, not its pixels, so the search's
 /// 1/8-size renders paid nearly what full-size ones do.
 pub fn stand_in(
