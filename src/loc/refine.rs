@@ -48,8 +48,9 @@ pub struct RefineConfig {
     /// slid to lay tens of metres away.
     pub max_shift: f64,
     pub max_turn_deg: f64,
-    /// A relocalization's refinement that ends farther than this (metres) from its
-    /// candidate runs once more from where it ended, with fresh evidence.
+    /// The joint solve keeps the steps whose render was made within this (metres) of where
+    /// the steps ended. A relocalization's refinement that kept fewer than two and ended
+    /// farther than this from its candidate runs once more from there, with fresh evidence.
     pub repeat_beyond: f64,
 }
 
@@ -80,6 +81,9 @@ pub struct Evidence {
     image: Vec<Point2d>,
     /// Each step's camera centre (world).
     centres: Vec<Vector3<f64>>,
+    /// Each step's first correspondence, and the centre of the render it matched.
+    firsts: Vec<usize>,
+    rendered_at: Vec<Vector3<f64>>,
 }
 
 impl Evidence {
@@ -87,6 +91,38 @@ impl Evidence {
         self.world.clear();
         self.image.clear();
         self.centres.clear();
+        self.firsts.clear();
+        self.rendered_at.clear();
+    }
+
+    /// Keeps only the steps whose render was made within `radius` (metres) of `pose`'s
+    /// centre, and returns how many are left. A step from a render metres away matched a view
+    /// of another place; its inliers agree with its own pose, not the one a refinement ends
+    /// at, and the joint solve would weigh them like the rest.
+    pub fn keep_rendered_within(&mut self, pose: &CameraToWorld, radius: f64) -> usize {
+        let centre = pose.centre();
+        let steps = self.firsts.len();
+        let (mut world, mut image) = (Vec::new(), Vec::new());
+        let (mut centres, mut firsts, mut rendered_at) = (Vec::new(), Vec::new(), Vec::new());
+        for s in 0..steps {
+            if (self.rendered_at[s] - centre).norm() > radius {
+                continue;
+            }
+            let end = self.firsts.get(s + 1).copied().unwrap_or(self.world.len());
+            firsts.push(world.len());
+            world.extend_from_slice(&self.world[self.firsts[s]..end]);
+            image.extend_from_slice(&self.image[self.firsts[s]..end]);
+            centres.push(self.centres[s]);
+            rendered_at.push(self.rendered_at[s]);
+        }
+        *self = Evidence {
+            world,
+            image,
+            centres,
+            firsts,
+            rendered_at,
+        };
+        self.firsts.len()
     }
 
     /// How far the steps' poses scatter about `pose` (RMS metres along its camera's x, y
@@ -271,6 +307,8 @@ pub fn pnp_step_from(
         });
     }
     let solved = solve(cam, &object, &image, cfg)?;
+    evidence.firsts.push(evidence.world.len());
+    evidence.rendered_at.push(render.pose.centre());
     for (o, i) in solved.object.iter().zip(solved.image.iter()) {
         evidence
             .world
@@ -983,6 +1021,39 @@ mod tests {
             &Vector3::zeros()
         )
         .is_none());
+    }
+
+    #[test]
+    fn only_the_steps_rendered_near_the_end_are_kept() {
+        let cam = vga();
+        let truth = CameraToWorld(Se3::exp(&Vector6::new(50.0, 20.0, 1.6, 0.1, -1.5, 0.2)));
+        let beside = |dx: f64| truth.camera_to_world_point(&Vector3::new(dx, 0.0, 0.0));
+        let mut e = Evidence::default();
+        // A step that matched a render 2 m aside (its points 0.3 m off), then two near ones.
+        for (s, (rendered_dx, shift)) in [(2.0, 0.3), (0.1, 0.0), (-0.2, 0.0)].iter().enumerate() {
+            let points = scene_points(&cam, &truth, 40 + 10 * s, s as u64);
+            let step = evidence_of(&cam, &truth, &points, Vector3::new(*shift, 0.0, 0.0));
+            e.firsts.push(e.world.len());
+            e.rendered_at.push(beside(*rendered_dx));
+            e.centres.push(truth.centre());
+            e.world.extend(step.world);
+            e.image.extend(step.image);
+        }
+        assert_eq!(e.len(), 40 + 50 + 60);
+        assert_eq!(e.keep_rendered_within(&truth, 0.5), 2);
+        assert_eq!(e.len(), 50 + 60);
+        assert_eq!(e.firsts, vec![0, 50]);
+        let near = [
+            scene_points(&cam, &truth, 50, 1),
+            scene_points(&cam, &truth, 60, 2),
+        ];
+        assert!(e
+            .world
+            .iter()
+            .zip(near.iter().flatten())
+            .all(|(a, b)| a == b));
+        assert_eq!(e.keep_rendered_within(&truth, 0.05), 0);
+        assert!(e.is_empty());
     }
 
     #[test]

@@ -615,9 +615,10 @@ impl Relocalizer {
     }
 
     /// Feature matching and PnP from `start` until the pose stops moving, then the
-    /// photometric alignment. A refinement that ended more than `repeat_beyond` from its
-    /// start runs once more from where it ended: the joint solve weighs every step alike,
-    /// and the first steps from a candidate metres away matched renders of another place.
+    /// photometric alignment. The joint solve keeps the steps rendered within
+    /// `repeat_beyond` of where the steps ended (the first steps from a candidate metres
+    /// away matched renders of another place); where fewer than two were, the refinement
+    /// runs once more from where it ended, with fresh evidence.
     fn refine(
         &mut self,
         query: &QueryAtLevel,
@@ -628,45 +629,43 @@ impl Relocalizer {
             downsample: self.cfg.refine_downsample,
             iterations: self.cfg.refine.max_iterations,
         };
-        let Some(first) = self.refine_at(query, start, report, level)?.0 else {
+        let Refined::Pose { pose: first, near } = self.refine_at(query, start, report, level)?
+        else {
             return Ok(None);
         };
-        if pose_delta(&start, &first).0 <= self.cfg.refine.repeat_beyond {
+        if near >= 2 || pose_delta(&start, &first).0 <= self.cfg.refine.repeat_beyond {
             return Ok(Some(first));
         }
         tracing::debug!("refining again from where the first refinement ended");
         let kept = report.clone();
-        match self.refine_at(query, first, report, level)?.0 {
-            Some(again) => Ok(Some(again)),
-            None => {
+        match self.refine_at(query, first, report, level)? {
+            Refined::Pose { pose: again, .. } => Ok(Some(again)),
+            Refined::Failed => {
                 *report = kept;
                 Ok(Some(first))
             }
         }
     }
 
-    /// The refinement at `level` (the query's features and luma at that size); also the NCC
-    /// of the last PnP step's render against the query.
+    /// The refinement at `level` (the query's features and luma at that size).
     fn refine_at(
         &mut self,
         query_at: &QueryAtLevel,
         start: CameraToWorld,
         report: &mut Report,
         level: RefineLevel,
-    ) -> Result<(Option<CameraToWorld>, f32), RelocError> {
+    ) -> Result<Refined, RelocError> {
         let query = &query_at.features;
         report.position_spread_m = None;
         report.pose_covariance = None;
         let cam = self.cam.box_filtered(level.downsample.max(1));
         let mut pose = start;
-        let mut ncc = f32::NAN;
         self.evidence.clear();
         for it in 1..=level.iterations.max(1) {
             self.splat.render(&cam, &[pose.inverse()])?;
             self.renders += 1;
             let img = self.splat.read_view(0)?;
             let gray = img.gray_over(self.cfg.background);
-            ncc = super::ncc::ncc_one(&query_at.luma, &img.luma_over(self.cfg.background));
             debug_dump(&format!("refine_{it}.png"), &gray);
             let rf = self.features.extract(&gray)?;
             let m = self.refine_matches(query, &rf, &cam)?;
@@ -692,7 +691,7 @@ impl Relocalizer {
                         report.reason = format!(
                             "refinement diverged: {st:.2} m and {sr:.1} degrees from its candidate"
                         );
-                        return Ok((None, ncc));
+                        return Ok(Refined::Failed);
                     }
                     tracing::debug!(
                         "refine {it}: {} matches, {} lifted, {} inliers, update {dt:.4} m {dr:.3} deg",
@@ -709,11 +708,14 @@ impl Relocalizer {
                 }
                 Err(e) => {
                     report.reason = e.to_string();
-                    return Ok((None, ncc));
+                    return Ok(Refined::Failed);
                 }
             }
         }
-        if report.iterations > 1 {
+        let near = self
+            .evidence
+            .keep_rendered_within(&pose, self.cfg.refine.repeat_beyond);
+        if report.iterations > 1 && near > 0 {
             match pnp_joint(&cam, &pose, &self.evidence, &self.cfg.refine) {
                 Ok(joint) => {
                     let (dt, dr) = pose_delta(&pose, &joint.pose);
@@ -729,7 +731,7 @@ impl Relocalizer {
                 }
                 Err(e) => {
                     report.reason = e.to_string();
-                    return Ok((None, ncc));
+                    return Ok(Refined::Failed);
                 }
             }
         }
@@ -739,7 +741,7 @@ impl Relocalizer {
                 None => break,
             }
         }
-        Ok((Some(pose), ncc))
+        Ok(Refined::Pose { pose, near })
     }
 
     /// The photometric alignment of the query (`luma`, at `cam`'s size) to the render at
@@ -1072,6 +1074,13 @@ impl Relocalizer {
         }
         Ok(None)
     }
+}
+
+/// How one refinement ended: a pose, with how many of its steps' renders were made near it
+/// (those its joint solve kept), or a failure (the reason is in the report).
+enum Refined {
+    Pose { pose: CameraToWorld, near: usize },
+    Failed,
 }
 
 /// Rounds of the hand-held recovery's climb (`Relocalizer::search_handheld`).
