@@ -19,6 +19,7 @@
 #extension GL_KHR_shader_subgroup_vote : require
 #extension GL_EXT_control_flow_attributes : require
 #include "splat_types.glsl"
+#include "splat_falloff.glsl"
 
 layout(local_size_x = TILE_SIDE) in;
 layout(push_constant) uniform Push { RenderParams P; };
@@ -71,10 +72,15 @@ void main() {
             float opacity = mean_depth_opacity.w;
             vec4 cd = vec4(colour, mean_depth_opacity.z);
             float dx = px - mean.x;
-            for (uint r = 0u; r < TILE; r++) {
-                float dy = float(pix0.y + r) + 0.5 - mean.y;
-                float power = -0.5 * (conic.x * dx * dx + 2.0 * conic.y * dx * dy + conic.z * dy * dy);
-                float alpha = min(ALPHA_MAX, opacity * exp(power));
+            float row_ratio = exp(-conic.z);
+            Falloff f;
+            [[unroll]] for (uint r = 0u; r < TILE; r++) {
+                if (r % FALLOFF_CHAIN == 0u) {
+                    f = falloff_start(conic.xyz, dx, float(pix0.y + r) + 0.5 - mean.y);
+                }
+                float power = f.power;
+                float alpha = min(ALPHA_MAX, opacity * f.falloff);
+                falloff_next(f, conic.z, row_ratio);
                 if (live[r] && power <= 0.0 && alpha >= ALPHA_MIN) {
                     float next = T[r] * (1.0 - alpha);
                     if (next < T_MIN) {

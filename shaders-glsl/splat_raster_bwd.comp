@@ -16,6 +16,7 @@
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_EXT_control_flow_attributes : require
 #include "splat_types.glsl"
+#include "splat_falloff.glsl"
 
 layout(local_size_x = TILE_SIDE) in;
 layout(push_constant) uniform Push { RenderParams P; };
@@ -83,10 +84,16 @@ void main() {
             vec3 g_conic = vec3(0.0);
             float g_opacity = 0.0;
             vec4 g_colour_depth = vec4(0.0);
+            float row_ratio = exp(-conic.z);
+            Falloff f;
             [[unroll]] for (uint r = 0u; r < TILE; r++) {
                 float dy = float(pix0.y + r) + 0.5 - mean.y;
-                float power = -0.5 * (conic.x * dx * dx + 2.0 * conic.y * dx * dy + conic.z * dy * dy);
-                float falloff = exp(power);
+                if (r % FALLOFF_CHAIN == 0u) {
+                    f = falloff_start(conic.xyz, dx, dy);
+                }
+                float power = f.power;
+                float falloff = f.falloff;
+                falloff_next(f, conic.z, row_ratio);
                 float raw = opacity * falloff;
                 float alpha = min(ALPHA_MAX, raw);
                 if (k < last[r] && power <= 0.0 && alpha >= ALPHA_MIN) {
