@@ -174,6 +174,55 @@ fn gpu_forward_equals_cpu_forward() {
     assert_forward_matches(&random_scene(300, (2.0, 6.0), 0.45, 1), &cam, 1);
 }
 
+/// The smallest Gaussians a projection makes (their footprint the dilation alone: the
+/// largest conic there is) and thin streaks at every angle, at every offset within a tile:
+/// the forward pass chains each falloff down a tile's column from two exps
+/// (splat_falloff.glsl), where the CPU reference takes an exp per pixel.
+#[test]
+fn the_smallest_and_thinnest_gaussians_render_as_the_reference_does() {
+    let cam = camera(64, 48);
+    let scene: Vec<Gaussian> = random_scene(600, (2.0, 6.0), 0.45, 7)
+        .iter()
+        .enumerate()
+        .map(|(i, g)| Gaussian {
+            log_scale: if i % 2 == 0 {
+                [-9.0; 3]
+            } else {
+                [-0.8, -9.0, -9.0]
+            },
+            opacity_logit: 5.0,
+            ..*g
+        })
+        .collect();
+    let t = test_gpu(arena());
+    let caps = SplatCapacities {
+        max_gaussians: scene.len() as u32,
+        max_views: 1,
+        width: cam.width,
+        height: cam.height,
+        max_intersections: 200_000,
+    };
+    let mut splat = GpuSplatter::new(&t.gpu, &t.arena, caps).unwrap();
+    splat.upload_gaussians(&scene).unwrap();
+    let pose = poses(1)[0];
+    let stats = splat.render(&cam, &[pose]).unwrap();
+    assert_eq!(stats.dropped, 0);
+    let cpu = cpu::render(&scene, &cam, &pose);
+    let drawn = cpu.alpha.iter().filter(|&&a| a > 0.1).count();
+    assert!(drawn > cpu.alpha.len() / 10, "{drawn} pixels drawn");
+    let colour = worst_colour(&mut splat, 0, &scene, &cam, &pose);
+    let gpu = splat.read_view(0).unwrap();
+    let alpha = (0..cpu.alpha.len())
+        .map(|k| (gpu.alpha[k] as f64 - cpu.alpha[k]).abs())
+        .fold(0.0, f64::max);
+    assert!(
+        colour <= 2e-3 && alpha <= 2e-3,
+        "colour {colour:.2e}, alpha {alpha:.2e}"
+    );
+    drop(splat);
+    t.finish();
+}
+
 #[test]
 fn gpu_forward_equals_cpu_forward_on_an_odd_size_in_a_batch() {
     let cam = camera(90, 61);
