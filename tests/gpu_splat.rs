@@ -2,7 +2,7 @@
 
 mod common;
 
-use common::test_gpu;
+use common::{test_gpu, TestGpu};
 use gsreloc::geom::{PinholeCamera, Se3, WorldToCamera};
 use gsreloc::gpu::ArenaCapacities;
 use gsreloc::splat::cpu;
@@ -44,17 +44,23 @@ fn arena() -> ArenaCapacities {
     }
 }
 
-fn assert_forward_matches(scene: &[Gaussian], cam: &PinholeCamera, views: usize) {
-    let t = test_gpu(arena());
+/// A renderer of `views` views of `cam`'s size with `scene` uploaded.
+fn splatter_of(t: &TestGpu, scene: &[Gaussian], cam: &PinholeCamera, views: u32) -> GpuSplatter {
     let caps = SplatCapacities {
         max_gaussians: scene.len() as u32,
-        max_views: views as u32,
+        max_views: views,
         width: cam.width,
         height: cam.height,
         max_intersections: 200_000,
     };
     let mut splat = GpuSplatter::new(&t.gpu, &t.arena, caps).unwrap();
     splat.upload_gaussians(scene).unwrap();
+    splat
+}
+
+fn assert_forward_matches(scene: &[Gaussian], cam: &PinholeCamera, views: usize) {
+    let t = test_gpu(arena());
+    let mut splat = splatter_of(&t, scene, cam, views as u32);
     let poses = poses(views);
     let stats = splat.render(cam, &poses).unwrap();
     assert_eq!(stats.dropped, 0);
@@ -133,15 +139,7 @@ fn blocks_out_of_view_are_skipped_and_the_image_is_unchanged() {
     let cam = camera(64, 48);
     let scene = blocks_around_the_camera();
     let t = test_gpu(arena());
-    let caps = SplatCapacities {
-        max_gaussians: scene.len() as u32,
-        max_views: 2,
-        width: cam.width,
-        height: cam.height,
-        max_intersections: 200_000,
-    };
-    let mut splat = GpuSplatter::new(&t.gpu, &t.arena, caps).unwrap();
-    splat.upload_gaussians(&scene).unwrap();
+    let mut splat = splatter_of(&t, &scene, &cam, 2);
     let near = WorldToCamera(Se3::identity());
     let stats = splat.render(&cam, &[near]).unwrap();
     assert_eq!(stats.blocks, 6);
@@ -195,15 +193,7 @@ fn the_smallest_and_thinnest_gaussians_render_as_the_reference_does() {
         })
         .collect();
     let t = test_gpu(arena());
-    let caps = SplatCapacities {
-        max_gaussians: scene.len() as u32,
-        max_views: 1,
-        width: cam.width,
-        height: cam.height,
-        max_intersections: 200_000,
-    };
-    let mut splat = GpuSplatter::new(&t.gpu, &t.arena, caps).unwrap();
-    splat.upload_gaussians(&scene).unwrap();
+    let mut splat = splatter_of(&t, &scene, &cam, 1);
     let pose = poses(1)[0];
     let stats = splat.render(&cam, &[pose]).unwrap();
     assert_eq!(stats.dropped, 0);
