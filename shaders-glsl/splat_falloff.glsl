@@ -4,8 +4,9 @@
 // power(dy) = -0.5 (a dx^2 + 2 b dx dy + c dy^2) is quadratic in the row, so from one row
 // to the next it changes by step = -(b dx + c dy) - c/2, and the step by -c: the falloff
 // is the previous row's times exp(step), and exp(step) the previous one's times exp(-c).
-// Two exps start a chain and each row after costs four multiply-adds, where an exp per row
-// cost a fifth more of the forward pass on llvmpipe (docs/results.md). A chain spans
+// Two exps start a chain and each row after costs two adds and two multiplies; an exp per
+// pixel had taken a fifth of the forward pass at revisit frame 1000 on llvmpipe
+// (docs/results.md). A chain spans
 // FALLOFF_CHAIN rows and starts afresh after. The dilation keeps c <= 1 / DILATION, so a
 // chain's first power is at most 40 below that of any of its rows whose alpha can reach
 // ALPHA_MIN: what the threshold sees never comes from an exp that underflowed, and no ratio

@@ -26,8 +26,8 @@ const PROJECTED_BYTES: f64 = 64.0;
 const PROJECT_FLOPS: f64 = 200.0;
 /// Flops to find one Gaussian's tiles in its rows (`bin_row_span`, 2 rows on average).
 const SPAN_FLOPS: f64 = 80.0;
-/// Flops to blend one intersection at one pixel: the conic's power, exp, alpha and the
-/// colour, depth and transmittance updates.
+/// Flops to blend one intersection at one pixel: the falloff (a row's step of its column's
+/// chain, `splat_falloff.glsl`), alpha and the colour, depth and transmittance updates.
 const BLEND_FLOPS: f64 = 20.0;
 
 /// What one render had to work with.
