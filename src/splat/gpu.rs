@@ -315,6 +315,9 @@ impl GpuImage {
 /// A prefix sum's block: the values one workgroup of `scan_reduce` and `scan_down` covers
 /// (mirrors SCAN_BLOCK in splat_types.glsl).
 const SCAN_BLOCK: u32 = 1024;
+/// The workgroups a dispatch may have along x on any Vulkan device (the spec's minimum of
+/// maxComputeWorkGroupCount[0]).
+const MIN_GROUPS_X: u32 = 65535;
 
 /// An exclusive prefix sum bound to one buffer, with its preallocated per-level sums: each
 /// level's blocks of [`SCAN_BLOCK`] summed (`scan_reduce`), the sums scanned by the level
@@ -706,10 +709,12 @@ impl GpuSplatter {
             upload: arena.buffer(MemoryKind::HostVisible, caps.upload_bytes())?,
             readback: arena.buffer(MemoryKind::HostVisible, caps.readback_bytes())?,
         };
-        if nv > 65535 * 1024 {
+        // The slots' prefix sum dispatches one workgroup a block along x.
+        let max_slots = MIN_GROUPS_X as u64 * SCAN_BLOCK as u64;
+        if nv > max_slots {
             return Err(GpuError::InvalidUse {
                 what: "GpuSplatter::new",
-                detail: format!("{nv} (view, Gaussian) slots exceed the prefix sums' 67,107,840"),
+                detail: format!("{nv} (view, Gaussian) slots exceed the prefix sums' {max_slots}"),
             });
         }
         // The slots' depth codes and slots, sorted back and forth between two sets (the
